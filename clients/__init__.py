@@ -1,0 +1,1 @@
+"""sofastslam: clients layer (see docs/design.md)."""

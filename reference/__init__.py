@@ -1,0 +1,1 @@
+"""sofastslam: reference layer (see docs/design.md)."""

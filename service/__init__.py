@@ -1,0 +1,1 @@
+"""sofastslam: service layer (see docs/design.md)."""
