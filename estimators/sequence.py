@@ -38,6 +38,7 @@ class Sequence:
     truth_poses: NDArray[np.float64] | None = None
     true_landmark_ids: NDArray[np.int64] | None = None
     true_landmarks: NDArray[np.float64] | None = None
+    obs_true_ids: NDArray[np.int64] | None = None  # true association, even when obs_ids are hidden
     robot_id: str = "robot"
     seed: int | None = None
     extra: dict = field(default_factory=dict)

@@ -1,0 +1,460 @@
+"""The MCAP log format: one reader and one writer for the project's exchange format.
+
+A log holds:
+
+- metadata record ``sofastslam`` (``run_config`` JSON, ``seed``, ``software_version``);
+- ``/config``: the :class:`~service.messages.RunConfig` (once, first);
+- ``/control``, ``/observations``: the inputs;
+- ``/truth`` (:class:`GroundTruth`) and ``/truth/map`` (:class:`TrueMap`, once): optional truth;
+- any other channels (the service's outputs, Foxglove views) registered with :meth:`LogWriter.add_channel`.
+
+All channels are ``json`` with ``jsonschema`` schemas named ``sofastslam.<Type>``;
+``log_time = publish_time = stamp_ns``.
+
+Reading is safe by default: CRCs validated, a cap on record and chunk sizes, and a linear
+recovery pass for files whose writer died before ``finish()`` (see ``docs/design.md``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from estimators.sequence import Sequence
+
+from .messages import (
+    SCHEMA_NAMES,
+    Control,
+    GroundTruth,
+    MessageError,
+    Observation,
+    Observations,
+    RunConfig,
+    TrueLandmark,
+    TrueMap,
+    schema_bytes,
+)
+
+__all__ = [
+    "TOPICS",
+    "LogError",
+    "LogWriter",
+    "Log",
+    "read_log",
+    "read_sequence",
+    "sequence_from_log",
+    "messages_from_sequence",
+    "write_sequence",
+    "file_sha256",
+]
+
+log = logging.getLogger(__name__)
+
+TOPICS: dict[str, type] = {
+    "/config": RunConfig,
+    "/control": Control,
+    "/observations": Observations,
+    "/truth": GroundTruth,
+    "/truth/map": TrueMap,
+}
+_TOPIC_OF = {v: k for k, v in TOPICS.items()}
+
+DEFAULT_MAX_RECORD_BYTES = 64 * 1024 * 1024
+LIBRARY = "sofastslam"
+
+
+class LogError(ValueError):
+    """The file is not a readable sofastslam MCAP log; the text says what was expected."""
+
+
+class LogWriter:
+    """Write a sofastslam MCAP log.
+
+    ``chunk_size`` bounds what a crash loses (the open chunk lives in memory until it fills
+    or :meth:`flush` runs). Use as a context manager; :meth:`close` finishes the file.
+    """
+
+    def __init__(
+        self,
+        target: str | Path | IO[bytes],
+        *,
+        chunk_size: int = 256 * 1024,
+        compression: CompressionType = CompressionType.ZSTD,
+    ) -> None:
+        if isinstance(target, (str, Path)):
+            self._file: IO[bytes] = open(target, "wb")
+            self._owns = True
+        else:
+            self._file = target
+            self._owns = False
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
+        self._writer.start(profile="", library=LIBRARY)
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._seq: Counter[str] = Counter()
+        self._closed = False
+
+    # -- channels -------------------------------------------------------------------
+    def add_channel(
+        self, topic: str, schema_name: str, schema: dict[str, Any] | bytes, metadata: dict[str, str] | None = None
+    ) -> int:
+        """Register a JSON channel with a jsonschema schema (idempotent per topic)."""
+        if topic in self._channels:
+            return self._channels[topic]
+        if schema_name not in self._schemas:
+            data = schema if isinstance(schema, bytes) else json.dumps(schema, sort_keys=True).encode()
+            self._schemas[schema_name] = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema", data=data
+            )
+        cid = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=self._schemas[schema_name], metadata=metadata or {}
+        )
+        self._channels[topic] = cid
+        return cid
+
+    def _channel_for(self, msg_type: type) -> int:
+        topic = _TOPIC_OF[msg_type]
+        if topic not in self._channels:
+            self.add_channel(topic, SCHEMA_NAMES[msg_type], schema_bytes(msg_type))
+        return self._channels[topic]
+
+    # -- messages -------------------------------------------------------------------
+    def write_raw(self, topic: str, stamp_ns: int, data: bytes) -> None:
+        """Write pre-encoded JSON ``data`` on a registered ``topic``."""
+        cid = self._channels[topic]
+        self._writer.add_message(
+            channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data, sequence=self._seq[topic]
+        )
+        self._seq[topic] += 1
+
+    def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
+        """Write one schema message on its topic."""
+        cid = self._channel_for(type(msg))
+        topic = _TOPIC_OF[type(msg)]
+        if stamp_ns is None:
+            stamp_ns = getattr(msg, "stamp_ns", None)
+            if stamp_ns is None:  # RunConfig
+                stamp_ns = msg.start_stamp_ns  # type: ignore[union-attr]
+        self._writer.add_message(
+            channel_id=cid,
+            log_time=int(stamp_ns),
+            publish_time=int(stamp_ns),
+            data=msg.to_json(),
+            sequence=self._seq[topic],
+        )
+        self._seq[topic] += 1
+        if isinstance(msg, RunConfig):
+            self._writer.add_metadata(
+                "sofastslam",
+                {
+                    "run_config": msg.model_dump_json(),
+                    "seed": "" if msg.seed is None else str(msg.seed),
+                    "software_version": msg.software_version,
+                },
+            )
+
+    def flush(self) -> None:
+        """End the open chunk and flush it to the OS (bounds what a crash loses)."""
+        self._writer.flush()
+        self._file.flush()
+
+    def close(self) -> None:
+        """Finish the file (summary, footer). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.finish()
+        self._file.flush()
+        if self._owns:
+            self._file.close()
+
+    def __enter__(self) -> "LogWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class Log:
+    """A log's messages, decoded and validated, in file order per topic."""
+
+    config: RunConfig | None
+    controls: list[Control] = field(default_factory=list)
+    observations: list[Observations] = field(default_factory=list)
+    truth: list[GroundTruth] = field(default_factory=list)
+    true_map: TrueMap | None = None
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    topic_counts: dict[str, int] = field(default_factory=dict)
+    recovered: bool = False
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+def _iter_raw(
+    path: Path, *, validate_crcs: bool, max_record_bytes: int, recover: bool
+) -> tuple[Iterator[tuple[Channel, Message]], dict[str, dict[str, str]], list[bool]]:
+    """Messages in log-time order via the indexed reader, or in file order via recovery."""
+    recovered = [False]
+    metadata: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as f:
+        try:
+            reader = SeekingReader(f, validate_crcs=validate_crcs, record_size_limit=max_record_bytes)
+            summary = reader.get_summary()
+            if summary is None:
+                raise LogError("no summary")
+            for ci in summary.chunk_indexes:
+                if ci.uncompressed_size > max_record_bytes:
+                    raise LogError(
+                        f"{path}: chunk declares {ci.uncompressed_size} uncompressed bytes; "
+                        f"expected at most {max_record_bytes}"
+                    )
+            items = [(ch, msg) for _s, ch, msg in reader.iter_messages()]
+            for md in reader.iter_metadata():
+                metadata[md.name] = dict(md.metadata)
+            return iter(items), metadata, recovered
+        except LogError as exc:
+            if "uncompressed" in str(exc):
+                raise
+            first_error: Exception = exc
+        except Exception as exc:  # noqa: BLE001 - mcap raises many unrelated types on bad files
+            first_error = exc
+    if not recover:
+        raise LogError(f"{path}: not a finished MCAP file ({type(first_error).__name__}: {first_error})")
+    recovered[0] = True
+    channels: dict[int, Channel] = {}
+    items = []
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False, validate_crcs=validate_crcs, record_size_limit=max_record_bytes).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    items.append((channels[rec.channel_id], rec))
+                elif isinstance(rec, Schema):
+                    continue
+                elif type(rec).__name__ == "Metadata":
+                    metadata[rec.name] = dict(rec.metadata)  # type: ignore[attr-defined]
+        except Exception as exc:  # noqa: BLE001 - truncation ends with one of many exception types
+            log.info("recovered %d messages from unfinished log %s (%s)", len(items), path, type(exc).__name__)
+    if not items and not channels:
+        raise LogError(f"{path}: expected an MCAP file; could not read any record ({type(first_error).__name__}: {first_error})")
+    items.sort(key=lambda cm: cm[1].log_time)
+    return iter(items), metadata, recovered
+
+
+def read_log(
+    path: str | Path,
+    *,
+    validate_crcs: bool = True,
+    max_record_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+    recover: bool = True,
+    strict: bool = True,
+) -> Log:
+    """Read and validate a sofastslam log.
+
+    ``recover`` reads an unfinished file (writer killed) up to its last complete chunk.
+    ``strict`` raises :class:`LogError` on the first invalid message; otherwise invalid
+    messages are skipped and counted in ``Log.rejected``.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise LogError(f"{p}: no such file; expected an MCAP log")
+    items, metadata, recovered = _iter_raw(p, validate_crcs=validate_crcs, max_record_bytes=max_record_bytes, recover=recover)
+    out = Log(config=None, metadata=metadata)
+    counts: Counter[str] = Counter()
+    rejected: Counter[str] = Counter()
+    for channel, message in items:
+        counts[channel.topic] += 1
+        model = TOPICS.get(channel.topic)
+        if model is None:
+            continue
+        try:
+            msg = model.from_json(message.data)
+        except MessageError as exc:
+            if strict:
+                raise LogError(f"{p}: message {message.sequence} on {channel.topic}: {exc}") from None
+            rejected[exc.reason] += 1
+            continue
+        if isinstance(msg, RunConfig):
+            if out.config is None:
+                out.config = msg
+        elif isinstance(msg, Control):
+            out.controls.append(msg)
+        elif isinstance(msg, Observations):
+            out.observations.append(msg)
+        elif isinstance(msg, GroundTruth):
+            out.truth.append(msg)
+        elif isinstance(msg, TrueMap):
+            out.true_map = msg
+    if out.config is None and "sofastslam" in metadata and "run_config" in metadata["sofastslam"]:
+        out.config = RunConfig.from_json(metadata["sofastslam"]["run_config"])
+    out.topic_counts = dict(counts)
+    out.recovered = recovered[0]
+    out.rejected = dict(rejected)
+    return out
+
+
+def sequence_from_log(lg: Log) -> Sequence:
+    """Arrays of a log, in the estimators' :class:`~estimators.sequence.Sequence` form."""
+    cfg = lg.config
+    if cfg is None:
+        raise LogError("log has no /config channel or run_config metadata; expected a RunConfig")
+    k = len(cfg.control_noise)
+    controls = sorted(lg.controls, key=lambda c: (c.stamp_ns, c.seq))
+    for c in controls:
+        c.check_against(cfg)
+    obs = sorted(lg.observations, key=lambda o: (o.stamp_ns, o.seq))
+    offsets = np.zeros(len(obs) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(o.observations) for o in obs])
+    z = np.array([[d.range_m, d.bearing_rad] for o in obs for d in o.observations], dtype=np.float64).reshape(-1, 2)
+    ids = np.array(
+        [-1 if d.landmark_id is None else d.landmark_id for o in obs for d in o.observations], dtype=np.int64
+    )
+    truth = sorted(lg.truth, key=lambda t: t.stamp_ns)
+    true_ids = _true_observation_ids(truth, obs)
+    tp = None
+    ts = None
+    if truth:
+        ts = np.array([t.stamp_ns for t in truth], dtype=np.int64)
+        tp = np.array([[t.x, t.y, np.nan if t.theta is None else t.theta] for t in truth], dtype=np.float64)
+    lid = lm = None
+    if lg.true_map is not None and lg.true_map.landmarks:
+        lid = np.array([m.id for m in lg.true_map.landmarks], dtype=np.int64)
+        lm = np.array([[m.x, m.y] for m in lg.true_map.landmarks], dtype=np.float64)
+    params: dict[str, float] = {
+        key: float(v) for key, v in cfg.motion_model.model_dump().items() if key != "name"
+    }
+    return Sequence(
+        motion_model=cfg.motion_model.name,
+        motion_params=params,
+        control_noise=np.array(cfg.control_noise, dtype=np.float64),
+        sigma_range_m=cfg.sensor.sigma_range_m,
+        sigma_bearing_rad=cfg.sensor.sigma_bearing_rad,
+        max_range_m=cfg.sensor.max_range_m,
+        fov_rad=cfg.sensor.fov_rad,
+        has_ids=bool(cfg.observations_have_ids) and bool(ids.size == 0 or np.all(ids >= 0)),
+        start_stamp_ns=cfg.start_stamp_ns,
+        initial_pose=np.array(cfg.initial_pose, dtype=np.float64),
+        control_stamps_ns=np.array([c.stamp_ns for c in controls], dtype=np.int64),
+        controls=np.array([c.u for c in controls], dtype=np.float64).reshape(-1, k),
+        epoch_stamps_ns=np.array([o.stamp_ns for o in obs], dtype=np.int64),
+        obs_offsets=offsets,
+        obs_z=z,
+        obs_ids=ids,
+        truth_stamps_ns=ts,
+        truth_poses=tp,
+        true_landmark_ids=lid,
+        true_landmarks=lm,
+        obs_true_ids=true_ids,
+        robot_id=cfg.robot_id,
+        seed=cfg.seed,
+    )
+
+
+def _true_observation_ids(truth: list[GroundTruth], obs: list[Observations]) -> np.ndarray | None:
+    """True landmark id of every observation, from the truth channel, or None if it has none."""
+    by_stamp = {t.stamp_ns: t.observed_landmark_ids for t in truth if t.observed_landmark_ids is not None}
+    if not by_stamp:
+        return None
+    out: list[int] = []
+    for o in obs:
+        known = by_stamp.get(o.stamp_ns)
+        if known is None or len(known) != len(o.observations):
+            return None
+        out.extend(known)
+    return np.array(out, dtype=np.int64)
+
+
+def read_sequence(path: str | Path, **kwargs: Any) -> Sequence:
+    """Read a log straight into a :class:`~estimators.sequence.Sequence`."""
+    return sequence_from_log(read_log(path, **kwargs))
+
+
+def messages_from_sequence(
+    config: RunConfig, seq: Sequence, *, include_truth: bool = True
+) -> Iterator[RunConfig | Control | Observations | GroundTruth | TrueMap]:
+    """The messages of a run in stream order: config, true map, then by stamp.
+
+    On equal stamps the order is control, truth, observations (a control at ``t`` is
+    processed before the epoch at ``t``).
+    """
+    yield config
+    if include_truth and seq.true_landmarks is not None and seq.true_landmark_ids is not None:
+        yield TrueMap(
+            stamp_ns=seq.start_stamp_ns,
+            landmarks=[
+                TrueLandmark(id=int(i), x=float(x), y=float(y))
+                for i, (x, y) in zip(seq.true_landmark_ids, seq.true_landmarks)
+            ],
+        )
+    events: list[tuple[int, int, int]] = [(int(t), 0, i) for i, t in enumerate(seq.control_stamps_ns)]
+    if include_truth and seq.truth_stamps_ns is not None:
+        events += [(int(t), 1, i) for i, t in enumerate(seq.truth_stamps_ns)]
+    true_ids_at: dict[int, list[int]] = {}
+    if include_truth and seq.obs_true_ids is not None:
+        for e, t in enumerate(seq.epoch_stamps_ns):
+            a, b = int(seq.obs_offsets[e]), int(seq.obs_offsets[e + 1])
+            true_ids_at[int(t)] = seq.obs_true_ids[a:b].tolist()
+    events += [(int(t), 2, i) for i, t in enumerate(seq.epoch_stamps_ns)]
+    events.sort()
+    controls = seq.controls.tolist()
+    for stamp, kind, i in events:
+        if kind == 0:
+            yield Control(stamp_ns=stamp, seq=i, u=controls[i])
+        elif kind == 1:
+            x, y, th = (float(v) for v in seq.truth_poses[i])  # type: ignore[index]
+            yield GroundTruth(
+                stamp_ns=stamp,
+                seq=i,
+                x=x,
+                y=y,
+                theta=None if np.isnan(th) else th,
+                observed_landmark_ids=true_ids_at.get(stamp),
+            )
+        else:
+            z, ids = seq.epoch(i)
+            yield Observations(
+                stamp_ns=stamp,
+                seq=i,
+                observations=[
+                    Observation(
+                        range_m=float(r), bearing_rad=float(b), landmark_id=int(j) if (seq.has_ids and j >= 0) else None
+                    )
+                    for (r, b), j in zip(z.tolist(), ids.tolist())
+                ],
+            )
+
+
+def write_sequence(path: str | Path, config: RunConfig, seq: Sequence, *, include_truth: bool = True) -> None:
+    """Write a whole run as a log."""
+    with LogWriter(path) as w:
+        for msg in messages_from_sequence(config, seq, include_truth=include_truth):
+            w.write(msg)
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's content."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def iter_messages_in_order(lg: Log) -> Iterable[Any]:
+    """All input messages of a read log in stream order (for replay)."""
+    seq = sequence_from_log(lg)
+    assert lg.config is not None
+    return messages_from_sequence(lg.config, seq)
