@@ -1,0 +1,87 @@
+"""``sofastslam simulate``: the paper's test bed (Bailey's simulator) as an MCAP log."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from clients.simulator import SimConfig, load_map, simulate
+from service.mcaplog import write_sequence
+
+
+def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
+    """The simulator's flags, every default of Bailey's configfile.m (shared by other commands)."""
+    d = SimConfig()
+    g = p.add_argument_group("scenario (defaults: Bailey's FastSLAM simulator)")
+    g.add_argument("--map", default=None, help="map JSON with 'landmarks' and 'waypoints' (default: the paper's webmap)")
+    g.add_argument("--loops", type=int, default=d.loops, help="loops through the waypoints (default %(default)s)")
+    g.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
+    g.add_argument("--sigma-v", type=float, default=d.sigma_v_mps, help="control noise on speed, m/s (default %(default)s)")
+    g.add_argument("--sigma-g", type=float, default=math.degrees(d.sigma_g_rad), help="control noise on steer, degrees (default %(default)s)")
+    g.add_argument("--sigma-r", type=float, default=d.sigma_r_m, help="range noise, m (default %(default)s)")
+    g.add_argument("--sigma-b", type=float, default=math.degrees(d.sigma_b_rad), help="bearing noise, degrees (default %(default)s)")
+    g.add_argument("--speed", type=float, default=d.speed_mps, help="vehicle speed V, m/s (default %(default)s)")
+    g.add_argument("--max-steer", type=float, default=math.degrees(d.max_steer_rad), help="max steer MAXG, degrees (default %(default)s)")
+    g.add_argument("--rate-steer", type=float, default=math.degrees(d.rate_steer_radps), help="max steer rate RATEG, degrees/s (default %(default)s)")
+    g.add_argument("--wheelbase", type=float, default=d.wheelbase_m, help="wheelbase, m (default %(default)s)")
+    g.add_argument("--dt-controls", type=float, default=d.dt_controls_s, help="control period, s (default %(default)s)")
+    g.add_argument("--dt-observe", type=float, default=d.dt_observe_s, help="observation period, s (default %(default)s; literal dtsum timing)")
+    g.add_argument("--max-range", type=float, default=d.max_range_m, help="sensor max range, m (default %(default)s)")
+    g.add_argument("--fov", type=float, default=math.degrees(d.fov_rad), help="sensor field of view, degrees (default %(default)s)")
+    g.add_argument("--at-waypoint", type=float, default=d.at_waypoint_m, help="waypoint reached within, m (default %(default)s)")
+    g.add_argument("--no-ids", action="store_true", help="leave landmark ids out of the observations (truth keeps them)")
+    g.add_argument("--robot", default=d.robot_id, help="robot id (default %(default)s)")
+
+
+def sim_config_from_args(args: argparse.Namespace) -> SimConfig:
+    for name in ("loops", "speed", "wheelbase", "dt_controls", "dt_observe", "max_range", "fov", "at_waypoint"):
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("sigma_v", "sigma_g", "sigma_r", "sigma_b"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.sigma_r == 0 or args.sigma_b == 0:
+        raise ValueError("--sigma-r and --sigma-b must be > 0 (a zero-noise sensor has no likelihood)")
+    return SimConfig(
+        speed_mps=args.speed,
+        max_steer_rad=math.radians(args.max_steer),
+        rate_steer_radps=math.radians(args.rate_steer),
+        wheelbase_m=args.wheelbase,
+        dt_controls_s=args.dt_controls,
+        dt_observe_s=args.dt_observe,
+        sigma_v_mps=args.sigma_v,
+        sigma_g_rad=math.radians(args.sigma_g),
+        sigma_r_m=args.sigma_r,
+        sigma_b_rad=math.radians(args.sigma_b),
+        max_range_m=args.max_range,
+        fov_rad=math.radians(min(args.fov, 360.0)),
+        at_waypoint_m=args.at_waypoint,
+        loops=args.loops,
+        seed=args.seed,
+        ids=not args.no_ids,
+        robot_id=args.robot,
+        world=load_map(args.map) if args.map else None,
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="simulate the paper's world and write an MCAP log")
+    add_simulation_arguments(p)
+    p.add_argument("-o", "--output", help="output MCAP path")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = sim_config_from_args(args)
+    if not args.output:
+        raise ValueError("-o/--output is required: expected a path for the MCAP log")
+    run_config, seq = simulate(cfg)
+    write_sequence(args.output, run_config, seq)
+    print(
+        f"wrote {args.output}: {seq.n_controls} controls, {seq.n_epochs} observation epochs, "
+        f"{seq.n_observations} observations of {len(set(seq.obs_true_ids.tolist()))} landmarks, "
+        f"{seq.duration_s():.2f} s",
+        file=sys.stderr,
+    )
+    return 0
