@@ -11,8 +11,11 @@ code  name          control u             params array
 0     ``bicycle``   (V m/s, G rad)        [wheelbase_m]
 1     ``unicycle``  (v m/s, omega rad/s)  [] (unused)
 2     ``odometry``  (dx, dy, dtheta)      [] (unused; dt ignored)
-3     ``acfr``      reserved for the ACFR Victoria Park vehicle model (not yet here)
+3     ``acfr``      (v m/s, steer rad)    [wheelbase_m, encoder_offset_m, laser_forward_m, laser_lateral_m]
 ====  ============  ====================  =============================================
+
+``acfr`` (ACFR Victoria Park vehicle, ``estimators.models.acfr``): v is the rear-left encoder speed;
+the pose is the laser's (laser position, vehicle heading).
 
 The formulas are those of ``estimators.models`` (docs/design.md). ``motion`` returns the
 heading *unwrapped* (``th + dth``) so that DD2 / unscented perturbation points stay
@@ -54,7 +57,7 @@ MOTION_UNICYCLE = 1
 MOTION_ODOMETRY = 2
 MOTION_ACFR = 3
 
-_CODES = {"bicycle": MOTION_BICYCLE, "unicycle": MOTION_UNICYCLE, "odometry": MOTION_ODOMETRY}
+_CODES = {"bicycle": MOTION_BICYCLE, "unicycle": MOTION_UNICYCLE, "odometry": MOTION_ODOMETRY, "acfr": MOTION_ACFR}
 
 TWO_PI = 2.0 * math.pi
 LOG_2PI = math.log(2.0 * math.pi)
@@ -75,6 +78,9 @@ def motion_params(name: str, params: Mapping[str, float] | None) -> np.ndarray:
         return np.array([float(p["wheelbase_m"])], dtype=np.float64)
     if name in ("unicycle", "odometry"):
         return np.zeros(1, dtype=np.float64)
+    if name == "acfr":
+        keys = ("wheelbase_m", "encoder_offset_m", "laser_forward_m", "laser_lateral_m")
+        return np.array([float(p[k]) for k in keys], dtype=np.float64)
     raise ValueError(f"motion model {name!r} has no compiled kernel")
 
 
@@ -95,6 +101,15 @@ def motion(code: int, prm: np.ndarray, x: float, y: float, th: float, u0: float,
         vdt = u0 * dt
         mid = th + 0.5 * u1 * dt
         return x + vdt * math.cos(mid), y + vdt * math.sin(mid), th + u1 * dt
+    elif code == 3:  # acfr (estimators.models.acfr): Euler step of the laser point, pose = laser's
+        t = math.tan(u1)
+        vc = u0 / (1.0 - t * prm[1] / prm[0])
+        w = vc * t / prm[0]
+        bx = (vc - w * prm[3]) * dt
+        by = w * (prm[2] + prm[0]) * dt
+        c = math.cos(th)
+        s = math.sin(th)
+        return x + bx * c - by * s, y + bx * s + by * c, th + w * dt
     else:  # odometry increments
         c = math.cos(th)
         s = math.sin(th)
