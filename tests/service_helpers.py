@@ -1,0 +1,104 @@
+"""Helpers for the service tests: small valid logs and scoring functions for job tests.
+
+The scoring functions are importable by ``module:function`` in a spawned worker (pytest
+puts ``tests/`` on ``sys.path`` and spawn passes ``sys.path`` to the child).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from service.mcaplog import LogWriter, read_log
+from service.messages import Control, Observation, Observations, RunConfig
+
+
+def write_small_log(path: Path, *, controls: int = 50, robot_id: str = "robot", seed: int = 3) -> Path:
+    """A valid log: config, ``controls`` bicycle controls at 40 Hz, an observation epoch every 8 controls."""
+    cfg = RunConfig(robot_id=robot_id, seed=seed, start_stamp_ns=0)
+    with LogWriter(path) as w:
+        w.write(cfg)
+        epoch = 0
+        for i in range(1, controls + 1):
+            t = i * 25_000_000
+            w.write(Control(stamp_ns=t, seq=i - 1, u=[3.0, 0.01]))
+            if i % 8 == 0:
+                w.write(
+                    Observations(
+                        stamp_ns=t,
+                        seq=epoch,
+                        observations=[Observation(range_m=10.0 + 0.1 * i, bearing_rad=0.2, landmark_id=1)],
+                    )
+                )
+                epoch += 1
+    return path
+
+
+def count_messages(
+    path: str, *, progress: Callable[[float, str], None], plots_dir: str, **options: Any
+) -> dict[str, Any]:
+    """A real (small) scoring: reads the log, reports progress, writes one plot."""
+    lg = read_log(path)
+    steps = 5
+    for i in range(steps):
+        progress(i / steps, f"step {i}")
+        time.sleep(0.02)
+    Path(plots_dir, "counts.svg").write_text(
+        f'<svg xmlns="http://www.w3.org/2000/svg"><text>{len(lg.controls)}</text></svg>'
+    )
+    return {
+        "controls": len(lg.controls),
+        "observations": len(lg.observations),
+        "options": options,
+        "not_finite": math.nan,
+    }
+
+
+def slow(
+    path: str, *, progress: Callable[[float, str], None], plots_dir: str, seconds: float = 60.0, **options: Any
+) -> dict[str, Any]:
+    """Runs for ``seconds``, reporting progress (so it can be cancelled) every 20 ms."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        progress((time.monotonic() - t0) / seconds, "working")
+        time.sleep(0.02)
+    return {"slow": seconds}
+
+
+def stubborn(path: str, *, progress: Callable[[float, str], None], plots_dir: str, **options: Any) -> dict[str, Any]:
+    """Ignores cancellation: never calls ``progress`` while it works (the runner must kill it)."""
+    progress(0.5, "not listening")
+    time.sleep(60.0)
+    return {"stubborn": True}
+
+
+def failing(path: str, *, progress: Callable[[float, str], None], plots_dir: str, **options: Any) -> dict[str, Any]:
+    """Fails with a message naming what was expected."""
+    raise ValueError("expected a log with truth for scoring")
+
+
+def wait_for(predicate: Callable[[], Any], timeout_s: float, what: str, interval_s: float = 0.05) -> Any:
+    """Poll ``predicate`` until it is truthy; fail the test after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(interval_s)
+
+
+def load_json(path: Path) -> Any:
+    return json.loads(Path(path).read_text())
+
+
+_BEHAVIOURS = {"count": count_messages, "slow": slow, "stubborn": stubborn, "failing": failing}
+
+
+def dispatch(path: str, *, behaviour: str = "count", **kwargs: Any) -> dict[str, Any]:
+    """One score function for a runner: the job option ``behaviour`` picks what it does."""
+    return _BEHAVIOURS[behaviour](path, **kwargs)
