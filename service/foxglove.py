@@ -1,0 +1,178 @@
+"""Foxglove-viewable JSON messages of the live estimate.
+
+The recorder writes these on ``json`` channels whose ``jsonschema`` schema is the official
+Foxglove schema of the same name, so Foxglove draws them without setup:
+
+- ``foxglove.PoseInFrame``  : the current weighted-mean pose (``/slam/pose``);
+- ``foxglove.PosesInFrame`` : the highest-weight particle's path (``/slam/path``);
+- ``foxglove.SceneUpdate``  : the map, one entity ``landmarks`` holding a sphere and a
+  ``n_sigma`` covariance ellipse (line loop) per landmark (``/slam/landmarks``).
+
+The schemas are vendored unchanged in ``service/schemas/`` from the foxglove-sdk repository
+(``schemas/jsonschema/``, MIT licence, ``service/schemas/LICENSE-foxglove-schemas``).
+Everything is planar: z = 0, the heading is a rotation about z.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from functools import lru_cache
+from importlib import resources
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "FOXGLOVE_SCHEMAS",
+    "schema",
+    "schema_bytes",
+    "timestamp",
+    "pose_in_frame",
+    "poses_in_frame",
+    "scene_update",
+    "ellipse_points",
+]
+
+#: schema name -> vendored file in service/schemas/
+FOXGLOVE_SCHEMAS: dict[str, str] = {
+    "foxglove.PoseInFrame": "PoseInFrame.json",
+    "foxglove.PosesInFrame": "PosesInFrame.json",
+    "foxglove.SceneUpdate": "SceneUpdate.json",
+}
+
+_ELLIPSE_POINTS = 24
+_LANDMARK_COLOR = {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0}
+_ELLIPSE_COLOR = {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.9}
+
+
+@lru_cache(maxsize=None)
+def schema_bytes(name: str) -> bytes:
+    """The vendored official JSON Schema ``name`` (e.g. ``foxglove.PoseInFrame``) as bytes."""
+    try:
+        fname = FOXGLOVE_SCHEMAS[name]
+    except KeyError:
+        raise ValueError(f"unknown Foxglove schema {name!r}; expected one of {sorted(FOXGLOVE_SCHEMAS)}") from None
+    return resources.files("service").joinpath("schemas", fname).read_bytes()
+
+
+def schema(name: str) -> dict[str, Any]:
+    """The vendored official JSON Schema ``name`` as a dict."""
+    return json.loads(schema_bytes(name))
+
+
+def timestamp(stamp_ns: int) -> dict[str, int]:
+    """Foxglove ``time`` of an integer-nanosecond stamp."""
+    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    return {"sec": int(s), "nsec": int(ns)}
+
+
+def _pose(x: float, y: float, theta: float) -> dict[str, Any]:
+    half = 0.5 * float(theta)
+    return {
+        "position": {"x": float(x), "y": float(y), "z": 0.0},
+        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)},
+    }
+
+
+_IDENTITY = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+
+
+def pose_in_frame(stamp_ns: int, x: float, y: float, theta: float, frame_id: str = "map") -> dict[str, Any]:
+    """A ``foxglove.PoseInFrame`` message."""
+    return {"timestamp": timestamp(stamp_ns), "frame_id": frame_id, "pose": _pose(x, y, theta)}
+
+
+def poses_in_frame(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> dict[str, Any]:
+    """A ``foxglove.PosesInFrame`` message of ``poses`` (P, 3)."""
+    arr = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    half = 0.5 * arr[:, 2]
+    sz, cz = np.sin(half).tolist(), np.cos(half).tolist()
+    return {
+        "timestamp": timestamp(stamp_ns),
+        "frame_id": frame_id,
+        "poses": [
+            {"position": {"x": px, "y": py, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": s, "w": c}}
+            for (px, py), s, c in zip(arr[:, :2].tolist(), sz, cz)
+        ],
+    }
+
+
+def ellipse_points(
+    means: NDArray[np.float64], covs: NDArray[np.float64], n_sigma: float = 2.0, n_points: int = _ELLIPSE_POINTS
+) -> NDArray[np.float64]:
+    """Points (L, n_points, 2) of the ``n_sigma`` ellipses of 2x2 covariances ``covs`` (L, 2, 2).
+
+    Uses a symmetric eigendecomposition with eigenvalues clipped at 0, so a slightly
+    non-PD covariance still draws (as a degenerate ellipse) instead of failing.
+    """
+    means = np.asarray(means, dtype=np.float64).reshape(-1, 2)
+    covs = np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2)
+    sym = 0.5 * (covs + np.swapaxes(covs, 1, 2))
+    w, v = np.linalg.eigh(sym)
+    sq = v * np.sqrt(np.clip(w, 0.0, None))[:, None, :]  # (L, 2, 2): columns scaled by sqrt(eig)
+    t = np.linspace(0.0, 2.0 * np.pi, n_points, endpoint=False)
+    unit = np.stack([np.cos(t), np.sin(t)], axis=0)  # (2, n)
+    pts = means[:, :, None] + n_sigma * (sq @ unit)  # (L, 2, n)
+    return np.swapaxes(pts, 1, 2)
+
+
+def scene_update(
+    stamp_ns: int,
+    landmark_ids: NDArray[np.int64],
+    landmarks: NDArray[np.float64],
+    landmark_covs: NDArray[np.float64],
+    *,
+    frame_id: str = "map",
+    n_sigma: float = 2.0,
+    sphere_m: float = 0.5,
+) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` replacing the entity ``landmarks``: spheres and covariance ellipses."""
+    ts = timestamp(stamp_ns)
+    means = np.asarray(landmarks, dtype=np.float64).reshape(-1, 2)
+    ids = np.asarray(landmark_ids).reshape(-1).tolist()
+    spheres = [
+        {
+            "pose": {"position": {"x": mx, "y": my, "z": 0.0}, "orientation": dict(_IDENTITY["orientation"])},
+            "size": {"x": sphere_m, "y": sphere_m, "z": sphere_m},
+            "color": dict(_LANDMARK_COLOR),
+        }
+        for mx, my in means.tolist()
+    ]
+    lines = []
+    if len(means):
+        for pts in ellipse_points(means, landmark_covs, n_sigma).tolist():
+            lines.append(
+                {
+                    "type": 1,  # LINE_LOOP
+                    "pose": {"position": dict(_IDENTITY["position"]), "orientation": dict(_IDENTITY["orientation"])},
+                    "thickness": 0.05,
+                    "scale_invariant": False,
+                    "points": [{"x": px, "y": py, "z": 0.0} for px, py in pts],
+                    "color": dict(_ELLIPSE_COLOR),
+                    "colors": [],
+                    "indices": [],
+                }
+            )
+    entity = {
+        "timestamp": ts,
+        "frame_id": frame_id,
+        "id": "landmarks",
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False,
+        "metadata": [
+            {"key": "count", "value": str(len(ids))},
+            {"key": "ids", "value": ",".join(str(int(i)) for i in ids)},
+            {"key": "ellipse", "value": f"{n_sigma:g}-sigma"},
+        ],
+        "arrows": [],
+        "cubes": [],
+        "spheres": spheres,
+        "cylinders": [],
+        "lines": lines,
+        "triangles": [],
+        "texts": [],
+        "models": [],
+    }
+    return {"deletions": [], "entities": [entity]}
