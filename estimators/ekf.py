@@ -43,8 +43,8 @@ def motion_jacobians(
         F_x = [[1, 0, -V dt sin(G+th)], [0, 1, V dt cos(G+th)], [0, 0, 1]]
         F_u = [[dt cos(G+th), -V dt sin(G+th)], [dt sin(G+th), V dt cos(G+th)], [dt sin G / WB, V dt cos G / WB]]
 
-    ``unicycle`` (midpoint rule, ``mid = th + w dt / 2``) and ``odometry`` (body-frame increments) follow
-    from the formulas in ``estimators.models``.
+    ``unicycle`` (midpoint rule, ``mid = th + w dt / 2``), ``odometry`` (body-frame increments) and
+    ``acfr`` (ACFR vehicle, laser pose) follow from the formulas in ``estimators.models``.
     """
     p = np.asarray(poses, dtype=np.float64)
     c = np.asarray(u, dtype=np.float64)
@@ -90,6 +90,33 @@ def motion_jacobians(
         fu[..., 1, 0] = st
         fu[..., 1, 1] = ct
         fu[..., 2, 2] = 1.0
+    elif model == "acfr":
+        # estimators.models.acfr: x += bx cos th - by sin th, y += bx sin th + by cos th, th += w dt with
+        # bx = (v_c - w b) dt, by = w a' dt, v_c = v / D, D = 1 - tan(alpha) H / L, w = v_c tan(alpha) / L.
+        prm = params or {}
+        big_l = float(prm["wheelbase_m"])
+        big_h = float(prm["encoder_offset_m"])
+        a1 = float(prm["laser_forward_m"]) + big_l
+        b = float(prm["laser_lateral_m"])
+        v, al = c[..., 0], c[..., 1]
+        t = np.tan(al)
+        sec2 = 1.0 + t * t
+        den = 1.0 - t * big_h / big_l
+        vc = v / den
+        w = vc * t / big_l
+        dvc = (1.0 / den, v * sec2 * big_h / (big_l * den * den))  # d v_c / d(v, alpha)
+        dw = (dvc[0] * t / big_l, (dvc[1] * t + vc * sec2) / big_l)
+        bx = (vc - w * b) * dt
+        by = w * a1 * dt
+        ct, st = np.cos(th), np.sin(th)
+        fx[..., 0, 2] = -bx * st - by * ct
+        fx[..., 1, 2] = bx * ct - by * st
+        for j in range(2):
+            dbx = (dvc[j] - b * dw[j]) * dt
+            dby = a1 * dw[j] * dt
+            fu[..., 0, j] = dbx * ct - dby * st
+            fu[..., 1, j] = dbx * st + dby * ct
+            fu[..., 2, j] = dw[j] * dt
     else:
         raise ValueError(f"unknown motion model {model!r}")
     return fx, fu

@@ -7,6 +7,10 @@ Shapes: poses ``(..., 3)`` as (x, y, theta); controls ``(..., k)``; they broadca
   (``vehicle_model.m``): u = (V, G) speed and steer angle, parameter ``wheelbase_m``.
 - ``unicycle``: u = (v, omega), integrated with the midpoint rule.
 - ``odometry``: u = (dx, dy, dtheta), body-frame increments (dt unused).
+- ``acfr``: the ACFR Victoria Park utility vehicle: u = (v_encoder, steer), parameters
+  ``wheelbase_m`` (L), ``encoder_offset_m`` (H), ``laser_forward_m`` (a), ``laser_lateral_m`` (b).
+  **The estimated pose is the laser's** (position of the laser, heading of the vehicle), so the
+  range-bearing observation model needs no sensor offset.
 
 Control noise is non-additive: callers perturb ``u`` itself.
 """
@@ -27,6 +31,8 @@ __all__ = [
     "bicycle",
     "unicycle",
     "odometry",
+    "acfr",
+    "acfr_velocity",
     "observe",
     "observe_inverse",
 ]
@@ -78,12 +84,56 @@ def odometry(poses: ArrayLike, u: ArrayLike, dt: float = 0.0, params: Mapping[st
     return out
 
 
+def acfr_velocity(u: ArrayLike, params: Mapping[str, float]) -> tuple[Array, Array]:
+    """Rear-axle-centre speed ``v_c = v / (1 - tan(steer) H / L)`` and yaw rate ``v_c tan(steer) / L``.
+
+    ``v`` is the rear-left wheel encoder speed (the inner wheel in a left turn, hence the correction).
+    """
+    c = np.asarray(u, dtype=np.float64)
+    big_l = float(params["wheelbase_m"])
+    big_h = float(params["encoder_offset_m"])
+    t = np.tan(c[..., 1])
+    vc = c[..., 0] / (1.0 - t * big_h / big_l)
+    return vc, vc * t / big_l
+
+
+def acfr(poses: ArrayLike, u: ArrayLike, dt: float, params: Mapping[str, float]) -> Array:
+    """ACFR Victoria Park vehicle model (Guivant & Nebot), one Euler step of the laser's kinematics.
+
+    u = (v [m/s] rear-left encoder speed, alpha [rad] front-wheel steer). With
+    ``v_c = v / (1 - tan(alpha) H / L)``, ``w = v_c tan(alpha) / L`` and ``a' = a + L`` (laser
+    ahead of the rear axle), the laser point at body offset (a', b) from the rear-axle centre moves as::
+
+        x  += dt (v_c cos(th) - w (a' sin(th) + b cos(th)))
+        y  += dt (v_c sin(th) + w (a' cos(th) - b sin(th)))
+        th  = wrap(th + w dt)
+
+    The pose is the laser's position with the vehicle heading (SE(2)-equivariant: the increment is
+    the body-frame velocity (v_c - w b, w a') rotated by th).
+    """
+    p = np.asarray(poses, dtype=np.float64)
+    c = np.asarray(u, dtype=np.float64)
+    vc, w = acfr_velocity(c, params)
+    a1 = float(params["laser_forward_m"]) + float(params["wheelbase_m"])
+    b = float(params["laser_lateral_m"])
+    th = p[..., 2]
+    ct, st = np.cos(th), np.sin(th)
+    bx = (vc - w * b) * dt  # body-frame displacement of the laser
+    by = w * a1 * dt
+    out = np.empty(np.broadcast_shapes(p.shape, c.shape[:-1] + (3,)))
+    out[..., 0] = p[..., 0] + bx * ct - by * st
+    out[..., 1] = p[..., 1] + bx * st + by * ct
+    out[..., 2] = wrap(th + w * dt)
+    return out
+
+
 MOTION_MODELS: dict[str, Callable[..., Array]] = {
     "bicycle": bicycle,
     "unicycle": unicycle,
     "odometry": odometry,
+    "acfr": acfr,
 }
-CONTROL_DIMS: dict[str, int] = {"bicycle": 2, "unicycle": 2, "odometry": 3}
+CONTROL_DIMS: dict[str, int] = {"bicycle": 2, "unicycle": 2, "odometry": 3, "acfr": 2}
 
 
 def motion(name: str, poses: ArrayLike, u: ArrayLike, dt: float, params: Mapping[str, float] | None = None) -> Array:

@@ -27,6 +27,7 @@ __all__ = [
     "Bicycle",
     "Unicycle",
     "Odometry",
+    "Acfr",
     "MotionModel",
     "SensorModel",
     "RunConfig",
@@ -111,9 +112,21 @@ class Odometry(_Msg):
     name: Literal["odometry"] = "odometry"
 
 
-MotionModel = Annotated[Union[Bicycle, Unicycle, Odometry], Field(discriminator="name")]
+class Acfr(_Msg):
+    """ACFR Victoria Park utility vehicle (``estimators.models.acfr``): u = (v [m/s] rear-left wheel
+    encoder speed, steer [rad] front-wheel angle). The estimated pose is the **laser's** (its position,
+    the vehicle heading). Defaults: ACFR ``info.txt`` (Victoria Park README)."""
 
-_CONTROL_DIMS = {"bicycle": 2, "unicycle": 2, "odometry": 3}
+    name: Literal["acfr"] = "acfr"
+    wheelbase_m: Positive = Field(default=2.83, description="L: rear axle to front axle")
+    encoder_offset_m: NonNeg = Field(default=0.76, description="H: rear-axle centre to the encoder wheel, sideways")
+    laser_forward_m: Finite = Field(default=0.95, description="a: laser ahead of the front axle")
+    laser_lateral_m: Finite = Field(default=0.50, description="b: laser lateral offset")
+
+
+MotionModel = Annotated[Union[Bicycle, Unicycle, Odometry, Acfr], Field(discriminator="name")]
+
+_CONTROL_DIMS = {"bicycle": 2, "unicycle": 2, "odometry": 3, "acfr": 2}
 
 
 def control_dim(model_name: str) -> int:
