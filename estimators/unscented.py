@@ -206,13 +206,14 @@ def unscented_transform(
     return ym, pyy, pxy, x, y
 
 
-def psd_cholesky(p: ArrayLike, tol: float = 1e-300) -> Array:
+def psd_cholesky(p: ArrayLike, tol: float = 0.0) -> Array:
     """Lower factor ``L`` with ``L L^T = P`` for symmetric positive *semi*-definite ``P (..., n, n)``.
 
     Batched column-by-column Cholesky (outer-product form) in which a pivot ``<= tol`` (a
     singular direction, e.g. the zero pose covariance right after sampling, or the rank-2
     covariance one step later) yields a zero column instead of a failure; slightly negative
     pivots from round-off are treated the same way. Exact for PSD input up to round-off.
+    The same rule as the compiled ``estimators.kernels.chol2`` / ``chol3`` (pivot ``> 0``).
     """
     a = np.array(p, dtype=np.float64, copy=True)
     n = a.shape[-1]
