@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ReferenceInputError", "ReferenceSolveError"]
+__all__ = ["ReferenceInputError", "ReferenceSolveError", "MetricInputError"]
 
 
 class ReferenceInputError(ValueError):
@@ -11,3 +11,7 @@ class ReferenceInputError(ValueError):
 
 class ReferenceSolveError(RuntimeError):
     """GTSAM failed to optimise or to compute marginals of the reference graph."""
+
+
+class MetricInputError(ValueError):
+    """Arrays handed to a metric have the wrong shape, are degenerate, or a covariance is not positive definite."""

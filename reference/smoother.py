@@ -139,7 +139,7 @@ def smooth(
     initial_poses: ArrayLike | None = None,
     initial_landmarks: tuple[ArrayLike, ArrayLike] | None = None,
     max_gap: int = 50,
-    floor_sigma: float = 1e-3,
+    floor_sigma: float = 1e-4,
     prior_sigmas: ArrayLike = (1e-4, 1e-4, 1e-4),
     huber_k: float | None = None,
     max_iterations: int = 100,
@@ -154,6 +154,10 @@ def smooth(
     no ids. ``initial_poses``: pose after each control ((N, 3) or (N + 1, 3)); default dead
     reckoning. ``initial_landmarks``: ``(ids, xy)`` guesses; default the first sighting.
     ``pose_cov_count``: number of evenly spaced keyframes whose marginal is returned.
+    ``floor_sigma``: eigenvalue floor of the between-factor covariances. The batch solve is
+    damped and needs only 0.1 mm / 0.1 mrad; the 1 mm floor that iSAM2 needs makes the batch
+    covariance measurably conservative (mean final-pose NEES 2.16 instead of 2.38 over 40
+    one-loop runs of the paper's scenario, 95 % band [2.29, 3.81]).
     ``progress(fraction, message)`` is called at every LM iteration (fraction of ``max_iterations``).
     """
     t0 = time.perf_counter()
@@ -258,6 +262,9 @@ def causal_reference(
     A new keyframe is initialised at the previous keyframe's online estimate composed with the
     pre-integrated motion; a new landmark at the inverse observation from that guess.
     ``pose_covs``: also record each keyframe's marginal right after its update (about 0.3 ms each).
+    ``floor_sigma``: iSAM2 has no damping; below about 0.3 mm / 0.3 mrad it raised
+    IndeterminantLinearSystem on the paper's scenario (9-step bicycle intervals have a
+    covariance eigenvalue near 1.6e-8), so the default is 1 mm / 1 mrad.
     """
     t0 = time.perf_counter()
     data = prepare(seq, association, max_gap=max_gap, floor_sigma=floor_sigma)
