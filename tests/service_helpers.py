@@ -102,3 +102,18 @@ _BEHAVIOURS = {"count": count_messages, "slow": slow, "stubborn": stubborn, "fai
 def dispatch(path: str, *, behaviour: str = "count", **kwargs: Any) -> dict[str, Any]:
     """One score function for a runner: the job option ``behaviour`` picks what it does."""
     return _BEHAVIOURS[behaviour](path, **kwargs)
+
+
+def gated(path: str, *, progress: Callable[[float, str], None], plots_dir: str, **options: Any) -> dict[str, Any]:
+    """Waits (reporting progress, so it can be cancelled) until ``<job dir>/go`` exists, then counts.
+
+    Lets a test hold a job in ``running`` for as long as it needs, bounded at 60 s.
+    """
+    gate = Path(path).parent / "go"
+    t0 = time.monotonic()
+    while not gate.exists():
+        if time.monotonic() - t0 > 60.0:
+            raise TimeoutError("gate file never appeared; expected the test to create it")
+        progress(0.25, "waiting at the gate")
+        time.sleep(0.02)
+    return count_messages(path, progress=progress, plots_dir=plots_dir, **options)

@@ -1,0 +1,109 @@
+"""Request and response models of the REST API (pydantic only, so clients import them cheaply).
+
+The robot routes answer with the live output models of :mod:`service.messages`
+(``PoseEstimate``, ``MapEstimate``, ``Trajectory``, ``SessionStatus``); these are the rest.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "Health",
+    "RobotSummary",
+    "RobotList",
+    "ResetRequest",
+    "EvaluationOptions",
+    "EvaluationLinks",
+    "InputSummary",
+    "Evaluation",
+    "EvaluationList",
+    "JOB_STATUSES",
+]
+
+JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    version: str
+    uptime_s: float
+    robots: int
+    jobs_queued: int
+    jobs_running: int
+
+
+class RobotSummary(BaseModel):
+    id: str
+    state: str
+    estimator: str
+    default_config: bool
+    controls_processed: int
+    observations_processed: int
+    last_processed_stamp_ns: int | None
+    closed: bool
+    links: dict[str, str]
+
+
+class RobotList(BaseModel):
+    robots: list[RobotSummary]
+
+
+class ResetRequest(BaseModel):
+    """Optional initial pose of a reset (world frame, metres and radians)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    x: float
+    y: float
+    theta: float
+
+
+class EvaluationOptions(BaseModel):
+    """Options of an evaluation (query parameters)."""
+
+    model_config = ConfigDict(extra="forbid")
+    estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] = "sofastslam"
+    particles: int = Field(default=100, ge=1, le=100_000)
+    seed: int | None = Field(default=None, ge=0, description="estimator seed (default: the log's seed)")
+
+
+class EvaluationLinks(BaseModel):
+    self: str
+    events: str
+    report: str | None = None
+    plots: dict[str, str] = Field(default_factory=dict)
+
+
+class InputSummary(BaseModel):
+    bytes: int
+    robot_id: str
+    seed: int | None
+    controls: int
+    observation_epochs: int
+    truth: int
+    has_true_map: bool
+    recovered: bool = Field(description="the log was unfinished (writer killed) and was read up to its last chunk")
+
+
+class Evaluation(BaseModel):
+    id: str
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    progress: float = Field(ge=0.0, le=1.0)
+    message: str
+    error: str | None
+    options: dict[str, Any]
+    source: str
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    attempts: int
+    cancel_requested: bool
+    links: EvaluationLinks
+    input: InputSummary | None = Field(default=None, description="what the check learnt about the log (on creation)")
+
+
+class EvaluationList(BaseModel):
+    evaluations: list[Evaluation]

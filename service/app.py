@@ -1,0 +1,75 @@
+"""The ``sofastslam serve`` process: the FastAPI app of :mod:`service.api` on uvicorn.
+
+:func:`serve` runs uvicorn in the calling (main) thread, so SIGTERM and SIGINT trigger a
+graceful shutdown: the app's lifespan closes Zenoh, finishes every recording and stops the
+job workers, then uvicorn re-raises the signal (the process ends with -15 / -2; nothing
+placed after ``server.run()`` would run, which is why all cleanup lives in the lifespan).
+
+Security: HTTP binds loopback by default; :func:`check_bind` refuses any other address
+unless a token is configured (then every mutating route requires it).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+from collections.abc import Sequence
+
+import uvicorn
+
+from .api import Extra, ServiceConfig, create_app
+
+__all__ = ["serve", "check_bind", "is_loopback_host", "parse_host_port"]
+
+log = logging.getLogger(__name__)
+
+
+def is_loopback_host(host: str) -> bool:
+    """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1)."""
+    if host.strip("[]") == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name other than localhost may resolve anywhere
+
+
+def check_bind(host: str, token: str | None) -> None:
+    """Raise ``ValueError`` when HTTP would listen beyond loopback without a token."""
+    if not is_loopback_host(host) and not token:
+        raise ValueError(
+            f"refusing to serve HTTP on {host}, beyond loopback, without a token: "
+            "pass --token (or SOFASTSLAM_TOKEN) or bind 127.0.0.1"
+        )
+
+
+def parse_host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) -> (host, port)."""
+    host, sep, port = text.strip().rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--http {text!r}: expected HOST:PORT, e.g. 127.0.0.1:8000 or [::1]:8000")
+    return host.strip("[]"), int(port)
+
+
+def serve(config: ServiceConfig, *, extras: Sequence[Extra] = (), log_level: str = "info") -> int:
+    """Run the service until SIGTERM/SIGINT (then the signal ends the process) or a failed start (returns 1)."""
+    check_bind(config.http_host, config.token)
+    app = create_app(config, extras=extras)
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=config.http_host,
+            port=config.http_port,
+            lifespan="on",
+            log_level=log_level,
+            access_log=log_level == "debug",
+            timeout_graceful_shutdown=10,
+        )
+    )
+    log.info("serving HTTP on http://%s:%d (OpenAPI docs at /docs)", config.http_host, config.http_port)
+    server.run()
+    # reached only when uvicorn returns without a signal: the lifespan startup failed, or the port was taken
+    if not server.started:
+        log.error("the service did not start (see the errors above)")
+        return 1
+    return 0

@@ -1,0 +1,301 @@
+"""REST API: uploads (limits, validation, no leftovers), job lifecycle over HTTP, SSE, cancel,
+persistence across an app restart, auth, robot routes on a live session."""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from mcap.reader import make_reader
+
+from service.api import ServiceConfig, create_app
+from service.app import check_bind, parse_host_port
+from service.mcaplog import LogWriter, read_log
+from service.messages import Control, Observation, Observations, RunConfig
+from service.session import SessionOptions
+from service_helpers import wait_for, write_small_log
+
+JOB_TIMEOUT_S = 60.0
+OCTET = {"Content-Type": "application/octet-stream"}
+
+
+def _config(data_dir: Path, **kw) -> ServiceConfig:
+    kw.setdefault("score_fn", "service_helpers:gated")
+    kw.setdefault("zenoh_listen", ())  # in-process only: no port, no other peer
+    kw.setdefault("session_options", SessionOptions(publish=False))
+    return ServiceConfig(data_dir=data_dir, **kw)
+
+
+@pytest.fixture
+def small_log(tmp_path: Path) -> bytes:
+    return write_small_log(tmp_path / "small.mcap").read_bytes()
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    with TestClient(create_app(_config(tmp_path / "data", max_upload_bytes=200_000))) as c:
+        yield c
+
+
+def _leftovers(data_dir: Path) -> list[Path]:
+    """Files an upload may have left behind (the uploads spool and the job folders)."""
+    out = [p for p in (data_dir / "uploads").rglob("*") if p.is_file()]
+    ev = data_dir / "evaluations"
+    if ev.exists():
+        out += list(ev.iterdir())
+    return out
+
+
+def _release(data_dir: Path, job_id: str) -> None:
+    (data_dir / "evaluations" / job_id / "go").touch()
+
+
+def _wait_status(c: TestClient, job_id: str, *statuses: str, timeout_s: float = JOB_TIMEOUT_S) -> dict:
+    def check():
+        body = c.get(f"/v1/evaluations/{job_id}").json()
+        return body if body["status"] in statuses else None
+
+    return wait_for(check, timeout_s, f"evaluation {job_id} to be {statuses}")
+
+
+# ---------------------------------------------------------------------------------------
+def test_upload_limit_413_and_no_leftovers(client: TestClient, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    big = b"\x89MCAP0\r\n" + b"\0" * 300_000
+    r = client.post("/v1/evaluations", content=big, headers=OCTET)
+    assert r.status_code == 413, r.text
+    assert "expected at most 200000 bytes" in r.json()["detail"]
+    # chunked (no Content-Length): refused mid-stream
+    def chunks() -> Iterator[bytes]:
+        for _ in range(30):
+            yield b"\0" * 10_000
+
+    r = client.post("/v1/evaluations", content=chunks(), headers=OCTET)
+    assert r.status_code == 413, r.text
+    assert "while streaming" in r.json()["detail"]
+    assert _leftovers(data) == []
+
+
+@pytest.mark.parametrize(
+    "body, reason",
+    [
+        (b"", "expected an MCAP file"),
+        (b"PK\x03\x04 this is a zip, not a log" * 10, "expected an MCAP file"),
+        (b"\x89MCAP0\r\n" + b"\xff" * 64, "MCAP"),
+    ],
+)
+def test_non_mcap_422_and_no_leftovers(client: TestClient, tmp_path: Path, body: bytes, reason: str) -> None:
+    r = client.post("/v1/evaluations", content=body, headers=OCTET)
+    assert r.status_code == 422, r.text
+    assert reason in r.json()["detail"]
+    assert _leftovers(tmp_path / "data") == []
+
+
+def test_invalid_logs_422(client: TestClient, tmp_path: Path, small_log: bytes) -> None:
+    # a valid MCAP without a config (and without controls)
+    buf = io.BytesIO()
+    with LogWriter(buf) as w:
+        w.write(Observations(stamp_ns=1, seq=0, observations=[Observation(range_m=1.0, bearing_rad=0.0)]))
+    r = client.post("/v1/evaluations", content=buf.getvalue(), headers=OCTET)
+    assert r.status_code == 422 and "RunConfig" in r.json()["detail"], r.text
+    # a config but no controls
+    buf = io.BytesIO()
+    with LogWriter(buf) as w:
+        w.write(RunConfig(robot_id="x"))
+    r = client.post("/v1/evaluations", content=buf.getvalue(), headers=OCTET)
+    assert r.status_code == 422 and "no /control messages" in r.json()["detail"], r.text
+    # a flipped byte inside the compressed chunk of a real log
+    chunk = make_reader(io.BytesIO(small_log)).get_summary().chunk_indexes[0]
+    bad = bytearray(small_log)
+    bad[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
+    r = client.post("/v1/evaluations", content=bytes(bad), headers=OCTET)
+    assert r.status_code == 422, r.text
+    # the message names the upload, not the spool path
+    assert "uploads" not in r.json()["detail"]
+    assert _leftovers(tmp_path / "data") == []
+
+
+def test_wrong_content_type_and_options(client: TestClient, small_log: bytes, tmp_path: Path) -> None:
+    r = client.post("/v1/evaluations", files={"file": ("x.mcap", small_log, "application/octet-stream")})
+    assert r.status_code == 415 and "application/octet-stream" in r.json()["detail"]
+    assert client.post("/v1/evaluations?particles=0", content=small_log, headers=OCTET).status_code == 422
+    assert client.post("/v1/evaluations?estimator=ekf", content=small_log, headers=OCTET).status_code == 422
+    assert client.post("/v1/evaluations?bogus=1", content=small_log, headers=OCTET).status_code == 422
+    assert _leftovers(tmp_path / "data") == []
+
+
+def test_job_lifecycle_report_plots_and_events(client: TestClient, small_log: bytes, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    r = client.post("/v1/evaluations?particles=7&seed=3", content=small_log, headers=OCTET)
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert r.headers["location"] == f"/v1/evaluations/{job['id']}" == job["links"]["self"]
+    assert job["status"] == "queued" and job["source"] == "upload"
+    assert job["options"] == {"estimator": "sofastslam", "particles": 7, "seed": 3}
+    assert job["input"]["controls"] == 50 and job["input"]["recovered"] is False
+    assert (data / "evaluations" / job["id"] / "input.mcap").read_bytes() == small_log
+    assert list((data / "uploads").iterdir()) == []
+    running = _wait_status(client, job["id"], "running")
+    assert running["started_at"] is not None
+    assert client.get(f"/v1/evaluations/{job['id']}/report.json").status_code == 404
+    _release(data, job["id"])
+    with client.stream("GET", f"/v1/evaluations/{job['id']}/events") as s:
+        assert s.headers["content-type"].startswith("text/event-stream")
+        events = [line[7:] for line in s.iter_lines() if line.startswith("event: ")]
+    assert events[-1] == "succeeded" and set(events[:-1]) <= {"progress"}
+    done = client.get(f"/v1/evaluations/{job['id']}").json()
+    assert done["status"] == "succeeded" and done["progress"] == 1.0 and done["error"] is None
+    report = client.get(done["links"]["report"]).json()
+    assert report["controls"] == 50 and report["options"] == job["options"]
+    assert list(done["links"]["plots"]) == ["counts.svg"]
+    svg = client.get(done["links"]["plots"]["counts.svg"])
+    assert svg.status_code == 200 and b"<svg" in svg.content
+    assert client.get(f"/v1/evaluations/{job['id']}/plots/nope.svg").status_code == 404
+    assert client.get(f"/v1/evaluations/{job['id']}/plots/..%2Finput.mcap").status_code == 404
+    assert client.delete(f"/v1/evaluations/{job['id']}").status_code == 409
+    listed = client.get("/v1/evaluations?status=succeeded").json()["evaluations"]
+    assert [e["id"] for e in listed] == [job["id"]]
+    assert client.get("/v1/evaluations/" + "0" * 32).status_code == 404
+    assert client.get("/v1/evaluations/not-an-id").status_code == 422
+
+
+def test_cancel_running_and_queued(client: TestClient, small_log: bytes, tmp_path: Path) -> None:
+    first = client.post("/v1/evaluations", content=small_log, headers=OCTET).json()
+    second = client.post("/v1/evaluations", content=small_log, headers=OCTET).json()
+    _wait_status(client, first["id"], "running")
+    r = client.delete(f"/v1/evaluations/{second['id']}")  # max_jobs=1: still queued
+    assert r.status_code == 200 and r.json()["status"] == "cancelled"
+    r = client.delete(f"/v1/evaluations/{first['id']}")
+    assert r.status_code == 202 and r.json()["cancel_requested"] is True
+    body = _wait_status(client, first["id"], "cancelled", timeout_s=15.0)
+    assert body["links"]["report"] is None
+    assert client.get(f"/v1/evaluations/{first['id']}/report.json").status_code == 404
+
+
+def test_jobs_survive_an_app_restart(tmp_path: Path, small_log: bytes) -> None:
+    data = tmp_path / "data"
+    with TestClient(create_app(_config(data))) as c:
+        job = c.post("/v1/evaluations", content=small_log, headers=OCTET).json()
+        queued = c.post("/v1/evaluations", content=small_log, headers=OCTET).json()
+        _wait_status(c, job["id"], "running")
+    # the lifespan shut the workers down: the running job is back in the queue
+    with TestClient(create_app(_config(data))) as c:
+        body = c.get(f"/v1/evaluations/{job['id']}").json()
+        assert body["status"] in ("queued", "running") and body["attempts"] >= 1
+        _release(data, job["id"])
+        _release(data, queued["id"])
+        done = _wait_status(c, job["id"], "succeeded", "failed")
+        assert done["status"] == "succeeded", done["error"]
+        assert done["attempts"] == 2
+        assert _wait_status(c, queued["id"], "succeeded", "failed")["status"] == "succeeded"
+        assert c.get(done["links"]["report"]).json()["controls"] == 50
+
+
+def test_token_guards_mutating_routes(tmp_path: Path, small_log: bytes) -> None:
+    with TestClient(create_app(_config(tmp_path / "data", token="s3cret"))) as c:
+        r = c.post("/v1/evaluations", content=small_log, headers=OCTET)
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+        r = c.post("/v1/evaluations", content=small_log, headers={**OCTET, "Authorization": "Bearer wrong"})
+        assert r.status_code == 401
+        r = c.post("/v1/evaluations", content=small_log, headers={**OCTET, "Authorization": "Bearer s3cret"})
+        assert r.status_code == 202
+        jid = r.json()["id"]
+        assert c.get(f"/v1/evaluations/{jid}").status_code == 200  # reads stay open
+        assert c.delete(f"/v1/evaluations/{jid}").status_code == 401
+        assert c.delete(f"/v1/evaluations/{jid}", headers={"Authorization": "Bearer s3cret"}).status_code in (200, 202)
+        assert c.post("/v1/robots/x/reset").status_code == 401
+        assert c.get("/healthz").status_code == 200
+
+
+def test_bind_policy() -> None:
+    check_bind("127.0.0.1", None)
+    check_bind("::1", None)
+    check_bind("localhost", None)
+    with pytest.raises(ValueError, match="beyond loopback, without a token"):
+        check_bind("0.0.0.0", None)
+    with pytest.raises(ValueError, match="beyond loopback"):
+        check_bind("example.org", "")
+    check_bind("0.0.0.0", "tok")
+    assert parse_host_port("127.0.0.1:8000") == ("127.0.0.1", 8000)
+    assert parse_host_port("[::1]:0") == ("::1", 0)
+    with pytest.raises(ValueError, match="expected HOST:PORT"):
+        parse_host_port("8000")
+
+
+def test_openapi_and_health(client: TestClient) -> None:
+    assert client.get("/docs").status_code == 200
+    spec = client.get("/openapi.json").json()
+    paths = spec["paths"]
+    for p in (
+        "/v1/robots",
+        "/v1/robots/{robot_id}/pose",
+        "/v1/robots/{robot_id}/recording",
+        "/v1/evaluations",
+        "/v1/evaluations/{job_id}/events",
+        "/v1/evaluations/from-recording/{robot_id}",
+    ):
+        assert p in paths, p
+    assert "application/octet-stream" in paths["/v1/evaluations"]["post"]["requestBody"]["content"]
+    h = client.get("/healthz").json()
+    assert h["status"] == "ok" and h["robots"] == 0
+
+
+# ---------------------------------------------------------------------------------------
+def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> None:
+    services = client.app.state.services
+    assert client.get("/v1/robots/r1/pose").status_code == 404
+    assert client.get("/v1/robots/bad%20id/pose").status_code == 422
+    session = services.live.manager.configure(RunConfig(robot_id="r1", seed=5))
+    n = 80
+    for i in range(1, n + 1):
+        t = i * 25_000_000
+        assert session.submit("control", Control(stamp_ns=t, seq=i - 1, u=[3.0, 0.0]))
+        if i % 8 == 0:
+            obs = [Observation(range_m=10.0, bearing_rad=0.3, landmark_id=1)]
+            assert session.submit("observations", Observations(stamp_ns=t, seq=i // 8 - 1, observations=obs))
+    assert session.wait_idle(30.0)
+    wait_for(lambda: client.get("/v1/robots/r1/status").json()["controls_processed"] == n, 30.0, "controls processed")
+    robots = client.get("/v1/robots").json()["robots"]
+    assert [r["id"] for r in robots] == ["r1"] and robots[0]["links"]["pose"] == "/v1/robots/r1/pose"
+    pose = client.get("/v1/robots/r1/pose").json()
+    assert pose["robot_id"] == "r1" and pose["controls_processed"] == n
+    assert pose["x"] == pytest.approx(3.0 * 0.025 * n, abs=1.0)  # straight at 3 m/s, noise from control_noise
+    st = client.get("/v1/robots/r1/status").json()
+    assert st["observations_processed"] == n // 8 and st["seed"] == 5
+    m = client.get("/v1/robots/r1/map").json()
+    assert [lm["id"] for lm in m["landmarks"]] == [1]
+    tr = client.get("/v1/robots/r1/trajectory").json()
+    assert len(tr["mean"]) >= n
+    # the live recording: a finished snapshot holding every input
+    r = client.get("/v1/robots/r1/recording")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    snap = tmp_path / "snap.mcap"
+    snap.write_bytes(r.content)
+    make_reader(io.BytesIO(r.content)).get_summary()  # finished: has a summary
+    lg = read_log(snap)
+    assert len(lg.controls) == n and len(lg.observations) == n // 8 and not lg.recovered
+    assert list((tmp_path / "data" / "run" / "tmp").iterdir()) == []
+    # evaluate the live recording
+    r = client.post("/v1/evaluations/from-recording/r1?seed=2")
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert job["source"] == "recording:r1" and job["input"]["controls"] == n
+    _release(tmp_path / "data", job["id"])
+    done = _wait_status(client, job["id"], "succeeded", "failed")
+    assert done["status"] == "succeeded", done["error"]
+    assert client.get(done["links"]["report"]).json()["controls"] == n
+    assert client.post("/v1/evaluations/from-recording/nobody").status_code == 404
+    # reset to a pose
+    r = client.post("/v1/robots/r1/reset", json={"x": 1.0, "y": 2.0, "theta": 0.5})
+    assert r.status_code == 200, r.text
+    pose = client.get("/v1/robots/r1/pose").json()
+    assert (pose["x"], pose["y"], pose["theta"]) == pytest.approx((1.0, 2.0, 0.5))
+    assert client.post("/v1/robots/r1/reset", json={"x": "nan", "y": 0, "theta": 0}).status_code == 422
+    assert client.post("/v1/robots/r1/reset").status_code == 200
+    assert client.post("/v1/robots/ghost/reset").status_code == 404
+    assert client.get("/healthz").json()["robots"] == 1
