@@ -360,6 +360,7 @@ class SessionStatus(_Msg):
     particles: int
     seed: int | None
     default_config: bool = Field(description="True when the robot streamed without a config")
+    config_digest: str = Field(default="", description="sha256 prefix of the config as received (see service.session)")
     state: TrackingState
     state_reason: str = ""
     n_eff: NonNeg | None = None

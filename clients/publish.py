@@ -1,0 +1,295 @@
+"""Publish a robot's message stream over Zenoh to a sofastslam service.
+
+:func:`publish_messages` sends the config first (and waits until the service's state
+queryable shows it took effect, resending if the service had not subscribed yet), then the
+stream on ``sofastslam/robots/<id>/<channel>`` with ``CongestionControl.BLOCK``:
+
+- ``rate`` 1.0 = real time (by the stamps), X = X times faster, 0 = as fast as possible;
+- a flow-control window: at most ``window`` messages in flight beyond what the session has
+  handled (read from its ``state`` queryable), so an as-fast-as-possible stream never
+  overflows the session's bounded queue;
+- before returning, an application-level completion check: poll the state queryable until
+  every message sent is handled (``received - pending``), bounded by ``wait_timeout`` —
+  ``session.close()`` does not flush zenoh's queues, so closing right after the last put
+  would lose messages.
+
+Also the shared CLI flags (``--rate``, ``--robot``, ``--zenoh-connect``) for ``replay`` and
+``simulate --publish``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Iterator
+
+from service.messages import (
+    Control,
+    GroundTruth,
+    MessageError,
+    Observations,
+    RunConfig,
+    SessionStatus,
+    TrueMap,
+    parse,
+)
+from service.session import KEY_PREFIX, config_digest
+from service.zenoh_config import DEFAULT_ENDPOINT, make_config
+
+__all__ = [
+    "PublishResult",
+    "PublishError",
+    "publish_messages",
+    "query_status",
+    "open_client_session",
+    "add_publish_arguments",
+    "parse_rate",
+    "channel_of",
+]
+
+log = logging.getLogger(__name__)
+
+_CHANNEL: dict[type, str] = {
+    Control: "control",
+    Observations: "observations",
+    GroundTruth: "truth",
+    TrueMap: "truth/map",
+}
+
+PutHook = Callable[[str, Any, float], None]
+
+
+class PublishError(RuntimeError):
+    """The service did not take the config, stopped making progress, or did not finish in time."""
+
+
+@dataclass
+class PublishResult:
+    robot_id: str
+    sent: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+    completed: bool = False
+    status: SessionStatus | None = None
+
+    @property
+    def sent_data(self) -> int:
+        return sum(v for k, v in self.sent.items() if k != "config")
+
+
+def channel_of(msg: Any) -> str:
+    """The key suffix of a schema message."""
+    if isinstance(msg, RunConfig):
+        return "config"
+    try:
+        return _CHANNEL[type(msg)]
+    except KeyError:
+        raise ValueError(f"cannot publish {type(msg).__name__}: expected RunConfig, Control, Observations, GroundTruth or TrueMap") from None
+
+
+def parse_rate(text: str) -> float:
+    """``--rate``: a positive factor (1 = real time), or ``0``/``max`` for as fast as possible."""
+    t = str(text).strip().lower()
+    if t in ("max", "0", "0.0", "inf"):
+        return 0.0
+    try:
+        v = float(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rate {text!r}: expected a number > 0 (1 = real time) or 0/max") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"--rate {text!r}: expected a number > 0 (1 = real time) or 0/max")
+    return v
+
+
+def add_publish_arguments(p: argparse.ArgumentParser, *, robot_default: str | None = None) -> None:
+    """``--rate``, ``--robot``, ``--zenoh-connect``, ``--wait-timeout`` (shared by the publishing commands)."""
+    p.add_argument("--rate", type=parse_rate, default=1.0,
+                   help="1 = real time (default), X = X times faster, 0 or 'max' = as fast as possible")
+    p.add_argument("--robot", default=robot_default, help="robot id to publish as (default: the config's robot_id)")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help=f"zenoh endpoint of the service (default {DEFAULT_ENDPOINT}; repeatable)")
+    p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config file")
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:JSON5", help="zenoh config override")
+    p.add_argument("--wait-timeout", type=float, default=60.0,
+                   help="seconds to wait for the service to handle the last message (default %(default)s)")
+
+
+@contextmanager
+def open_client_session(connect: Iterable[str] | None = None, *, config_file: str | None = None,
+                        overrides: Iterable[str] = ()) -> Iterator[Any]:
+    """A zenoh peer session that connects (listens nowhere, no scouting); closed on exit."""
+    import zenoh
+
+    cfg = make_config(connect=list(connect or [DEFAULT_ENDPOINT]), config_file=config_file, overrides=overrides)
+    s = zenoh.open(cfg)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def query_status(zs: Any, robot_id: str, timeout: float = 2.0) -> SessionStatus | None:
+    """The session's status from its ``state`` queryable, or None if nobody answered."""
+    for reply in zs.get(f"{KEY_PREFIX}/slam/{robot_id}/state?fields=status", timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            return parse(SessionStatus, reply.ok.payload.to_bytes())
+        except MessageError as exc:
+            log.warning("state of %s: unexpected answer: %s", robot_id, exc)
+    return None
+
+
+def _wait_connected(zs: Any, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if list(zs.info.peers_zid()) or list(zs.info.routers_zid()):
+            return
+        time.sleep(0.01)
+    raise PublishError(f"no zenoh peer connected within {timeout:.0f} s; is the service running on the endpoint given?")
+
+
+def publish_messages(
+    zs: Any,
+    messages: Iterable[Any],
+    *,
+    robot_id: str | None = None,
+    rate: float = 1.0,
+    window: int = 2000,
+    wait_timeout: float = 60.0,
+    config_timeout: float = 10.0,
+    stall_timeout: float = 10.0,
+    on_put: PutHook | None = None,
+    wait: bool = True,
+) -> PublishResult:
+    """Publish ``messages`` (a RunConfig first, then data in stream order) as ``robot_id``.
+
+    ``on_put(channel, msg, perf_counter_time)`` is called right after each put (latency
+    measurement). Raises :class:`PublishError` when the service does not take the config
+    within ``config_timeout``, makes no progress for ``stall_timeout`` while the window is
+    full, or (with ``wait``) has not handled everything ``wait_timeout`` after the last put.
+    """
+    import zenoh
+
+    if rate < 0 or not math.isfinite(rate):
+        raise ValueError(f"rate must be >= 0 (0 = as fast as possible), got {rate}")
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    it = iter(messages)
+    try:
+        config = next(it)
+    except StopIteration:
+        raise ValueError("no messages to publish; expected a RunConfig first") from None
+    if not isinstance(config, RunConfig):
+        raise ValueError(f"the first message must be a RunConfig, got {type(config).__name__}")
+    rid = robot_id or config.robot_id
+    if config.robot_id != rid:
+        config = config.model_copy(update={"robot_id": rid})
+    base = f"{KEY_PREFIX}/robots/{rid}"
+    result = PublishResult(robot_id=rid)
+    pubs: dict[str, Any] = {}
+    t_start = time.perf_counter()
+    try:
+        for ch in ("config", "control", "observations", "truth", "truth/map"):
+            pubs[ch] = zs.declare_publisher(
+                f"{base}/{ch}",
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+        _wait_connected(zs, config_timeout)
+        _send_config(zs, pubs["config"], config, rid, config_timeout)
+        result.sent["config"] = 1
+        sent = 0
+        handled = 0
+        next_check = max(1, window // 4)
+        t0_wall: float | None = None
+        t0_stamp: int | None = None
+        for msg in it:
+            ch = channel_of(msg)
+            if ch == "config":
+                raise ValueError("a second RunConfig in the stream; publish each run separately")
+            stamp = int(getattr(msg, "stamp_ns", 0))
+            if rate > 0:
+                if t0_wall is None:
+                    t0_wall, t0_stamp = time.perf_counter(), stamp
+                due = t0_wall + (stamp - t0_stamp) * 1e-9 / rate  # type: ignore[operator]
+                delay = due - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            pubs[ch].put(msg.to_json())
+            if on_put is not None:
+                on_put(ch, msg, time.perf_counter())
+            result.sent[ch] = result.sent.get(ch, 0) + 1
+            sent += 1
+            if sent - handled >= next_check:
+                handled = _throttle(zs, rid, sent, window, stall_timeout)
+                next_check = handled + max(1, window // 4)
+        result.wall_s = time.perf_counter() - t_start
+        if wait:
+            result.status = _wait_handled(zs, rid, sent, wait_timeout)
+            result.completed = True
+        return result
+    finally:
+        for p in pubs.values():
+            try:
+                p.undeclare()
+            except Exception:  # noqa: BLE001
+                log.debug("undeclare publisher failed", exc_info=True)
+
+
+def _send_config(zs: Any, pub: Any, config: RunConfig, rid: str, timeout: float) -> None:
+    digest = config_digest(config)
+    payload = config.to_json()
+    deadline = time.monotonic() + timeout
+    while True:
+        pub.put(payload)
+        poll_until = min(deadline, time.monotonic() + 0.5)
+        while time.monotonic() < poll_until:
+            st = query_status(zs, rid, timeout=0.5)
+            if st is not None and st.config_digest == digest:
+                return
+            time.sleep(0.02)
+        if time.monotonic() >= deadline:
+            raise PublishError(
+                f"robot {rid}: the service did not take the config within {timeout:.0f} s "
+                f"(no session with config digest {digest} answers on {KEY_PREFIX}/slam/{rid}/state)"
+            )
+
+
+def _handled(st: SessionStatus) -> int:
+    return max(0, st.received - st.pending)
+
+
+def _throttle(zs: Any, rid: str, sent: int, window: int, stall_timeout: float) -> int:
+    """Wait until fewer than ``window`` messages are in flight; returns the handled count."""
+    last_handled = -1
+    last_progress = time.monotonic()
+    while True:
+        st = query_status(zs, rid, timeout=2.0)
+        h = _handled(st) if st is not None else last_handled
+        if h >= 0 and sent - h < window:
+            return h
+        if h > last_handled:
+            last_handled, last_progress = h, time.monotonic()
+        elif time.monotonic() - last_progress > stall_timeout:
+            raise PublishError(
+                f"robot {rid}: the service handled nothing for {stall_timeout:.0f} s "
+                f"({sent} sent, {max(h, 0)} handled)"
+            )
+        time.sleep(0.002)
+
+
+def _wait_handled(zs: Any, rid: str, sent: int, timeout: float) -> SessionStatus:
+    deadline = time.monotonic() + timeout
+    st: SessionStatus | None = None
+    while time.monotonic() < deadline:
+        st = query_status(zs, rid, timeout=min(2.0, max(0.1, deadline - time.monotonic())))
+        if st is not None and st.pending == 0 and st.received >= sent:
+            return st
+        time.sleep(0.01)
+    got = "no answer" if st is None else f"received {st.received}, pending {st.pending}"
+    raise PublishError(f"robot {rid}: the service had not handled all {sent} messages after {timeout:.0f} s ({got})")

@@ -1,0 +1,978 @@
+"""Online estimation sessions: one :class:`RobotSession` per robot, managed by :class:`SessionManager`.
+
+A session owns a worker thread fed by a bounded queue (:meth:`RobotSession.submit` never
+blocks), so a slow robot never stalls another robot, the Zenoh callbacks or the HTTP server.
+The worker orders the stream, runs the config's estimator (default ``sofastslam``), publishes
+``sofastslam/slam/<id>/pose`` after every processed input and ``.../map`` throttled, answers
+the queryable ``sofastslam/slam/<id>/state``, and feeds the session's :class:`~service.recorder.Recorder`.
+
+Stream handling (documented in docs/design.md, "Service internals"):
+
+- reorder buffer ordered by (stamp, control before observations, seq); an item is released
+  once its stamp is <= min(latest control stamp, latest observations stamp) seen, after
+  ``reorder_window_s`` wall seconds in the buffer, or when the buffer is full;
+- dropped and counted: older than the last processed stamp (``late``), a seq seen before on
+  the channel (``duplicate``), a jump back of more than ``time_jump_back_s`` (``time_jump_back``,
+  also reported in the status until :meth:`RobotSession.reset`), a full queue (``queue_full``);
+- seq gaps counted per channel; dt capped at ``max_dt_s`` (counted); observations before any
+  control are processed from the prior pose (counted);
+- tracking state from the NIS of recent updates against chi2 bounds.
+
+All public methods are thread-safe; estimator state is only touched by the worker thread
+(under the session lock, which readers take for a consistent snapshot).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import logging
+import math
+import queue
+import secrets
+import threading
+import time
+from array import array
+from collections import Counter, deque
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimators.base import Estimate, Estimator, FilterConfig, make_estimator
+
+from .mcaplog import Log, sequence_from_log
+from .messages import (
+    Control,
+    GroundTruth,
+    LandmarkEstimate,
+    MapEstimate,
+    Observations,
+    PoseEstimate,
+    RunConfig,
+    SessionState,
+    SessionStatus,
+    Trajectory,
+    TrueMap,
+)
+from .recorder import Recorder
+
+__all__ = [
+    "SessionOptions",
+    "RobotSession",
+    "SessionManager",
+    "RateLimitedLog",
+    "filter_config_for",
+    "default_config_for",
+    "config_digest",
+    "KEY_PREFIX",
+    "INPUT_KINDS",
+]
+
+log = logging.getLogger(__name__)
+
+KEY_PREFIX = "sofastslam"
+INPUT_KINDS = ("control", "observations", "truth", "truth_map")
+_RANK = {"control": 0, "observations": 1}
+_STOP = object()
+_WAKE = object()
+_RECENT_SEQS = 4096
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Tuning of every session (one set per :class:`SessionManager`)."""
+
+    queue_size: int = 10_000
+    reorder_window_s: float = 0.02
+    reorder_max: int = 256
+    max_dt_s: float = 1.0
+    time_jump_back_s: float = 1.0
+    map_period_s: float = 0.5
+    record: bool = True
+    flush_period_s: float = 1.0
+    nis_window: int = 20
+    lost_after_epochs: int = 25
+    stale_after_s: float = 5.0
+    publish: bool = True
+    mean_history_max: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        if self.queue_size < 1 or self.reorder_max < 1:
+            raise ValueError("queue_size and reorder_max must be >= 1")
+        for name in ("reorder_window_s", "max_dt_s", "time_jump_back_s", "map_period_s", "flush_period_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+
+
+class RateLimitedLog:
+    """Log a warning at most once per ``period_s`` per key (suppressed repeats are counted)."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 60.0) -> None:
+        self._log = logger
+        self._period = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def warning(self, key: str, msg: str, *args: Any) -> None:
+        now = time.monotonic()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self._period:
+                self._suppressed[key] += 1
+                return
+            self._last[key] = now
+            n = self._suppressed.pop(key, 0)
+        if n:
+            self._log.warning(msg + " (%d similar suppressed)", *args, n)
+        else:
+            self._log.warning(msg, *args)
+
+
+def config_digest(config: RunConfig) -> str:
+    """Short digest of a config as received (lets a publisher see that its config took effect)."""
+    return hashlib.sha256(config.to_json()).hexdigest()[:16]
+
+
+def default_config_for(robot_id: str, base: RunConfig | None = None) -> RunConfig:
+    """The config of a robot that streams without one: ``base`` (or ``RunConfig()``) with its id."""
+    base = base if base is not None else RunConfig()
+    return base.model_copy(update={"robot_id": robot_id, "source": base.source or "default"})
+
+
+def filter_config_for(config: RunConfig) -> FilterConfig:
+    """The estimator configuration of a run, built exactly as for an offline run of its log."""
+    seq = sequence_from_log(Log(config=config))
+    return FilterConfig.from_sequence(seq, particles=config.particles)
+
+
+@lru_cache(maxsize=4096)
+def _chi2_mean_bound(q: int, p: float) -> float:
+    """Bound on the mean of q independent chi2(2) values at probability p."""
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(p, 2 * q) / q)
+
+
+def _utc_name() -> str:
+    return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+
+
+class RobotSession:
+    """One robot's online estimation (see the module docstring)."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        *,
+        options: SessionOptions = SessionOptions(),
+        zenoh_session: Any | None = None,
+        recordings_dir: Path | None = None,
+        is_default_config: bool = False,
+        received_digest: str | None = None,
+    ) -> None:
+        if config.seed is None:
+            config = config.model_copy(update={"seed": secrets.randbits(32)})
+        self.robot_id = config.robot_id
+        self.config = config
+        self.options = options
+        self.is_default_config = is_default_config
+        self.config_digest = received_digest or config_digest(config)
+        self._zs = zenoh_session
+        self._lock = threading.RLock()
+        self._rlog = RateLimitedLog(log)
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=options.queue_size)
+        self._commands: deque[tuple[str, Any, threading.Event]] = deque()
+        self._started_unix = time.time()
+        self._closed = False
+        self._closing = threading.Event()
+
+        self._fcfg = filter_config_for(config)
+        self._rng = np.random.default_rng(config.seed)
+        self._est: Estimator = make_estimator(config.estimator, self._fcfg, self._rng)
+        self._k = len(config.control_noise)
+
+        # counters (read by status(); written under the lock)
+        self._rejected: Counter[str] = Counter()
+        self._dropped: Counter[str] = Counter()
+        self._late: Counter[str] = Counter()
+        self._gaps: Counter[str] = Counter()
+        self._received = 0
+        self._controls = 0
+        self._epochs = 0
+        self._truth = 0
+        self._dt_capped = 0
+        self._obs_before_control = 0
+        self._update_index = 0
+        self._estimator_errors = 0
+        self._reset_stream_state()
+
+        # outputs
+        self._last_pose: PoseEstimate | None = None
+        self._estimate: Estimate | None = None
+        self._estimate_index = -1
+        self._estimate_stamp: int | None = None
+        self._map: MapEstimate | None = None
+        self._map_index = -1
+        self._next_map = time.monotonic() + options.map_period_s
+        self._hist_t = array("q")
+        self._hist_x = array("d")
+        self._hist_y = array("d")
+        self._hist_th = array("d")
+        self._hist_truncated = False
+
+        self.recording_path: Path | None = None
+        self._recorder: Recorder | None = None
+        if options.record and recordings_dir is not None:
+            self.recording_path = Path(recordings_dir) / f"{self.robot_id}-{_utc_name()}.mcap"
+            self._recorder = Recorder(self.recording_path, flush_period_s=options.flush_period_s)
+            self._recorder.write_input(config)
+
+        self._pub_pose = self._pub_map = self._queryable = None
+        if self._zs is not None and options.publish:
+            self._declare_outputs()
+
+        self._thread = threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ zenoh outputs
+    def _declare_outputs(self) -> None:
+        import zenoh
+
+        base = f"{KEY_PREFIX}/slam/{self.robot_id}"
+        try:
+            self._pub_pose = self._zs.declare_publisher(
+                f"{base}/pose", congestion_control=zenoh.CongestionControl.DROP, express=True
+            )
+            self._pub_map = self._zs.declare_publisher(f"{base}/map", congestion_control=zenoh.CongestionControl.DROP)
+            self._queryable = self._zs.declare_queryable(f"{base}/state", self._on_query)
+        except Exception:
+            self._undeclare_outputs()
+            raise
+
+    def _undeclare_outputs(self) -> None:
+        for name in ("_queryable", "_pub_pose", "_pub_map"):
+            ent = getattr(self, name, None)
+            setattr(self, name, None)
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - the zenoh session may already be closed
+                    log.debug("undeclare %s of %s failed", name, self.robot_id, exc_info=True)
+
+    def _on_query(self, query: Any) -> None:
+        try:
+            params = str(query.parameters or "")
+            if "fields=status" in params:
+                payload = self.status().to_json()
+            else:
+                payload = self.snapshot().to_json()
+            query.reply(query.key_expr, payload)
+        except Exception as exc:  # noqa: BLE001 - never let a query kill the zenoh callback thread
+            log.warning("state query for %s failed: %s", self.robot_id, exc)
+            try:
+                query.reply_err(f"state of {self.robot_id} unavailable: {exc}")
+            except Exception:  # noqa: BLE001
+                pass
+
+    # ------------------------------------------------------------------ producers
+    def submit(self, kind: str, msg: Any, received_wall: float | None = None) -> bool:
+        """Queue one validated input (never blocks). False when the queue is full or the session closed."""
+        if kind not in INPUT_KINDS:
+            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
+        if kind == "control" and len(msg.u) != self._k:
+            self.count_rejected("shape")
+            self._rlog.warning(
+                f"shape:{self.robot_id}",
+                "robot %s: control seq %d has %d values; expected %d for motion model %r",
+                self.robot_id, msg.seq, len(msg.u), self._k, self.config.motion_model.name,
+            )
+            return False
+        with self._lock:
+            self._received += 1
+            if self._closed:
+                self._dropped["session_closed"] += 1
+                return False
+        try:
+            self._queue.put_nowait(("msg", kind, msg, received_wall))
+            return True
+        except queue.Full:
+            with self._lock:
+                self._dropped["queue_full"] += 1
+            self._rlog.warning(
+                f"queue_full:{self.robot_id}", "robot %s: session queue full (%d); dropping input",
+                self.robot_id, self.options.queue_size,
+            )
+            return False
+
+    def count_rejected(self, reason: str) -> None:
+        """Count a message for this robot that failed validation (it changes no state)."""
+        with self._lock:
+            self._received += 1
+            self._rejected[reason] += 1
+
+    # ------------------------------------------------------------------ readers
+    def status(self) -> SessionStatus:
+        """Counters, stamps and the tracking state."""
+        with self._lock:
+            state, reason, nis_mean, bound = self._tracking_state()
+            n_eff = None if self._estimate is None else float(max(0.0, self._estimate.n_eff))
+            age = None if self._last_processed_wall is None else max(0.0, time.monotonic() - self._last_processed_wall)
+            dropped = dict(self._dropped)
+            if self._estimator_errors:
+                dropped["estimator_error"] = self._estimator_errors
+            return SessionStatus(
+                robot_id=self.robot_id,
+                estimator=self.config.estimator,
+                particles=self.config.particles,
+                seed=self.config.seed,
+                default_config=self.is_default_config,
+                config_digest=self.config_digest,
+                state=state,
+                state_reason=reason,
+                n_eff=n_eff,
+                nis_mean=nis_mean,
+                nis_bound_99=bound,
+                last_control_stamp_ns=self._last_control_stamp_seen,
+                last_observations_stamp_ns=self._last_obs_stamp_seen,
+                last_truth_stamp_ns=self._last_truth_stamp,
+                last_processed_stamp_ns=self._last_processed_stamp,
+                last_control_seq=self._max_seq["control"],
+                last_observations_seq=self._max_seq["observations"],
+                controls_processed=self._controls,
+                observations_processed=self._epochs,
+                truth_received=self._truth,
+                received=self._received,
+                pending=self._queue.qsize() + len(self._heap),
+                rejected=dict(self._rejected),
+                dropped=dropped,
+                late=dict(self._late),
+                seq_gaps=dict(self._gaps),
+                dt_capped=self._dt_capped,
+                observations_before_control=self._obs_before_control,
+                time_jump_back=self._jump_stamp is not None,
+                time_jump_back_stamp_ns=self._jump_stamp,
+                age_s=age,
+                started_unix_s=self._started_unix,
+                recording=None if self.recording_path is None else str(self.recording_path),
+                closed=self._closed,
+            )
+
+    def pose(self) -> PoseEstimate | None:
+        """The latest pose (None before the first processed input)."""
+        with self._lock:
+            return self._last_pose
+
+    def map(self) -> MapEstimate:
+        """The map and full pose estimate, fresh."""
+        with self._lock:
+            return self._fresh_map()
+
+    def snapshot(self) -> SessionState:
+        """Status, pose and map at one instant."""
+        with self._lock:
+            m = self._fresh_map()
+            return SessionState(status=self.status(), pose=self._last_pose, map=m)
+
+    def trajectory(self) -> Trajectory:
+        """The highest-weight particle's path (per observation epoch) and the causal mean poses."""
+        with self._lock:
+            est = self._fresh_estimate()
+            idx = np.asarray(est.path_stamps_index, dtype=np.int64)
+            stamps = [self._update_stamps[i] if 0 <= i < len(self._update_stamps) else 0 for i in idx.tolist()]
+            path = [tuple(p) for p in np.asarray(est.path, dtype=np.float64).reshape(-1, 3).tolist()]
+            return Trajectory(
+                robot_id=self.robot_id,
+                path_stamps_ns=stamps,
+                path=path,
+                mean_stamps_ns=self._hist_t.tolist(),
+                mean=list(zip(self._hist_x.tolist(), self._hist_y.tolist(), self._hist_th.tolist())),
+                mean_truncated=self._hist_truncated,
+            )
+
+    def estimate(self) -> Estimate:
+        """The estimator's full :class:`~estimators.base.Estimate`, fresh."""
+        with self._lock:
+            return self._fresh_estimate()
+
+    # ------------------------------------------------------------------ control
+    def reset(self, pose: tuple[float, float, float] | None = None, timeout: float = 5.0) -> None:
+        """Restart the estimate from ``pose`` (default: the config's initial pose) with an empty map.
+
+        Applied by the worker between two inputs; clears the time-jump flag, the stamps, the
+        seq history and the reorder buffer (its items are counted as dropped ``reset``).
+        Raises ``TimeoutError`` if the worker did not apply it within ``timeout``.
+        """
+        if pose is not None:
+            p = tuple(float(v) for v in pose)
+            if len(p) != 3 or not all(math.isfinite(v) for v in p):
+                raise ValueError(f"reset pose: expected 3 finite numbers (x, y, theta), got {pose!r}")
+            pose = p  # type: ignore[assignment]
+        self._command("reset", pose, timeout)
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait until the queue and the reorder buffer are empty and processed (tests, bench)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                idle = self._queue.qsize() == 0 and not self._heap and not self._busy
+            if idle:
+                return True
+            time.sleep(0.005)
+        return False
+
+    def recording_snapshot(self, dest: str | Path, timeout: float = 10.0) -> Path:
+        """A finished MCAP copy of what is recorded so far (for download)."""
+        if self._recorder is None:
+            raise FileNotFoundError(f"robot {self.robot_id}: this session is not recording")
+        return self._recorder.snapshot(dest, timeout)
+
+    def detach(self) -> None:
+        """Stop answering on Zenoh (before a replacement session declares the same keys)."""
+        with self._lock:
+            self._undeclare_outputs()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Process what is queued (bounded by ``timeout``), publish a final map, finish the recording."""
+        with self._lock:
+            if self._closed:
+                first = False
+            else:
+                self._closed = True
+                first = True
+        if first:
+            try:
+                self._queue.put(_STOP, timeout=timeout)
+            except queue.Full:
+                log.error("robot %s: queue still full at close; pending inputs are dropped", self.robot_id)
+                self._closing.set()
+                self._wake()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            log.error("robot %s: worker did not finish within %.0f s; abandoning the rest", self.robot_id, timeout)
+            self._closing.set()
+            self._thread.join(timeout)
+        with self._lock:
+            self._undeclare_outputs()
+        if self._recorder is not None:
+            self._recorder.close(timeout)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _command(self, name: str, arg: Any, timeout: float) -> None:
+        if self._closed:
+            raise RuntimeError(f"robot {self.robot_id}: session is closed")
+        ev = threading.Event()
+        self._commands.append((name, arg, ev))
+        self._wake()
+        if not ev.wait(timeout):
+            raise TimeoutError(f"robot {self.robot_id}: {name} not applied within {timeout} s")
+
+    def _wake(self) -> None:
+        try:
+            self._queue.put_nowait(_WAKE)
+        except queue.Full:
+            pass  # the worker is busy and checks commands before every item
+
+    # ------------------------------------------------------------------ worker
+    def _reset_stream_state(self) -> None:
+        self._heap: list[list[Any]] = []
+        self._arrivals: deque[list[Any]] = deque()
+        self._counter = 0
+        self._seen: dict[str, set[int]] = {"control": set(), "observations": set(), "truth": set()}
+        self._recent: dict[str, deque[int]] = {k: deque() for k in self._seen}
+        self._max_seq: dict[str, int | None] = {"control": None, "observations": None, "truth": None}
+        self._released_seq: dict[str, int | None] = {"control": None, "observations": None}
+        self._last_control_stamp_seen: int | None = None
+        self._last_obs_stamp_seen: int | None = None
+        self._last_truth_stamp: int | None = None
+        self._last_processed_stamp: int | None = self.config.start_stamp_ns
+        self._last_processed_kind: str | None = None
+        self._last_control_stamp: int | None = self.config.start_stamp_ns
+        self._controls_since_reset = 0
+        self._last_processed_wall: float | None = None
+        self._jump_stamp: int | None = None
+        self._last_cap_wall: float | None = None
+        self._nis: deque[tuple[float, int]] = deque(maxlen=self.options.nis_window)
+        self._epochs_unassociated = 0
+        self._update_stamps: list[int] = []
+        self._busy = False
+
+    def _run(self) -> None:
+        opts = self.options
+        try:
+            while True:
+                timeout = self._next_timeout()
+                try:
+                    item = self._queue.get(timeout=timeout)
+                except queue.Empty:
+                    item = None
+                if self._commands:
+                    self._run_commands()
+                if self._closing.is_set():
+                    break
+                if item is _STOP:
+                    with self._lock:
+                        self._busy = True
+                        while self._heap:
+                            self._release_one()
+                        self._busy = False
+                    break
+                if item is not None and item is not _WAKE:
+                    with self._lock:
+                        self._busy = True
+                        try:
+                            self._accept(item[1], item[2])
+                        finally:
+                            self._busy = False
+                with self._lock:
+                    self._busy = True
+                    self._release_ready()
+                    self._busy = False
+                now = time.monotonic()
+                if now >= self._next_map and self._update_index != self._map_index:
+                    with self._lock:
+                        self._publish_map()
+                    self._next_map = now + opts.map_period_s
+        except Exception:  # noqa: BLE001 - keep the process alive; the status shows the session closed
+            log.exception("robot %s: session worker failed", self.robot_id)
+            with self._lock:
+                self._closed = True
+        finally:
+            try:
+                with self._lock:
+                    if self._update_index != self._map_index:
+                        self._publish_map()
+            except Exception:  # noqa: BLE001
+                log.exception("robot %s: final map failed", self.robot_id)
+            while self._commands:  # release waiters
+                self._commands.popleft()[2].set()
+
+    def _next_timeout(self) -> float | None:
+        t: float | None = None
+        now = time.monotonic()
+        if self._arrivals:
+            t = max(0.0, self._arrivals[0][4] + self.options.reorder_window_s - now)
+        if self._update_index != self._map_index:
+            tm = max(0.0, self._next_map - now)
+            t = tm if t is None else min(t, tm)
+        return t
+
+    def _run_commands(self) -> None:
+        while self._commands:
+            name, arg, ev = self._commands.popleft()
+            try:
+                if name == "reset":
+                    with self._lock:
+                        self._do_reset(arg)
+            except Exception:  # noqa: BLE001
+                log.exception("robot %s: command %s failed", self.robot_id, name)
+            finally:
+                ev.set()
+
+    def _do_reset(self, pose: tuple[float, float, float] | None) -> None:
+        n = len(self._heap)
+        if n:
+            self._dropped["reset"] += n
+        self._reset_stream_state()
+        self._last_processed_stamp = None
+        self._last_control_stamp = None
+        self._est.reset(None if pose is None else np.asarray(pose, dtype=np.float64))
+        self._estimate = None
+        self._estimate_index = -1
+        self._update_index += 1
+        p = self._est.mean_pose()
+        stamp = self._last_pose.stamp_ns if self._last_pose is not None else self.config.start_stamp_ns
+        self._emit_pose(stamp, "reset", None, p)
+        log.info("robot %s: reset to %s", self.robot_id, "initial pose" if pose is None else pose)
+
+    # -- acceptance and ordering
+    def _accept(self, kind: str, msg: Any) -> None:
+        if kind == "truth_map":
+            if self._recorder is not None:
+                self._recorder.write_input(msg)
+            return
+        seq = int(msg.seq)
+        if self._is_duplicate(kind, seq):
+            self._dropped["duplicate"] += 1
+            self._rlog.warning(f"duplicate:{self.robot_id}", "robot %s: duplicate %s seq %d dropped", self.robot_id, kind, seq)
+            return
+        self._remember(kind, seq)
+        stamp = int(msg.stamp_ns)
+        if kind == "truth":
+            self._truth += 1
+            self._last_truth_stamp = stamp if self._last_truth_stamp is None else max(stamp, self._last_truth_stamp)
+            if self._recorder is not None:
+                self._recorder.write_input(msg)
+            return
+        if self._reject_old(kind, stamp, seq):
+            return
+        if kind == "control":
+            self._last_control_stamp_seen = stamp if self._last_control_stamp_seen is None else max(self._last_control_stamp_seen, stamp)
+        else:
+            self._last_obs_stamp_seen = stamp if self._last_obs_stamp_seen is None else max(self._last_obs_stamp_seen, stamp)
+        entry = [stamp, _RANK[kind], seq, self._counter, time.monotonic(), kind, msg, True]
+        self._counter += 1
+        heapq.heappush(self._heap, entry)
+        self._arrivals.append(entry)
+
+    def _is_duplicate(self, kind: str, seq: int) -> bool:
+        if seq in self._seen[kind]:
+            return True
+        top = self._max_seq[kind]
+        return top is not None and seq <= top - _RECENT_SEQS
+
+    def _remember(self, kind: str, seq: int) -> None:
+        self._seen[kind].add(seq)
+        recent = self._recent[kind]
+        recent.append(seq)
+        if len(recent) > _RECENT_SEQS:
+            self._seen[kind].discard(recent.popleft())
+        top = self._max_seq[kind]
+        self._max_seq[kind] = seq if top is None else max(top, seq)
+
+    def _reject_old(self, kind: str, stamp: int, seq: int) -> bool:
+        last = self._last_processed_stamp
+        if last is None:
+            return False
+        if stamp < last - int(self.options.time_jump_back_s * 1e9):
+            self._dropped["time_jump_back"] += 1
+            if self._jump_stamp is None:
+                self._jump_stamp = stamp
+                log.warning(
+                    "robot %s: time jumped back (%s seq %d at %d ns, %.3f s before the last processed %d ns); "
+                    "dropping the old timeline until a reset or a new config",
+                    self.robot_id, kind, seq, stamp, (last - stamp) * 1e-9, last,
+                )
+            return True
+        if stamp < last or (kind == "control" and stamp == last and self._last_processed_kind == "observations"):
+            self._late[kind] += 1
+            self._rlog.warning(
+                f"late:{self.robot_id}", "robot %s: late %s seq %d (stamp %d < last processed %d) dropped",
+                self.robot_id, kind, seq, stamp, last,
+            )
+            return True
+        return False
+
+    def _release_ready(self) -> None:
+        opts = self.options
+        while len(self._heap) > opts.reorder_max:
+            self._release_one()
+        wm_c, wm_o = self._last_control_stamp_seen, self._last_obs_stamp_seen
+        if wm_c is not None and wm_o is not None:
+            wm = min(wm_c, wm_o)
+            while self._heap and self._heap[0][0] <= wm:
+                self._release_one()
+        now = time.monotonic()
+        while self._arrivals:
+            front = self._arrivals[0]
+            if not front[7]:
+                self._arrivals.popleft()
+                continue
+            if now - front[4] < opts.reorder_window_s:
+                break
+            key = front[:4]
+            while self._heap and self._heap[0][:4] <= key:
+                self._release_one()
+
+    def _release_one(self) -> None:
+        entry = heapq.heappop(self._heap)
+        entry[7] = False
+        stamp, _rank, seq, _c, _t, kind, msg, _alive = entry
+        while self._arrivals and not self._arrivals[0][7]:
+            self._arrivals.popleft()
+        if self._reject_old(kind, stamp, seq):
+            return
+        prev = self._released_seq[kind]
+        if prev is not None and seq > prev + 1:
+            self._gaps[kind] += seq - prev - 1
+        if prev is None or seq > prev:
+            self._released_seq[kind] = seq
+        self._process(kind, msg)
+
+    # -- estimation
+    def _process(self, kind: str, msg: Control | Observations) -> None:
+        stamp = int(msg.stamp_ns)
+        try:
+            if kind == "control":
+                prev = self._last_control_stamp
+                dt = 0.0 if prev is None else (stamp - prev) * 1e-9
+                if dt > self.options.max_dt_s:
+                    self._dt_capped += 1
+                    self._last_cap_wall = time.monotonic()
+                    self._rlog.warning(
+                        f"dt_capped:{self.robot_id}", "robot %s: control seq %d dt %.3f s capped at %.3f s",
+                        self.robot_id, msg.seq, dt, self.options.max_dt_s,
+                    )
+                    dt = self.options.max_dt_s
+                self._est.predict(np.asarray(msg.u, dtype=np.float64), dt)
+                self._last_control_stamp = stamp
+                self._controls += 1
+                self._controls_since_reset += 1
+            else:
+                obs = msg.observations  # type: ignore[union-attr]
+                z = np.array([(o.range_m, o.bearing_rad) for o in obs], dtype=np.float64).reshape(-1, 2)
+                ids = np.array([-1 if o.landmark_id is None else o.landmark_id for o in obs], dtype=np.int64)
+                if self._controls_since_reset == 0:
+                    self._obs_before_control += 1
+                self._est.update(z, ids)
+                self._update_stamps.append(stamp)
+                self._epochs += 1
+                self._track_nis(len(obs))
+        except Exception as exc:  # noqa: BLE001 - a bad input must not kill the session
+            self._estimator_errors += 1
+            self._rlog.warning(
+                f"estimator:{self.robot_id}", "robot %s: estimator rejected %s seq %d: %s", self.robot_id, kind, msg.seq, exc
+            )
+            return
+        self._last_processed_stamp = stamp
+        self._last_processed_kind = kind
+        self._last_processed_wall = time.monotonic()
+        if self._recorder is not None:
+            self._recorder.write_input(msg)
+        self._update_index += 1
+        self._emit_pose(stamp, kind, int(msg.seq), self._est.mean_pose())
+
+    def _track_nis(self, n_obs: int) -> None:
+        nis = getattr(self._est, "last_nis", None)
+        values = nis() if callable(nis) else getattr(self._est, "_last_nis", None)
+        if values is None:
+            return
+        v = np.asarray(values, dtype=np.float64).reshape(-1)
+        v = v[np.isfinite(v)]
+        if v.size:
+            self._nis.append((float(v.sum()), int(v.size)))
+            self._epochs_unassociated = 0
+        elif n_obs:
+            self._epochs_unassociated += 1
+
+    def _tracking_state(self) -> tuple[str, str, float | None, float | None]:
+        total = sum(s for s, _ in self._nis)
+        q = sum(n for _, n in self._nis)
+        mean = total / q if q else None
+        bound = _chi2_mean_bound(q, 0.99) if q else None
+        if mean is not None and bound is not None and mean > 5.0 * bound:
+            return "lost", f"mean NIS {mean:.1f} over {q} innovations is above 5x the 99% bound {bound:.2f}", mean, bound
+        if self._epochs_unassociated >= self.options.lost_after_epochs:
+            return "lost", f"no observation associated in the last {self._epochs_unassociated} epochs", mean, bound
+        reasons = []
+        if mean is not None and bound is not None and mean > bound:
+            reasons.append(f"mean NIS {mean:.2f} over {q} innovations above the 99% bound {bound:.2f}")
+        now = time.monotonic()
+        if self._last_cap_wall is not None and now - self._last_cap_wall < self.options.stale_after_s:
+            reasons.append(f"control gap longer than {self.options.max_dt_s} s (dt capped)")
+        if self._jump_stamp is not None:
+            reasons.append("time jumped back; reset to accept the new timeline")
+        if self._estimate is not None and self._estimate.n_eff < 0.1 * self.config.particles:
+            reasons.append(f"N_eff {self._estimate.n_eff:.1f} below 10% of the particles")
+        if self._last_processed_wall is not None and now - self._last_processed_wall > self.options.stale_after_s:
+            reasons.append(f"no input for {now - self._last_processed_wall:.1f} s")
+        if reasons:
+            return "degraded", "; ".join(reasons), mean, bound
+        return "tracking", "", mean, bound
+
+    # -- outputs
+    def _emit_pose(self, stamp: int, trigger: str, seq: int | None, p: np.ndarray) -> None:
+        x, y, th = float(p[0]), float(p[1]), float(p[2])
+        cov = None
+        if self._estimate is not None:
+            cov = [float(v) for v in np.asarray(self._estimate.pose_cov).reshape(9)]
+        state = self._tracking_state()[0] if (self._update_index & 7) == 0 or self._last_pose is None else self._last_pose.state
+        pe = PoseEstimate(
+            robot_id=self.robot_id,
+            stamp_ns=stamp,
+            update_index=self._update_index,
+            trigger=trigger,  # type: ignore[arg-type]
+            trigger_seq=seq,
+            x=x,
+            y=y,
+            theta=th,
+            covariance=cov,
+            covariance_stamp_ns=self._estimate_stamp if cov is not None else None,
+            state=state,  # type: ignore[arg-type]
+            controls_processed=self._controls,
+            observations_processed=self._epochs,
+        )
+        self._last_pose = pe
+        if len(self._hist_t) >= self.options.mean_history_max:
+            half = len(self._hist_t) // 2
+            for arr in (self._hist_t, self._hist_x, self._hist_y, self._hist_th):
+                del arr[:half]
+            self._hist_truncated = True
+        self._hist_t.append(stamp)
+        self._hist_x.append(x)
+        self._hist_y.append(y)
+        self._hist_th.append(th)
+        if self._recorder is not None:
+            self._recorder.write_estimate(pe)
+        pub = self._pub_pose
+        if pub is not None:
+            try:
+                pub.put(pe.to_json())
+            except Exception:  # noqa: BLE001 - zenoh session closing
+                self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
+
+    def _fresh_estimate(self) -> Estimate:
+        if self._estimate is None or self._estimate_index != self._update_index:
+            self._estimate = self._est.estimate()
+            self._estimate_index = self._update_index
+            self._estimate_stamp = self._last_pose.stamp_ns if self._last_pose is not None else self.config.start_stamp_ns
+        return self._estimate
+
+    def _fresh_map(self) -> MapEstimate:
+        if self._map is not None and self._map_index == self._update_index:
+            return self._map
+        est = self._fresh_estimate()
+        covs = np.asarray(est.landmark_covs, dtype=np.float64).reshape(-1, 4).tolist()
+        lms = np.asarray(est.landmarks, dtype=np.float64).reshape(-1, 2).tolist()
+        ids = np.asarray(est.landmark_ids).reshape(-1).tolist()
+        self._map = MapEstimate(
+            robot_id=self.robot_id,
+            stamp_ns=self._estimate_stamp or 0,
+            update_index=self._update_index,
+            x=float(est.pose[0]),
+            y=float(est.pose[1]),
+            theta=float(est.pose[2]),
+            covariance=[float(v) for v in np.asarray(est.pose_cov).reshape(9)],
+            n_eff=float(max(0.0, est.n_eff)),
+            particles=int(est.particles),
+            landmarks=[
+                LandmarkEstimate(id=int(i), x=mx, y=my, covariance=c) for i, (mx, my), c in zip(ids, lms, covs)
+            ],
+        )
+        self._map_index = self._update_index
+        return self._map
+
+    def _publish_map(self) -> None:
+        m = self._fresh_map()
+        if self._recorder is not None and not self._recorder.closed:
+            est = self._estimate
+            self._recorder.write_map(m, None if est is None else np.asarray(est.path, dtype=np.float64))
+        pub = self._pub_map
+        if pub is not None:
+            try:
+                pub.put(m.to_json())
+            except Exception:  # noqa: BLE001
+                self._rlog.warning(f"publish:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
+
+
+class SessionManager:
+    """All robot sessions of a service: create/restart on config, look up, reset, close.
+
+    ``data_dir`` None disables recording. ``default_config`` is the base config of robots that
+    stream without one (``RunConfig()`` when None).
+    """
+
+    def __init__(
+        self,
+        zenoh_session: Any | None,
+        data_dir: str | Path | None,
+        options: SessionOptions = SessionOptions(),
+        default_config: RunConfig | None = None,
+    ) -> None:
+        self._zs = zenoh_session
+        self.options = options
+        self.data_dir = None if data_dir is None else Path(data_dir)
+        self.default_config = default_config
+        self._sessions: dict[str, RobotSession] = {}
+        self._lock = threading.Lock()
+        self._closers: list[threading.Thread] = []
+        self._closed = False
+        if self.data_dir is not None and options.record:
+            self.recordings_dir.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def recordings_dir(self) -> Path:
+        if self.data_dir is None:
+            raise ValueError("no data_dir: this SessionManager does not record")
+        return self.data_dir / "recordings"
+
+    def _new_session(self, config: RunConfig, default: bool, digest: str | None) -> RobotSession:
+        return RobotSession(
+            config,
+            options=self.options,
+            zenoh_session=self._zs,
+            recordings_dir=self.recordings_dir if (self.data_dir is not None and self.options.record) else None,
+            is_default_config=default,
+            received_digest=digest,
+        )
+
+    def configure(self, config: RunConfig) -> RobotSession:
+        """Start the robot's session with ``config``, or restart it (the old one finishes in the background)."""
+        digest = config_digest(config)
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("SessionManager is closed")
+            old = self._sessions.get(config.robot_id)
+            if old is not None:
+                old.detach()
+            new = self._new_session(config, False, digest)
+            self._sessions[config.robot_id] = new
+            if old is not None:
+                t = threading.Thread(target=old.close, name=f"close:{config.robot_id}", daemon=True)
+                self._closers = [c for c in self._closers if c.is_alive()] + [t]
+                t.start()
+        log.info(
+            "robot %s: session %s (%s, %d particles, seed %s)",
+            config.robot_id, "restarted" if old is not None else "started", new.config.estimator,
+            new.config.particles, new.config.seed,
+        )
+        return new
+
+    def get(self, robot_id: str) -> RobotSession | None:
+        with self._lock:
+            return self._sessions.get(robot_id)
+
+    def get_or_create(self, robot_id: str) -> RobotSession:
+        """The robot's session; a new one with the default config if it has none."""
+        with self._lock:
+            s = self._sessions.get(robot_id)
+            if s is not None:
+                return s
+            if self._closed:
+                raise RuntimeError("SessionManager is closed")
+            s = self._new_session(default_config_for(robot_id, self.default_config), True, None)
+            self._sessions[robot_id] = s
+        log.warning("robot %s: streaming without a config; using the default config", robot_id)
+        return s
+
+    def robot_ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._sessions)
+
+    def sessions(self) -> list[RobotSession]:
+        with self._lock:
+            return [self._sessions[k] for k in sorted(self._sessions)]
+
+    def reset(self, robot_id: str, pose: tuple[float, float, float] | None = None) -> None:
+        s = self.get(robot_id)
+        if s is None:
+            raise KeyError(robot_id)
+        s.reset(pose)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Close every session (each drains its queue and finishes its recording). Idempotent."""
+        with self._lock:
+            self._closed = True
+            sessions = list(self._sessions.values())
+            closers = list(self._closers)
+        for s in sessions:
+            s.detach()
+        threads = [threading.Thread(target=s.close, args=(timeout,), daemon=True) for s in sessions]
+        for t in threads:
+            t.start()
+        for t in threads + closers:
+            t.join(timeout + 5.0)
+
+    def __enter__(self) -> "SessionManager":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
