@@ -1,0 +1,380 @@
+"""UTIAS MRCLAM (Leung et al., IJRR 2011) to a sofastslam run: one robot of one dataset.
+
+Files (``shared/datasets/utias_mrclam_dataset1/README.md``): ``Barcodes.dat`` (subject, barcode),
+``Landmark_Groundtruth.dat`` (subject, x, y, x_std, y_std), ``RobotN_Odometry.dat`` (time, v, omega),
+``RobotN_Measurement.dat`` (time, barcode, range, bearing) and, when present,
+``RobotN_Groundtruth.dat`` (time, x, y, theta; Vicon). CRLF endings and ``#`` headers are accepted.
+
+Mapping:
+
+- odometry rows are velocity commands held until the next row: ``unicycle`` controls, row i's
+  (v, omega) at stamp t_{i+1} (rows with a repeated stamp act for no time and are skipped);
+  the run starts at the first odometry stamp;
+- measurement barcodes map to subjects with the same dataset's ``Barcodes.dat``; a landmark
+  subject (6-20) becomes the observation's landmark id (the subject number, as in
+  ``Landmark_Groundtruth.dat``); robot subjects (1-5: robot-to-robot sightings) and barcodes that are
+  in no ``Barcodes.dat`` (e.g. 43) are dropped and counted; rows sharing a stamp form one epoch;
+- ``Landmark_Groundtruth.dat`` is the true map (Vicon world frame);
+- robot ground truth, when the file is there, becomes ``/truth`` (from the first odometry stamp on)
+  and the initial pose (interpolated at the first odometry stamp), so the estimate is in the Vicon
+  frame. Without it the run starts at (0, 0, 0): the estimate's frame differs from the Vicon frame
+  by an unknown SE(2) transform and map scoring must align.
+
+Stamps are the files' epoch seconds as exact integer nanoseconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimators.angles import wrap
+from estimators.models import unicycle
+from estimators.sequence import Sequence
+from service.messages import RunConfig, SensorModel, Unicycle
+
+from .common import (
+    DatasetFormatError,
+    ImportResult,
+    TextTable,
+    epochs_from_rows,
+    read_table,
+    require_nondecreasing,
+    zero_order_hold,
+)
+
+__all__ = [
+    "ROBOT_SUBJECTS",
+    "DEFAULT_SIGMA_RANGE_M",
+    "DEFAULT_SIGMA_BEARING_RAD",
+    "DEFAULT_CONTROL_NOISE",
+    "import_mrclam",
+    "estimate_noise",
+    "read_barcodes",
+]
+
+log = logging.getLogger(__name__)
+
+#: Subjects 1-5 are the robots in every MRCLAM dataset (README, Barcodes.dat).
+ROBOT_SUBJECTS = frozenset(range(1, 6))
+
+#: Default noise (std). Chosen from the GTSAM batch smoother's residuals on Dataset 1 robots 1-5
+#: (docs/results/real-data.md, "noise defaults"): range and bearing residual spread of the
+#: camera detections, and the spread of the command-vs-smoothed-motion residual per control.
+DEFAULT_SIGMA_RANGE_M = 0.15
+DEFAULT_SIGMA_BEARING_RAD = 0.05
+DEFAULT_CONTROL_NOISE = (0.1, 0.5)  # (v [m/s], omega [rad/s]) per control (~67 Hz)
+
+#: Sensor limits from the README's measurement extent (ranges 1-8.4 m, bearings -0.59..+0.49 rad).
+MAX_RANGE_M = 8.5
+FOV_RAD = 1.3
+
+#: Window (s) over which --estimate-noise compares the commands with the ground-truth motion.
+NOISE_WINDOW_S = 1.0
+
+
+def read_barcodes(path: Path) -> dict[int, int]:
+    """``Barcodes.dat`` as barcode -> subject (both integers, barcodes unique)."""
+    t = read_table(path, ("subject#", "barcode#"), time_column=False)
+    out: dict[int, int] = {}
+    for (subject, barcode), line in zip(t.values, t.line_numbers):
+        if subject != int(subject) or barcode != int(barcode) or subject < 1 or barcode < 0:
+            raise DatasetFormatError(path, int(line), "integer subject# >= 1 and barcode# >= 0", f"{subject:g} {barcode:g}")
+        if int(barcode) in out:
+            raise DatasetFormatError(path, int(line), "each barcode once", f"barcode {int(barcode)} repeated")
+        out[int(barcode)] = int(subject)
+    return out
+
+
+def _read_landmarks(path: Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    t = read_table(path, ("subject#", "x[m]", "y[m]", "x_std[m]", "y_std[m]"), time_column=False)
+    ids = t.col("subject#")
+    seen: set[int] = set()
+    for s, line in zip(ids, t.line_numbers):
+        if s != int(s) or int(s) in ROBOT_SUBJECTS or s < 1:
+            raise DatasetFormatError(path, int(line), "an integer landmark subject# (6 or more)", f"{s:g}")
+        if int(s) in seen:
+            raise DatasetFormatError(path, int(line), "each landmark subject once", f"subject {int(s)} repeated")
+        seen.add(int(s))
+    return ids.astype(np.int64), t.values[:, 1:3].copy()
+
+
+def _interp_poses(stamps: NDArray[np.int64], poses: NDArray[np.float64], at: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Linear interpolation of (x, y, unwrapped theta) at ``at`` (clamped at the ends)."""
+    t = (stamps - stamps[0]).astype(np.float64)
+    q = (at - stamps[0]).astype(np.float64)
+    th = np.unwrap(poses[:, 2])
+    return np.column_stack([np.interp(q, t, poses[:, 0]), np.interp(q, t, poses[:, 1]), wrap(np.interp(q, t, th))])
+
+
+def estimate_noise(
+    control_stamps_ns: NDArray[np.int64],
+    controls: NDArray[np.float64],
+    start_stamp_ns: int,
+    z: NDArray[np.float64],
+    z_stamps_ns: NDArray[np.int64],
+    z_ids: NDArray[np.int64],
+    truth_stamps_ns: NDArray[np.int64],
+    truth_poses: NDArray[np.float64],
+    landmark_ids: NDArray[np.int64],
+    landmarks: NDArray[np.float64],
+    window_s: float = NOISE_WINDOW_S,
+) -> dict[str, float]:
+    """Noise std from the data and the robot ground truth (robust: 1.4826 x median absolute error).
+
+    Sensor: the range/bearing error of every detection against the one predicted from the
+    interpolated true pose and the true landmark. Controls: over windows of ``window_s`` the
+    displacement along the heading and the heading change from the truth are compared with those
+    integrated from the commands; the model perturbs each control independently, so a window's
+    error has std ``sigma * sqrt(sum dt_i^2)`` and ``sigma = err / sqrt(sum dt_i^2)``.
+    """
+    lm = {int(i): p for i, p in zip(landmark_ids, landmarks)}
+    keep = np.array([int(i) in lm for i in z_ids], dtype=bool)
+    poses = _interp_poses(truth_stamps_ns, truth_poses, z_stamps_ns[keep])
+    m = np.array([lm[int(i)] for i in z_ids[keep]]).reshape(-1, 2)
+    d = m - poses[:, :2]
+    er = z[keep, 0] - np.hypot(d[:, 0], d[:, 1])
+    eb = wrap(z[keep, 1] - wrap(np.arctan2(d[:, 1], d[:, 0]) - poses[:, 2]))
+
+    dts = np.diff(np.concatenate(([start_stamp_ns], control_stamps_ns))).astype(np.float64) * 1e-9
+    t_end = control_stamps_ns.astype(np.float64) * 1e-9
+    w_idx = np.floor((t_end - t_end[0]) / window_s).astype(np.int64)
+    ev: list[float] = []
+    ew: list[float] = []
+    for w in np.unique(w_idx):
+        sel = np.flatnonzero(w_idx == w)
+        if sel.size < 3:
+            continue
+        a = int(sel[0])
+        t0 = int(control_stamps_ns[a - 1]) if a > 0 else int(start_stamp_ns)
+        t1 = int(control_stamps_ns[sel[-1]])
+        if t0 < truth_stamps_ns[0] or t1 > truth_stamps_ns[-1]:
+            continue
+        p0, p1 = _interp_poses(truth_stamps_ns, truth_poses, np.array([t0, t1], dtype=np.int64))
+        p = np.zeros(3)
+        for i in sel:
+            p = unicycle(p, controls[i], dts[i])
+        c, s = math.cos(p0[2]), math.sin(p0[2])
+        gx = c * (p1[0] - p0[0]) + s * (p1[1] - p0[1])  # true displacement in the start frame
+        scale = math.sqrt(float(np.sum(dts[sel] ** 2)))
+        ev.append((gx - p[0]) / scale)
+        ew.append(float(wrap(p1[2] - p0[2] - p[2])) / scale)
+
+    def robust(e: NDArray[np.float64] | list[float]) -> float:
+        a = np.asarray(e, dtype=np.float64)
+        return float(1.4826 * np.median(np.abs(a))) if a.size else float("nan")
+
+    return {
+        "sigma_range_m": robust(er),
+        "sigma_bearing_rad": robust(eb),
+        "sigma_v_mps": robust(ev),
+        "sigma_omega_radps": robust(ew),
+        "range_bias_m": float(np.median(er)) if er.size else float("nan"),
+        "bearing_bias_rad": float(np.median(eb)) if eb.size else float("nan"),
+        "detections_used": int(er.size),
+        "windows_used": len(ev),
+    }
+
+
+def import_mrclam(
+    directory: str | Path,
+    robot: int,
+    *,
+    estimate_noise_from_truth: bool = False,
+    sigma_range_m: float | None = None,
+    sigma_bearing_rad: float | None = None,
+    control_noise: tuple[float, float] | None = None,
+    duration_s: float | None = None,
+    dataset_name: str | None = None,
+) -> ImportResult:
+    """Import robot ``robot`` (1-5) of the MRCLAM dataset in ``directory``.
+
+    ``estimate_noise_from_truth`` sets the noise from the data (:func:`estimate_noise`); it needs
+    ``RobotN_Groundtruth.dat``. Explicit sigmas override both the defaults and the estimate.
+    ``duration_s`` keeps only the first seconds of the run (controls, epochs and truth).
+    """
+    d = Path(directory)
+    if robot not in ROBOT_SUBJECTS:
+        raise ValueError(f"--robot: expected one of {sorted(ROBOT_SUBJECTS)}, got {robot}")
+    if not d.is_dir():
+        raise DatasetFormatError(d, None, "a folder holding the MRCLAM .dat files", "no such folder")
+    name = dataset_name or d.name
+    barcodes = read_barcodes(d / "Barcodes.dat")
+    lm_ids, lm_xy = _read_landmarks(d / "Landmark_Groundtruth.dat")
+
+    odo = read_table(d / f"Robot{robot}_Odometry.dat", ("time[s]", "v[m/s]", "omega[rad/s]"))
+    require_nondecreasing(odo)
+    meas = read_table(d / f"Robot{robot}_Measurement.dat", ("time[s]", "barcode#", "range[m]", "bearing[rad]"))
+    require_nondecreasing(meas)
+    _check_measurements(meas)
+    gt_path = d / f"Robot{robot}_Groundtruth.dat"
+    gt: TextTable | None = None
+    if gt_path.is_file():
+        gt = read_table(gt_path, ("time[s]", "x[m]", "y[m]", "theta[rad]"))
+        require_nondecreasing(gt)
+    skipped: Counter[str] = Counter()
+    assert odo.stamps_ns is not None and meas.stamps_ns is not None
+
+    start = int(odo.stamps_ns[0])
+    c_stamps, controls, zero_rows, last_rows = zero_order_hold(odo.stamps_ns, odo.values[:, 1:3])
+    skipped["odometry rows with a repeated stamp (hold no time)"] += zero_rows
+    skipped["last odometry row (nothing follows it)"] += last_rows
+
+    # Measurements: barcode -> subject -> landmark id.
+    codes = meas.col("barcode#")
+    if not np.all(codes == np.round(codes)):
+        bad = int(np.flatnonzero(codes != np.round(codes))[0])
+        raise DatasetFormatError(meas.path, int(meas.line_numbers[bad]), "an integer barcode#", f"{codes[bad]:g}")
+    subjects = np.array([barcodes.get(int(c), -1) for c in codes], dtype=np.int64)
+    unknown = subjects < 0
+    robots = np.isin(subjects, list(ROBOT_SUBJECTS))
+    known_lm = set(int(i) for i in lm_ids)
+    no_truth = ~unknown & ~robots & ~np.isin(subjects, list(known_lm))
+    before = meas.stamps_ns < start
+    keep = ~unknown & ~robots & ~before
+    skipped["robot-to-robot sightings"] += int(np.count_nonzero(robots))
+    if np.any(unknown):
+        listed = ", ".join(str(c) for c in sorted(set(codes[unknown].astype(int).tolist())))
+        skipped[f"unknown barcodes ({listed})"] += int(np.count_nonzero(unknown))
+    skipped["landmark detections before the first odometry row"] += int(np.count_nonzero(before & ~unknown & ~robots))
+    if np.any(no_truth):
+        log.warning("%d detections of landmark subjects with no entry in Landmark_Groundtruth.dat", int(no_truth.sum()))
+
+    if gt is not None:
+        assert gt.stamps_ns is not None
+        t_stamps = gt.stamps_ns
+        t_poses = gt.values[:, 1:4].copy()
+        t_poses[:, 2] = wrap(t_poses[:, 2])
+        if not (t_stamps[0] <= start <= t_stamps[-1]):
+            raise DatasetFormatError(
+                gt.path, None, f"ground truth covering the first odometry stamp {start * 1e-9:.3f} s",
+                f"{t_stamps[0] * 1e-9:.3f} .. {t_stamps[-1] * 1e-9:.3f} s",
+            )
+        initial = _interp_poses(t_stamps, t_poses, np.array([start], dtype=np.int64))[0]
+        early = t_stamps < start
+        skipped["ground-truth rows before the first odometry row"] += int(np.count_nonzero(early))
+        t_stamps, t_poses = t_stamps[~early], t_poses[~early]
+    else:
+        initial = np.zeros(3)
+        t_stamps = t_poses = None
+
+    z_stamps = meas.stamps_ns[keep]
+    z = meas.values[keep][:, 2:4].copy()
+    z_ids = subjects[keep]
+
+    if duration_s is not None:
+        end = start + int(round(duration_s * 1e9))
+        skipped["controls after --duration"] += int(np.count_nonzero(c_stamps > end))
+        skipped["landmark detections after --duration"] += int(np.count_nonzero(z_stamps > end))
+        c_keep = c_stamps <= end
+        c_stamps, controls = c_stamps[c_keep], controls[c_keep]
+        z_keep = z_stamps <= end
+        z_stamps, z, z_ids = z_stamps[z_keep], z[z_keep], z_ids[z_keep]
+        if t_stamps is not None and t_poses is not None:
+            tk = t_stamps <= end
+            t_stamps, t_poses = t_stamps[tk], t_poses[tk]
+
+    noise_est: dict[str, float] | None = None
+    if estimate_noise_from_truth:
+        if t_stamps is None or t_poses is None:
+            raise DatasetFormatError(
+                gt_path, None, "a robot ground-truth file (time x y theta) for --estimate-noise",
+                "no such file (Dataset 1 copies here lack it; see the dataset README)",
+            )
+        noise_est = estimate_noise(c_stamps, controls, start, z, z_stamps, z_ids, t_stamps, t_poses, lm_ids, lm_xy)
+    sr = sigma_range_m if sigma_range_m is not None else (noise_est["sigma_range_m"] if noise_est else DEFAULT_SIGMA_RANGE_M)
+    sb = (
+        sigma_bearing_rad
+        if sigma_bearing_rad is not None
+        else (noise_est["sigma_bearing_rad"] if noise_est else DEFAULT_SIGMA_BEARING_RAD)
+    )
+    if control_noise is not None:
+        cn = [float(v) for v in control_noise]
+    elif noise_est:
+        cn = [noise_est["sigma_v_mps"], noise_est["sigma_omega_radps"]]
+    else:
+        cn = list(DEFAULT_CONTROL_NOISE)
+
+    epoch_stamps, offsets = epochs_from_rows(z_stamps)
+    config = RunConfig(
+        robot_id=f"mrclam-robot{robot}",
+        motion_model=Unicycle(),
+        control_noise=cn,
+        sensor=SensorModel(sigma_range_m=sr, sigma_bearing_rad=sb, max_range_m=MAX_RANGE_M, fov_rad=FOV_RAD),
+        observations_have_ids=True,
+        start_stamp_ns=start,
+        initial_pose=tuple(float(v) for v in initial),
+        source=f"dataset:utias-mrclam:{name}:robot{robot}",
+    )
+    seq = Sequence(
+        motion_model="unicycle",
+        motion_params={},
+        control_noise=np.array(cn),
+        sigma_range_m=sr,
+        sigma_bearing_rad=sb,
+        max_range_m=MAX_RANGE_M,
+        fov_rad=FOV_RAD,
+        has_ids=True,
+        start_stamp_ns=start,
+        initial_pose=np.asarray(initial, dtype=np.float64),
+        control_stamps_ns=c_stamps,
+        controls=controls,
+        epoch_stamps_ns=epoch_stamps,
+        obs_offsets=offsets,
+        obs_z=z,
+        obs_ids=z_ids,
+        truth_stamps_ns=t_stamps,
+        truth_poses=t_poses,
+        true_landmark_ids=lm_ids,
+        true_landmarks=lm_xy,
+        robot_id=config.robot_id,
+    )
+    read = {
+        f"{odo.path.name} rows": len(odo),
+        f"{meas.path.name} rows": len(meas),
+        "landmark detections kept": int(z.shape[0]),
+        f"{(d / 'Landmark_Groundtruth.dat').name} landmarks": int(lm_ids.shape[0]),
+        "header/comment lines": odo.comment_lines + meas.comment_lines,
+        "CRLF lines": odo.crlf_lines + meas.crlf_lines,
+    }
+    if gt is not None:
+        read[f"{gt.path.name} rows"] = len(gt)
+    notes = []
+    if gt is None:
+        notes.append(
+            f"no {gt_path.name}: no robot ground truth; the run starts at (0, 0, 0), so the estimate's frame "
+            "differs from the Vicon frame of the true map (score with SE(2) alignment)"
+        )
+    else:
+        notes.append("robot ground truth present: initial pose from Vicon, estimate in the Vicon frame")
+    if noise_est:
+        notes.append("noise estimated from ground truth: " + ", ".join(f"{k}={v:.4g}" for k, v in noise_est.items()))
+    else:
+        notes.append(
+            f"noise: sigma_range {sr:g} m, sigma_bearing {sb:g} rad, control {cn} "
+            + ("(defaults; see clients/importers/mrclam.py)" if sigma_range_m is None else "(given)")
+        )
+    return ImportResult(
+        config=config,
+        sequence=seq,
+        read=read,
+        skipped=Counter({k: v for k, v in skipped.items() if v}),
+        notes=notes,
+        details={"noise_estimate": noise_est, "unknown_barcodes": sorted(set(codes[unknown].astype(int).tolist()))},
+    )
+
+
+def _check_measurements(meas: TextTable) -> None:
+    r = meas.col("range[m]")
+    b = meas.col("bearing[rad]")
+    bad = np.flatnonzero((r < 0) | (np.abs(b) > math.pi))
+    if bad.size:
+        i = int(bad[0])
+        raise DatasetFormatError(
+            meas.path, int(meas.line_numbers[i]), "range >= 0 m and |bearing| <= pi rad", f"{r[i]:g} m, {b[i]:g} rad"
+        )
