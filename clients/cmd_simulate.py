@@ -69,14 +69,36 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate the paper's world and write an MCAP log")
     add_simulation_arguments(p)
     p.add_argument("-o", "--output", help="output MCAP path")
+    p.add_argument("--publish", action="store_true",
+                   help="stream the simulated run over Zenoh to a service (config first) instead of or besides -o")
+    from clients.publish import add_publish_arguments
+
+    add_publish_arguments(p, robot=False)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = sim_config_from_args(args)
-    if not args.output:
-        raise ValueError("-o/--output is required: expected a path for the MCAP log")
+    if not args.output and not args.publish:
+        raise ValueError("-o/--output or --publish is required: expected a path for the MCAP log or a service to stream to")
     run_config, seq = simulate(cfg)
+    if args.publish:
+        from clients.publish import open_client_session, publish_messages
+        from service.mcaplog import messages_from_sequence
+
+        with open_client_session(args.zenoh_connect, config_file=args.zenoh_config, overrides=args.cfg) as zs:
+            res = publish_messages(
+                zs, messages_from_sequence(run_config, seq), robot_id=args.robot, rate=args.rate,
+                wait_timeout=args.wait_timeout,
+            )
+        st = res.status
+        print(
+            f"published {res.sent_data} messages as robot {res.robot_id} in {res.wall_s:.2f} s"
+            + (f"; service processed {st.controls_processed} controls, {st.observations_processed} epochs" if st else ""),
+            file=sys.stderr,
+        )
+        if not args.output:
+            return 0
     write_sequence(args.output, run_config, seq)
     print(
         f"wrote {args.output}: {seq.n_controls} controls, {seq.n_epochs} observation epochs, "

@@ -105,11 +105,13 @@ def parse_rate(text: str) -> float:
     return v
 
 
-def add_publish_arguments(p: argparse.ArgumentParser, *, robot_default: str | None = None) -> None:
-    """``--rate``, ``--robot``, ``--zenoh-connect``, ``--wait-timeout`` (shared by the publishing commands)."""
+def add_publish_arguments(p: argparse.ArgumentParser, *, robot: bool = True) -> None:
+    """``--rate``, ``--robot`` (unless ``robot=False``: the command has its own), ``--zenoh-connect``,
+    ``--zenoh-config``, ``--cfg``, ``--wait-timeout`` (shared by the publishing commands)."""
     p.add_argument("--rate", type=parse_rate, default=1.0,
-                   help="1 = real time (default), X = X times faster, 0 or 'max' = as fast as possible")
-    p.add_argument("--robot", default=robot_default, help="robot id to publish as (default: the config's robot_id)")
+                   help="with publishing: 1 = real time (default), X = X times faster, 0 or 'max' = as fast as possible")
+    if robot:
+        p.add_argument("--robot", default=None, help="robot id to publish as (default: the config's robot_id)")
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                    help=f"zenoh endpoint of the service (default {DEFAULT_ENDPOINT}; repeatable)")
     p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config file")
