@@ -28,6 +28,7 @@ __all__ = [
     "landmark_update_sqrt",
     "new_landmark_sqrt",
     "log_gauss",
+    "solve_lower2",
 ]
 
 Array = NDArray[np.float64]
@@ -213,19 +214,39 @@ def cholesky2(a: ArrayLike) -> Array:
     return out
 
 
+def solve_lower2(l: ArrayLike, b: ArrayLike) -> Array:
+    """Solve ``L y = b`` for batched lower-triangular 2x2 ``L (..., 2, 2)`` and ``b (..., 2)`` (closed form)."""
+    lc = np.asarray(l, dtype=np.float64)
+    bb = np.asarray(b, dtype=np.float64)
+    y0 = bb[..., 0] / lc[..., 0, 0]
+    y1 = (bb[..., 1] - lc[..., 1, 0] * y0) / lc[..., 1, 1]
+    return np.stack([y0, y1], axis=-1)
+
+
 def log_gauss(v: ArrayLike, cov: ArrayLike) -> Array:
-    """``log N(v; 0, cov)`` over leading axes, via the Cholesky factor (Bailey ``gauss_evaluate.m``)."""
+    """``log N(v; 0, cov)`` over leading axes via the Cholesky factor (Bailey ``gauss_evaluate.m``).
+
+    Batched forward substitution with ``scipy.linalg.solve_triangular`` per item for d > 2 and a
+    closed form for d = 2; nothing is inverted.
+    """
     vv = np.asarray(v, dtype=np.float64)
     c = np.asarray(cov, dtype=np.float64)
-    lc = np.linalg.cholesky(c)
-    d = vv.shape[-1]
-    flat_l = lc.reshape((-1, d, d))
-    flat_v = np.broadcast_to(vv, c.shape[:-1]).reshape((-1, d))
-    out = np.empty(flat_v.shape[0])
-    for i in range(flat_v.shape[0]):
-        y = solve_triangular(flat_l[i], flat_v[i], lower=True)
-        out[i] = -0.5 * float(y @ y) - np.log(np.diag(flat_l[i])).sum() - 0.5 * d * np.log(2.0 * np.pi)
-    return out.reshape(c.shape[:-2])
+    d = c.shape[-1]
+    vv = np.broadcast_to(vv, c.shape[:-1])
+    if d == 2:
+        lc = cholesky2(c)
+        y = solve_lower2(lc, vv)
+        logdet = np.log(lc[..., 0, 0]) + np.log(lc[..., 1, 1])
+    else:
+        lc = np.linalg.cholesky(c)
+        flat_l = lc.reshape((-1, d, d))
+        flat_v = vv.reshape((-1, d))
+        y = np.empty_like(flat_v)
+        for i in range(flat_v.shape[0]):
+            y[i] = solve_triangular(flat_l[i], flat_v[i], lower=True)
+        y = y.reshape(vv.shape)
+        logdet = np.log(np.diagonal(lc, axis1=-2, axis2=-1)).sum(axis=-1)
+    return -0.5 * np.sum(y * y, axis=-1) - logdet - 0.5 * d * np.log(2.0 * np.pi)
 
 
 def landmark_update_sqrt(
@@ -248,18 +269,22 @@ def landmark_update_sqrt(
     pht = p @ np.swapaxes(h, -1, -2)
     s = h @ pht + sr @ sr.T
     ls = cholesky2(s)
-    # W^T = S^-1 (P H^T)^T, solved as two 2x2 triangular systems per item.
-    flat_ls = ls.reshape((-1, 2, 2))
-    flat_b = np.swapaxes(pht, -1, -2).reshape((-1, 2, 2))
-    wt = np.empty_like(flat_b)
-    for i in range(flat_b.shape[0]):
-        y = solve_triangular(flat_ls[i], flat_b[i], lower=True)
-        wt[i] = solve_triangular(flat_ls[i].T, y, lower=False)
-    w = np.swapaxes(wt.reshape(pht.shape[:-2] + (2, 2)), -1, -2)
+    # W^T = S^-1 (P H^T)^T: forward then back substitution with the factor of S, column by column.
+    b = np.swapaxes(pht, -1, -2)  # (..., 2, 2); columns are right-hand sides
+    lst = np.swapaxes(ls, -1, -2)
+    wt = np.empty(np.broadcast_shapes(b.shape, ls.shape))
+    for col in range(2):
+        y = solve_lower2(ls, b[..., :, col])
+        # back substitution with L^T (upper): x1 = y1 / l11, x0 = (y0 - l10 x1) / l00
+        x1 = y[..., 1] / lst[..., 1, 1]
+        x0 = (y[..., 0] - lst[..., 0, 1] * x1) / lst[..., 0, 0]
+        wt[..., 0, col] = x0
+        wt[..., 1, col] = x1
+    w = np.swapaxes(wt, -1, -2)
     new_mean = x + (w @ v[..., None])[..., 0]
     a = (np.eye(2) - w @ h) @ lm
-    b = w @ sr
-    return new_mean, cholesky2(a @ np.swapaxes(a, -1, -2) + b @ np.swapaxes(b, -1, -2))
+    bb = w @ sr
+    return new_mean, cholesky2(a @ np.swapaxes(a, -1, -2) + bb @ np.swapaxes(bb, -1, -2))
 
 
 def new_landmark_sqrt(poses: ArrayLike, z: ArrayLike, sqrt_r: ArrayLike) -> tuple[Array, Array]:

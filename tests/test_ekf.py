@@ -10,6 +10,7 @@ from estimators.angles import wrap
 from estimators.models import motion, observe, observe_inverse
 
 PARAMS = {"wheelbase_m": 4.0}
+ACFR = {"wheelbase_m": 2.83, "encoder_offset_m": 0.76, "laser_forward_m": 3.78, "laser_lateral_m": 0.5}
 EPS = 1e-6
 
 
@@ -37,24 +38,47 @@ CONTROLS = {
     "bicycle": np.array([3.0, 0.2]),
     "unicycle": np.array([1.5, -0.4]),
     "odometry": np.array([0.3, -0.1, 0.05]),
+    "acfr": np.array([2.0, 0.3]),
 }
 
 
-@pytest.mark.parametrize("model", ["bicycle", "unicycle", "odometry"])
+MODELS = ["bicycle", "unicycle", "odometry", "acfr"]
+
+
+@pytest.mark.parametrize("model", MODELS)
 def test_motion_jacobians_match_finite_differences(model: str) -> None:
     rng = np.random.default_rng(1)
     poses = _poses(rng)
     u = CONTROLS[model] + 0.05 * rng.normal(size=(poses.shape[0], CONTROLS[model].size))
     dt = 0.1
-    fx, fu = ekf.motion_jacobians(model, poses, u, dt, PARAMS)
-    nx = _num_jac(lambda p: motion(model, p, u, dt, PARAMS), poses, angle_rows=(2,))
-    nu = _num_jac(lambda c: motion(model, poses, c, dt, PARAMS), u, angle_rows=(2,))
+    prm = ACFR if model == "acfr" else PARAMS
+    fx, fu = ekf.motion_jacobians(model, poses, u, dt, prm)
+    nx = _num_jac(lambda p: motion(model, p, u, dt, prm), poses, angle_rows=(2,))
+    nu = _num_jac(lambda c: motion(model, poses, c, dt, prm), u, angle_rows=(2,))
     np.testing.assert_allclose(fx, nx, atol=1e-7)
     np.testing.assert_allclose(fu, nu, atol=1e-7)
     # A shared control (k,) broadcasts over the particles.
-    fx1, fu1 = ekf.motion_jacobians(model, poses, u[0], dt, PARAMS)
+    fx1, fu1 = ekf.motion_jacobians(model, poses, u[0], dt, prm)
     np.testing.assert_allclose(fx1[0], fx[0])
     np.testing.assert_allclose(fu1[0], fu[0])
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_compiled_motion_jacobians_match_numpy(model: str) -> None:
+    from estimators import _fastslam_kernels as fk
+    from estimators import kernels as kn
+
+    rng = np.random.default_rng(11)
+    poses = _poses(rng, 4)
+    prm = ACFR if model == "acfr" else PARAMS
+    u = CONTROLS[model]
+    fx, fu = ekf.motion_jacobians(model, poses, u, 0.05, prm)
+    code, arr = kn.motion_code(model), kn.motion_params(model, prm)
+    for i in range(poses.shape[0]):
+        a, b = np.empty((3, 3)), np.empty((3, u.size))
+        fk.motion_jacobians(code, arr, poses[i, 2], u[0], u[1], 0.05, a, b)
+        np.testing.assert_allclose(a, fx[i], atol=1e-14)
+        np.testing.assert_allclose(b, fu[i], atol=1e-14)
 
 
 def test_motion_jacobian_rejects_unknown_model() -> None:

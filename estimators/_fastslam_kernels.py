@@ -1,0 +1,503 @@
+"""Compiled per-particle kernels of FastSLAM 1.0 and 2.0 (numba, ``cache=True``).
+
+Each kernel loops over the particles of a :class:`estimators.particles.ParticleSet`'s arrays and
+updates them in place; random numbers are drawn by the caller from the injected Generator and
+passed in as standard normals. The math is that of Tim Bailey's FastSLAM simulator
+(``fastslam1_sim.m`` / ``fastslam2_sim.m`` and their ``predict``, ``compute_jacobians``,
+``compute_weight``, ``sample_proposal``, ``likelihood_given_xv``, ``feature_update``,
+``KF_cholesky_update`` and ``add_feature``; see ``shared/docs/simulator.md``), written in
+square-root (array) form:
+
+- landmark update: triangularise the pre-array ``[[S_R, H_m L], [0, L]]`` (4x4) into
+  ``[[S_S, 0], [K', L+]]``: ``S_S S_S^T = H_m P_m H_m^T + R`` (the innovation covariance, whose
+  Gaussian gives the FastSLAM 1.0 weight), ``L+`` the updated landmark factor and
+  ``x += K' S_S^-1 v`` the Kalman update (same mean and covariance as ``KF_cholesky_update``);
+- FastSLAM 2.0 proposal, per known landmark, re-linearised at the running mean: triangularise
+  ``[[S_R, H_m L_m, H_v S_P], [0, 0, S_P]]`` (5x7) into ``[[S_T, 0], [K', S_P+]]`` with
+  ``S_T S_T^T = H_v P H_v^T + H_m P_m H_m^T + R``; this is Bailey's
+  ``P = (H_v^T S^-1 H_v + P^-1)^-1``, ``x += P H_v^T S^-1 v`` in covariance-free form.
+
+The plain-numpy reference path of ``estimators.fastslam1`` / ``fastslam2`` implements the same
+steps in Bailey's covariance form; ``tests/test_fastslam*.py`` checks both agree.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from . import kernels as kn
+
+__all__ = [
+    "motion_jacobians",
+    "fs1_predict",
+    "fs2_predict",
+    "landmark_update_epoch",
+    "new_landmarks",
+    "fs2_proposal",
+    "fs2_sample_prior",
+]
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@njit(cache=True)
+def motion_jacobians(
+    code: int, prm: np.ndarray, th: float, u0: float, u1: float, dt: float, fx: np.ndarray, fu: np.ndarray
+) -> None:
+    """Jacobians of motion model ``code`` w.r.t. pose ``fx`` (3, 3) and control ``fu`` (3, k) (see ``ekf.motion_jacobians``)."""
+    fx[0, 0] = 1.0
+    fx[0, 1] = 0.0
+    fx[1, 0] = 0.0
+    fx[1, 1] = 1.0
+    fx[2, 0] = 0.0
+    fx[2, 1] = 0.0
+    fx[2, 2] = 1.0
+    fu[:, :] = 0.0
+    if code == 0:  # bicycle, Bailey predict.m (Gv, Gu)
+        a = u1 + th
+        ca = math.cos(a)
+        sa = math.sin(a)
+        vdt = u0 * dt
+        fx[0, 2] = -vdt * sa
+        fx[1, 2] = vdt * ca
+        fu[0, 0] = dt * ca
+        fu[0, 1] = -vdt * sa
+        fu[1, 0] = dt * sa
+        fu[1, 1] = vdt * ca
+        fu[2, 0] = dt * math.sin(u1) / prm[0]
+        fu[2, 1] = vdt * math.cos(u1) / prm[0]
+    elif code == 1:  # unicycle, midpoint rule
+        mid = th + 0.5 * u1 * dt
+        cm = math.cos(mid)
+        sm = math.sin(mid)
+        vdt = u0 * dt
+        fx[0, 2] = -vdt * sm
+        fx[1, 2] = vdt * cm
+        fu[0, 0] = dt * cm
+        fu[0, 1] = -0.5 * vdt * dt * sm
+        fu[1, 0] = dt * sm
+        fu[1, 1] = 0.5 * vdt * dt * cm
+        fu[2, 1] = dt
+    elif code == 3:  # acfr (see ekf.motion_jacobians): laser point of the ACFR vehicle
+        big_l = prm[0]
+        big_h = prm[1]
+        a1 = prm[2] + big_l
+        b = prm[3]
+        t = math.tan(u1)
+        sec2 = 1.0 + t * t
+        den = 1.0 - t * big_h / big_l
+        vc = u0 / den
+        w = vc * t / big_l
+        dvc0 = 1.0 / den
+        dvc1 = u0 * sec2 * big_h / (big_l * den * den)
+        dw0 = dvc0 * t / big_l
+        dw1 = (dvc1 * t + vc * sec2) / big_l
+        bx = (vc - w * b) * dt
+        by = w * a1 * dt
+        ct = math.cos(th)
+        st = math.sin(th)
+        fx[0, 2] = -bx * st - by * ct
+        fx[1, 2] = bx * ct - by * st
+        dbx = (dvc0 - b * dw0) * dt
+        dby = a1 * dw0 * dt
+        fu[0, 0] = dbx * ct - dby * st
+        fu[1, 0] = dbx * st + dby * ct
+        fu[2, 0] = dw0 * dt
+        dbx = (dvc1 - b * dw1) * dt
+        dby = a1 * dw1 * dt
+        fu[0, 1] = dbx * ct - dby * st
+        fu[1, 1] = dbx * st + dby * ct
+        fu[2, 1] = dw1 * dt
+    else:  # odometry increments (u0, u1) = (dx, dy)
+        ct = math.cos(th)
+        st = math.sin(th)
+        fx[0, 2] = -u0 * st - u1 * ct
+        fx[1, 2] = u0 * ct - u1 * st
+        fu[0, 0] = ct
+        fu[0, 1] = -st
+        fu[1, 0] = st
+        fu[1, 1] = ct
+        fu[2, 2] = 1.0
+
+
+@njit(cache=True)
+def fs1_predict(
+    poses: np.ndarray, u: np.ndarray, sig: np.ndarray, noise: np.ndarray, code: int, prm: np.ndarray, dt: float
+) -> None:
+    """FastSLAM 1.0 prediction: each particle moves with its own sampled control ``u + sig * noise[i]``.
+
+    Bailey fastslam1 ``predict.m`` with ``SWITCH_PREDICT_NOISE = 1``; ``noise`` (M, k) standard normals.
+    """
+    k = u.shape[0]
+    for i in range(poses.shape[0]):
+        u0 = u[0] + sig[0] * noise[i, 0]
+        u1 = u[1] + sig[1] * noise[i, 1]
+        u2 = u[2] + sig[2] * noise[i, 2] if k > 2 else 0.0
+        x, y, th = kn.motion(code, prm, poses[i, 0], poses[i, 1], poses[i, 2], u0, u1, u2, dt)
+        poses[i, 0] = x
+        poses[i, 1] = y
+        poses[i, 2] = kn.wrap(th)
+
+
+@njit(cache=True)
+def fs2_predict(
+    poses: np.ndarray,
+    cov: np.ndarray,
+    u: np.ndarray,
+    q: np.ndarray,
+    noise: np.ndarray,
+    use_noise: bool,
+    code: int,
+    prm: np.ndarray,
+    dt: float,
+) -> None:
+    """FastSLAM 2.0 prediction: ``P = F_x P F_x^T + F_u Q F_u^T`` (Jacobians at the shared control), then move.
+
+    Bailey fastslam2 ``predict.m``: the covariance uses the control ``u``; the state moves with ``u``
+    (``SWITCH_PREDICT_NOISE = 0``, the default) or, if ``use_noise``, with ``u + sqrt(diag q) * noise[i]``.
+    ``q`` (k, k) is the control covariance.
+    """
+    k = u.shape[0]
+    fx = np.empty((3, 3))
+    fu = np.empty((3, k))
+    t = np.empty((3, 3))
+    u2 = u[2] if k > 2 else 0.0
+    for i in range(poses.shape[0]):
+        th0 = poses[i, 2]
+        motion_jacobians(code, prm, th0, u[0], u[1], dt, fx, fu)
+        # t = F_x P
+        for a in range(3):
+            for b in range(3):
+                s = 0.0
+                for c in range(3):
+                    s += fx[a, c] * cov[i, c, b]
+                t[a, b] = s
+        for a in range(3):
+            for b in range(a, 3):
+                s = 0.0
+                for c in range(3):
+                    s += t[a, c] * fx[b, c]
+                for c in range(k):
+                    for d in range(k):
+                        s += fu[a, c] * q[c, d] * fu[b, d]
+                cov[i, a, b] = s
+                cov[i, b, a] = s
+        if use_noise:
+            u0 = u[0] + math.sqrt(q[0, 0]) * noise[i, 0]
+            u1 = u[1] + math.sqrt(q[1, 1]) * noise[i, 1]
+            v2 = u2 + math.sqrt(q[2, 2]) * noise[i, 2] if k > 2 else 0.0
+        else:
+            u0 = u[0]
+            u1 = u[1]
+            v2 = u2
+        x, y, th = kn.motion(code, prm, poses[i, 0], poses[i, 1], th0, u0, u1, v2, dt)
+        poses[i, 0] = x
+        poses[i, 1] = y
+        poses[i, 2] = kn.wrap(th)
+
+
+@njit(cache=True)
+def _landmark_update(
+    px: float,
+    py: float,
+    pth: float,
+    mean: np.ndarray,
+    lsq: np.ndarray,
+    z0: float,
+    z1: float,
+    sr: float,
+    sb: float,
+    pre: np.ndarray,
+    hv: np.ndarray,
+    hm: np.ndarray,
+) -> tuple[float, float]:
+    """Square-root EKF update of one landmark (``mean`` (2,), ``lsq`` (2, 2) lower, in place).
+
+    Returns ``(log N(v; 0, S), v^T S^-1 v)`` with ``S = H_m P_m H_m^T + R`` evaluated before the update
+    (Bailey ``compute_weight.m`` / ``likelihood_given_xv.m``, then ``KF_cholesky_update.m``).
+    """
+    zr, zb = kn.observe_jacobians(px, py, pth, mean[0], mean[1], hv, hm)
+    v0 = z0 - zr
+    v1 = kn.wrap(z1 - zb)
+    l00 = lsq[0, 0]
+    l10 = lsq[1, 0]
+    l11 = lsq[1, 1]
+    pre[:, :] = 0.0
+    pre[0, 0] = sr
+    pre[1, 1] = sb
+    # H_m L
+    pre[0, 2] = hm[0, 0] * l00 + hm[0, 1] * l10
+    pre[0, 3] = hm[0, 1] * l11
+    pre[1, 2] = hm[1, 0] * l00 + hm[1, 1] * l10
+    pre[1, 3] = hm[1, 1] * l11
+    pre[2, 2] = l00
+    pre[3, 2] = l10
+    pre[3, 3] = l11
+    kn.tria_inplace(pre, 4)
+    s00 = pre[0, 0]
+    s10 = pre[1, 0]
+    s11 = pre[1, 1]
+    e0, e1 = kn.solve_lower2(s00, s10, s11, v0, v1)
+    ll = -0.5 * (e0 * e0 + e1 * e1) - math.log(s00 * s11) - LOG_2PI
+    mean[0] += pre[2, 0] * e0 + pre[2, 1] * e1
+    mean[1] += pre[3, 0] * e0 + pre[3, 1] * e1
+    lsq[0, 0] = pre[2, 2]
+    lsq[0, 1] = 0.0
+    lsq[1, 0] = pre[3, 2]
+    lsq[1, 1] = pre[3, 3]
+    return ll, e0 * e0 + e1 * e1
+
+
+@njit(cache=True)
+def landmark_update_epoch(
+    poses: np.ndarray,
+    log_weights: np.ndarray,
+    lm_mean: np.ndarray,
+    lm_sqrt: np.ndarray,
+    lm_count: np.ndarray,
+    lm_misses: np.ndarray,
+    slots: np.ndarray,
+    z: np.ndarray,
+    sr: float,
+    sb: float,
+    nis: np.ndarray,
+) -> None:
+    """Weight each particle by ``prod N(z - zhat; 0, H_m P_m H_m^T + R)`` and EKF-update its known landmarks.
+
+    Bailey ``fastslam1_sim.m`` (``compute_weight`` then ``feature_update``); also the post-sampling
+    landmark step of FastSLAM 2.0 (whose weight the caller takes from ``fs2_proposal`` instead: pass a
+    scratch ``log_weights``). ``slots`` (M, k): landmark slot per observation, < 0 = not a known
+    landmark (skipped). ``nis`` (M, k) receives ``v^T S^-1 v`` (NaN where skipped).
+    """
+    pre = np.empty((4, 4))
+    hv = np.empty((2, 3))
+    hm = np.empty((2, 2))
+    k = z.shape[0]
+    for i in range(poses.shape[0]):
+        acc = 0.0
+        for j in range(k):
+            s = slots[i, j]
+            if s < 0:
+                nis[i, j] = np.nan
+                continue
+            ll, d2 = _landmark_update(
+                poses[i, 0], poses[i, 1], poses[i, 2], lm_mean[i, s], lm_sqrt[i, s], z[j, 0], z[j, 1], sr, sb, pre, hv, hm
+            )
+            acc += ll
+            nis[i, j] = d2
+            lm_count[i, s] += 1
+            lm_misses[i, s] = 0
+        log_weights[i] += acc
+
+
+@njit(cache=True)
+def new_landmarks(
+    poses: np.ndarray, rows: np.ndarray, cols: np.ndarray, z: np.ndarray, sr: float, sb: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """New landmarks ``m = g^-1(x_i, z_j)``, ``P = G_z R G_z^T`` as lower factors (Bailey ``add_feature.m``).
+
+    ``rows[p]`` is the particle and ``cols[p]`` the observation of new landmark ``p``.
+    """
+    n = rows.shape[0]
+    means = np.empty((n, 2))
+    sq = np.zeros((n, 2, 2))
+    for p in range(n):
+        i = rows[p]
+        j = cols[p]
+        r = z[j, 0]
+        a = poses[i, 2] + z[j, 1]
+        c = math.cos(a)
+        s = math.sin(a)
+        means[p, 0] = poses[i, 0] + r * c
+        means[p, 1] = poses[i, 1] + r * s
+        # G_z diag(sr, sb) = [[c sr, -r s sb], [s sr, r c sb]]; its Gram matrix, then Cholesky.
+        g00 = c * sr
+        g01 = -r * s * sb
+        g10 = s * sr
+        g11 = r * c * sb
+        l00, l10, l11 = kn.chol2(g00 * g00 + g01 * g01, g00 * g10 + g01 * g11, g10 * g10 + g11 * g11)
+        sq[p, 0, 0] = l00
+        sq[p, 1, 0] = l10
+        sq[p, 1, 1] = l11
+    return means, sq
+
+
+@njit(cache=True)
+def _chol3_logdet(p: np.ndarray, out: np.ndarray) -> float:
+    """Lower Cholesky factor of 3x3 SPD ``p`` into ``out``; returns ``sum log diag`` (-inf if singular)."""
+    kn.chol3(p, out)
+    d = out[0, 0] * out[1, 1] * out[2, 2]
+    if d <= 0.0:
+        return -np.inf
+    return math.log(out[0, 0]) + math.log(out[1, 1]) + math.log(out[2, 2])
+
+
+@njit(cache=True)
+def _quad3(l: np.ndarray, d0: float, d1: float, d2: float) -> float:
+    """``d^T (L L^T)^-1 d`` by forward substitution."""
+    y0 = d0 / l[0, 0]
+    y1 = (d1 - l[1, 0] * y0) / l[1, 1]
+    y2 = (d2 - l[2, 0] * y0 - l[2, 1] * y1) / l[2, 2]
+    return y0 * y0 + y1 * y1 + y2 * y2
+
+
+@njit(cache=True)
+def fs2_proposal(
+    poses: np.ndarray,
+    cov: np.ndarray,
+    log_weights: np.ndarray,
+    lm_mean: np.ndarray,
+    lm_sqrt: np.ndarray,
+    slots: np.ndarray,
+    z: np.ndarray,
+    sr: float,
+    sb: float,
+    jitter: float,
+    noise: np.ndarray,
+    has_known: np.ndarray,
+) -> None:
+    """FastSLAM 2.0 proposal, sample and weight, per particle (Bailey ``sample_proposal.m``).
+
+    For each particle with at least one known landmark (``slots[i, j] >= 0``): starting at the
+    predicted pose ``x0`` with covariance ``P0 = cov[i] + jitter I``, refine the proposal one landmark
+    at a time, re-linearising at the running mean ``x``; sample ``x_s = x + S_P noise[i]``; add
+    ``log p(z | x_s) + log N(x_s; x0, P0) - log N(x_s; x, P)`` to the log weight, with
+    ``p(z | x_s) = prod N(z - h(x_s, m); 0, H_m P_m H_m^T + R)`` (``likelihood_given_xv.m``);
+    set the pose to ``x_s`` and the covariance to zero. Particles without a known landmark are left
+    untouched (``has_known[i] = False``). ``jitter`` keeps ``P0`` positive definite when the accumulated
+    covariance is singular (Bailey resets it to ``eps I``, we reset to 0 and add ``jitter I`` here).
+    """
+    m = poses.shape[0]
+    k = z.shape[0]
+    pre = np.empty((5, 7))
+    hv = np.empty((2, 3))
+    hm = np.empty((2, 2))
+    p0 = np.empty((3, 3))
+    l0 = np.empty((3, 3))
+    sp = np.empty((3, 3))
+    for i in range(m):
+        any_known = False
+        for j in range(k):
+            if slots[i, j] >= 0:
+                any_known = True
+                break
+        has_known[i] = any_known
+        if not any_known:
+            continue
+        for a in range(3):
+            for b in range(3):
+                p0[a, b] = cov[i, a, b]
+            p0[a, a] += jitter
+        logdet0 = _chol3_logdet(p0, l0)
+        for a in range(3):
+            for b in range(3):
+                sp[a, b] = l0[a, b]
+        x0 = poses[i, 0]
+        y0 = poses[i, 1]
+        t0 = poses[i, 2]
+        x = x0
+        y = y0
+        t = t0
+        for j in range(k):
+            s = slots[i, j]
+            if s < 0:
+                continue
+            zr, zb = kn.observe_jacobians(x, y, t, lm_mean[i, s, 0], lm_mean[i, s, 1], hv, hm)
+            v0 = z[j, 0] - zr
+            v1 = kn.wrap(z[j, 1] - zb)
+            ls = lm_sqrt[i, s]
+            pre[:, :] = 0.0
+            pre[0, 0] = sr
+            pre[1, 1] = sb
+            for a in range(2):
+                pre[a, 2] = hm[a, 0] * ls[0, 0] + hm[a, 1] * ls[1, 0]
+                pre[a, 3] = hm[a, 1] * ls[1, 1]
+                for b in range(3):
+                    acc = 0.0
+                    for c in range(b, 3):
+                        acc += hv[a, c] * sp[c, b]
+                    pre[a, 4 + b] = acc
+            for a in range(3):
+                for b in range(a + 1):
+                    pre[2 + a, 4 + b] = sp[a, b]
+            kn.tria_inplace(pre, 5)
+            e0, e1 = kn.solve_lower2(pre[0, 0], pre[1, 0], pre[1, 1], v0, v1)
+            x += pre[2, 0] * e0 + pre[2, 1] * e1
+            y += pre[3, 0] * e0 + pre[3, 1] * e1
+            t += pre[4, 0] * e0 + pre[4, 1] * e1
+            for a in range(3):
+                for b in range(3):
+                    sp[a, b] = pre[2 + a, 2 + b] if b <= a else 0.0
+        # Sample x_s = x + S_P n.
+        n0 = noise[i, 0]
+        n1 = noise[i, 1]
+        n2 = noise[i, 2]
+        xs = x + sp[0, 0] * n0
+        ys = y + sp[1, 0] * n0 + sp[1, 1] * n1
+        ts = t + sp[2, 0] * n0 + sp[2, 1] * n1 + sp[2, 2] * n2
+        d = sp[0, 0] * sp[1, 1] * sp[2, 2]
+        if d > 0.0:
+            logprop = -0.5 * (n0 * n0 + n1 * n1 + n2 * n2) - (
+                math.log(sp[0, 0]) + math.log(sp[1, 1]) + math.log(sp[2, 2])
+            )
+        else:
+            logprop = np.inf
+        logprior = -0.5 * _quad3(l0, xs - x0, ys - y0, kn.wrap(ts - t0)) - logdet0
+        # Likelihood at the sample, before the landmark update (likelihood_given_xv.m).
+        ll = 0.0
+        for j in range(k):
+            s = slots[i, j]
+            if s < 0:
+                continue
+            zr, zb = kn.observe_jacobians(xs, ys, ts, lm_mean[i, s, 0], lm_mean[i, s, 1], hv, hm)
+            v0 = z[j, 0] - zr
+            v1 = kn.wrap(z[j, 1] - zb)
+            ls = lm_sqrt[i, s]
+            a00 = hm[0, 0] * ls[0, 0] + hm[0, 1] * ls[1, 0]
+            a01 = hm[0, 1] * ls[1, 1]
+            a10 = hm[1, 0] * ls[0, 0] + hm[1, 1] * ls[1, 0]
+            a11 = hm[1, 1] * ls[1, 1]
+            c00, c10, c11 = kn.chol2(
+                a00 * a00 + a01 * a01 + sr * sr, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11 + sb * sb
+            )
+            ll += kn.gauss_loglik2(c00, c10, c11, v0, v1)
+        # The (2 pi)^(-3/2) factors of prior and proposal cancel.
+        log_weights[i] += ll + logprior - logprop
+        poses[i, 0] = xs
+        poses[i, 1] = ys
+        poses[i, 2] = kn.wrap(ts)
+        for a in range(3):
+            for b in range(3):
+                cov[i, a, b] = 0.0
+
+
+@njit(cache=True)
+def fs2_sample_prior(poses: np.ndarray, cov: np.ndarray, rows: np.ndarray, jitter: float, noise: np.ndarray) -> None:
+    """Sample the pose of particles ``rows`` from their predicted ``N(x, P + jitter I)`` and zero ``P``.
+
+    ``noise`` (len(rows), 3) standard normals, row ``r`` for particle ``rows[r]``.
+
+    Bailey ``fastslam2_sim.m``: when an epoch sees only new landmarks, ``xv = multivariate_gauss(xv, Pv)``
+    before ``add_feature``; the weight is unchanged.
+    """
+    p = np.empty((3, 3))
+    l = np.empty((3, 3))
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        for a in range(3):
+            for b in range(3):
+                p[a, b] = cov[i, a, b]
+            p[a, a] += jitter
+        kn.chol3(p, l)
+        n0 = noise[r, 0]
+        n1 = noise[r, 1]
+        n2 = noise[r, 2]
+        poses[i, 0] += l[0, 0] * n0
+        poses[i, 1] += l[1, 0] * n0 + l[1, 1] * n1
+        poses[i, 2] = kn.wrap(poses[i, 2] + l[2, 0] * n0 + l[2, 1] * n1 + l[2, 2] * n2)
+        for a in range(3):
+            for b in range(3):
+                cov[i, a, b] = 0.0
