@@ -71,12 +71,12 @@ def write_plots(sr: "ScoreRun", out_dir: str | Path, title: str = "") -> list[Pa
     written.append(p)
 
     if seq.truth_poses is not None and seq.truth_stamps_ns is not None:
-        from .scoring import _truth_at
+        from .scoring import truth_at
 
         t0 = seq.start_stamp_ns
         ts = (seq.control_stamps_ns - t0) * 1e-9
-        truth = _truth_at(seq, seq.control_stamps_ns)
-        kf_truth = _truth_at(seq, ca.keyframe_stamps_ns)
+        truth = truth_at(seq, seq.control_stamps_ns)
+        kf_truth = truth_at(seq, ca.keyframe_stamps_ns)
         fig = Figure(figsize=(10, 6))
         FigureCanvasAgg(fig)
         ax1 = fig.add_subplot(2, 1, 1)

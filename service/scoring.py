@@ -46,7 +46,17 @@ from reference.association import associate_to_map
 from reference.errors import MetricInputError
 from reference.smoother import CausalResult, SmootherResult, causal_reference, smooth
 
-__all__ = ["score_sequence", "score_log", "ScoreRun", "run_all", "build_report", "LANDMARK_MATCH_M"]
+__all__ = [
+    "score_sequence",
+    "score_log",
+    "ScoreRun",
+    "run_all",
+    "run_filter",
+    "filter_association",
+    "build_report",
+    "truth_at",
+    "LANDMARK_MATCH_M",
+]
 
 log = logging.getLogger(__name__)
 
@@ -125,16 +135,7 @@ def run_all(
     run = run_sequence(est, seq, on_epoch=on_epoch)
     filter_wall = max(run.wall_time_s - spent[0], 0.0)
 
-    association = None
-    if not seq.has_ids:
-        fin = run.final
-        association = associate_to_map(
-            seq, fin.path, fin.path_stamps_index, fin.landmark_ids, fin.landmarks, fin.landmark_covs
-        )
-        log.info(
-            "no ids in the log: %d of %d observations associated from the filter's best particle",
-            int(np.sum(association >= 0)), seq.n_observations,
-        )
+    association = filter_association(seq, run)
     opts = dict(smoother_options or {})
     sm = smooth(seq, association=association, progress=_scaled(progress, 0.5, 0.7), **opts)
     causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
@@ -142,7 +143,26 @@ def run_all(
     return ScoreRun(seq, run, covs, means, filter_wall, association, sm, ca)
 
 
-def _truth_at(seq: Sequence, stamps_ns: NDArray[np.int64]) -> Array:
+def filter_association(seq: Sequence, run: RunResult) -> NDArray[np.int64] | None:
+    """None when the log has ids; else one landmark id per observation from the filter's best particle."""
+    if seq.has_ids:
+        return None
+    fin = run.final
+    association = associate_to_map(seq, fin.path, fin.path_stamps_index, fin.landmark_ids, fin.landmarks, fin.landmark_covs)
+    log.info(
+        "no ids in the log: %d of %d observations associated from the filter's best particle",
+        int(np.sum(association >= 0)), seq.n_observations,
+    )
+    return association
+
+
+def run_filter(seq: Sequence, estimator: str, particles: int, seed: int) -> RunResult:
+    """Run ``estimator`` over ``seq`` exactly as :func:`run_all` does (same config and seeding)."""
+    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), np.random.default_rng(seed))
+    return run_sequence(est, seq)
+
+
+def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64]) -> Array:
     """Truth poses at ``stamps_ns``: the nearest truth stamp within 10 ms, else linear interpolation."""
     ts = np.asarray(seq.truth_stamps_ns, dtype=np.int64)
     tp = np.asarray(seq.truth_poses, dtype=np.float64)
@@ -268,10 +288,10 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
 
     # versus the truth
     if seq.truth_poses is not None and seq.truth_stamps_ns is not None and len(seq.truth_stamps_ns):
-        ctrl_truth = _truth_at(seq, seq.control_stamps_ns)
+        ctrl_truth = truth_at(seq, seq.control_stamps_ns)
         final_truth = ctrl_truth[-1]
         f_rmse, f_final = runner_position_rmse(run.mean_poses, seq)
-        ep_truth = _truth_at(seq, seq.epoch_stamps_ns)
+        ep_truth = truth_at(seq, seq.epoch_stamps_ns)
         fvt = _vs_truth(
             seq, run.mean_poses, ctrl_truth, run.mean_poses[-1], final_truth,
             _mean_nees(sr.epoch_pose_means, ep_truth, sr.epoch_pose_covs),
@@ -279,7 +299,7 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
         )
         fvt["position_rmse_m"], fvt["final_position_error_m"] = _f(f_rmse), _f(f_final)
         report["filter_vs_truth"] = fvt
-        kf_truth = _truth_at(seq, sm.keyframe_stamps_ns)
+        kf_truth = truth_at(seq, sm.keyframe_stamps_ns)
         report["reference_vs_truth"] = _vs_truth(
             seq, sm.control_poses[1:], ctrl_truth, sm.poses[-1], final_truth,
             _mean_nees(sm.poses[sm.pose_cov_keyframes], kf_truth[sm.pose_cov_keyframes], sm.pose_covs),
