@@ -12,7 +12,6 @@ import argparse
 import contextlib
 import logging
 import os
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -105,50 +104,75 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     )
 
 
-class DemoRobot:
-    """A thread streaming simulated rounds of the paper's world over the service's Zenoh session."""
+def demo_connect_endpoint(listen: tuple[str, ...]) -> str:
+    """Where the demo robot connects: the service's first TCP listen endpoint, on loopback."""
+    for ep in listen:
+        proto, _, rest = ep.partition("/")
+        host, _, port = rest.split("#", 1)[0].rpartition(":")
+        if proto in ("tcp", "udp") and port.isdigit() and int(port) > 0:
+            if host.strip("[]") in ("0.0.0.0", "::", ""):
+                host = "127.0.0.1"
+            return f"{proto}/{host}:{port}"
+    raise ValueError(f"--demo needs a zenoh listen endpoint with a fixed port to connect to; got {list(listen)}")
 
-    def __init__(self, services: Services, rate: float, robot_id: str = DEMO_ROBOT) -> None:
-        self._services = services
-        self._rate = rate
-        self._robot = robot_id
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="demo-robot", daemon=True)
 
-    def _messages(self, seed: int) -> Iterator[Any]:
-        from clients.simulator import SimConfig, simulate
-        from service.mcaplog import messages_from_sequence
+def _demo_process(endpoint: str, robot_id: str, rate: float, stop: Any) -> None:
+    """Entry point of the demo process: simulated rounds of the paper's world, new seed each round."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s demo: %(message)s")
+    from clients.publish import open_client_session, publish_messages
+    from clients.simulator import SimConfig, simulate
+    from service.mcaplog import messages_from_sequence
 
-        run_config, seq = simulate(SimConfig(robot_id=self._robot, seed=seed))
+    def messages(seed: int) -> Iterator[Any]:
+        run_config, seq = simulate(SimConfig(robot_id=robot_id, seed=seed))
         for msg in messages_from_sequence(run_config, seq):
-            if self._stop.is_set():
+            if stop.is_set():
                 return
             yield msg
 
-    def _run(self) -> None:
-        from clients.publish import publish_messages
-
+    with open_client_session([endpoint]) as zs:
         seed = 0
-        while not self._stop.is_set():
-            log.info("demo: robot %r round with seed %d at %.3g x real time", self._robot, seed, self._rate)
+        while not stop.is_set():
+            log.info("robot %r: round with seed %d at %.3g x real time", robot_id, seed, rate)
             try:
-                publish_messages(self._services.live.zenoh, self._robot, self._messages(seed), rate=self._rate)
-            except Exception:  # noqa: BLE001 - the demo must not take the service down
-                if self._stop.is_set():
-                    return
-                log.exception("demo robot failed; retrying in 5 s")
-                self._stop.wait(5.0)
+                publish_messages(zs, messages(seed), robot_id=robot_id, rate=rate, wait=False)
+            except Exception:  # noqa: BLE001 - keep the demo going; the service logs its own side
+                if stop.is_set():
+                    break
+                log.exception("round failed; retrying in 5 s")
+                stop.wait(5.0)
             seed += 1
 
+
+class DemoRobot:
+    """A spawned process streaming the paper's world as robot ``sim`` to the service over Zenoh.
+
+    A separate process (``spawn``: Zenoh is already open here) keeps the simulator's Python work
+    off the service's GIL, and talks to the service like any external robot would.
+    """
+
+    def __init__(self, services: Services, rate: float, robot_id: str = DEMO_ROBOT) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._stop = ctx.Event()
+        endpoint = demo_connect_endpoint(services.config.zenoh_listen)
+        self._proc = ctx.Process(
+            target=_demo_process, args=(endpoint, robot_id, rate, self._stop), name="sofastslam-demo", daemon=True
+        )
+        log.info("demo: robot %r connects to %s, %.3g x real time", robot_id, endpoint, rate)
+
     def __enter__(self) -> "DemoRobot":
-        self._thread.start()
+        self._proc.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
-        self._thread.join(timeout=15.0)
-        if self._thread.is_alive():
-            log.warning("demo robot thread did not stop within 15 s")
+        self._proc.join(timeout=10.0)
+        if self._proc.is_alive():
+            log.warning("demo process %s did not stop within 10 s; terminating it", self._proc.pid)
+            self._proc.terminate()
+            self._proc.join(timeout=5.0)
 
 
 def run(args: argparse.Namespace) -> int:

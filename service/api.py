@@ -297,7 +297,8 @@ def _evaluation_routes(auth: Any) -> APIRouter:
             max_decompressed_bytes=cfg.max_decompressed_bytes,
             label=source,
         )
-        job = services.runner.submit(path, options.model_dump(), source)
+        resolved = options.resolved(check.estimator, check.particles, check.seed)
+        job = services.runner.submit(path, resolved, source)
         response.headers["Location"] = f"/v1/evaluations/{job.id}"
         return evaluation_view(job, check)
 

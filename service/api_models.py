@@ -62,12 +62,23 @@ class ResetRequest(BaseModel):
 
 
 class EvaluationOptions(BaseModel):
-    """Options of an evaluation (query parameters)."""
+    """Options of an evaluation (query parameters). Each defaults to the log's RunConfig value,
+    so by default an evaluation re-runs exactly what the recorded session ran."""
 
     model_config = ConfigDict(extra="forbid")
-    estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] = "sofastslam"
-    particles: int = Field(default=100, ge=1, le=100_000)
-    seed: int | None = Field(default=None, ge=0, description="estimator seed (default: the log's seed)")
+    estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] | None = Field(
+        default=None, description="estimator (default: the log's, else sofastslam)"
+    )
+    particles: int | None = Field(default=None, ge=1, le=100_000, description="particles (default: the log's)")
+    seed: int | None = Field(default=None, ge=0, description="estimator seed (default: the log's, else 0)")
+
+    def resolved(self, estimator: str, particles: int, seed: int | None) -> dict[str, Any]:
+        """The options with the log's values filled in where none was given."""
+        return {
+            "estimator": self.estimator or estimator,
+            "particles": self.particles if self.particles is not None else particles,
+            "seed": self.seed if self.seed is not None else (seed if seed is not None else 0),
+        }
 
 
 class EvaluationLinks(BaseModel):
@@ -80,7 +91,9 @@ class EvaluationLinks(BaseModel):
 class InputSummary(BaseModel):
     bytes: int
     robot_id: str
-    seed: int | None
+    estimator: str = Field(description="the estimator of the log's RunConfig")
+    particles: int = Field(description="the particle count of the log's RunConfig")
+    seed: int | None = Field(description="the seed of the log's RunConfig")
     controls: int
     observation_epochs: int
     truth: int

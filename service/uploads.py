@@ -52,6 +52,8 @@ class LogCheck:
 
     bytes: int
     robot_id: str
+    estimator: str
+    particles: int
     seed: int | None
     controls: int
     observation_epochs: int
@@ -141,6 +143,8 @@ def check_log(
     return LogCheck(
         bytes=size,
         robot_id=lg.config.robot_id,
+        estimator=lg.config.estimator,
+        particles=lg.config.particles,
         seed=lg.config.seed,
         controls=len(seq.control_stamps_ns),
         observation_epochs=len(seq.epoch_stamps_ns),

@@ -131,11 +131,12 @@ def test_wrong_content_type_and_options(client: TestClient, small_log: bytes, tm
 
 def test_job_lifecycle_report_plots_and_events(client: TestClient, small_log: bytes, tmp_path: Path) -> None:
     data = tmp_path / "data"
-    r = client.post("/v1/evaluations?particles=7&seed=3", content=small_log, headers=OCTET)
+    r = client.post("/v1/evaluations?particles=7", content=small_log, headers=OCTET)
     assert r.status_code == 202, r.text
     job = r.json()
     assert r.headers["location"] == f"/v1/evaluations/{job['id']}" == job["links"]["self"]
     assert job["status"] == "queued" and job["source"] == "upload"
+    # given options win, the others come from the log's RunConfig (seed 3)
     assert job["options"] == {"estimator": "sofastslam", "particles": 7, "seed": 3}
     assert job["input"]["controls"] == 50 and job["input"]["recovered"] is False
     assert (data / "evaluations" / job["id"] / "input.mcap").read_bytes() == small_log
@@ -281,10 +282,11 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
     assert len(lg.controls) == n and len(lg.observations) == n // 8 and not lg.recovered
     assert list((tmp_path / "data" / "run" / "tmp").iterdir()) == []
     # evaluate the live recording
-    r = client.post("/v1/evaluations/from-recording/r1?seed=2")
+    r = client.post("/v1/evaluations/from-recording/r1?estimator=fastslam2")
     assert r.status_code == 202, r.text
     job = r.json()
     assert job["source"] == "recording:r1" and job["input"]["controls"] == n
+    assert job["options"] == {"estimator": "fastslam2", "particles": 100, "seed": 5}
     _release(tmp_path / "data", job["id"])
     done = _wait_status(client, job["id"], "succeeded", "failed")
     assert done["status"] == "succeeded", done["error"]
