@@ -23,7 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the estimator's random generator (default 0)")
     p.add_argument("--report", metavar="FILE", help="write the JSON report here")
     p.add_argument("--plots", metavar="DIR", help="write trajectories.png and errors.png into DIR")
-    p.add_argument("--huber", type=float, metavar="K", help="Huber loss with threshold K on the smoother's observations")
+    p.add_argument("--huber", type=float, metavar="K", help="Huber loss with threshold K on the references' observations (default: 1.345 on real "
+        "'dataset:' logs, off on others; 0 switches it off)")
     p.add_argument("--quiet", action="store_true", help="no progress on the terminal")
     p.set_defaults(func=run)
 

@@ -13,12 +13,18 @@ for undefined values). Keys (docs/design.md):
 - ``filter_vs_reference``: final pose difference, path RMSE of the highest-weight particle's path
   against the smoother's keyframes, landmark RMSE against the smoother's map, NEES of the
   filter's final pose and map (with the filter's own covariances) against the smoother's;
+- ``map_vs_truth`` (when the log has a true map, even without truth poses): landmark RMSE of the
+  filter's, the smoother's and iSAM2's maps, raw and after SE(2) alignment of the matched landmarks,
+  with the transform;
 - ``timing``: ``filter_wall_time_s``, ``smoother_wall_time_s``, ``log_duration_s`` (+ more);
 - ``smoother``: iterations, errors, keyframes, factors.
 
 Which estimate is compared (``shared/docs/conventions.md``): the filter's weighted mean after every
 control against the truth (paper eq. 39, the same numbers as ``estimators.runner.position_rmse``);
-the smoother's trajectory densified to every control; iSAM2 at its keyframes.
+the smoother's trajectory densified to every control; iSAM2 at its keyframes. Each estimate is
+paired with the nearest truth stamp within 10 ms, never interpolated across gaps (GPS truth); a
+NaN truth heading leaves the heading metrics out. Real logs (``source`` ``dataset:...``) get a
+Huber loss on the references unless ``smoother_options={"huber_k": 0}``.
 
 ``progress(fraction, message)`` is called with plain arguments, so a job queue can forward it
 from a worker process. GTSAM holds the GIL: call these from a worker process in the service.
@@ -39,7 +45,7 @@ from numpy.typing import NDArray
 
 from estimators import particles as pc
 from estimators.base import Estimator, FilterConfig, ParticleEstimator, make_estimator
-from estimators.runner import RunResult, position_rmse as runner_position_rmse, run_sequence
+from estimators.runner import RunResult, run_sequence
 from estimators.sequence import Sequence
 from reference import metrics as M
 from reference.association import associate_to_map
@@ -55,6 +61,7 @@ __all__ = [
     "filter_association",
     "build_report",
     "truth_at",
+    "reference_position_rmse",
     "LANDMARK_MATCH_M",
 ]
 
@@ -65,6 +72,8 @@ Array = NDArray[np.float64]
 
 #: Gate for nearest-neighbour landmark matching when ids are not comparable (no ids in the log).
 LANDMARK_MATCH_M = 5.0
+#: Huber threshold used by default on real logs (``RunConfig.source`` starting with ``dataset:``).
+DATASET_HUBER_K = 1.345
 #: Stamp tolerance when pairing estimates with the truth (evo's default is 10 ms).
 STAMP_TOLERANCE_NS = 10_000_000
 
@@ -81,6 +90,7 @@ class ScoreRun:
     association: NDArray[np.int64] | None  # per observation, when the log has no ids
     smoother: SmootherResult
     causal: CausalResult
+    huber_k: float | None = None
 
 
 def _f(x: Any) -> float | None:
@@ -137,10 +147,14 @@ def run_all(
 
     association = filter_association(seq, run)
     opts = dict(smoother_options or {})
+    huber = opts.pop("huber_k", None)
+    if huber is None and str(seq.extra.get("source", "")).startswith("dataset:"):
+        huber = DATASET_HUBER_K  # real data: robust observations unless switched off with huber_k=0
+    opts["huber_k"] = float(huber) if huber else None
     sm = smooth(seq, association=association, progress=_scaled(progress, 0.5, 0.7), **opts)
     causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
     ca = causal_reference(seq, association=association, progress=_scaled(progress, 0.7, 0.95), **causal_opts)
-    return ScoreRun(seq, run, covs, means, filter_wall, association, sm, ca)
+    return ScoreRun(seq, run, covs, means, filter_wall, association, sm, ca, opts["huber_k"])
 
 
 def filter_association(seq: Sequence, run: RunResult) -> NDArray[np.int64] | None:
@@ -162,64 +176,116 @@ def run_filter(seq: Sequence, estimator: str, particles: int, seed: int) -> RunR
     return run_sequence(est, seq)
 
 
-def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64]) -> Array:
-    """Truth poses at ``stamps_ns``: the nearest truth stamp within 10 ms, else linear interpolation."""
-    ts = np.asarray(seq.truth_stamps_ns, dtype=np.int64)
-    tp = np.asarray(seq.truth_poses, dtype=np.float64)
-    out, _ = M.interpolate_poses(ts, tp, stamps_ns)
-    ia, ib = M.associate_nearest(np.asarray(stamps_ns, dtype=np.int64), ts, STAMP_TOLERANCE_NS)
-    exact = ts[ib] == np.asarray(stamps_ns)[ia]
-    out[ia[exact]] = tp[ib[exact]]
+def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64], tolerance_ns: int = STAMP_TOLERANCE_NS) -> Array:
+    """Truth pose paired with each stamp: the nearest truth stamp within ``tolerance_ns`` (evo's rule), else NaN.
+
+    No interpolation, so gaps in the truth (GPS outages) are never bridged.
+    """
+    q = np.asarray(stamps_ns, dtype=np.int64)
+    out = np.full((q.shape[0], 3), np.nan)
+    if seq.truth_stamps_ns is None or seq.truth_poses is None:
+        return out
+    ia, ib = M.associate_nearest(q, np.asarray(seq.truth_stamps_ns, dtype=np.int64), tolerance_ns)
+    out[ia] = np.asarray(seq.truth_poses, dtype=np.float64)[ib]
     return out
 
 
-def _mean_nees(est: Array, ref: Array, covs: Array) -> tuple[float | None, int]:
-    ok = np.isfinite(est).all(1) & np.isfinite(ref).all(1) & np.isfinite(covs).all((1, 2))
+def _paired(poses: Array, truth: Array) -> NDArray[np.bool_]:
+    return np.isfinite(truth[:, :2]).all(1) & np.isfinite(poses[:, :2]).all(1)
+
+
+def _mean_nees(poses: Array, truth: Array, covs: Array) -> tuple[float | None, int]:
+    """Mean pose NEES over rows with a truth pose (heading included), a finite and positive definite covariance."""
+    ok = np.isfinite(poses).all(1) & np.isfinite(truth).all(1) & np.isfinite(covs).all((1, 2))
     vals = []
     for i in np.flatnonzero(ok):
         try:
-            vals.append(float(M.nees_pose(est[i], ref[i], covs[i])))
+            vals.append(float(M.nees_pose(poses[i], truth[i], covs[i])))
         except MetricInputError:
             continue
     return (_f(np.mean(vals)) if vals else None), len(vals)
 
 
-def _landmarks_vs(
-    has_ids: bool, est_ids: Array, est_xy: Array, ref_ids: Array, ref_xy: Array
-) -> M.LandmarkErrors:
-    if has_ids:
-        return M.landmark_errors(est_ids, est_xy, ref_ids, ref_xy)
-    return M.landmark_errors_nearest(est_xy, ref_ids, ref_xy, max_distance=LANDMARK_MATCH_M)
+def _landmarks_vs_truth(seq: Sequence, est_ids: Array, est_xy: Array, align: bool = False) -> M.LandmarkErrors:
+    """Match by id when the log has ids, else by position (Hungarian, gate ``LANDMARK_MATCH_M``)."""
+    if seq.has_ids:
+        return M.landmark_errors(est_ids, est_xy, seq.true_landmark_ids, seq.true_landmarks, align=align)
+    le = M.landmark_errors_nearest(est_xy, seq.true_landmark_ids, seq.true_landmarks, max_distance=LANDMARK_MATCH_M)
+    if align and le.ids.size >= 2:
+        return M.landmark_errors(le.ids, est_xy[le.est_index], seq.true_landmark_ids, seq.true_landmarks, align=True)
+    return le
 
 
 def _vs_truth(
     seq: Sequence,
     poses: Array,
     truth: Array,
-    final_pose: Array,
-    final_truth: Array,
     nees: tuple[float | None, int],
     lm: tuple[Array, Array] | None,
-) -> dict[str, Any]:
-    ok = np.isfinite(truth[:, :2]).all(1) & np.isfinite(poses[:, :2]).all(1)
+) -> dict[str, Any] | None:
+    """Errors of ``poses`` against ``truth`` (paired rows; NaN truth = no pair); None if nothing pairs."""
+    ok = _paired(poses, truth)
+    if not ok.any():
+        return None
+    p, t = poses[ok], truth[ok]
     out: dict[str, Any] = {
-        "position_rmse_m": _f(M.position_rmse(poses[ok], truth[ok])),
-        "heading_rmse_rad": _f(M.heading_rmse(poses[ok], truth[ok])) if np.isfinite(truth[ok, 2]).any() else None,
-        "final_position_error_m": _f(np.hypot(*(final_pose[:2] - final_truth[:2]))),
+        "position_rmse_m": _f(M.position_rmse(p, t)),
+        "heading_rmse_rad": _f(M.heading_rmse(p, t)) if np.isfinite(t[:, 2]).any() else None,
+        "final_position_error_m": _f(np.hypot(*(p[-1, :2] - t[-1, :2]))),
         "landmark_rmse_m": None,
         "landmarks_matched": 0,
         "nees_pose_mean": nees[0],
         "nees_pose_count": nees[1],
+        "pairs": int(ok.sum()),
     }
     try:
-        out["ate_aligned_rmse_m"] = _f(M.ate(poses[ok], np.nan_to_num(truth[ok]), align=True).rmse)
+        out["ate_aligned_rmse_m"] = _f(M.ate(p, np.where(np.isfinite(t), t, 0.0), align=True).rmse)
     except MetricInputError:
         out["ate_aligned_rmse_m"] = None
     if lm is not None and seq.true_landmarks is not None and seq.true_landmark_ids is not None:
-        le = _landmarks_vs(seq.has_ids, lm[0], lm[1], seq.true_landmark_ids, seq.true_landmarks)
+        le = _landmarks_vs_truth(seq, lm[0], lm[1])
         out["landmark_rmse_m"] = _f(le.rmse)
         out["landmarks_matched"] = int(le.ids.size)
     return out
+
+
+def _map_vs_truth(seq: Sequence, est_ids: Array, est_xy: Array) -> dict[str, Any]:
+    """Landmark RMSE against the true map, raw and after SE(2) alignment of the matched landmarks."""
+    raw = _landmarks_vs_truth(seq, est_ids, est_xy)
+    out: dict[str, Any] = {
+        "landmark_rmse_m": _f(raw.rmse),
+        "landmarks_matched": int(raw.ids.size),
+        "aligned_landmark_rmse_m": None,
+        "alignment": None,
+    }
+    if raw.ids.size >= 2:
+        a = est_xy[raw.est_index]
+        b = np.asarray(seq.true_landmarks)[raw.ref_index]
+        try:
+            tf = M.align_se2(a, b)
+        except MetricInputError:
+            return out
+        out["aligned_landmark_rmse_m"] = _f(np.sqrt(np.mean(np.sum((tf.apply_points(a) - b) ** 2, axis=1))))
+        out["alignment"] = {"theta_rad": _f(tf.theta), "tx_m": _f(tf.t[0]), "ty_m": _f(tf.t[1])}
+    return out
+
+
+def reference_position_rmse(
+    seq: Sequence, association: NDArray[np.int64] | None = None, **smoother_options: Any
+) -> tuple[float, float]:
+    """Position RMSE against the truth of the batch smoother and the causal iSAM2 pass, as ``score`` computes them."""
+    if seq.truth_poses is None:
+        raise ValueError("the sequence has no ground truth; expected truth_stamps_ns/truth_poses")
+    sm = smooth(seq, association=association, **smoother_options)
+    causal_opts = {k: v for k, v in smoother_options.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
+    ca = causal_reference(seq, association=association, pose_covs=False, **causal_opts)
+    t_ctrl = truth_at(seq, seq.control_stamps_ns)
+    t_kf = truth_at(seq, ca.keyframe_stamps_ns)
+    ok_s, ok_c = _paired(sm.control_poses[1:], t_ctrl), _paired(ca.poses, t_kf)
+    return (
+        M.position_rmse(sm.control_poses[1:][ok_s], t_ctrl[ok_s]),
+        M.position_rmse(ca.poses[ok_c], t_kf[ok_c]),
+    )
 
 
 def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dict[str, Any]:
@@ -286,36 +352,37 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
         "nees_map_mean": _f(nees_map),
     }
 
-    # versus the truth
+    # versus the truth (each estimate paired with the nearest truth stamp within 10 ms)
     if seq.truth_poses is not None and seq.truth_stamps_ns is not None and len(seq.truth_stamps_ns):
         ctrl_truth = truth_at(seq, seq.control_stamps_ns)
-        final_truth = ctrl_truth[-1]
-        f_rmse, f_final = runner_position_rmse(run.mean_poses, seq)
         ep_truth = truth_at(seq, seq.epoch_stamps_ns)
-        fvt = _vs_truth(
-            seq, run.mean_poses, ctrl_truth, run.mean_poses[-1], final_truth,
-            _mean_nees(sr.epoch_pose_means, ep_truth, sr.epoch_pose_covs),
-            (fin.landmark_ids, fin.landmarks),
-        )
-        fvt["position_rmse_m"], fvt["final_position_error_m"] = _f(f_rmse), _f(f_final)
-        report["filter_vs_truth"] = fvt
         kf_truth = truth_at(seq, sm.keyframe_stamps_ns)
-        report["reference_vs_truth"] = _vs_truth(
-            seq, sm.control_poses[1:], ctrl_truth, sm.poses[-1], final_truth,
-            _mean_nees(sm.poses[sm.pose_cov_keyframes], kf_truth[sm.pose_cov_keyframes], sm.pose_covs),
-            (sm.landmark_ids, sm.landmarks),
-        )
-        report["causal_reference_vs_truth"] = _vs_truth(
-            seq, ca.poses, kf_truth, ca.poses[-1], final_truth,
-            _mean_nees(ca.poses, kf_truth, ca.pose_covs),
-            (ca.landmark_ids, ca.landmarks),
-        )
-        report["dead_reckoning_vs_truth"] = {
-            k: v
-            for k, v in _vs_truth(
-                seq, sm.dead_reckoning[1:], ctrl_truth, sm.dead_reckoning[-1], final_truth, (None, 0), None
-            ).items()
-            if k in ("position_rmse_m", "heading_rmse_rad", "final_position_error_m")
+        sections = {
+            "filter_vs_truth": _vs_truth(
+                seq, run.mean_poses, ctrl_truth,
+                _mean_nees(sr.epoch_pose_means, ep_truth, sr.epoch_pose_covs), (fin.landmark_ids, fin.landmarks),
+            ),
+            "reference_vs_truth": _vs_truth(
+                seq, sm.control_poses[1:], ctrl_truth,
+                _mean_nees(sm.poses[sm.pose_cov_keyframes], kf_truth[sm.pose_cov_keyframes], sm.pose_covs),
+                (sm.landmark_ids, sm.landmarks),
+            ),
+            "causal_reference_vs_truth": _vs_truth(
+                seq, ca.poses, kf_truth, _mean_nees(ca.poses, kf_truth, ca.pose_covs), (ca.landmark_ids, ca.landmarks)
+            ),
+        }
+        dr = _vs_truth(seq, sm.dead_reckoning[1:], ctrl_truth, (None, 0), None)
+        if dr is not None:
+            sections["dead_reckoning_vs_truth"] = {
+                k: dr[k] for k in ("position_rmse_m", "heading_rmse_rad", "final_position_error_m", "ate_aligned_rmse_m")
+            }
+        report.update({k: v for k, v in sections.items() if v is not None})
+    if seq.true_landmarks is not None and seq.true_landmark_ids is not None and len(seq.true_landmark_ids):
+        report["map_vs_truth"] = {
+            "matching": "id" if seq.has_ids else f"nearest within {LANDMARK_MATCH_M} m",
+            "filter": _map_vs_truth(seq, fin.landmark_ids, fin.landmarks),
+            "reference": _map_vs_truth(seq, sm.landmark_ids, sm.landmarks),
+            "causal_reference": _map_vs_truth(seq, ca.landmark_ids, ca.landmarks),
         }
 
     report["timing"] = {
@@ -332,6 +399,7 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
         "iterations": int(sm.iterations),
         "initial_error": _f(sm.initial_error),
         "final_error": _f(sm.final_error),
+        "huber_k": _f(sr.huber_k),
     }
     return report
 

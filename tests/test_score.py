@@ -17,7 +17,7 @@ from reference import metrics as M
 from reference.smoother import smooth
 from reference.tum import read_tum
 from service.mcaplog import write_sequence
-from service.scoring import score_log, score_sequence
+from service.scoring import reference_position_rmse, score_log, score_sequence
 
 TRUTH_KEYS = {"position_rmse_m", "heading_rmse_rad", "final_position_error_m", "landmark_rmse_m", "nees_pose_mean"}
 
@@ -59,8 +59,8 @@ def test_score_log_report_agrees_with_a_plain_run(one_loop_log, tmp_path) -> Non
     est = make_estimator("fastslam2", FilterConfig.from_sequence(seq, particles=20), np.random.default_rng(3))
     run = run_sequence(est, seq)
     rmse, final = position_rmse(run.mean_poses, seq)
-    assert report["filter_vs_truth"]["position_rmse_m"] == rmse
-    assert report["filter_vs_truth"]["final_position_error_m"] == final
+    assert report["filter_vs_truth"]["position_rmse_m"] == pytest.approx(rmse, rel=1e-12)
+    assert report["filter_vs_truth"]["final_position_error_m"] == pytest.approx(final, rel=1e-12)
     assert report["timing"]["log_duration_s"] == pytest.approx(seq.duration_s())
     fin = run.final
     ids = np.intersect1d(fin.landmark_ids, seq.true_landmark_ids)
@@ -139,3 +139,38 @@ def test_cli_score_and_export(tmp_path, capsys) -> None:
     ) == 0
     f_stamps, f_poses = read_tum(tum_f)
     assert M.position_rmse(f_poses, poses) == pytest.approx(report["filter_vs_truth"]["position_rmse_m"], rel=1e-6)
+
+
+def test_real_log_conventions_gps_truth_map_only_and_huber(one_loop) -> None:
+    _, seq = one_loop
+    # position-only truth at 1 Hz with a 60 s outage: paired by nearest stamp, never interpolated across the gap
+    keep = np.arange(0, seq.truth_stamps_ns.shape[0], 40)
+    t_s = seq.truth_stamps_ns[keep]
+    gap = (t_s > 60 * 10**9) & (t_s < 120 * 10**9)
+    gps = seq.truth_poses[keep][~gap].copy()
+    gps[:, 2] = np.nan
+    real = dataclasses.replace(seq, truth_stamps_ns=t_s[~gap], truth_poses=gps, extra={"source": "dataset:test:gps"})
+    report = score_sequence(real, "fastslam1", 10, 0)
+    fvt = report["filter_vs_truth"]
+    assert fvt["pairs"] == int((~gap).sum())
+    assert fvt["heading_rmse_rad"] is None and fvt["nees_pose_mean"] is None
+    assert report["smoother"]["huber_k"] == pytest.approx(1.345)
+    assert report["reference_vs_truth"]["ate_aligned_rmse_m"] <= report["reference_vs_truth"]["position_rmse_m"] + 1e-9
+    off = score_sequence(real, "fastslam1", 10, 0, smoother_options={"huber_k": 0})
+    assert off["smoother"]["huber_k"] is None
+    assert off["filter_vs_truth"]["position_rmse_m"] == fvt["position_rmse_m"]
+    # the reference helper computes the same numbers as the report (Huber off, as on a simulated log)
+    sm_rmse, ca_rmse = reference_position_rmse(real)
+    assert sm_rmse == pytest.approx(off["reference_vs_truth"]["position_rmse_m"], rel=1e-12)
+    assert ca_rmse == pytest.approx(off["causal_reference_vs_truth"]["position_rmse_m"], rel=1e-12)
+
+    # a true map but no truth poses: only the map block
+    map_only = dataclasses.replace(seq, truth_stamps_ns=None, truth_poses=None)
+    rep = score_sequence(map_only, "fastslam1", 10, 0)
+    assert not any(k.endswith("_vs_truth") for k in rep if k != "map_vs_truth")
+    for who in ("filter", "reference", "causal_reference"):
+        block = rep["map_vs_truth"][who]
+        assert block["landmarks_matched"] == 30
+        assert block["aligned_landmark_rmse_m"] <= block["landmark_rmse_m"] + 1e-12
+        assert set(block["alignment"]) == {"theta_rad", "tx_m", "ty_m"}
+    assert rep["map_vs_truth"]["matching"] == "id"
