@@ -30,6 +30,7 @@ __all__ = [
     "schema_bytes",
     "timestamp",
     "pose_in_frame",
+    "pose_in_frame_json",
     "poses_in_frame",
     "scene_update",
     "ellipse_points",
@@ -82,6 +83,17 @@ _IDENTITY = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.
 def pose_in_frame(stamp_ns: int, x: float, y: float, theta: float, frame_id: str = "map") -> dict[str, Any]:
     """A ``foxglove.PoseInFrame`` message."""
     return {"timestamp": timestamp(stamp_ns), "frame_id": frame_id, "pose": _pose(x, y, theta)}
+
+
+def pose_in_frame_json(stamp_ns: int, x: float, y: float, theta: float, frame_id: str = "map") -> bytes:
+    """The JSON bytes of :func:`pose_in_frame` (hand-built for speed; ``frame_id`` must need no escaping)."""
+    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    half = 0.5 * float(theta)
+    return (
+        f'{{"timestamp":{{"sec":{s},"nsec":{ns}}},"frame_id":"{frame_id}","pose":{{"position":'
+        f'{{"x":{float(x)!r},"y":{float(y)!r},"z":0.0}},"orientation":{{"x":0.0,"y":0.0,'
+        f'"z":{math.sin(half)!r},"w":{math.cos(half)!r}}}}}}}'
+    ).encode()
 
 
 def poses_in_frame(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> dict[str, Any]:

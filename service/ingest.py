@@ -81,12 +81,12 @@ class Ingest:
 
     def _on_sample(self, sample: Any) -> None:
         try:
-            self.handle(str(sample.key_expr), sample.payload.to_bytes(), time.time())
+            self.handle(str(sample.key_expr), sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - an exception here would only reach zenoh's thread
             log.exception("ingest: unexpected error on %s", sample.key_expr)
             self._count("internal_error")
 
-    def handle(self, key: str, payload: bytes, received_wall: float | None = None) -> bool:
+    def handle(self, key: str, payload: bytes) -> bool:
         """Validate and route one message; returns True when it was accepted into a session."""
         self._count("received")
         if not key.startswith(self._prefix):
@@ -128,7 +128,7 @@ class Ingest:
         except RuntimeError:  # manager closing
             self._count("closed")
             return False
-        return session.submit(kind, msg, received_wall)
+        return session.submit(kind, msg, payload)
 
     def _reject(self, robot_id: str, reason: str, text: str) -> None:
         session = self.manager.get(robot_id)

@@ -37,7 +37,7 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 
 from . import foxglove
-from .mcaplog import LogWriter
+from .mcaplog import TOPICS, LogWriter
 from .messages import (
     SCHEMA_NAMES,
     Control,
@@ -64,6 +64,7 @@ OUTPUT_TOPICS: dict[str, str] = {
 }
 
 InputMessage = RunConfig | Control | Observations | GroundTruth | TrueMap
+_INPUT_TOPIC: dict[type, str] = {v: k for k, v in TOPICS.items()}
 
 
 class RecorderError(RuntimeError):
@@ -107,6 +108,8 @@ class Recorder:
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
         self._file: IO[bytes] = open(self.path, "xb")
         self._writer = LogWriter(self._file, chunk_size=chunk_size)
+        for model, topic in _INPUT_TOPIC.items():
+            self._writer.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
         for topic, name in OUTPUT_TOPICS.items():
             data = foxglove.schema_bytes(name) if name.startswith("foxglove.") else schema_bytes(
                 PoseEstimate if topic == "/slam/estimate" else MapEstimate
@@ -123,13 +126,16 @@ class Recorder:
         self._thread.start()
 
     # -- producers ----------------------------------------------------------------
-    def write_input(self, msg: InputMessage) -> None:
-        """Record an accepted input message on its log topic."""
-        self._put(("in", msg))
+    def write_input(self, msg: InputMessage, raw: bytes | None = None) -> None:
+        """Record an accepted input message on its log topic (``raw``: its validated JSON as received)."""
+        self._put(("in", msg, raw))
 
-    def write_estimate(self, pose: PoseEstimate) -> None:
-        """Record ``/slam/estimate`` and the Foxglove ``/slam/pose`` of one update."""
-        self._put(("pose", pose))
+    def write_estimate(
+        self, stamp_ns: int, data: bytes, x: float, y: float, theta: float, *, foxglove_pose: bool = True
+    ) -> None:
+        """Record ``/slam/estimate`` (``data``: a PoseEstimate's JSON) and, with ``foxglove_pose``,
+        the Foxglove ``/slam/pose`` of one update."""
+        self._put(("pose", stamp_ns, data, x, y, theta, foxglove_pose))
 
     def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
         """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``."""
@@ -200,13 +206,20 @@ class Recorder:
         w = self._writer
         kind = item[0]
         if kind == "in":
-            w.write(item[1])
+            msg, raw = item[1], item[2]
+            topic = _INPUT_TOPIC.get(type(msg))
+            if raw is None or topic is None or topic == "/config":
+                w.write(msg)
+            else:
+                w.write_raw(topic, msg.stamp_ns, raw)
             self.written += 1
         elif kind == "pose":
-            p: PoseEstimate = item[1]
-            w.write_raw("/slam/estimate", p.stamp_ns, p.to_json())
-            w.write_raw("/slam/pose", p.stamp_ns, _dumps(foxglove.pose_in_frame(p.stamp_ns, p.x, p.y, p.theta)))
-            self.written += 2
+            _k, stamp, data, x, y, th, fox = item
+            w.write_raw("/slam/estimate", stamp, data)
+            self.written += 1
+            if fox:
+                w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
+                self.written += 1
         elif kind == "map":
             m: MapEstimate = item[1]
             w.write_raw("/slam/map", m.stamp_ns, m.to_json())

@@ -80,6 +80,7 @@ _RANK = {"control": 0, "observations": 1}
 _STOP = object()
 _WAKE = object()
 _RECENT_SEQS = 4096
+_BATCH = 64
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,7 @@ class SessionOptions:
     max_dt_s: float = 1.0
     time_jump_back_s: float = 1.0
     map_period_s: float = 0.5
+    foxglove_pose_period_s: float = 0.05
     record: bool = True
     flush_period_s: float = 1.0
     nis_window: int = 20
@@ -212,7 +214,15 @@ class RobotSession:
         self._reset_stream_state()
 
         # outputs
-        self._last_pose: PoseEstimate | None = None
+        self._last_pose_json: bytes | None = None
+        self._last_pose_stamp: int | None = None
+        self._pose_cache: tuple[bytes, PoseEstimate] | None = None
+        self._state = "tracking"
+        self._cov_json = "null"
+        self._cov_stamp_json = "null"
+        self._nonfinite = False
+        self._fox_stamp = -(1 << 62)
+        self._fox_period_ns = int(options.foxglove_pose_period_s * 1e9)
         self._estimate: Estimate | None = None
         self._estimate_index = -1
         self._estimate_stamp: int | None = None
@@ -280,8 +290,11 @@ class RobotSession:
                 pass
 
     # ------------------------------------------------------------------ producers
-    def submit(self, kind: str, msg: Any, received_wall: float | None = None) -> bool:
-        """Queue one validated input (never blocks). False when the queue is full or the session closed."""
+    def submit(self, kind: str, msg: Any, raw: bytes | None = None) -> bool:
+        """Queue one validated input (never blocks). False when the queue is full or the session closed.
+
+        ``raw`` is the message's JSON as received (recorded as is; re-encoded when None).
+        """
         if kind not in INPUT_KINDS:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
         if kind == "control" and len(msg.u) != self._k:
@@ -298,7 +311,7 @@ class RobotSession:
                 self._dropped["session_closed"] += 1
                 return False
         try:
-            self._queue.put_nowait(("msg", kind, msg, received_wall))
+            self._queue.put_nowait(("msg", kind, msg, raw))
             return True
         except queue.Full:
             with self._lock:
@@ -365,7 +378,15 @@ class RobotSession:
     def pose(self) -> PoseEstimate | None:
         """The latest pose (None before the first processed input)."""
         with self._lock:
-            return self._last_pose
+            return self._pose_locked()
+
+    def _pose_locked(self) -> PoseEstimate | None:
+        data = self._last_pose_json
+        if data is None:
+            return None
+        if self._pose_cache is None or self._pose_cache[0] is not data:
+            self._pose_cache = (data, PoseEstimate.model_validate_json(data))
+        return self._pose_cache[1]
 
     def map(self) -> MapEstimate:
         """The map and full pose estimate, fresh."""
@@ -376,7 +397,7 @@ class RobotSession:
         """Status, pose and map at one instant."""
         with self._lock:
             m = self._fresh_map()
-            return SessionState(status=self.status(), pose=self._last_pose, map=m)
+            return SessionState(status=self.status(), pose=self._pose_locked(), map=m)
 
     def trajectory(self) -> Trajectory:
         """The highest-weight particle's path (per observation epoch) and the causal mean poses."""
@@ -506,35 +527,42 @@ class RobotSession:
 
     def _run(self) -> None:
         opts = self.options
+        get, get_nowait = self._queue.get, self._queue.get_nowait
         try:
             while True:
-                timeout = self._next_timeout()
                 try:
-                    item = self._queue.get(timeout=timeout)
+                    batch = [get(timeout=self._next_timeout())]
                 except queue.Empty:
-                    item = None
+                    batch = []
+                while len(batch) < _BATCH:
+                    try:
+                        batch.append(get_nowait())
+                    except queue.Empty:
+                        break
                 if self._commands:
                     self._run_commands()
                 if self._closing.is_set():
                     break
-                if item is _STOP:
-                    with self._lock:
-                        self._busy = True
-                        while self._heap:
-                            self._release_one()
-                        self._busy = False
-                    break
-                if item is not None and item is not _WAKE:
-                    with self._lock:
-                        self._busy = True
-                        try:
-                            self._accept(item[1], item[2])
-                        finally:
-                            self._busy = False
+                stop = False
                 with self._lock:
                     self._busy = True
-                    self._release_ready()
-                    self._busy = False
+                    try:
+                        for item in batch:
+                            if item is _STOP:
+                                stop = True
+                                break
+                            if item is not _WAKE:
+                                self._accept(item[1], item[2], item[3])
+                                self._release_ready()
+                        if stop:
+                            while self._heap:
+                                self._release_one()
+                        else:
+                            self._release_ready()
+                    finally:
+                        self._busy = False
+                if stop:
+                    break
                 now = time.monotonic()
                 if now >= self._next_map and self._update_index != self._map_index:
                     with self._lock:
@@ -588,15 +616,16 @@ class RobotSession:
         self._estimate_index = -1
         self._update_index += 1
         p = self._est.mean_pose()
-        stamp = self._last_pose.stamp_ns if self._last_pose is not None else self.config.start_stamp_ns
+        self._cov_json, self._cov_stamp_json, self._nonfinite = "null", "null", False
+        stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
         self._emit_pose(stamp, "reset", None, p)
         log.info("robot %s: reset to %s", self.robot_id, "initial pose" if pose is None else pose)
 
     # -- acceptance and ordering
-    def _accept(self, kind: str, msg: Any) -> None:
+    def _accept(self, kind: str, msg: Any, raw: bytes | None) -> None:
         if kind == "truth_map":
             if self._recorder is not None:
-                self._recorder.write_input(msg)
+                self._recorder.write_input(msg, raw)
             return
         seq = int(msg.seq)
         if self._is_duplicate(kind, seq):
@@ -609,7 +638,7 @@ class RobotSession:
             self._truth += 1
             self._last_truth_stamp = stamp if self._last_truth_stamp is None else max(stamp, self._last_truth_stamp)
             if self._recorder is not None:
-                self._recorder.write_input(msg)
+                self._recorder.write_input(msg, raw)
             return
         if self._reject_old(kind, stamp, seq):
             return
@@ -617,7 +646,7 @@ class RobotSession:
             self._last_control_stamp_seen = stamp if self._last_control_stamp_seen is None else max(self._last_control_stamp_seen, stamp)
         else:
             self._last_obs_stamp_seen = stamp if self._last_obs_stamp_seen is None else max(self._last_obs_stamp_seen, stamp)
-        entry = [stamp, _RANK[kind], seq, self._counter, time.monotonic(), kind, msg, True]
+        entry = [stamp, _RANK[kind], seq, self._counter, time.monotonic(), kind, msg, True, raw]
         self._counter += 1
         heapq.heappush(self._heap, entry)
         self._arrivals.append(entry)
@@ -684,7 +713,7 @@ class RobotSession:
     def _release_one(self) -> None:
         entry = heapq.heappop(self._heap)
         entry[7] = False
-        stamp, _rank, seq, _c, _t, kind, msg, _alive = entry
+        stamp, _rank, seq, _c, _t, kind, msg, _alive, raw = entry
         while self._arrivals and not self._arrivals[0][7]:
             self._arrivals.popleft()
         if self._reject_old(kind, stamp, seq):
@@ -694,10 +723,10 @@ class RobotSession:
             self._gaps[kind] += seq - prev - 1
         if prev is None or seq > prev:
             self._released_seq[kind] = seq
-        self._process(kind, msg)
+        self._process(kind, msg, raw)
 
     # -- estimation
-    def _process(self, kind: str, msg: Control | Observations) -> None:
+    def _process(self, kind: str, msg: Control | Observations, raw: bytes | None = None) -> None:
         stamp = int(msg.stamp_ns)
         try:
             if kind == "control":
@@ -735,7 +764,7 @@ class RobotSession:
         self._last_processed_kind = kind
         self._last_processed_wall = time.monotonic()
         if self._recorder is not None:
-            self._recorder.write_input(msg)
+            self._recorder.write_input(msg, raw)
         self._update_index += 1
         self._emit_pose(stamp, kind, int(msg.seq), self._est.mean_pose())
 
@@ -753,6 +782,8 @@ class RobotSession:
             self._epochs_unassociated += 1
 
     def _tracking_state(self) -> tuple[str, str, float | None, float | None]:
+        if self._nonfinite:
+            return "lost", "the estimator produced a non-finite pose; reset the session", None, None
         total = sum(s for s, _ in self._nis)
         q = sum(n for _, n in self._nis)
         mean = total / q if q else None
@@ -779,27 +810,24 @@ class RobotSession:
 
     # -- outputs
     def _emit_pose(self, stamp: int, trigger: str, seq: int | None, p: np.ndarray) -> None:
-        x, y, th = float(p[0]), float(p[1]), float(p[2])
-        cov = None
-        if self._estimate is not None:
-            cov = [float(v) for v in np.asarray(self._estimate.pose_cov).reshape(9)]
-        state = self._tracking_state()[0] if (self._update_index & 7) == 0 or self._last_pose is None else self._last_pose.state
-        pe = PoseEstimate(
-            robot_id=self.robot_id,
-            stamp_ns=stamp,
-            update_index=self._update_index,
-            trigger=trigger,  # type: ignore[arg-type]
-            trigger_seq=seq,
-            x=x,
-            y=y,
-            theta=th,
-            covariance=cov,
-            covariance_stamp_ns=self._estimate_stamp if cov is not None else None,
-            state=state,  # type: ignore[arg-type]
-            controls_processed=self._controls,
-            observations_processed=self._epochs,
-        )
-        self._last_pose = pe
+        x, y, th = p.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+            self._nonfinite = True
+            self._rlog.warning(f"nonfinite:{self.robot_id}", "robot %s: estimator produced a non-finite pose", self.robot_id)
+            return
+        if (self._update_index & 7) == 0 or self._last_pose_json is None:
+            self._state = self._tracking_state()[0]
+        # Hand-built JSON of PoseEstimate (same fields and order as the model; the session's
+        # robot id matches [A-Za-z0-9_-]); tests check it validates as PoseEstimate.
+        data = (
+            f'{{"robot_id":"{self.robot_id}","stamp_ns":{stamp},"update_index":{self._update_index},'
+            f'"trigger":"{trigger}","trigger_seq":{"null" if seq is None else seq},'
+            f'"x":{x!r},"y":{y!r},"theta":{th!r},"covariance":{self._cov_json},'
+            f'"covariance_stamp_ns":{self._cov_stamp_json},"state":"{self._state}",'
+            f'"controls_processed":{self._controls},"observations_processed":{self._epochs}}}'
+        ).encode()
+        self._last_pose_json = data
+        self._last_pose_stamp = stamp
         if len(self._hist_t) >= self.options.mean_history_max:
             half = len(self._hist_t) // 2
             for arr in (self._hist_t, self._hist_x, self._hist_y, self._hist_th):
@@ -810,11 +838,14 @@ class RobotSession:
         self._hist_y.append(y)
         self._hist_th.append(th)
         if self._recorder is not None:
-            self._recorder.write_estimate(pe)
+            fox = trigger != "control" or stamp - self._fox_stamp >= self._fox_period_ns
+            if fox:
+                self._fox_stamp = stamp
+            self._recorder.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
         pub = self._pub_pose
         if pub is not None:
             try:
-                pub.put(pe.to_json())
+                pub.put(data)
             except Exception:  # noqa: BLE001 - zenoh session closing
                 self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
 
@@ -822,7 +853,11 @@ class RobotSession:
         if self._estimate is None or self._estimate_index != self._update_index:
             self._estimate = self._est.estimate()
             self._estimate_index = self._update_index
-            self._estimate_stamp = self._last_pose.stamp_ns if self._last_pose is not None else self.config.start_stamp_ns
+            self._estimate_stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
+            cov = np.asarray(self._estimate.pose_cov, dtype=np.float64).reshape(9)
+            if np.all(np.isfinite(cov)):
+                self._cov_json = "[" + ",".join(repr(v) for v in cov.tolist()) + "]"
+                self._cov_stamp_json = str(self._estimate_stamp)
         return self._estimate
 
     def _fresh_map(self) -> MapEstimate:
