@@ -223,6 +223,11 @@ class ParticleEstimator(Estimator):
             raise ValueError("association='known' but the observations carry no ids")
         return has or (a == "known")
 
+    @property
+    def last_nis(self) -> Array:
+        """NIS of the known-landmark innovations of the last update (highest-weight particle)."""
+        return self._last_nis
+
     def mean_pose(self) -> Array:
         return pc.mean_pose(self.ps)
 

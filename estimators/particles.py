@@ -233,7 +233,7 @@ def logsumexp(a: Array) -> float:
 
 
 def normalise(ps: ParticleSet) -> None:
-    """Normalise the log weights in place with log-sum-exp (all -inf or NaN -> uniform, logged)."""
+    """Normalise the log weights in place with log-sum-exp (NaN/+inf count as zero weight; all zero -> uniform)."""
     lw = ps.log_weights
     bad = ~np.isfinite(lw) & ~(lw == -np.inf)
     if bad.any():
