@@ -59,7 +59,8 @@ CHANNELS: dict[str, tuple[str, type]] = {
 class Ingest:
     """Subscribe to ``sofastslam/robots/**`` and route validated messages to ``manager``.
 
-    Use as a context manager or call :meth:`close` (undeclares the subscriber).
+    Use as a context manager or call :meth:`close` (undeclares the subscriber). With
+    ``zenoh_session`` None nothing is subscribed and :meth:`handle` is the only input.
     """
 
     def __init__(self, zenoh_session: Any, manager: SessionManager, *, key_prefix: str = KEY_PREFIX) -> None:
@@ -68,7 +69,9 @@ class Ingest:
         self._rlog = RateLimitedLog(log)
         self._stats: Counter[str] = Counter()
         self._lock = threading.Lock()
-        self._sub = zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
+        self._sub = (
+            None if zenoh_session is None else zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
+        )
 
     def stats(self) -> dict[str, int]:
         """Counters of messages that could not be attributed to a robot, and totals."""

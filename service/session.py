@@ -632,15 +632,15 @@ class RobotSession:
             self._dropped["duplicate"] += 1
             self._rlog.warning(f"duplicate:{self.robot_id}", "robot %s: duplicate %s seq %d dropped", self.robot_id, kind, seq)
             return
-        self._remember(kind, seq)
         stamp = int(msg.stamp_ns)
+        if kind != "truth" and self._reject_old(kind, stamp, seq):
+            return
+        self._remember(kind, seq)
         if kind == "truth":
             self._truth += 1
             self._last_truth_stamp = stamp if self._last_truth_stamp is None else max(stamp, self._last_truth_stamp)
             if self._recorder is not None:
                 self._recorder.write_input(msg, raw)
-            return
-        if self._reject_old(kind, stamp, seq):
             return
         if kind == "control":
             self._last_control_stamp_seen = stamp if self._last_control_stamp_seen is None else max(self._last_control_stamp_seen, stamp)
@@ -652,10 +652,8 @@ class RobotSession:
         self._arrivals.append(entry)
 
     def _is_duplicate(self, kind: str, seq: int) -> bool:
-        if seq in self._seen[kind]:
-            return True
-        top = self._max_seq[kind]
-        return top is not None and seq <= top - _RECENT_SEQS
+        # The last _RECENT_SEQS seqs per channel; an older duplicate also has an old stamp (late).
+        return seq in self._seen[kind]
 
     def _remember(self, kind: str, seq: int) -> None:
         self._seen[kind].add(seq)
