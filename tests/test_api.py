@@ -4,8 +4,6 @@ persistence across an app restart, auth, robot routes on a live session."""
 from __future__ import annotations
 
 import io
-import json
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
