@@ -169,3 +169,17 @@ def test_initial_guess_shape_is_checked() -> None:
     truth = seq.truth_poses
     res = smooth(seq, initial_poses=truth)  # (N, 3): the initial pose is prepended
     assert res.poses.shape[0] == res.keyframe_control_index.shape[0]
+
+
+@pytest.mark.slow
+def test_final_pose_nees_on_the_papers_scenario_over_40_seeds() -> None:
+    """One loop of the paper's scenario, 40 seeds: the batch smoother's final-pose NEES mean in its 95 % band."""
+    from clients.simulator import SimConfig, simulate
+
+    nees = []
+    for seed in range(40):
+        _, seq = simulate(SimConfig(seed=seed, loops=1))
+        res = smooth(seq, pose_cov_count=0)
+        nees.append(float(M.nees_pose(res.poses[-1], seq.truth_poses[-1], res.final_pose_cov)))
+    lo, hi = M.chi2_band(3, len(nees))
+    assert lo < np.mean(nees) < hi, (np.mean(nees), lo, hi)
