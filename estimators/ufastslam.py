@@ -295,6 +295,10 @@ class UFastSLAM(ParticleEstimator):
     # -- prediction -------------------------------------------------------------------------
 
     def predict(self, control: Array, dt: float) -> None:
+        """Unscented time update of every particle (Kim et al. sec. III-A); ``dt <= 0`` is a no-op
+        except for the ``odometry`` model, whose increments do not depend on ``dt``."""
+        if dt <= 0.0 and self.config.motion_model != "odometry":
+            return
         u = np.ascontiguousarray(control, dtype=np.float64).reshape(self._k)
         ps = self.ps
         w = self._w_pred
@@ -319,14 +323,22 @@ class UFastSLAM(ParticleEstimator):
         return kind, slot, False
 
     def update(self, z: Array, ids: IntArray | None) -> None:
+        """One observation epoch: association, unscented proposal and weight, pose sample, landmark
+        updates and initialisation, normalisation and (at epochs with known landmarks) resampling."""
         zz = np.ascontiguousarray(z, dtype=np.float64).reshape(-1, 2)
         ps = self.ps
         cfg = self.config
         if zz.shape[0] == 0:
             self._last_nis = np.zeros(0)
+            if cfg.prune_misses > 0:
+                e = np.zeros((ps.m, 0), dtype=np.int8)
+                da.update_misses(ps, e, e.astype(np.int64), cfg.max_range_m, cfg.fov_rad, cfg.prune_misses, cfg.prune_max_count)
             pc.record_history(ps)
             return
         kind, slot, known_ids = self._associate(zz, ids)
+        full = (kind == da.NEW) & (ps.n_lm[:, None] >= cfg.max_landmarks)
+        if full.any():
+            kind[full] = da.OUTLIER
         known_slots = np.ascontiguousarray(np.where(kind == da.KNOWN, slot, -1), dtype=np.int64)
         any_known = bool((kind == da.KNOWN).any())
         normals = self.rng.standard_normal((ps.m, 3))
