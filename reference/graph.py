@@ -25,7 +25,7 @@ from estimators.sequence import Sequence
 from .errors import ReferenceInputError
 from .keyframes import Keyframes, preintegrate
 
-__all__ = ["GraphData", "prepare", "X", "L", "pose2", "pose_array", "GraphBuilder"]
+__all__ = ["GraphData", "prepare", "X", "L", "pose2", "pose_array", "first_sightings", "GraphBuilder"]
 
 MAX_LANDMARK_ID = 2**56 - 1  # gtsam.Symbol index limit
 
