@@ -58,6 +58,10 @@ __all__ = [
     "ScoreRun",
     "run_all",
     "run_filter",
+    "run_filter_with_moments",
+    "run_and_score",
+    "estimator_rng",
+    "FilterRun",
     "filter_association",
     "build_report",
     "truth_at",
@@ -111,23 +115,31 @@ def _scaled(progress: Progress | None, lo: float, hi: float) -> Progress | None:
     return inner
 
 
-def run_all(
-    seq: Sequence,
-    estimator: str = "sofastslam",
-    particles: int = 100,
-    seed: int = 0,
-    progress: Progress | None = None,
-    smoother_options: dict[str, Any] | None = None,
-) -> ScoreRun:
-    """Run the estimator (seeded ``default_rng(seed)``), then the batch smoother and the iSAM2 pass."""
-    config = FilterConfig.from_sequence(seq, particles=particles)
-    est = make_estimator(estimator, config, np.random.default_rng(seed))
+def estimator_rng(seed: int) -> np.random.Generator:
+    """The seeding convention of ``score`` (and ``run``): ``numpy.random.default_rng(seed)``."""
+    return np.random.default_rng(int(seed))
+
+
+@dataclass(frozen=True)
+class FilterRun:
+    """A filter run plus the weighted particle pose mean/covariance after each epoch (for the NEES)."""
+
+    run: RunResult
+    epoch_pose_means: Array  # (E, 3)
+    epoch_pose_covs: Array  # (E, 3, 3)
+    wall_time_s: float  # the run's wall time less the time spent collecting the moments and reporting progress
+
+
+def run_filter_with_moments(
+    seq: Sequence, estimator: str, particles: int, seed: int, progress: Progress | None = None
+) -> FilterRun:
+    """Run ``estimator`` (``FilterConfig.from_sequence``, :func:`estimator_rng`) and record the pose moments per epoch."""
+    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), estimator_rng(seed))
     n_e = seq.n_epochs
     covs = np.full((n_e, 3, 3), np.nan)
     means = np.full((n_e, 3), np.nan)
     spent = [0.0]
     every = max(1, n_e // 100)
-    p_filter = _scaled(progress, 0.0, 0.5)
 
     def on_epoch(e: int, estimator_: Estimator) -> None:
         t0 = time.perf_counter()
@@ -136,14 +148,51 @@ def run_all(
         else:
             snap = estimator_.estimate()
             means[e], covs[e] = snap.pose, snap.pose_cov
-        if p_filter is not None and (e % every == 0 or e == n_e - 1):
-            p_filter((e + 1) / max(n_e, 1), f"{estimator}: epoch {e + 1}/{n_e}")
+        if progress is not None and (e % every == 0 or e == n_e - 1):
+            progress((e + 1) / max(n_e, 1), f"{estimator}: epoch {e + 1}/{n_e}")
         spent[0] += time.perf_counter() - t0
 
+    run = run_sequence(est, seq, on_epoch=on_epoch)
+    return FilterRun(run, means, covs, max(run.wall_time_s - spent[0], 0.0))
+
+
+def run_and_score(seq: Sequence, estimator: str, particles: int, seed: int) -> dict[str, Any]:
+    """The filter's numbers of a score without the references (issue 6): ``position_rmse_m``,
+    ``final_position_error_m``, ``heading_rmse_rad``, ``nees_pose_mean``, ``wall_time_s``, ``n_controls``, ``n_epochs``.
+
+    Raises ``ValueError`` when the sequence has no truth poses.
+    """
+    fr = run_filter_with_moments(seq, estimator, particles, seed)
+    v = _vs_truth(
+        seq, fr.run.mean_poses, truth_at(seq, seq.control_stamps_ns),
+        _mean_nees(fr.epoch_pose_means, truth_at(seq, seq.epoch_stamps_ns), fr.epoch_pose_covs), None,
+    )
+    if v is None:
+        raise ValueError("the sequence has no truth pose within 10 ms of any control stamp; expected ground truth")
+    return {
+        "position_rmse_m": v["position_rmse_m"],
+        "final_position_error_m": v["final_position_error_m"],
+        "heading_rmse_rad": v["heading_rmse_rad"],
+        "nees_pose_mean": v["nees_pose_mean"],
+        "wall_time_s": fr.wall_time_s,
+        "n_controls": seq.n_controls,
+        "n_epochs": seq.n_epochs,
+    }
+
+
+def run_all(
+    seq: Sequence,
+    estimator: str = "sofastslam",
+    particles: int = 100,
+    seed: int = 0,
+    progress: Progress | None = None,
+    smoother_options: dict[str, Any] | None = None,
+) -> ScoreRun:
+    """Run the estimator (:func:`run_filter_with_moments`), then the batch smoother and the iSAM2 pass."""
     if progress is not None:
         progress(0.0, f"running {estimator} with {particles} particles (seed {seed})")
-    run = run_sequence(est, seq, on_epoch=on_epoch)
-    filter_wall = max(run.wall_time_s - spent[0], 0.0)
+    fr = run_filter_with_moments(seq, estimator, particles, seed, _scaled(progress, 0.0, 0.5))
+    run, means, covs, filter_wall = fr.run, fr.epoch_pose_means, fr.epoch_pose_covs, fr.wall_time_s
 
     association = filter_association(seq, run)
     opts = dict(smoother_options or {})
@@ -172,7 +221,7 @@ def filter_association(seq: Sequence, run: RunResult) -> NDArray[np.int64] | Non
 
 def run_filter(seq: Sequence, estimator: str, particles: int, seed: int) -> RunResult:
     """Run ``estimator`` over ``seq`` exactly as :func:`run_all` does (same config and seeding)."""
-    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), np.random.default_rng(seed))
+    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), estimator_rng(seed))
     return run_sequence(est, seq)
 
 

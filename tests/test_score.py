@@ -17,7 +17,7 @@ from reference import metrics as M
 from reference.smoother import smooth
 from reference.tum import read_tum
 from service.mcaplog import write_sequence
-from service.scoring import reference_position_rmse, score_log, score_sequence
+from service.scoring import reference_position_rmse, run_and_score, score_log, score_sequence
 
 TRUTH_KEYS = {"position_rmse_m", "heading_rmse_rad", "final_position_error_m", "landmark_rmse_m", "nees_pose_mean"}
 
@@ -62,6 +62,9 @@ def test_score_log_report_agrees_with_a_plain_run(one_loop_log, tmp_path) -> Non
     assert report["filter_vs_truth"]["position_rmse_m"] == pytest.approx(rmse, rel=1e-12)
     assert report["filter_vs_truth"]["final_position_error_m"] == pytest.approx(final, rel=1e-12)
     assert report["timing"]["log_duration_s"] == pytest.approx(seq.duration_s())
+    light = run_and_score(seq, "fastslam2", 20, 3)  # the filter part alone gives the same numbers
+    for key in ("position_rmse_m", "final_position_error_m", "heading_rmse_rad", "nees_pose_mean"):
+        assert light[key] == report["filter_vs_truth"][key], key
     fin = run.final
     ids = np.intersect1d(fin.landmark_ids, seq.true_landmark_ids)
     lm = M.landmark_errors(fin.landmark_ids, fin.landmarks, seq.true_landmark_ids, seq.true_landmarks)
