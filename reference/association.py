@@ -65,7 +65,11 @@ def associate_to_map(
     gz[:, 1, 1] = r * np.cos(a)
     rz = np.diag([seq.sigma_range_m**2, seq.sigma_bearing_rad**2])
     obs_cov = gz @ rz @ np.swapaxes(gz, -1, -2)
-    d2 = quadratic_form(m_z[:, None, :] - lm[None, :, :], obs_cov[:, None] + lc[None, :])  # (Q, L)
+    d2 = np.empty((m_z.shape[0], lm.shape[0]))  # (Q, L), in chunks to bound the temporaries on large maps
+    step = max(1, 2_000_000 // max(lm.shape[0], 1))
+    for a0 in range(0, m_z.shape[0], step):
+        sl = slice(a0, a0 + step)
+        d2[sl] = quadratic_form(m_z[sl, None, :] - lm[None, :, :], obs_cov[sl, None] + lc[None, :])
     rows = np.flatnonzero(have)
     epochs = obs_epoch[rows]
     for e in np.unique(epochs):
