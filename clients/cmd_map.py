@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
         )
         print(f"{'id':>6} {'x [m]':>10} {'y [m]':>10} {'sx [m]':>8} {'sy [m]':>8}")
         for lm in m.landmarks:
-            sx, sy = (math.sqrt(max(lm.covariance[i][i], 0.0)) for i in range(2))
+            sx, sy = (math.sqrt(max(lm.covariance[3 * i], 0.0)) for i in range(2))  # row-major 2x2: [0], [3]
             print(f"{lm.id:>6} {lm.x:>10.3f} {lm.y:>10.3f} {sx:>8.3f} {sy:>8.3f}")
         return 0
 

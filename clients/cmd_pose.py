@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
             f"controls={pose.controls_processed} observations={pose.observations_processed}"
         )
         if pose.covariance is not None:
-            sx, sy, st = (math.sqrt(max(pose.covariance[i][i], 0.0)) for i in range(3))
+            sx, sy, st = (math.sqrt(max(pose.covariance[4 * i], 0.0)) for i in range(3))  # row-major 3x3
             print(f"  1-sigma: x {sx:.3f} m, y {sy:.3f} m, theta {math.degrees(st):.2f} deg")
         return 0
 

@@ -6,6 +6,7 @@ Every wait is bounded; the service is killed in ``finally`` if anything goes wro
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -23,6 +24,7 @@ from clients.publish import open_client_session, publish_messages
 from clients.simulator import SimConfig, simulate
 from estimators.base import FilterConfig, make_estimator
 from estimators.runner import run_sequence
+from service.messages import PoseEstimate
 from service.mcaplog import messages_from_sequence, read_log, read_sequence, write_sequence
 from service.zenoh_config import free_endpoint, free_port
 from service_helpers import wait_for
@@ -33,6 +35,7 @@ START_TIMEOUT_S = 60.0
 PROCESS_TIMEOUT_S = 180.0
 EVALUATION_TIMEOUT_S = 420.0
 STOP_TIMEOUT_S = 60.0
+CLI_RUN = {"capture_output": True, "text": True, "timeout": 60.0}
 
 
 def _tail(path: Path, n: int = 4000) -> str:
@@ -127,26 +130,43 @@ def test_serve_end_to_end(service, tmp_path: Path) -> None:
         assert lg.truth == published.truth and lg.true_map == published.true_map
         assert lg.topic_counts.get("/slam/estimate", 0) >= n_controls
 
-        # evaluate it: a succeeded job whose report carries the GTSAM comparison
-        job = c.submit_evaluation(rec)
-        assert job.status == "queued" and job.options == {
+        # the CLI against the live service
+        cli = [sys.executable, "-m", "clients.cli"]
+        out = subprocess.run([*cli, "pose", "--robot", ROBOT, "--url", url, "--json"], **CLI_RUN)
+        assert out.returncode == 0, out.stderr
+        assert PoseEstimate.model_validate_json(out.stdout) == c.pose(ROBOT)
+        out = subprocess.run([*cli, "pose", "--robot", ROBOT, "--url", url], **CLI_RUN)
+        assert out.returncode == 0 and out.stdout.startswith(f"{ROBOT}: x=") and "1-sigma" in out.stdout, out.stderr
+        out = subprocess.run([*cli, "map", "--robot", ROBOT, "--url", url], **CLI_RUN)
+        assert out.returncode == 0 and f"{ROBOT}: {len(c.map(ROBOT).landmarks)} landmarks" in out.stdout, out.stderr
+        out = subprocess.run([*cli, "status", "--url", url], **CLI_RUN)
+        assert out.returncode == 0 and out.stdout.startswith(ROBOT), out.stderr
+        out = subprocess.run([*cli, "status", "--robot", "nobody", "--url", url], **CLI_RUN)
+        assert out.returncode == 1 and "unknown" in out.stderr and "HTTP 404" in out.stderr
+
+        # evaluate the recording with `sofastslam evaluate`: a succeeded job whose report carries the GTSAM comparison
+        out = subprocess.run(
+            [*cli, "evaluate", str(rec), "--url", url, "--out", str(tmp_path / "eval")],
+            capture_output=True, text=True, timeout=EVALUATION_TIMEOUT_S,
+        )  # fmt: skip
+        assert out.returncode == 0, f"{out.stderr[-3000:]}\n{_tail(log_path)}"
+        assert "running" in out.stderr and "succeeded" in out.stderr  # the followed progress
+        report = json.loads(out.stdout)
+        assert json.loads((tmp_path / "eval" / "report.json").read_text()) == report
+        (job,) = c._get("/v1/evaluations").json()["evaluations"]
+        assert job["status"] == "succeeded" and job["options"] == {
             "estimator": run_config.estimator,
             "particles": run_config.particles,
             "seed": SEED,
         }
-        seen: list[str] = []
-        final = c.wait_evaluation(job.id, timeout_s=EVALUATION_TIMEOUT_S, on_progress=lambda e: seen.append(e.status))
-        assert final.status == "succeeded", f"{final.error}\n{_tail(log_path)}"
-        assert "running" in seen
-        report = c.report(job.id)
         for key in ("filter_vs_reference", "reference_vs_truth", "causal_reference_vs_truth", "smoother"):
             assert key in report, key
         assert report["smoother"]["keyframes"] > 0 and report["filter_vs_reference"]["path_rmse_m"] is not None
         offline_err_after_last_control = float(np.hypot(*(offline.mean_poses[-1, :2] - truth_final[:2])))
         assert report["filter_vs_truth"]["final_position_error_m"] == pytest.approx(offline_err_after_last_control, abs=1e-6)
         assert report["seed"] == SEED and report["particles"] == run_config.particles
-        for name, link in final.links.plots.items():
-            assert c.download_plot(job.id, name, tmp_path / name).stat().st_size > 0, link
+        for name in job["links"]["plots"]:
+            assert (tmp_path / "eval" / name).stat().st_size > 0, name
 
     # SIGTERM: a clean shutdown (uvicorn re-raises the signal after the lifespan cleanup)
     t0 = time.monotonic()
