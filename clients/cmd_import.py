@@ -30,6 +30,14 @@ def _floats(n: int, what: str):  # noqa: ANN202 - argparse type factory
     return parse
 
 
+def _pair(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two comma-separated landmark subjects A,B, got {text!r}") from None
+    return a, b
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
@@ -61,6 +69,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument("--control-noise", type=_floats(2, "v m/s, omega rad/s"), default=None, metavar="V,W", help="control noise std per control")
     m.add_argument("--duration", type=_positive, default=None, help="keep only the first seconds of the run")
+    m.add_argument(
+        "--swap-truth", type=_pair, action="append", default=[], metavar="A,B",
+        help="exchange the true positions of landmark subjects A and B (repeatable; Dataset 1: 11,17, see docs/results/real-data.md)",
+    )
     _common(m)
     m.set_defaults(func=run_mrclam)
 
@@ -119,6 +131,7 @@ def run_mrclam(args: argparse.Namespace) -> int:
         sigma_bearing_rad=args.sigma_bearing,
         control_noise=args.control_noise,
         duration_s=args.duration,
+        swap_truth=tuple(args.swap_truth),
     )
     return _finish(result, args, t0)
 

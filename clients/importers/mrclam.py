@@ -67,8 +67,8 @@ ROBOT_SUBJECTS = frozenset(range(1, 6))
 #: (docs/results/real-data.md, "noise defaults"): range and bearing residual spread of the
 #: camera detections, and the spread of the command-vs-smoothed-motion residual per control.
 DEFAULT_SIGMA_RANGE_M = 0.15
-DEFAULT_SIGMA_BEARING_RAD = 0.05
-DEFAULT_CONTROL_NOISE = (0.1, 0.5)  # (v [m/s], omega [rad/s]) per control (~67 Hz)
+DEFAULT_SIGMA_BEARING_RAD = 0.02
+DEFAULT_CONTROL_NOISE = (0.1, 0.3)  # (v [m/s], omega [rad/s]) per control (~67 Hz)
 
 #: Sensor limits from the README's measurement extent (ranges 1-8.4 m, bearings -0.59..+0.49 rad).
 MAX_RANGE_M = 8.5
@@ -191,12 +191,16 @@ def import_mrclam(
     control_noise: tuple[float, float] | None = None,
     duration_s: float | None = None,
     dataset_name: str | None = None,
+    swap_truth: tuple[tuple[int, int], ...] = (),
 ) -> ImportResult:
     """Import robot ``robot`` (1-5) of the MRCLAM dataset in ``directory``.
 
     ``estimate_noise_from_truth`` sets the noise from the data (:func:`estimate_noise`); it needs
     ``RobotN_Groundtruth.dat``. Explicit sigmas override both the defaults and the estimate.
     ``duration_s`` keeps only the first seconds of the run (controls, epochs and truth).
+    ``swap_truth``: pairs of landmark subjects whose true positions are exchanged in the true map
+    (Dataset 1: the smoother's map from each of robots 1, 2, 3, 5 fits the Vicon map to about 0.1 m
+    only with subjects 11 and 17 exchanged; see docs/results/real-data.md). Observations are untouched.
     """
     d = Path(directory)
     if robot not in ROBOT_SUBJECTS:
@@ -206,6 +210,13 @@ def import_mrclam(
     name = dataset_name or d.name
     barcodes = read_barcodes(d / "Barcodes.dat")
     lm_ids, lm_xy = _read_landmarks(d / "Landmark_Groundtruth.dat")
+    notes: list[str] = []
+    for a, b in swap_truth:
+        ia, ib = np.flatnonzero(lm_ids == a), np.flatnonzero(lm_ids == b)
+        if ia.size != 1 or ib.size != 1 or a == b:
+            raise ValueError(f"--swap-truth {a},{b}: expected two different landmark subjects of Landmark_Groundtruth.dat")
+        lm_xy[[ia[0], ib[0]]] = lm_xy[[ib[0], ia[0]]]
+        notes.append(f"true map: positions of landmark subjects {a} and {b} exchanged (--swap-truth)")
 
     odo = read_table(d / f"Robot{robot}_Odometry.dat", ("time[s]", "v[m/s]", "omega[rad/s]"))
     require_nondecreasing(odo)
@@ -344,7 +355,6 @@ def import_mrclam(
     }
     if gt is not None:
         read[f"{gt.path.name} rows"] = len(gt)
-    notes = []
     if gt is None:
         notes.append(
             f"no {gt_path.name}: no robot ground truth; the run starts at (0, 0, 0), so the estimate's frame "
