@@ -1,0 +1,293 @@
+"""``sofastslam bench-service``: throughput and latency of the live service over Zenoh on loopback.
+
+Starts the live side (``python -m service.ingest``: Zenoh ingest, sessions, recording; no
+HTTP) as a subprocess on a free loopback port, unless ``--zenoh-connect`` names a running
+service, and measures from this process (another process, so the service's GIL does not hide
+its own stalls):
+
+1. **one robot as fast as possible**: the simulated scenario published with ``--rate 0``;
+   messages/s ingested, wall time until the last message is processed, and the ratio to the
+   offline run of the same sequence (``estimators.runner.run_sequence``, compile excluded);
+2. **N robots at real time** (default 10): each streams its own seeded scenario for
+   ``--duration`` seconds at 1x; latency from each observation's ``put`` to the arrival of the
+   ``sofastslam/slam/<id>/pose`` message of that observation epoch (median, p99, max).
+
+Targets (issue 5): 10 robots at real time with p99 < 50 ms; one robot as fast as possible at
+>= 80 % of the offline speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench-service", help="benchmark the live service over Zenoh (throughput, latency)")
+    p.add_argument("--robots", type=int, default=10, help="robots streaming at once at real time (default %(default)s)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of data per robot in the real-time test (default %(default)s)")
+    p.add_argument("--particles", type=int, default=100, help="particles (default %(default)s)")
+    p.add_argument("--estimator", default="sofastslam", help="estimator (default %(default)s)")
+    p.add_argument("--loops", type=int, default=1, help="loops of the scenario in the fast test (default %(default)s)")
+    p.add_argument("--no-truth", action="store_true", help="do not stream the truth channels")
+    p.add_argument("--no-record", action="store_true", help="service does not record (default: records to a temp dir)")
+    p.add_argument("--skip-fast", action="store_true", help="skip the as-fast-as-possible test")
+    p.add_argument("--skip-realtime", action="store_true", help="skip the real-time multi-robot test")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
+                   help="benchmark a running service at ENDPOINT instead of starting one")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.set_defaults(func=run)
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+class _LatencyProbe:
+    """put time of each observation epoch -> arrival time of its pose (same process, perf_counter)."""
+
+    def __init__(self) -> None:
+        self.put: dict[tuple[str, int], float] = {}
+        self.got: dict[tuple[str, int], float] = {}
+        self._lock = threading.Lock()
+
+    def hook(self, robot_id: str) -> Any:
+        """An ``on_put`` hook for :func:`clients.publish.publish_messages` of ``robot_id``."""
+
+        def on_put(ch: str, msg: Any, t: float) -> None:
+            if ch == "observations":
+                with self._lock:
+                    self.put[(robot_id, int(msg.seq))] = t
+
+        return on_put
+
+    def on_pose(self, sample: Any) -> None:
+        t = time.perf_counter()
+        try:
+            d = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        if d.get("trigger") == "observations":
+            with self._lock:
+                self.got.setdefault((d["robot_id"], int(d["trigger_seq"])), t)
+
+    def latencies_ms(self, prefix: str) -> tuple[list[float], int]:
+        """Latencies of the robots whose id starts with ``prefix``, and the count without a pose."""
+        with self._lock:
+            keys = [k for k in self.put if k[0].startswith(prefix)]
+            return [(self.got[k] - self.put[k]) * 1e3 for k in keys if k in self.got], sum(k not in self.got for k in keys)
+
+
+def _start_service(data_dir: Path | None, endpoint: str, workdir: Path) -> subprocess.Popen:
+    ready = workdir / "ready"
+    cmd = [sys.executable, "-m", "service.ingest", "--zenoh-listen", endpoint, "--ready-file", str(ready)]
+    if data_dir is not None:
+        cmd += ["--data-dir", str(data_dir)]
+    logf = open(workdir / "service.log", "wb")
+    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=dict(os.environ))
+    logf.close()
+    deadline = time.monotonic() + 60.0
+    while not ready.exists():
+        if proc.poll() is not None:
+            raise RuntimeError(f"service exited with {proc.returncode}; see {workdir / 'service.log'}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError("service did not start within 60 s")
+        time.sleep(0.05)
+    return proc
+
+
+def _stop_service(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            log.error("service did not stop on SIGTERM within 30 s; killing it")
+            proc.kill()
+            proc.wait(10)
+
+
+def _messages(cfg: Any, seq: Any, robot_id: str, include_truth: bool, duration_s: float | None) -> list[Any]:
+    from service.mcaplog import messages_from_sequence
+
+    out = []
+    limit = None if duration_s is None else seq.start_stamp_ns + int(duration_s * 1e9)
+    for m in messages_from_sequence(cfg.model_copy(update={"robot_id": robot_id}), seq, include_truth=include_truth):
+        if limit is not None and getattr(m, "stamp_ns", 0) > limit:
+            continue
+        out.append(m)
+    return out
+
+
+def main(args: argparse.Namespace) -> dict[str, Any]:
+    from clients.publish import open_client_session, publish_messages
+    from clients.simulator import SimConfig, simulate
+    from estimators.base import make_estimator
+    from estimators.runner import run_sequence
+    from service.session import filter_config_for
+    from service.zenoh_config import free_endpoint
+
+    results: dict[str, Any] = {"estimator": args.estimator, "particles": args.particles, "truth": not args.no_truth}
+    with tempfile.TemporaryDirectory(prefix="sofastslam-bench-") as tmp:
+        work = Path(tmp)
+        proc = None
+        endpoint = args.zenoh_connect
+        if endpoint is None:
+            endpoint = free_endpoint()
+            proc = _start_service(None if args.no_record else work / "data", endpoint, work)
+        results["service"] = "external " + endpoint if proc is None else f"subprocess on {endpoint}"
+        try:
+            with open_client_session([endpoint]) as zs:
+                probe = _LatencyProbe()
+                sub = zs.declare_subscriber("sofastslam/slam/*/pose", probe.on_pose)
+                try:
+                    base_cfg, seq = simulate(SimConfig(seed=0, loops=args.loops))
+                    base_cfg = base_cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})
+                    # warm the service's kernels (numba cache) before timing
+                    publish_messages(zs, _messages(base_cfg, seq, "warmup", False, 3.0), rate=0, wait_timeout=120)
+                    if not args.skip_fast:
+                        results["fast"] = _bench_fast(zs, probe, base_cfg, seq, args, publish_messages,
+                                                      make_estimator, run_sequence, filter_config_for)
+                    if not args.skip_realtime and args.robots > 0:
+                        results["realtime"] = _bench_realtime(endpoint, probe, args, simulate, SimConfig,
+                                                              publish_messages, open_client_session)
+                finally:
+                    sub.undeclare()
+        finally:
+            if proc is not None:
+                _stop_service(proc)
+                results["service_exit_code"] = proc.returncode
+    return results
+
+
+def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argparse.Namespace,
+                publish_messages: Any, make_estimator: Any, run_sequence: Any, filter_config_for: Any) -> dict[str, Any]:
+    est = make_estimator(cfg.estimator, filter_config_for(cfg), np.random.default_rng(cfg.seed))
+    off = run_sequence(est, seq)
+    msgs = _messages(cfg, seq, "fast", not args.no_truth, None)
+    t0 = time.perf_counter()
+    res = publish_messages(zs, msgs, rate=0, wait_timeout=600, on_put=probe.hook("fast"))
+    wall = time.perf_counter() - t0
+    st = res.status
+    time.sleep(0.2)
+    lat, _missing = probe.latencies_ms("fast")
+    updates = seq.n_controls + seq.n_epochs
+    out = {
+        "messages": res.sent_data,
+        "controls": seq.n_controls,
+        "epochs": seq.n_epochs,
+        "live_wall_s": wall,
+        "live_messages_per_s": res.sent_data / wall,
+        "live_updates_per_s": updates / wall,
+        "offline_wall_s": off.wall_time_s,
+        "offline_updates_per_s": updates / off.wall_time_s,
+        "speed_ratio": off.wall_time_s / wall,
+        "processed": None if st is None else {"controls": st.controls_processed, "epochs": st.observations_processed,
+                                               "dropped": st.dropped, "rejected": st.rejected},
+        "latency_ms": _summary(lat),
+    }
+    return out
+
+
+def _summary(lat: list[float]) -> dict[str, float]:
+    if not lat:
+        return {"n": 0}
+    return {"n": len(lat), "median": statistics.median(lat), "p99": _percentile(lat, 99), "max": max(lat)}
+
+
+def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespace, simulate: Any, SimConfig: Any,
+                    publish_messages: Any, open_client_session: Any) -> dict[str, Any]:
+    n = args.robots
+    streams = []
+    for i in range(n):
+        cfg, seq = simulate(SimConfig(seed=10 + i, loops=1))
+        cfg = cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 100 + i})
+        streams.append(_messages(cfg, seq, f"rt{i:02d}", not args.no_truth, args.duration))
+    errors: list[BaseException] = []
+    sent = [0] * n
+    results: list[Any] = [None] * n
+
+    def go(i: int) -> None:
+        rid = f"rt{i:02d}"
+        try:
+            with open_client_session([endpoint]) as zs:
+                r = publish_messages(zs, streams[i], rate=1.0, wait_timeout=120, on_put=probe.hook(rid))
+                sent[i] = r.sent_data
+                results[i] = r.status
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=go, args=(i,), name=f"bench-rt{i}") for i in range(n)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(args.duration * 3 + 180)
+    wall = time.perf_counter() - t0
+    time.sleep(0.2)
+    lat, missing = probe.latencies_ms("rt")
+    return {
+        "robots": n,
+        "duration_s": args.duration,
+        "messages": sum(sent),
+        "wall_s": wall,
+        "messages_per_s": sum(sent) / wall,
+        "errors": [repr(e) for e in errors],
+        "latency_ms": _summary(lat),
+        "poses_missing": missing,
+        "all_processed": all(st is not None and st.pending == 0 for st in results),
+        "dropped": [st.dropped for st in results if st is not None and st.dropped],
+    }
+
+
+def _print(res: dict[str, Any]) -> None:
+    print(f"bench-service: {res['estimator']}, {res['particles']} particles, truth {'on' if res['truth'] else 'off'}; "
+          f"service {res['service']}")
+    f = res.get("fast")
+    if f:
+        lat = f["latency_ms"]
+        print(f"  1 robot as fast as possible: {f['messages']} messages in {f['live_wall_s']:.2f} s = "
+              f"{f['live_messages_per_s']:.0f} msg/s ({f['live_updates_per_s']:.0f} updates/s); offline run "
+              f"{f['offline_wall_s']:.2f} s ({f['offline_updates_per_s']:.0f} updates/s): "
+              f"{100 * f['speed_ratio']:.0f} % of offline speed (target >= 80 %)")
+        if lat.get("n"):
+            print(f"    observation put -> pose (queueing under saturation): median {lat['median']:.1f} ms, "
+                  f"p99 {lat['p99']:.1f} ms")
+    r = res.get("realtime")
+    if r:
+        lat = r["latency_ms"]
+        print(f"  {r['robots']} robots at real time for {r['duration_s']:.0f} s: {r['messages']} messages, "
+              f"{r['messages_per_s']:.0f} msg/s ingested")
+        if lat.get("n"):
+            print(f"    observation put -> pose on zenoh: median {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms, "
+                  f"max {lat['max']:.1f} ms over {lat['n']} epochs (target p99 < 50 ms); poses missing {r['poses_missing']}")
+        if r["errors"]:
+            print(f"    errors: {r['errors']}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.robots < 0 or args.duration <= 0 or args.particles < 1:
+        raise ValueError("--robots must be >= 0, --duration > 0 and --particles >= 1")
+    res = main(args)
+    _print(res)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2, default=str))
+    ok = True
+    if "realtime" in res and res["realtime"]["errors"]:
+        ok = False
+    return 0 if ok else 1
