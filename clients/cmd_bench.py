@@ -1,0 +1,156 @@
+"""``sofastslam bench``: wall time, real-time factor and peak memory of each estimator.
+
+Each (estimator, M) runs in a fresh subprocess over the default two-loop scenario (Bailey's
+simulator, 17,382 controls = 434.55 s of simulated time): the worker simulates the scenario,
+warms the kernels up on a short prefix (compile time, reported separately; numba caches it on
+disk), then times ``run_sequence`` alone. Real-time factor = simulated duration / wall time.
+Memory: the worker's peak resident set size (``resource.getrusage``) and the growth of that peak
+during the timed run (the run's own working set beyond interpreter + libraries + kernels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import resource
+import subprocess
+import sys
+import time
+from typing import Any
+
+__all__ = ["register", "run", "bench_one"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PARTICLES = (10, 100, 1000)
+
+
+def _maxrss_mib() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024.0 if sys.platform != "darwin" else r / (1024.0 * 1024.0)
+
+
+def bench_one(estimator: str, particles: int, seed: int = 0, loops: int = 2, log_path: str | None = None) -> dict[str, Any]:
+    """Time one run in this process (the subprocess worker calls this)."""
+    import numpy as np
+
+    from estimators.base import FilterConfig, make_estimator
+    from estimators.runner import position_rmse, run_sequence, warm_up
+
+    if log_path:
+        from service.mcaplog import read_sequence
+
+        seq = read_sequence(log_path)
+    else:
+        from clients.simulator import SimConfig, simulate
+
+        seq = simulate(SimConfig(loops=loops, seed=seed))[1]
+    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), np.random.default_rng(seed))
+    compile_s = warm_up(est, seq)
+    rss0 = _maxrss_mib()
+    res = run_sequence(est, seq, warmup=False)
+    rss1 = _maxrss_mib()
+    try:
+        rmse, final = position_rmse(res.mean_poses, seq)
+    except ValueError:
+        rmse, final = float("nan"), float("nan")
+    dur = seq.duration_s()
+    return {
+        "estimator": estimator,
+        "particles": int(particles),
+        "seed": int(seed),
+        "n_controls": seq.n_controls,
+        "n_epochs": seq.n_epochs,
+        "simulated_s": dur,
+        "wall_time_s": res.wall_time_s,
+        "compile_time_s": compile_s,
+        "real_time_factor": dur / res.wall_time_s if res.wall_time_s > 0 else float("inf"),
+        "us_per_control": 1e6 * res.wall_time_s / max(seq.n_controls, 1),
+        "peak_rss_mib": rss1,
+        "run_peak_growth_mib": max(rss1 - rss0, 0.0),
+        "position_rmse_m": rmse,
+        "final_position_error_m": final,
+    }
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="time every estimator over the default two-loop scenario at M = 10, 100, 1000")
+    p.add_argument("--estimators", default=None, help="comma-separated names (default: all registered)")
+    p.add_argument("--particles", "-M", default=",".join(map(str, DEFAULT_PARTICLES)),
+                   help="comma-separated particle counts (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="scenario and estimator seed (default %(default)s)")
+    p.add_argument("--loops", type=int, default=2, help="loops of the simulated scenario (default %(default)s)")
+    p.add_argument("--log", default=None, help="bench over this MCAP log instead of the simulated scenario")
+    p.add_argument("--repeat", type=int, default=1, help="runs per setting; the fastest is reported (default 1)")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds per run before it is abandoned")
+    p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
+    p.set_defaults(func=run)
+
+
+def _worker(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "clients.cmd_bench", json.dumps(spec)]
+    env = dict(os.environ)
+    t0 = time.perf_counter()
+    try:
+        cp = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return {**spec, "error": f"timed out after {timeout:.0f} s"}
+    if cp.returncode != 0:
+        tail = (cp.stderr or "").strip().splitlines()[-1:] or ["?"]
+        return {**spec, "error": f"worker failed ({cp.returncode}): {tail[0]}"}
+    out = json.loads(cp.stdout.strip().splitlines()[-1])
+    out["process_s"] = time.perf_counter() - t0
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from estimators.base import estimator_names
+
+    names = estimator_names() if not args.estimators else [s.strip() for s in args.estimators.split(",") if s.strip()]
+    for n in names:
+        if n not in estimator_names():
+            raise ValueError(f"unknown estimator {n!r}; expected one of {estimator_names()}")
+    try:
+        ms = [int(s) for s in str(args.particles).split(",") if s.strip()]
+    except ValueError:
+        raise ValueError(f"--particles must be comma-separated integers, got {args.particles!r}") from None
+    if not ms or min(ms) < 1:
+        raise ValueError("--particles needs positive integers")
+    if args.repeat < 1:
+        raise ValueError("--repeat must be >= 1")
+    rows: list[dict[str, Any]] = []
+    if not args.json:
+        print(f"{'estimator':<11} {'M':>5} {'wall s':>8} {'us/ctl':>8} {'RTF':>7} {'compile s':>9} "
+              f"{'peak MiB':>9} {'run MiB':>8} {'RMSE m':>7}", flush=True)
+    for n in names:
+        for m in ms:
+            spec = {"estimator": n, "particles": m, "seed": args.seed, "loops": args.loops, "log_path": args.log}
+            best: dict[str, Any] | None = None
+            for _ in range(args.repeat):
+                r = _worker(spec, args.timeout)
+                if "error" in r:
+                    best = r
+                    break
+                if best is None or r["wall_time_s"] < best["wall_time_s"]:
+                    best = r
+            assert best is not None
+            rows.append(best)
+            if args.json:
+                continue
+            if "error" in best:
+                print(f"{n:<11} {m:>5} {best['error']}", flush=True)
+            else:
+                print(f"{n:<11} {m:>5} {best['wall_time_s']:>8.3f} {best['us_per_control']:>8.1f} "
+                      f"{best['real_time_factor']:>7.0f} {best['compile_time_s']:>9.2f} {best['peak_rss_mib']:>9.0f} "
+                      f"{best['run_peak_growth_mib']:>8.1f} {best['position_rmse_m']:>7.2f}", flush=True)
+    if args.json:
+        print(json.dumps(rows))
+    return 0 if all("error" not in r for r in rows) else 1
+
+
+if __name__ == "__main__":  # the subprocess worker: one JSON spec in, one JSON result line out
+    logging.basicConfig(level=logging.WARNING)
+    s = json.loads(sys.argv[1])
+    print(json.dumps(bench_one(s["estimator"], int(s["particles"]), int(s["seed"]), int(s["loops"]), s.get("log_path"))))

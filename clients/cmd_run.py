@@ -1,0 +1,71 @@
+"""``sofastslam run``: run one estimator over an MCAP log and report its accuracy against the log's truth.
+
+Position RMSE is the paper's eq. 39 on the weighted-mean position after every control (truth paired
+by stamp as in ``sofastslam score``); wall time is the estimator's time over the log, excluding process
+start-up and one-time compilation (``estimators.runner.run_sequence`` warms the kernels up first).
+
+Library entry points (used by ``clients/experiments.py`` so a direct run is reproduced exactly):
+:func:`estimator_rng` (the seeding convention) and :func:`run_and_score`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from typing import Any
+
+from estimators.base import estimator_names
+from estimators.sequence import Sequence
+from service.scoring import estimator_rng
+from service.scoring import run_and_score as _score
+
+__all__ = ["register", "run", "estimator_rng", "run_and_score"]
+
+log = logging.getLogger(__name__)
+
+
+def run_and_score(seq: Sequence, estimator: str, particles: int, seed: int) -> dict[str, Any]:
+    """What ``sofastslam run`` reports for ``seq``: ``position_rmse_m``, ``final_position_error_m``,
+    ``heading_rmse_rad``, ``nees_pose_mean``, ``wall_time_s``, ``n_controls``, ``n_epochs``."""
+    if particles < 1:
+        raise ValueError(f"--particles must be >= 1, got {particles}")
+    if estimator not in estimator_names():
+        raise ValueError(f"unknown estimator {estimator!r}; expected one of {estimator_names()}")
+    out = _score(seq, estimator, particles, seed)
+    out.update(estimator=estimator, particles=int(particles), seed=int(seed))
+    return out
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run an estimator over an MCAP log; print RMSE vs truth and wall time")
+    p.add_argument("log", help="MCAP log (e.g. from 'sofastslam simulate')")
+    p.add_argument("--estimator", default="sofastslam", choices=estimator_names(), help="(default %(default)s)")
+    p.add_argument("--particles", "-M", type=int, default=100, help="number of particles (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="estimator random seed (default %(default)s)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from service.mcaplog import read_sequence
+
+    seq = read_sequence(args.log)
+    res = run_and_score(seq, args.estimator, args.particles, args.seed)
+    if args.json:
+        print(json.dumps(res, sort_keys=True))
+        return 0
+
+    def fmt(v: Any, spec: str) -> str:
+        return "n/a" if v is None else format(v, spec)
+
+    print(f"estimator            {res['estimator']} (M = {res['particles']}, seed {res['seed']})")
+    print(f"controls / epochs    {res['n_controls']} / {res['n_epochs']}")
+    print(f"position RMSE        {fmt(res['position_rmse_m'], '.3f')} m")
+    print(f"final position error {fmt(res['final_position_error_m'], '.3f')} m")
+    print(f"heading RMSE         {fmt(res['heading_rmse_rad'], '.4f')} rad")
+    print(f"mean pose NEES       {fmt(res['nees_pose_mean'], '.2f')} (3 if consistent)")
+    dur = seq.duration_s()
+    rtf = dur / res["wall_time_s"] if res["wall_time_s"] > 0 else float("inf")
+    print(f"wall time            {res['wall_time_s']:.3f} s (real-time factor {rtf:.0f} over {dur:.2f} s)")
+    return 0
