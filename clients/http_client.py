@@ -181,19 +181,20 @@ class ServiceClient:
     def wait_evaluation(
         self, job: str, *, timeout_s: float = 3600.0, on_progress: Callable[[Evaluation], None] | None = None
     ) -> Evaluation:
-        """Follow the job's events until it finishes; the final evaluation."""
-        last: Evaluation | None = None
-        for _name, ev in self.events(job, timeout_s=timeout_s):
-            last = ev
-            if on_progress is not None:
-                on_progress(ev)
-            if ev.status in ("succeeded", "failed", "cancelled"):
-                return ev
-        # the stream ended early (server restart): fall back to the resource itself
-        final = self.evaluation(job)
-        if final.status in ("succeeded", "failed", "cancelled"):
-            return final
-        raise TimeoutError(f"evaluation {job}: the event stream ended while it was {(last or final).status}")
+        """Follow the job's events until it finishes (reconnecting if a stream ends early); the final evaluation."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for _name, ev in self.events(job, timeout_s=max(deadline - time.monotonic(), 0.0)):
+                if on_progress is not None:
+                    on_progress(ev)
+                if ev.status in ("succeeded", "failed", "cancelled"):
+                    return ev
+            final = self.evaluation(job)  # the stream ended before the final status
+            if final.status in ("succeeded", "failed", "cancelled"):
+                return final
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"evaluation {job}: still {final.status} after {timeout_s} s")
+            time.sleep(1.0)
 
 
 def default_url() -> str:

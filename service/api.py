@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
+import re
 import shutil
 import time
 import uuid
@@ -103,6 +104,7 @@ class Services:
     upload_dir: Path
     tmp_dir: Path
     started: float = field(default_factory=time.time)
+    shutting_down: Callable[[], bool] = lambda: False  # set by the server (app.state.shutting_down)
 
 
 def _ts(t: float | None) -> datetime | None:
@@ -260,9 +262,9 @@ def _robot_routes(auth: Any) -> APIRouter:
         responses={200: {"content": {"application/octet-stream": {}}}},
     )
     def recording(robot_id: RobotId, services: ServicesDep) -> FileResponse:
-        s = _session(services, robot_id)
+        """The live session's recording, or the robot's newest finished recording once it has no session."""
         dest = services.tmp_dir / f"{robot_id}-{uuid.uuid4().hex}.mcap"
-        _snapshot(s, dest)
+        _recording_to(services, robot_id, dest)
         return FileResponse(
             dest,
             media_type="application/octet-stream",
@@ -284,6 +286,27 @@ def _snapshot(s: RobotSession, dest: Path) -> None:
     except BaseException:
         dest.unlink(missing_ok=True)
         raise
+
+
+def latest_recording(services: Services, robot_id: str) -> Path | None:
+    """The newest recording file of ``robot_id`` under ``<data_dir>/recordings`` (``<robot>-<UTC time>.mcap``)."""
+    d = Path(services.config.data_dir) / "recordings"
+    pattern = re.compile(rf"^{re.escape(robot_id)}-\d{{8}}T\d{{6}}(\.\d+)?Z\.mcap$")
+    names = sorted(p.name for p in d.glob(f"{robot_id}-*.mcap") if pattern.match(p.name)) if d.is_dir() else []
+    return d / names[-1] if names else None
+
+
+def _recording_to(services: Services, robot_id: str, dest: Path) -> None:
+    """Write a finished copy of the robot's recording to ``dest``: its live session's, else its newest file."""
+    s = services.live.manager.get(robot_id)
+    if s is not None:
+        _snapshot(s, dest)
+        return
+    found = latest_recording(services, robot_id)
+    if found is None:
+        known = services.live.manager.robot_ids()
+        raise HTTPException(404, f"robot {robot_id!r} has no session and no recording; live robots: {known}")
+    shutil.copyfile(found, dest)
 
 
 def _evaluation_routes(auth: Any) -> APIRouter:
@@ -345,10 +368,9 @@ def _evaluation_routes(auth: Any) -> APIRouter:
     def from_recording(
         robot_id: RobotId, response: Response, options: Annotated[EvaluationOptions, Query()], services: ServicesDep
     ) -> Evaluation:
-        s = _session(services, robot_id)
         tmp = services.upload_dir / f"{uuid.uuid4().hex}.part"
         try:
-            _snapshot(s, tmp)
+            _recording_to(services, robot_id, tmp)
             return accept(services, tmp, options, f"recording:{robot_id}", response)
         except UploadRejected as exc:
             raise HTTPException(422, str(exc)) from None
@@ -392,7 +414,7 @@ def _evaluation_routes(auth: Any) -> APIRouter:
                 n += 1
                 kind = current.status if current.terminal else "progress"
                 yield ServerSentEvent(data=evaluation_view(current), event=kind, id=str(n))
-            if current.terminal or await request.is_disconnected():
+            if current.terminal or await request.is_disconnected() or services.shutting_down():
                 return
             await asyncio.sleep(SSE_POLL_S)
             current = services.store.get(job.id)
@@ -447,7 +469,15 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
             for warning in exposure_warnings(zcfg):
                 log.warning("%s", warning)
             live = stack.enter_context(LiveService(zcfg, data_dir, options=config.session_options))
-            services = Services(config=config, store=store, runner=runner, live=live, upload_dir=upload_dir, tmp_dir=tmp_dir)
+            services = Services(
+                config=config,
+                store=store,
+                runner=runner,
+                live=live,
+                upload_dir=upload_dir,
+                tmp_dir=tmp_dir,
+                shutting_down=getattr(app.state, "shutting_down", lambda: False),
+            )
             for extra in extras:
                 stack.enter_context(extra(services))
             app.state.services = services

@@ -63,9 +63,10 @@ def serve(config: ServiceConfig, *, extras: Sequence[Extra] = (), log_level: str
             lifespan="on",
             log_level=log_level,
             access_log=log_level == "debug",
-            timeout_graceful_shutdown=10,
+            timeout_graceful_shutdown=5,
         )
     )
+    app.state.shutting_down = lambda: server.should_exit  # ends event streams so shutdown is not held up
     log.info("serving HTTP on http://%s:%d (OpenAPI docs at /docs)", config.http_host, config.http_port)
     server.run()
     # reached only when uvicorn returns without a signal: the lifespan startup failed, or the port was taken

@@ -110,10 +110,19 @@ def _resolve(spec: str) -> Callable[..., dict[str, Any]]:
 
 
 def _worker_init(pid_dir: str) -> None:
-    """Pool initializer: log to stderr and register this worker's pid for shutdown."""
+    """Pool initializer: log to stderr, register this worker's pid, leave the parent's process group.
+
+    Signals sent to the service's process group (Ctrl-C in a terminal, ``timeout``, ``kill -- -PGID``)
+    then reach only the service, which stops its jobs cooperatively and re-queues them; the
+    pool's own ``terminate()`` still reaches the worker directly.
+    """
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s worker %(process)d %(name)s: %(message)s")
     Path(pid_dir, str(os.getpid())).touch()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when a worker stops
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        os.setsid()
+    except OSError:  # already a session leader
+        pass
 
 
 def run_job(job_dir: str, options: dict[str, Any], score_fn: str) -> dict[str, Any]:
@@ -125,6 +134,7 @@ def run_job(job_dir: str, options: dict[str, Any], score_fn: str) -> dict[str, A
     d = Path(job_dir)
     state = d / "state.json"
     last_write = [0.0]
+    parent = os.getppid()
 
     def write_state(fraction: float, message: str, force: bool = False) -> None:
         now = time.monotonic()
@@ -133,8 +143,8 @@ def run_job(job_dir: str, options: dict[str, Any], score_fn: str) -> dict[str, A
             _write_json_atomic(state, {"pid": os.getpid(), "progress": fraction, "message": message, "time": time.time()})
 
     def check_stop() -> None:
-        if (d / "cancel").exists() or (d / "stop").exists():
-            raise JobCancelled()
+        if (d / "cancel").exists() or (d / "stop").exists() or os.getppid() != parent:
+            raise JobCancelled()  # cancelled, service stopping, or the service died (orphaned worker)
 
     def progress(fraction: float, message: str = "") -> None:
         check_stop()
@@ -194,6 +204,7 @@ class JobRunner:
         self._pid_dir = Path(config.data_dir) / "run" / "workers"
         self._pool: cf.ProcessPoolExecutor | None = None
         self._pool_broken = False
+        self._resume_at = 0.0
         self._running: dict[str, _Running] = {}
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -283,7 +294,11 @@ class JobRunner:
                 self._poll_state(jid, rj)
             if self._pool_broken and not self._running:
                 self._discard_pool()
-            self._start_queued()
+                # a pool usually breaks because a signal hit the workers; if it also hit the
+                # service, its shutdown starts now: do not start the jobs again meanwhile
+                self._resume_at = time.monotonic() + 1.0
+            if time.monotonic() >= self._resume_at:
+                self._start_queued()
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(

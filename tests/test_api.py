@@ -299,3 +299,30 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
     assert client.post("/v1/robots/r1/reset").status_code == 200
     assert client.post("/v1/robots/ghost/reset").status_code == 404
     assert client.get("/healthz").json()["robots"] == 1
+
+
+def test_finished_recording_after_restart(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    with TestClient(create_app(_config(data))) as c:
+        session = c.app.state.services.live.manager.configure(RunConfig(robot_id="r1", seed=9))
+        for i in range(1, 31):
+            assert session.submit("control", Control(stamp_ns=i * 25_000_000, seq=i - 1, u=[2.0, 0.0]))
+        assert session.wait_idle(30.0)
+    # a decoy recording of another robot whose id starts with "r1-"
+    (data / "recordings" / "r1-x-20990101T000000.000000Z.mcap").write_bytes(b"not this one")
+    with TestClient(create_app(_config(data))) as c:
+        assert c.get("/v1/robots/r1/status").status_code == 404  # no live session any more
+        r = c.get("/v1/robots/r1/recording")
+        assert r.status_code == 200, r.text
+        snap = tmp_path / "finished.mcap"
+        snap.write_bytes(r.content)
+        lg = read_log(snap, recover=False)  # the clean shutdown finished the file
+        assert len(lg.controls) == 30 and lg.config.seed == 9
+        r = c.post("/v1/evaluations/from-recording/r1")
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["input"]["controls"] == 30 and job["options"]["seed"] == 9
+        assert c.get("/v1/robots/ghost/recording").status_code == 404
+        assert c.post("/v1/evaluations/from-recording/ghost").status_code == 404
+        _release(data, job["id"])
+        assert _wait_status(c, job["id"], "succeeded", "failed")["status"] == "succeeded"
