@@ -56,7 +56,7 @@ from .messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory, soft
 from .session import RobotSession, SessionOptions
 from .storage import Job, JobStore
 from .uploads import LogCheck, UploadRejected, UploadTooLarge, check_log, receive_body
-from .zenoh_config import DEFAULT_ENDPOINT, exposure_warnings, make_config
+from .zenoh_config import DEFAULT_ENDPOINT, make_config  # LiveService logs exposure warnings
 
 __all__ = ["ServiceConfig", "Services", "create_app", "Evaluation", "EvaluationOptions", "RobotSummary"]
 
@@ -466,8 +466,6 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
                 config_file=config.zenoh_config_file,
                 overrides=config.zenoh_overrides,
             )
-            for warning in exposure_warnings(zcfg):
-                log.warning("%s", warning)
             live = stack.enter_context(LiveService(zcfg, data_dir, options=config.session_options))
             services = Services(
                 config=config,

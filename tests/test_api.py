@@ -326,3 +326,39 @@ def test_finished_recording_after_restart(tmp_path: Path) -> None:
         assert c.post("/v1/evaluations/from-recording/ghost").status_code == 404
         _release(data, job["id"])
         assert _wait_status(c, job["id"], "succeeded", "failed")["status"] == "succeeded"
+
+
+def test_serve_flags_and_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from clients import cmd_serve
+    from clients.cli import build_parser
+    from service.zenoh_config import DEFAULT_ENDPOINT
+
+    assert cmd_serve.DEFAULT_ENDPOINT == DEFAULT_ENDPOINT
+    for k in list(__import__("os").environ):
+        if k.startswith("SOFASTSLAM_"):
+            monkeypatch.delenv(k)
+    cfg = cmd_serve.config_from_args(build_parser().parse_args(["serve"]))
+    assert (cfg.http_host, cfg.http_port, cfg.zenoh_listen, cfg.token) == ("127.0.0.1", 8000, (DEFAULT_ENDPOINT,), None)
+    assert cfg.data_dir == Path("sofastslam-data") and cfg.max_jobs == 1
+    monkeypatch.setenv("SOFASTSLAM_HTTP", "127.0.0.1:9001")
+    monkeypatch.setenv("SOFASTSLAM_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("SOFASTSLAM_TOKEN", "tok")
+    monkeypatch.setenv("SOFASTSLAM_MAX_JOBS", "3")
+    monkeypatch.setenv("SOFASTSLAM_MAX_UPLOAD_MB", "2")
+    monkeypatch.setenv("SOFASTSLAM_ZENOH_LISTEN", "tcp/127.0.0.1:7500,tcp/127.0.0.1:7501")
+    monkeypatch.setenv("SOFASTSLAM_ZENOH_CFG", 'mode:"peer";transport/shared_memory/enabled:false')
+    cfg = cmd_serve.config_from_args(build_parser().parse_args(["serve"]))
+    assert (cfg.http_port, cfg.data_dir, cfg.token, cfg.max_jobs) == (9001, tmp_path, "tok", 3)
+    assert cfg.max_upload_bytes == 2 * 1024 * 1024
+    assert cfg.zenoh_listen == ("tcp/127.0.0.1:7500", "tcp/127.0.0.1:7501")
+    assert cfg.zenoh_overrides == ('mode:"peer"', "transport/shared_memory/enabled:false")
+    # flags win over the environment; "none" listens nowhere
+    cfg = cmd_serve.config_from_args(
+        build_parser().parse_args(["serve", "--http", "[::1]:9002", "--zenoh-listen", "none", "--max-jobs", "2"])
+    )
+    assert (cfg.http_host, cfg.http_port, cfg.zenoh_listen, cfg.max_jobs) == ("::1", 9002, (), 2)
+    with pytest.raises(ValueError, match="--max-jobs"):
+        cmd_serve.config_from_args(build_parser().parse_args(["serve", "--max-jobs", "0"]))
+    assert cmd_serve.demo_connect_endpoint(("tcp/0.0.0.0:7447",)) == "tcp/127.0.0.1:7447"
+    with pytest.raises(ValueError, match="--demo needs a zenoh listen endpoint"):
+        cmd_serve.demo_connect_endpoint(("tcp/127.0.0.1:0",))
