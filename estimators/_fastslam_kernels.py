@@ -8,10 +8,10 @@ passed in as standard normals. The math is that of Tim Bailey's FastSLAM simulat
 ``KF_cholesky_update`` and ``add_feature``; see ``shared/docs/simulator.md``), written in
 square-root (array) form:
 
-- landmark update: triangularise the pre-array ``[[S_R, H_m L], [0, L]]`` (4x4) into
-  ``[[S_S, 0], [K', L+]]``: ``S_S S_S^T = H_m P_m H_m^T + R`` (the innovation covariance, whose
-  Gaussian gives the FastSLAM 1.0 weight), ``L+`` the updated landmark factor and
-  ``x += K' S_S^-1 v`` the Kalman update (same mean and covariance as ``KF_cholesky_update``);
+- landmark update: ``S = H_m P_m H_m^T + R = C C^T`` from the factor ``L`` (``A = H_m L``), whose
+  Gaussian gives the FastSLAM 1.0 weight; gain by triangular solves with ``C``; the updated factor is
+  the Cholesky factor of the Joseph form written as a sum of squares (same mean and covariance as
+  ``KF_cholesky_update``; closed-form 2x2 arithmetic);
 - FastSLAM 2.0 proposal, per known landmark, re-linearised at the running mean: triangularise
   ``[[S_R, H_m L_m, H_v S_P], [0, 0, S_P]]`` (5x7) into ``[[S_T, 0], [K', S_P+]]`` with
   ``S_T S_T^T = H_v P H_v^T + H_m P_m H_m^T + R``; this is Bailey's
@@ -158,37 +158,86 @@ def fs2_predict(
 
     Bailey fastslam2 ``predict.m``: the covariance uses the control ``u``; the state moves with ``u``
     (``SWITCH_PREDICT_NOISE = 0``, the default) or, if ``use_noise``, with ``u + sqrt(diag q) * noise[i]``.
-    ``q`` (k, k) is the control covariance.
+    ``q`` (k, k) is the (diagonal) control covariance. Every model here has
+    ``F_x = [[1, 0, a], [0, 1, b], [0, 0, 1]]``, so the update is written out in closed form; for the
+    bicycle the sines and cosines of the shared control are hoisted out of the particle loop.
     """
+    m = poses.shape[0]
     k = u.shape[0]
     fx = np.empty((3, 3))
-    fu = np.empty((3, k))
-    t = np.empty((3, 3))
+    fu = np.zeros((3, k))
+    qd = np.empty(k)
+    for c in range(k):
+        qd[c] = q[c, c]
     u2 = u[2] if k > 2 else 0.0
-    for i in range(poses.shape[0]):
+    bicycle_fast = code == 0 and not use_noise
+    vdt = u[0] * dt
+    if code == 0:
+        sg = math.sin(u[1])
+        cg = math.cos(u[1])
+        dth = vdt * sg / prm[0]
+        f20 = dt * sg / prm[0]
+        f21 = vdt * cg / prm[0]
+    else:
+        dth = f20 = f21 = 0.0
+    for i in range(m):
         th0 = poses[i, 2]
-        motion_jacobians(code, prm, th0, u[0], u[1], dt, fx, fu)
-        # t = F_x P
-        for a in range(3):
-            for b in range(3):
-                s = 0.0
-                for c in range(3):
-                    s += fx[a, c] * cov[i, c, b]
-                t[a, b] = s
-        for a in range(3):
-            for b in range(a, 3):
-                s = 0.0
-                for c in range(3):
-                    s += t[a, c] * fx[b, c]
-                for c in range(k):
-                    for d in range(k):
-                        s += fu[a, c] * q[c, d] * fu[b, d]
-                cov[i, a, b] = s
-                cov[i, b, a] = s
+        if bicycle_fast:
+            ca = math.cos(u[1] + th0)
+            sa = math.sin(u[1] + th0)
+            a = -vdt * sa
+            b = vdt * ca
+            fu[0, 0] = dt * ca
+            fu[0, 1] = a
+            fu[1, 0] = dt * sa
+            fu[1, 1] = b
+            fu[2, 0] = f20
+            fu[2, 1] = f21
+        else:
+            motion_jacobians(code, prm, th0, u[0], u[1], dt, fx, fu)
+            a = fx[0, 2]
+            b = fx[1, 2]
+        p00 = cov[i, 0, 0]
+        p01 = cov[i, 0, 1]
+        p02 = cov[i, 0, 2]
+        p11 = cov[i, 1, 1]
+        p12 = cov[i, 1, 2]
+        p22 = cov[i, 2, 2]
+        n00 = p00 + 2.0 * a * p02 + a * a * p22
+        n01 = p01 + a * p12 + b * p02 + a * b * p22
+        n02 = p02 + a * p22
+        n11 = p11 + 2.0 * b * p12 + b * b * p22
+        n12 = p12 + b * p22
+        n22 = p22
+        for c in range(k):
+            w = qd[c]
+            g0 = fu[0, c]
+            g1 = fu[1, c]
+            g2 = fu[2, c]
+            n00 += w * g0 * g0
+            n01 += w * g0 * g1
+            n02 += w * g0 * g2
+            n11 += w * g1 * g1
+            n12 += w * g1 * g2
+            n22 += w * g2 * g2
+        cov[i, 0, 0] = n00
+        cov[i, 0, 1] = n01
+        cov[i, 1, 0] = n01
+        cov[i, 0, 2] = n02
+        cov[i, 2, 0] = n02
+        cov[i, 1, 1] = n11
+        cov[i, 1, 2] = n12
+        cov[i, 2, 1] = n12
+        cov[i, 2, 2] = n22
+        if bicycle_fast:
+            poses[i, 0] += vdt * ca
+            poses[i, 1] += vdt * sa
+            poses[i, 2] = kn.wrap(th0 + dth)
+            continue
         if use_noise:
-            u0 = u[0] + math.sqrt(q[0, 0]) * noise[i, 0]
-            u1 = u[1] + math.sqrt(q[1, 1]) * noise[i, 1]
-            v2 = u2 + math.sqrt(q[2, 2]) * noise[i, 2] if k > 2 else 0.0
+            u0 = u[0] + math.sqrt(qd[0]) * noise[i, 0]
+            u1 = u[1] + math.sqrt(qd[1]) * noise[i, 1]
+            v2 = u2 + math.sqrt(qd[2]) * noise[i, 2] if k > 2 else 0.0
         else:
             u0 = u[0]
             u1 = u[1]
@@ -210,14 +259,17 @@ def _landmark_update(
     z1: float,
     sr: float,
     sb: float,
-    pre: np.ndarray,
     hv: np.ndarray,
     hm: np.ndarray,
 ) -> tuple[float, float]:
     """Square-root EKF update of one landmark (``mean`` (2,), ``lsq`` (2, 2) lower, in place).
 
     Returns ``(log N(v; 0, S), v^T S^-1 v)`` with ``S = H_m P_m H_m^T + R`` evaluated before the update
-    (Bailey ``compute_weight.m`` / ``likelihood_given_xv.m``, then ``KF_cholesky_update.m``).
+    (Bailey ``compute_weight.m`` / ``likelihood_given_xv.m``, then ``KF_cholesky_update.m``). Closed
+    form for 2x2: ``A = H_m L``, ``S = A A^T + R = C C^T``, gain ``K = L A^T C^-T C^-1`` (triangular
+    solves), and the updated factor is the Cholesky factor of the Joseph form
+    ``(I - K H_m) L L^T (I - K H_m)^T + K R K^T`` (a sum of squares, positive semi-definite by
+    construction), the same as ``estimators.ekf.landmark_update_sqrt``.
     """
     zr, zb = kn.observe_jacobians(px, py, pth, mean[0], mean[1], hv, hm)
     v0 = z0 - zr
@@ -225,29 +277,53 @@ def _landmark_update(
     l00 = lsq[0, 0]
     l10 = lsq[1, 0]
     l11 = lsq[1, 1]
-    pre[:, :] = 0.0
-    pre[0, 0] = sr
-    pre[1, 1] = sb
-    # H_m L
-    pre[0, 2] = hm[0, 0] * l00 + hm[0, 1] * l10
-    pre[0, 3] = hm[0, 1] * l11
-    pre[1, 2] = hm[1, 0] * l00 + hm[1, 1] * l10
-    pre[1, 3] = hm[1, 1] * l11
-    pre[2, 2] = l00
-    pre[3, 2] = l10
-    pre[3, 3] = l11
-    kn.tria_inplace(pre, 4)
-    s00 = pre[0, 0]
-    s10 = pre[1, 0]
-    s11 = pre[1, 1]
-    e0, e1 = kn.solve_lower2(s00, s10, s11, v0, v1)
-    ll = -0.5 * (e0 * e0 + e1 * e1) - math.log(s00 * s11) - LOG_2PI
-    mean[0] += pre[2, 0] * e0 + pre[2, 1] * e1
-    mean[1] += pre[3, 0] * e0 + pre[3, 1] * e1
-    lsq[0, 0] = pre[2, 2]
+    h00 = hm[0, 0]
+    h01 = hm[0, 1]
+    h10 = hm[1, 0]
+    h11 = hm[1, 1]
+    a00 = h00 * l00 + h01 * l10
+    a01 = h01 * l11
+    a10 = h10 * l00 + h11 * l10
+    a11 = h11 * l11
+    c00, c10, c11 = kn.chol2(a00 * a00 + a01 * a01 + sr * sr, a00 * a10 + a01 * a11, a10 * a10 + a11 * a11 + sb * sb)
+    # B = P H^T = L A^T; Kbar = B C^-T (rows solved forward), K = Kbar C^-1.
+    b00 = l00 * a00
+    b01 = l00 * a10
+    b10 = l10 * a00 + l11 * a01
+    b11 = l10 * a10 + l11 * a11
+    kb00, kb01 = kn.solve_lower2(c00, c10, c11, b00, b01)
+    kb10, kb11 = kn.solve_lower2(c00, c10, c11, b10, b11)
+    e0, e1 = kn.solve_lower2(c00, c10, c11, v0, v1)
+    ll = -0.5 * (e0 * e0 + e1 * e1) - math.log(c00 * c11) - LOG_2PI
+    mean[0] += kb00 * e0 + kb01 * e1
+    mean[1] += kb10 * e0 + kb11 * e1
+    # K = Kbar C^-1: solve K C = Kbar, i.e. C^T K^T = Kbar^T (back substitution per row of K).
+    k01 = kb01 / c11
+    k00 = (kb00 - c10 * k01) / c00
+    k11 = kb11 / c11
+    k10 = (kb10 - c10 * k11) / c00
+    # D = (I - K H) L, E = K diag(sr, sb)
+    i00 = 1.0 - (k00 * h00 + k01 * h10)
+    i01 = -(k00 * h01 + k01 * h11)
+    i10 = -(k10 * h00 + k11 * h10)
+    i11 = 1.0 - (k10 * h01 + k11 * h11)
+    d00 = i00 * l00 + i01 * l10
+    d01 = i01 * l11
+    d10 = i10 * l00 + i11 * l10
+    d11 = i11 * l11
+    e00 = k00 * sr
+    e01 = k01 * sb
+    e10 = k10 * sr
+    e11 = k11 * sb
+    n00, n10, n11 = kn.chol2(
+        d00 * d00 + d01 * d01 + e00 * e00 + e01 * e01,
+        d00 * d10 + d01 * d11 + e00 * e10 + e01 * e11,
+        d10 * d10 + d11 * d11 + e10 * e10 + e11 * e11,
+    )
+    lsq[0, 0] = n00
     lsq[0, 1] = 0.0
-    lsq[1, 0] = pre[3, 2]
-    lsq[1, 1] = pre[3, 3]
+    lsq[1, 0] = n10
+    lsq[1, 1] = n11
     return ll, e0 * e0 + e1 * e1
 
 
@@ -272,7 +348,6 @@ def landmark_update_epoch(
     scratch ``log_weights``). ``slots`` (M, k): landmark slot per observation, < 0 = not a known
     landmark (skipped). ``nis`` (M, k) receives ``v^T S^-1 v`` (NaN where skipped).
     """
-    pre = np.empty((4, 4))
     hv = np.empty((2, 3))
     hm = np.empty((2, 2))
     k = z.shape[0]
@@ -284,7 +359,7 @@ def landmark_update_epoch(
                 nis[i, j] = np.nan
                 continue
             ll, d2 = _landmark_update(
-                poses[i, 0], poses[i, 1], poses[i, 2], lm_mean[i, s], lm_sqrt[i, s], z[j, 0], z[j, 1], sr, sb, pre, hv, hm
+                poses[i, 0], poses[i, 1], poses[i, 2], lm_mean[i, s], lm_sqrt[i, s], z[j, 0], z[j, 1], sr, sb, hv, hm
             )
             acc += ll
             nis[i, j] = d2
