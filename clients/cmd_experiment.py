@@ -1,0 +1,159 @@
+"""``sofastslam experiment noise|particles|timing``: the paper's experiments as paired Monte Carlo runs.
+
+See :mod:`clients.experiments`. Writes ``runs.csv``, ``results.md``, ``summary.json``,
+``meta.json`` and PNG plots into ``--out``; while running, each finished run is appended to
+``runs.partial.jsonl`` there (removed once the outputs are written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from clients import experiments as ex
+
+log = logging.getLogger(__name__)
+
+
+def _noise_pair(text: str) -> tuple[float, float]:
+    try:
+        r, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected SIGMA_R_M,SIGMA_B_DEG such as 0.2,2; got {text!r}") from None
+    if not (r > 0 and b > 0 and math.isfinite(r) and math.isfinite(b)):
+        raise argparse.ArgumentTypeError(f"noise sigmas must be positive, got {text!r}")
+    return r, b
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "experiment",
+        help="run the paper's experiments (noise sweep, particle sweep, timing) with statistics",
+        description=(
+            "Paired Monte Carlo runs of FastSLAM 1.0/2.0, UFastSLAM and SOFastSLAM on the simulated "
+            "test bed, with the GTSAM smoother and causal iSAM2 references per seed; writes a CSV of "
+            "every run, a markdown report with 95 %% confidence intervals and paired differences, "
+            "and PNG plots."
+        ),
+    )
+    p.add_argument("name", choices=sorted(ex.EXPERIMENTS), help="which experiment")
+    p.add_argument("--runs", type=int, default=None,
+                   help="seeds per setting (default: noise 30, particles 30, timing 5)")  # fmt: skip
+    p.add_argument("--seed0", type=int, default=1, help="first seed; seeds are seed0 .. seed0+runs-1 (default 1)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes (default: the number of cores; timing: 1, since runs sharing "
+                        "the cores distort each other's wall time); 1 runs in this process")  # fmt: skip
+    p.add_argument("--out", default=None, help="output directory (default results/NAME)")
+    p.add_argument("--loops", type=int, default=2, help="loops through the waypoints (default 2, the paper's)")
+    p.add_argument("--map", default=None, help="map JSON (default: the paper's webmap)")
+    p.add_argument("--particles", type=int, nargs="+", default=None,
+                   help="M: one value for noise (default 100), the sweep for particles/timing (default 5 10 20 50 100)")  # fmt: skip
+    p.add_argument("--noise", type=_noise_pair, nargs="+", default=None, metavar="R,B",
+                   help="measurement noise sigma_r [m],sigma_b [deg]: the levels for noise (default the "
+                        "paper's five), one pair for particles/timing (default 0.2,2)")  # fmt: skip
+    p.add_argument("--estimators", nargs="+", choices=list(ex.ESTIMATORS), default=None,
+                   help="estimators (default all four)")  # fmt: skip
+    p.add_argument("--from-csv", default=None, metavar="CSV",
+                   help="do not run: rebuild the report and plots from an existing runs.csv (and its meta.json)")  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def _build(args: argparse.Namespace) -> ex.Experiment:
+    kw: dict[str, object] = {
+        "runs": args.runs if args.runs is not None else ex.DEFAULT_RUNS[args.name],
+        "seed0": args.seed0,
+        "loops": args.loops,
+        "map_path": args.map,
+        "estimators": tuple(args.estimators) if args.estimators else None,
+    }
+    if args.name == "noise":
+        if args.particles is not None and len(args.particles) != 1:
+            raise ValueError("noise takes one --particles value")
+        kw["particles"] = args.particles[0] if args.particles else None
+        kw["levels"] = tuple(args.noise) if args.noise else None
+    else:
+        if args.noise is not None and len(args.noise) != 1:
+            raise ValueError(f"{args.name} takes one --noise pair")
+        kw["counts"] = tuple(args.particles) if args.particles else None
+        kw["noise"] = args.noise[0] if args.noise else None
+    return ex.make_experiment(args.name, **kw)
+
+
+def canonical_command(exp: ex.Experiment, jobs: int, out: Path) -> str:
+    """The full command line (every setting explicit) that reproduces ``exp``."""
+    sc = exp.settings[0].scenario
+    parts = ["sofastslam", "experiment", exp.name, "--runs", str(len(exp.seeds)), "--seed0", str(exp.seeds[0]),
+             "--jobs", str(jobs), "--out", str(out), "--loops", str(sc.loops)]  # fmt: skip
+    if sc.map_path:
+        parts += ["--map", sc.map_path]
+    if exp.name == "noise":
+        parts += ["--particles", str(exp.settings[0].particles), "--noise"]
+        parts += [f"{s.scenario.sigma_r_m:g},{s.scenario.sigma_b_deg:g}" for s in exp.settings]
+    else:
+        parts += ["--particles"] + [str(s.particles) for s in exp.settings]
+        parts += ["--noise", f"{sc.sigma_r_m:g},{sc.sigma_b_deg:g}"]
+    parts += ["--estimators", *exp.estimators]
+    return shlex.join(parts)
+
+
+def _from_csv(args: argparse.Namespace) -> int:
+    csv_path = Path(args.from_csv)
+    rows = ex.read_rows(csv_path)
+    if not rows:
+        raise ValueError(f"{csv_path}: no rows")
+    meta_path = csv_path.with_name("meta.json")
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+    else:
+        meta = {"experiment": args.name, "command": f"(rebuilt from {csv_path})", "software_version": ex.software_version(),
+                "git": ex.git_revision(), "machine": ex.machine_info(), "jobs": 0,
+                "seeds": sorted({int(r["seed"]) for r in rows})}  # fmt: skip
+    out = Path(args.out) if args.out else csv_path.parent
+    ex.write_outputs(out, rows, meta)
+    print(f"rebuilt {out} from {csv_path}", file=sys.stderr)
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.from_csv:
+        return _from_csv(args)
+    exp = _build(args)
+    if not exp.seeds:
+        raise ValueError("--runs must be >= 1")
+    if any(s.particles < 1 for s in exp.settings):
+        raise ValueError("--particles must be >= 1")
+    if args.loops < 1:
+        raise ValueError("--loops must be >= 1")
+    jobs = args.jobs if args.jobs is not None else (1 if exp.name == "timing" else (os.cpu_count() or 1))
+    if jobs < 1:
+        raise ValueError("--jobs must be >= 1")
+    out = Path(args.out) if args.out else Path("results") / exp.name
+    out.mkdir(parents=True, exist_ok=True)
+    meta = ex.experiment_meta(exp, canonical_command(exp, jobs, out), jobs)
+    n_runs = len(exp.settings) * len(exp.estimators) * len(exp.seeds)
+    print(f"{exp.name}: {n_runs} runs ({len(exp.settings)} settings x {len(exp.estimators)} estimators x "
+          f"{len(exp.seeds)} seeds) on {jobs} job(s) -> {out}", file=sys.stderr)  # fmt: skip
+    partial = out / "runs.partial.jsonl"
+    t0 = time.perf_counter()
+    with open(partial, "w") as f:
+
+        def on_row(row: dict) -> None:
+            f.write(json.dumps(ex._jsonable(row)) + "\n")
+            f.flush()
+
+        rows = ex.run_experiment(exp, jobs=jobs, on_row=on_row)
+    meta["wall_time_s"] = time.perf_counter() - t0
+    meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    paths = ex.write_outputs(out, rows, meta)
+    partial.unlink(missing_ok=True)
+    bad = sum(r["status"] != "ok" for r in rows)
+    print(f"{exp.name}: {len(rows)} runs in {meta['wall_time_s']:.0f} s ({bad} failed or diverged); wrote "
+          + ", ".join(p.name for p in paths), file=sys.stderr)  # fmt: skip
+    return 0
