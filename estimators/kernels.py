@@ -22,6 +22,11 @@ heading *unwrapped* (``th + dth``) so that DD2 / unscented perturbation points s
 continuous about their centre; wrap the final mean with ``wrap``.
 
 Observation model: ``z = (range, bearing)``, ``bearing = wrap(atan2(dy, dx) - th)``.
+
+Caching caveat: numba's on-disk cache (``cache=True``) keys a kernel on its *own* source file only.
+A kernel in another module that calls these helpers keeps its cached machine code after this file
+changes. After editing this module, delete ``estimators/__pycache__/*.nbi`` and ``*.nbc`` (a fresh
+checkout, as in CI, has no cache).
 """
 
 from __future__ import annotations
