@@ -58,18 +58,22 @@ def test_compiled_equals_numpy_reference(one_loop: Sequence, ids: bool) -> None:
     _assert_same_state(a, b)
 
 
-@pytest.mark.parametrize("model", ["unicycle", "odometry"])
+@pytest.mark.parametrize("model", ["unicycle", "odometry", "acfr"])
 def test_compiled_generic_motion_equals_reference(one_loop: Sequence, model: str) -> None:
     """The generic (non-hoisted) kernel path, on the same observations with re-expressed controls."""
     v, g = one_loop.controls[:, 0], one_loop.controls[:, 1]
     dt = 0.025
     w = v * np.sin(g) / 4.0
+    params: dict[str, float] = {}
     if model == "unicycle":
         controls, noise = np.column_stack([v, w]), np.array([0.3, 0.02])
+    elif model == "acfr":  # (encoder speed, steer) with Victoria-Park-like geometry
+        controls, noise = one_loop.controls, one_loop.control_noise
+        params = {"wheelbase_m": 2.83, "encoder_offset_m": 0.76, "laser_forward_m": 3.78, "laser_lateral_m": 0.5}
     else:
         controls = np.column_stack([v * dt * np.cos(g), v * dt * np.sin(g), w * dt])
         noise = np.array([0.01, 0.005, 0.002])
-    seq = dataclasses.replace(one_loop, motion_model=model, motion_params={}, controls=controls, control_noise=noise)
+    seq = dataclasses.replace(one_loop, motion_model=model, motion_params=params, controls=controls, control_noise=noise)
     _assert_same_state(_prefix_run(seq, "numba", 500, 8), _prefix_run(seq, "numpy", 500, 8))
 
 
