@@ -804,6 +804,32 @@ def git_revision(cwd: Path | None = None) -> str:
     return res.stdout.strip() if res.returncode == 0 else ""
 
 
+#: Source files whose content determines the numbers (hashed into the metadata).
+SOURCE_DIRS: tuple[str, ...] = ("estimators", "reference", "service/scoring.py", "clients/simulator.py", "clients/cmd_run.py")
+
+
+def source_fingerprint(root: Path | None = None) -> dict[str, Any]:
+    """SHA-256 over the code that computes the numbers, and which of those files git reports as changed."""
+    import hashlib
+
+    base = root or Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    files: list[Path] = []
+    for entry in SOURCE_DIRS:
+        p = base / entry
+        files += sorted(p.rglob("*.py")) if p.is_dir() else ([p] if p.exists() else [])
+    for f in files:
+        h.update(str(f.relative_to(base)).encode() + b"\0" + f.read_bytes() + b"\0")
+    changed: list[str] = []
+    try:
+        res = subprocess.run(["git", "status", "--porcelain", "--", *SOURCE_DIRS], cwd=base,
+                             capture_output=True, text=True, timeout=10, check=False)  # fmt: skip
+        changed = [line[3:] for line in res.stdout.splitlines() if line.strip()]
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"sha256": h.hexdigest(), "files": len(files), "uncommitted": changed}
+
+
 def machine_info() -> dict[str, Any]:
     """Platform, CPU, core count, load and library versions (for the record of a timing)."""
     import numba
@@ -987,9 +1013,13 @@ def _meta_text(meta: Mapping[str, Any]) -> str:
         f"- command: `{meta['command']}`",
         f"- software: sofastslam {meta['software_version']}"
         + (f" (git {meta['git']})" if meta.get("git") else "")
-        + f", Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}",
+        + f", Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}"
+        + (f"; sources sha256 {meta['sources']['sha256'][:16]}" if meta.get("sources") else "")
+        + (f" (uncommitted: {', '.join(meta['sources']['uncommitted'])})" if meta.get("sources", {}).get("uncommitted") else ""),
         f"- machine: {m['platform']}, {cpu}, {m['cpu_count']} CPUs"
         + (f", load average at start {m['load_average']}" if "load_average" in m else ""),
+        *([f"- one row directly (setting {meta['settings'][0]['name']}, seed {meta['seeds'][0]}): "
+           f"`{meta['reproduce_one_row']}`"] if meta.get("reproduce_one_row") else []),
         f"- jobs: {meta['jobs']}; seeds {meta['seeds'][0]}..{meta['seeds'][-1]} ({len(meta['seeds'])} per setting); "
         f"wall time {meta.get('wall_time_s', float('nan')):.0f} s; finished {meta.get('finished', '')}",
     ]
@@ -1190,6 +1220,17 @@ def write_outputs(out_dir: str | Path, rows: list[Row], meta: Mapping[str, Any])
     return paths
 
 
+def _reproduce_command(exp: Experiment) -> str:
+    """Shell commands that give one row directly (the first setting, seed and last estimator)."""
+    import shlex
+
+    st, seed, est = exp.settings[0], exp.seeds[0], exp.estimators[-1]
+    sim = shlex.join(["sofastslam", "simulate", *st.scenario.simulate_args(seed), "-o", "log.mcap"])
+    run = shlex.join(["sofastslam", "run", "log.mcap", "--estimator", est, "--particles", str(st.particles),
+                      "--seed", str(seed), "--json"])  # fmt: skip
+    return f"{sim} && {run}"
+
+
 def experiment_meta(exp: Experiment, command: str, jobs: int) -> dict[str, Any]:
     """Provenance of a run of ``exp`` (completed with ``finished`` and ``wall_time_s`` afterwards)."""
     return {
@@ -1197,6 +1238,7 @@ def experiment_meta(exp: Experiment, command: str, jobs: int) -> dict[str, Any]:
         "command": command,
         "software_version": software_version(),
         "git": git_revision(),
+        "sources": source_fingerprint(),
         "machine": machine_info(),
         "jobs": jobs,
         "seeds": list(exp.seeds),
@@ -1205,5 +1247,6 @@ def experiment_meta(exp: Experiment, command: str, jobs: int) -> dict[str, Any]:
             {"name": s.name, "particles": s.particles, **asdict(s.scenario)} for s in exp.settings
         ],
         "divergence_rmse_m": DIVERGENCE_RMSE_M,
+        "reproduce_one_row": _reproduce_command(exp),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
