@@ -1,33 +1,46 @@
-"""Per-session MCAP recording on its own writer thread.
+"""Per-session MCAP recording, written by a separate writer process.
 
-A :class:`Recorder` owns one :class:`service.mcaplog.LogWriter` and one writer thread fed by a
-bounded queue, so the session worker never touches the MCAP writer (which does no locking).
-It records the accepted inputs in processing order (``/config``, ``/control``,
+A :class:`RecorderHost` owns one writer process (a fresh interpreter, never ``fork``: Zenoh
+may be open) that holds every session's :class:`service.mcaplog.LogWriter`; a :class:`Recorder` is
+one session's handle on it. Producers only append small tuples to a buffer; a sender thread
+ships the buffers to the writer process every ``send_period_s`` (50 ms) over a pipe. So the
+JSON building and MCAP encoding run outside the service process and do not compete with the
+estimators, the Zenoh callbacks or the HTTP server for the GIL. The writer process handles its
+files one message at a time, in order, so it is the single writer the MCAP library needs.
+
+Each recording holds the accepted inputs in processing order (``/config``, ``/control``,
 ``/observations``, ``/truth``, ``/truth/map``: the foundation's log format, so a recording
 replays and scores like any log) and the outputs:
 
 - ``/slam/estimate``  ``sofastslam.PoseEstimate`` after every processed input;
 - ``/slam/map``       ``sofastslam.MapEstimate`` (throttled by the session);
-- ``/slam/pose``      ``foxglove.PoseInFrame``;
+- ``/slam/pose``      ``foxglove.PoseInFrame`` (throttled by the session, every epoch);
 - ``/slam/path``      ``foxglove.PosesInFrame`` (highest-weight particle's path, with each map);
 - ``/slam/landmarks`` ``foxglove.SceneUpdate`` (spheres + covariance ellipses, with each map).
 
-Durability: the writer ends the open chunk and flushes the file about every
-``flush_period_s`` seconds (only when something was written), so a ``kill -9`` loses at most
-about that much; :func:`service.mcaplog.read_log` recovers an unfinished file up to its last
-complete chunk. :meth:`Recorder.close` finishes the file (summary and footer).
+Durability: the writer ends the open chunk and flushes each file about every
+``flush_period_s`` (only when something was written), so a ``kill -9`` of service and writer
+loses at most about ``flush_period_s + send_period_s``; :func:`service.mcaplog.read_log` recovers
+the unfinished file up to its last complete chunk. When only the service dies, the writer sees
+the pipe close and finishes every file. :meth:`Recorder.close` finishes one file;
 :meth:`Recorder.snapshot` writes a finished copy of what is recorded so far.
 """
 
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import logging
-import queue
+import os
 import shutil
+import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
+from multiprocessing.connection import Connection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -50,7 +63,7 @@ from .messages import (
     schema_bytes,
 )
 
-__all__ = ["Recorder", "RecorderError", "OUTPUT_TOPICS", "copy_finished_prefix"]
+__all__ = ["Recorder", "RecorderHost", "RecorderError", "OUTPUT_TOPICS", "copy_finished_prefix"]
 
 log = logging.getLogger(__name__)
 
@@ -65,200 +78,271 @@ OUTPUT_TOPICS: dict[str, str] = {
 
 InputMessage = RunConfig | Control | Observations | GroundTruth | TrueMap
 _INPUT_TOPIC: dict[type, str] = {v: k for k, v in TOPICS.items()}
+_SEND_BATCH = 1024
 
 
 class RecorderError(RuntimeError):
-    """The recorder is closed or its writer thread failed."""
+    """The recorder is closed, or its writer process failed or did not answer in time."""
 
 
+# ---------------------------------------------------------------------------------- parent side
 @dataclass
-class _Barrier:
-    """Queue marker: the writer flushes, stores the file offset and sets ``done``."""
-
+class _Pending:
     done: threading.Event = field(default_factory=threading.Event)
-    offset: int = -1
+    value: Any = None
+    error: str | None = None
 
 
-_STOP = object()
+class RecorderHost:
+    """The writer process shared by the recorders of one service (or of one standalone Recorder).
+
+    Started on construction (``spawn``, about 0.5 s); :meth:`close` finishes every open
+    recording and stops the process. Thread-safe.
+    """
+
+    def __init__(self, *, send_period_s: float = 0.05, start_timeout: float = 60.0) -> None:
+        # A fresh interpreter (``python -m service.recorder FD``), not multiprocessing's spawn: no
+        # fork after Zenoh is open, and no re-import of the caller's __main__ (scripts without a
+        # ``__main__`` guard work too).
+        ours, theirs = socket.socketpair()
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "service.recorder", str(theirs.fileno())],
+                pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, env=env, close_fds=True,
+            )
+        finally:
+            theirs.close()
+        self._conn = Connection(ours.detach())
+        self._send_lock = threading.Lock()
+        self._pending: dict[int, _Pending] = {}
+        self._pending_lock = threading.Lock()
+        self._tokens = itertools.count(1)
+        self._ids = itertools.count(1)
+        self._recorders: dict[int, Recorder] = {}
+        self._closed = False
+        self._exiting = False
+        self._failed: str | None = None
+        self.send_period_s = float(send_period_s)
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read_loop, name="recorder-replies", daemon=True)
+        self._reader.start()
+        self._request(("ping",), start_timeout)
+        self._sender = threading.Thread(target=self._send_loop, name="recorder-sender", daemon=True)
+        self._sender.start()
+
+    # -- plumbing
+    def _send(self, msg: tuple[Any, ...]) -> None:
+        if self._failed is not None:
+            raise RecorderError(f"recorder process failed: {self._failed}")
+        try:
+            with self._send_lock:
+                self._conn.send(msg)
+        except (OSError, EOFError, ValueError) as exc:
+            self._fail(f"pipe to the writer process: {exc!r}")
+            raise RecorderError(f"recorder process unavailable: {exc!r}") from None
+
+    def _request(self, msg: tuple[Any, ...], timeout: float) -> Any:
+        token = next(self._tokens)
+        p = _Pending()
+        with self._pending_lock:
+            self._pending[token] = p
+        try:
+            self._send((msg[0], token) + tuple(msg[1:]))
+            if not p.done.wait(timeout):
+                raise RecorderError(f"recorder process did not answer {msg[0]!r} within {timeout:.0f} s")
+        finally:
+            with self._pending_lock:
+                self._pending.pop(token, None)
+        if p.error is not None:
+            raise RecorderError(p.error)
+        return p.value
+
+    def _read_loop(self) -> None:
+        while True:
+            try:
+                kind, token, value, error = self._conn.recv()
+            except (EOFError, OSError):
+                if not self._exiting:
+                    self._fail("the writer process exited")
+                return
+            except Exception as exc:  # noqa: BLE001
+                self._fail(f"bad reply from the writer process: {exc!r}")
+                return
+            with self._pending_lock:
+                p = self._pending.get(token)
+            if p is not None:
+                p.value, p.error = value, error
+                p.done.set()
+
+    def _fail(self, why: str) -> None:
+        if self._failed is None:
+            self._failed = why
+            log.error("recorder: %s; recordings stop here", why)
+        with self._pending_lock:
+            for p in self._pending.values():
+                p.error = why
+                p.done.set()
+
+    def _send_loop(self) -> None:
+        while not self._stop.wait(self.send_period_s):
+            for rec in list(self._recorders.values()):
+                try:
+                    rec._ship()
+                except RecorderError:
+                    pass
+
+    # -- recorders
+    def open(self, path: str | Path, *, flush_period_s: float = 1.0, chunk_size: int = 256 * 1024) -> "Recorder":
+        """Start recording to ``path`` (must not exist; parent directories are created)."""
+        return Recorder(path, host=self, flush_period_s=flush_period_s, chunk_size=chunk_size)
+
+    def _register(self, path: Path, flush_period_s: float, chunk_size: int, rec: "Recorder") -> int:
+        if self._closed:
+            raise RecorderError("recorder host is closed")
+        if flush_period_s <= 0:
+            raise ValueError(f"flush_period_s must be > 0, got {flush_period_s}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rid = next(self._ids)
+        self._request(("open", rid, str(path), float(flush_period_s), int(chunk_size)), 30.0)
+        self._recorders[rid] = rec
+        return rid
+
+    def _forget(self, rid: int) -> None:
+        self._recorders.pop(rid, None)
+
+    @property
+    def alive(self) -> bool:
+        return self._failed is None and self._proc.poll() is None
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Finish every open recording, then stop the writer process. Idempotent."""
+        if self._closed:
+            return
+        for rec in list(self._recorders.values()):
+            try:
+                rec.close(timeout)
+            except RecorderError as exc:
+                log.error("recorder %s: %s", rec.path, exc)
+        self._stop.set()
+        self._sender.join(timeout)
+        try:
+            if self._failed is None:
+                self._exiting = True
+                self._request(("exit",), timeout)
+        except RecorderError as exc:
+            log.error("recorder process: %s", exc)
+        self._closed = True
+        try:
+            self._proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.error("recorder process did not exit within %.0f s; terminating it", timeout)
+            self._proc.terminate()
+            try:
+                self._proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(5.0)
+        self._conn.close()
+        self._reader.join(5.0)
+
+    def __enter__(self) -> "RecorderHost":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class Recorder:
-    """Record one session to ``path`` (created; parent directories too).
+    """One recording. ``Recorder(path)`` starts a private :class:`RecorderHost` (closed with it);
+    sessions get theirs from a shared host via :meth:`RecorderHost.open`.
 
-    Thread-safe producers: :meth:`write_input`, :meth:`write_estimate`, :meth:`write_map`.
-    If the queue stays full for ``put_timeout_s`` the item is dropped and counted
-    (``dropped``) rather than stalling the session forever.
+    Producers (:meth:`write_input`, :meth:`write_estimate`, :meth:`write_map`) never block
+    on disk and never raise for a failed writer process (the failure is logged once and the
+    items are counted in ``dropped``).
     """
 
     def __init__(
         self,
         path: str | Path,
         *,
+        host: RecorderHost | None = None,
         flush_period_s: float = 1.0,
-        queue_size: int = 20_000,
         chunk_size: int = 256 * 1024,
-        put_timeout_s: float = 2.0,
     ) -> None:
-        if flush_period_s <= 0:
-            raise ValueError(f"flush_period_s must be > 0, got {flush_period_s}")
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.flush_period_s = float(flush_period_s)
-        self._put_timeout = float(put_timeout_s)
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
-        self._file: IO[bytes] = open(self.path, "xb")
-        self._writer = LogWriter(self._file, chunk_size=chunk_size)
-        for model, topic in _INPUT_TOPIC.items():
-            self._writer.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
-        for topic, name in OUTPUT_TOPICS.items():
-            data = foxglove.schema_bytes(name) if name.startswith("foxglove.") else schema_bytes(
-                PoseEstimate if topic == "/slam/estimate" else MapEstimate
-            )
-            self._writer.add_channel(topic, name, data)
+        self._buf: list[tuple[Any, ...]] = []
         self._lock = threading.Lock()
+        self._ship_lock = threading.Lock()
         self._closed = False
-        self._finished = threading.Event()
-        self._error: BaseException | None = None
-        self.written = 0
+        self._finished = False
         self.dropped = 0
-        self.flushes = 0
-        self._thread = threading.Thread(target=self._run, name=f"recorder:{self.path.name}", daemon=True)
-        self._thread.start()
+        self._own_host = host is None
+        self._host = RecorderHost() if host is None else host
+        try:
+            self._rid = self._host._register(self.path, flush_period_s, chunk_size, self)
+        except BaseException:
+            if self._own_host:
+                self._host.close()
+            raise
 
-    # -- producers ----------------------------------------------------------------
+    # -- producers
     def write_input(self, msg: InputMessage, raw: bytes | None = None) -> None:
         """Record an accepted input message on its log topic (``raw``: its validated JSON as received)."""
-        self._put(("in", msg, raw))
+        if isinstance(msg, RunConfig):
+            self._put(("config", msg.to_json()))
+            return
+        self._put(("in", _INPUT_TOPIC[type(msg)], int(msg.stamp_ns), raw if raw is not None else msg.to_json()))
 
     def write_estimate(
         self, stamp_ns: int, data: bytes, x: float, y: float, theta: float, *, foxglove_pose: bool = True
     ) -> None:
         """Record ``/slam/estimate`` (``data``: a PoseEstimate's JSON) and, with ``foxglove_pose``,
         the Foxglove ``/slam/pose`` of one update."""
-        self._put(("pose", stamp_ns, data, x, y, theta, foxglove_pose))
+        self._put(("pose", int(stamp_ns), data, float(x), float(y), float(theta), bool(foxglove_pose)))
 
     def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
         """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``."""
-        self._put(("map", m, path_poses))
+        path = None if path_poses is None else np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
+        self._put(("map", int(m.stamp_ns), m.to_json(), path))
 
-    def _put(self, item: Any) -> None:
+    def _put(self, item: tuple[Any, ...]) -> None:
         if self._closed:
             raise RecorderError(f"recorder {self.path} is closed")
-        if self._error is not None:
-            raise RecorderError(f"recorder {self.path} failed: {self._error!r}")
-        try:
-            self._queue.put(item, timeout=self._put_timeout)
-        except queue.Full:
-            with self._lock:
-                self.dropped += 1
-            log.warning("recorder %s: queue full for %.1f s, dropped a message", self.path, self._put_timeout)
-
-    # -- writer thread ------------------------------------------------------------
-    def _run(self) -> None:
-        w = self._writer
-        next_flush = time.monotonic() + self.flush_period_s
-        dirty = False
-        try:
-            while True:
-                timeout = max(0.0, next_flush - time.monotonic()) if dirty else None
-                try:
-                    item = self._queue.get(timeout=timeout)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                if isinstance(item, _Barrier):
-                    w.flush()
-                    item.offset = self._file.tell()
-                    dirty = False
-                    next_flush = time.monotonic() + self.flush_period_s
-                    item.done.set()
-                    continue
-                if item is not None:
-                    self._write_item(item)
-                    dirty = True
-                if dirty and time.monotonic() >= next_flush:
-                    w.flush()
-                    self.flushes += 1
-                    dirty = False
-                    next_flush = time.monotonic() + self.flush_period_s
-        except BaseException as exc:  # noqa: BLE001 - reported to producers and close()
-            self._error = exc
-            log.exception("recorder %s: writer thread failed", self.path)
-        finally:
+        with self._lock:
+            self._buf.append(item)
+            full = len(self._buf) >= _SEND_BATCH
+        if full:
             try:
-                w.close()
-                self._file.flush()
-                self._file.close()
-            except Exception:  # noqa: BLE001
-                log.exception("recorder %s: finishing the file failed", self.path)
-            self._finished.set()
-            # release anyone waiting on a barrier that will never be served
-            while True:
-                try:
-                    rest = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if isinstance(rest, _Barrier):
-                    rest.done.set()
+                self._ship()
+            except RecorderError:
+                pass
 
-    def _write_item(self, item: tuple[Any, ...]) -> None:
-        w = self._writer
-        kind = item[0]
-        if kind == "in":
-            msg, raw = item[1], item[2]
-            topic = _INPUT_TOPIC.get(type(msg))
-            if raw is None or topic is None or topic == "/config":
-                w.write(msg)
-            else:
-                w.write_raw(topic, msg.stamp_ns, raw)
-            self.written += 1
-        elif kind == "pose":
-            _k, stamp, data, x, y, th, fox = item
-            w.write_raw("/slam/estimate", stamp, data)
-            self.written += 1
-            if fox:
-                w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
-                self.written += 1
-        elif kind == "map":
-            m: MapEstimate = item[1]
-            w.write_raw("/slam/map", m.stamp_ns, m.to_json())
-            ids = [lm.id for lm in m.landmarks]
-            means = [(lm.x, lm.y) for lm in m.landmarks]
-            covs = [lm.covariance for lm in m.landmarks]
-            w.write_raw(
-                "/slam/landmarks",
-                m.stamp_ns,
-                _dumps(
-                    foxglove.scene_update(
-                        m.stamp_ns,
-                        np.asarray(ids, dtype=np.int64),
-                        np.asarray(means, dtype=np.float64).reshape(-1, 2),
-                        np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2),
-                    )
-                ),
-            )
-            self.written += 2
-            if item[2] is not None:
-                w.write_raw("/slam/path", m.stamp_ns, _dumps(foxglove.poses_in_frame(m.stamp_ns, item[2])))
-                self.written += 1
-        else:  # pragma: no cover - internal protocol
-            raise RecorderError(f"unknown recorder item {kind!r}")
+    def _ship(self) -> None:
+        with self._ship_lock:  # keeps batches in order
+            with self._lock:
+                if not self._buf:
+                    return
+                batch, self._buf = self._buf, []
+            try:
+                self._host._send(("items", self._rid, batch))
+            except RecorderError:
+                with self._lock:
+                    if self.dropped == 0:
+                        log.error("recorder %s: writer process unavailable; dropping items", self.path)
+                    self.dropped += len(batch)
+                raise
 
-    # -- control ------------------------------------------------------------------
+    # -- control
     @property
     def closed(self) -> bool:
         return self._closed
 
     def flush(self, timeout: float = 10.0) -> int:
-        """Flush now (end the open chunk); returns the byte offset of the flushed prefix."""
-        b = _Barrier()
-        self._put(b)
-        if not b.done.wait(timeout):
-            raise RecorderError(f"recorder {self.path}: flush did not complete within {timeout} s")
-        if b.offset < 0:
-            raise RecorderError(f"recorder {self.path}: closed before the flush")
-        return b.offset
+        """Write what is buffered and end the open chunk; returns the byte offset of the flushed prefix."""
+        self._ship()
+        return int(self._host._request(("flush", self._rid), timeout))
 
     def snapshot(self, dest: str | Path, timeout: float = 10.0) -> Path:
         """A finished MCAP copy at ``dest`` of everything recorded up to now.
@@ -267,44 +351,157 @@ class Recorder:
         file. Closed: copies the finished file.
         """
         dest = Path(dest)
-        if self._finished.is_set() or self._closed:
-            self._finished.wait(timeout)
+        if self._finished:
             shutil.copyfile(self.path, dest)
             return dest
-        try:
-            offset = self.flush(timeout)
-        except RecorderError:
-            if self._finished.wait(timeout):
-                shutil.copyfile(self.path, dest)
-                return dest
-            raise
+        offset = self.flush(timeout)
         copy_finished_prefix(self.path, offset, dest)
         return dest
 
     def close(self, timeout: float = 30.0) -> None:
-        """Write what is queued, finish the file. Idempotent."""
-        with self._lock:
-            if self._closed:
-                already = True
-            else:
-                self._closed = True
-                already = False
-        if not already:
+        """Write what is buffered and finish the file (summary, footer). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
             try:
-                self._queue.put(_STOP, timeout=timeout)
-            except queue.Full:
-                log.error("recorder %s: queue still full after %.0f s at close", self.path, timeout)
-        self._thread.join(timeout)
-        if self._thread.is_alive():
-            log.error("recorder %s: writer thread did not finish within %.0f s", self.path, timeout)
-        if self._error is not None:
-            raise RecorderError(f"recorder {self.path} failed: {self._error!r}")
+                self._ship()
+            except RecorderError:
+                pass
+            self._host._request(("close", self._rid), timeout)
+            self._finished = True
+        finally:
+            self._host._forget(self._rid)
+            if self._own_host:
+                self._host.close(timeout)
 
     def __enter__(self) -> "Recorder":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+# ---------------------------------------------------------------------------------- writer process
+class _File:
+    def __init__(self, path: str, flush_period_s: float, chunk_size: int) -> None:
+        self.path = path
+        self.f: IO[bytes] = open(path, "xb")
+        self.w = LogWriter(self.f, chunk_size=chunk_size)
+        for model, topic in _INPUT_TOPIC.items():
+            self.w.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
+        for topic, name in OUTPUT_TOPICS.items():
+            data = foxglove.schema_bytes(name) if name.startswith("foxglove.") else schema_bytes(
+                PoseEstimate if topic == "/slam/estimate" else MapEstimate
+            )
+            self.w.add_channel(topic, name, data)
+        self.period = flush_period_s
+        self.dirty = False
+        self.next_flush = time.monotonic() + flush_period_s
+
+    def write(self, item: tuple[Any, ...]) -> None:
+        w = self.w
+        kind = item[0]
+        if kind == "in":
+            _k, topic, stamp, raw = item
+            w.write_raw(topic, stamp, raw)
+        elif kind == "config":
+            cfg = RunConfig.from_json(item[1])
+            w.write(cfg)
+        elif kind == "pose":
+            _k, stamp, data, x, y, th, fox = item
+            w.write_raw("/slam/estimate", stamp, data)
+            if fox:
+                w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
+        elif kind == "map":
+            _k, stamp, data, path = item
+            w.write_raw("/slam/map", stamp, data)
+            m = MapEstimate.from_json(data)
+            ids = np.asarray([lm.id for lm in m.landmarks], dtype=np.int64)
+            means = np.asarray([(lm.x, lm.y) for lm in m.landmarks], dtype=np.float64).reshape(-1, 2)
+            covs = np.asarray([lm.covariance for lm in m.landmarks], dtype=np.float64).reshape(-1, 2, 2)
+            w.write_raw("/slam/landmarks", stamp, _dumps(foxglove.scene_update(stamp, ids, means, covs)))
+            if path is not None:
+                poses = np.frombuffer(path, dtype=np.float64).reshape(-1, 3)
+                w.write_raw("/slam/path", stamp, _dumps(foxglove.poses_in_frame(stamp, poses)))
+        else:
+            raise RecorderError(f"unknown recorder item {kind!r}")
+        self.dirty = True
+
+    def flush(self) -> int:
+        self.w.flush()
+        self.dirty = False
+        self.next_flush = time.monotonic() + self.period
+        return self.f.tell()
+
+    def close(self) -> None:
+        self.w.close()
+        self.f.flush()
+        self.f.close()
+
+
+def _writer_main(conn: Any) -> None:
+    """The writer process: apply requests in order, flush periodically, finish files at the end."""
+    files: dict[int, _File] = {}
+    stop = [False]
+
+    def _term(_sig: int, _frm: Any) -> None:
+        stop[0] = True
+
+    signal.signal(signal.SIGTERM, _term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service handles Ctrl-C and closes us
+    try:
+        while not stop[0]:
+            now = time.monotonic()
+            due = [f for f in files.values() if f.dirty and f.next_flush <= now]
+            for f in due:
+                f.flush()
+            waits = [f.next_flush - now for f in files.values() if f.dirty]
+            timeout = max(0.0, min(waits)) if waits else 0.5
+            if not conn.poll(min(timeout, 0.5)):
+                continue
+            try:
+                req = conn.recv()
+            except (EOFError, OSError):
+                break  # the service went away: finish every file below
+            op = req[0]
+            if op == "items":
+                f = files.get(req[1])
+                if f is not None:
+                    for item in req[2]:
+                        f.write(item)
+                continue
+            token = req[1]
+            value: Any = None
+            error: str | None = None
+            try:
+                if op == "ping":
+                    value = "pong"
+                elif op == "open":
+                    _op, _t, rid, path, period, chunk = req
+                    files[rid] = _File(path, period, chunk)
+                elif op == "flush":
+                    value = files[req[2]].flush()
+                elif op == "close":
+                    f = files.pop(req[2], None)
+                    if f is not None:
+                        f.close()
+                elif op == "exit":
+                    stop[0] = True
+                else:
+                    error = f"unknown request {op!r}"
+            except Exception as exc:  # noqa: BLE001 - reported to the requester
+                error = f"{op}: {type(exc).__name__}: {exc}"
+            try:
+                conn.send(("reply", token, value, error))
+            except (OSError, EOFError):
+                break
+    finally:
+        for f in files.values():
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001 - finish the others
+                pass
 
 
 def _dumps(obj: Any) -> bytes:
@@ -365,3 +562,9 @@ def copy_finished_prefix(src: str | Path, offset: int, dest: str | Path) -> int:
         except Exception as exc:  # noqa: BLE001 - the prefix ends without a footer
             log.debug("snapshot of %s ends at byte %d (%s)", src, offset, type(exc).__name__)
     return n
+
+
+if __name__ == "__main__":  # the writer process: ``python -m service.recorder FD``
+    if len(sys.argv) != 2 or not sys.argv[1].isdigit():
+        sys.exit("usage: python -m service.recorder FD  (started by service.recorder.RecorderHost)")
+    _writer_main(Connection(int(sys.argv[1])))

@@ -58,7 +58,7 @@ from .messages import (
     Trajectory,
     TrueMap,
 )
-from .recorder import Recorder
+from .recorder import Recorder, RecorderError, RecorderHost
 
 __all__ = [
     "SessionOptions",
@@ -176,6 +176,7 @@ class RobotSession:
         recordings_dir: Path | None = None,
         is_default_config: bool = False,
         received_digest: str | None = None,
+        recorder_host: RecorderHost | None = None,
     ) -> None:
         if config.seed is None:
             config = config.model_copy(update={"seed": secrets.randbits(32)})
@@ -239,7 +240,7 @@ class RobotSession:
         self._recorder: Recorder | None = None
         if options.record and recordings_dir is not None:
             self.recording_path = Path(recordings_dir) / f"{self.robot_id}-{_utc_name()}.mcap"
-            self._recorder = Recorder(self.recording_path, flush_period_s=options.flush_period_s)
+            self._recorder = Recorder(self.recording_path, host=recorder_host, flush_period_s=options.flush_period_s)
             self._recorder.write_input(config)
 
         self._pub_pose = self._pub_map = self._queryable = None
@@ -480,7 +481,10 @@ class RobotSession:
         with self._lock:
             self._undeclare_outputs()
         if self._recorder is not None:
-            self._recorder.close(timeout)
+            try:
+                self._recorder.close(timeout)
+            except RecorderError as exc:
+                log.error("robot %s: recording %s not finished: %s", self.robot_id, self.recording_path, exc)
 
     @property
     def closed(self) -> bool:
@@ -917,8 +921,10 @@ class SessionManager:
         self._lock = threading.Lock()
         self._closers: list[threading.Thread] = []
         self._closed = False
+        self._host: RecorderHost | None = None
         if self.data_dir is not None and options.record:
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
+            self._host = RecorderHost()  # the writer process of every recording (spawned, ~0.5 s)
 
     @property
     def recordings_dir(self) -> Path:
@@ -934,6 +940,7 @@ class SessionManager:
             recordings_dir=self.recordings_dir if (self.data_dir is not None and self.options.record) else None,
             is_default_config=default,
             received_digest=digest,
+            recorder_host=self._host,
         )
 
     def configure(self, config: RunConfig) -> RobotSession:
@@ -1002,6 +1009,8 @@ class SessionManager:
             t.start()
         for t in threads + closers:
             t.join(timeout + 5.0)
+        if self._host is not None:
+            self._host.close(timeout)
 
     def __enter__(self) -> "SessionManager":
         return self

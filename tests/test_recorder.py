@@ -146,10 +146,10 @@ _WRITER = textwrap.dedent(
 )
 
 
-def test_kill_9_while_recording_loses_at_most_about_a_second(tmp_path):
-    path = tmp_path / "killed.mcap"
+def _run_writer_then_kill(path: Path, *, whole_group: bool) -> tuple[list[tuple[float, int]], float]:
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True, env=env,
+                            cwd=REPO, start_new_session=True)
     progress: list[tuple[float, int]] = []
     try:
         deadline = time.monotonic() + 60.0
@@ -163,14 +163,39 @@ def test_kill_9_while_recording_loses_at_most_about_a_second(tmp_path):
         assert progress and progress[-1][0] - progress[0][0] > 3.0, "writer did not run for 3 s"
     finally:
         t_kill = time.monotonic()
-        proc.send_signal(signal.SIGKILL)
+        if whole_group:
+            os.killpg(proc.pid, signal.SIGKILL)  # the service and its writer process, as an OOM kill or `kill -9 -PGID`
+        else:
+            proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     assert proc.returncode == -signal.SIGKILL
+    return progress, t_kill
+
+
+def test_kill_9_of_service_and_writer_loses_at_most_about_a_second(tmp_path):
+    path = tmp_path / "killed.mcap"
+    progress, t_kill = _run_writer_then_kill(path, whole_group=True)
     lg = read_log(path)  # recovery pass: the file was never finished
     assert lg.recovered
     assert lg.config is not None and lg.config.robot_id == "k9"
     got = len(lg.controls)
-    # everything written more than ~1 s (flush period) + scheduling slack before the kill is on disk
+    # everything written more than ~1 s (flush period + send period) + scheduling slack before the kill is on disk
     must = max(n for t, n in progress if t <= t_kill - 1.5)
     assert got >= must, (got, must, progress[-1])
     assert [c.seq for c in lg.controls] == list(range(got))
+
+
+def test_kill_9_of_service_alone_lets_the_writer_finish_the_file(tmp_path):
+    path = tmp_path / "orphan.mcap"
+    progress, t_kill = _run_writer_then_kill(path, whole_group=False)
+    deadline = time.monotonic() + 30.0
+    while True:  # the writer process sees the pipe close and finishes the file
+        try:
+            lg = read_log(path, recover=False)
+            break
+        except Exception:  # noqa: BLE001 - LogError until finished
+            assert time.monotonic() < deadline, "orphaned writer did not finish the file"
+            time.sleep(0.05)
+    assert not lg.recovered
+    must = max(n for t, n in progress if t <= t_kill - 0.3)
+    assert len(lg.controls) >= must
