@@ -221,7 +221,7 @@ class FastSLAMBase(ParticleEstimator):
 
     def _finish(self, kind: NDArray[np.int8], slot: IntArray, nis_best: Array) -> None:
         cfg = self.config
-        if cfg.prune_misses > 0 and kind.shape[1] >= 0:
+        if cfg.prune_misses > 0:
             da.update_misses(self.ps, kind, slot, cfg.max_range_m, cfg.fov_rad, cfg.prune_misses, cfg.prune_max_count)
         self._last_nis = nis_best
         pc.record_history(self.ps)
