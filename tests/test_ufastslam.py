@@ -399,9 +399,10 @@ def test_rmse_one_loop_default_scenario(one_loop) -> None:
 
 
 def test_unknown_association_one_loop() -> None:
-    """Ids hidden: ML association. Same bound as known ids (measured: median 4.86 m over 8 filter seeds
-    vs 2.86 m for known ids on the same seeds), and a map without duplicates: exactly one estimated
-    landmark near each landmark that was seen, none elsewhere."""
+    """Ids hidden: ML association. Same bound as known ids: 40 runs (filter seeds 0..39) gave median
+    3.99 m, mean 4.39 m, max 8.75 m (known ids: 4.18 / 4.73 / 10.7 m); bootstrap of the median of 4:
+    99.9 % quantile 7.7 m < 8.5 m. And a map without duplicates: exactly one estimated landmark near
+    each landmark that was seen."""
     _, seq = simulate(SimConfig(seed=0, loops=1, ids=False))
     _, known_seq = simulate(SimConfig(seed=0, loops=1))
     seen = np.unique(known_seq.obs_ids)
@@ -417,11 +418,16 @@ def test_unknown_association_one_loop() -> None:
 
 
 def test_wraparound_360_sensor() -> None:
-    """A 360 degree sensor sees landmarks at bearings near +-pi; accuracy must not degrade."""
+    """A 360 degree sensor sees landmarks at bearings near +-pi; accuracy must not degrade.
+
+    With twice the observations the filter is better than with the 180 degree sensor: 20 runs
+    (filter seeds 0..19) gave median 2.05 m, mean 2.19 m, max 4.64 m; bootstrap of the median of 4:
+    99.9 % quantile 4.6 m -> bound 5.0 m (a bearing wrap error near +-pi diverges by tens of metres).
+    """
     _, seq = simulate(SimConfig(seed=0, loops=1, fov_rad=2 * np.pi))
     assert np.any(np.abs(np.abs(wrap(seq.obs_z[:, 1])) - np.pi) < 0.05)
     med, _ = _median_rmse(seq, 50, seeds=range(4))
-    assert med < RMSE_BOUND_M, med
+    assert med < 5.0, med
 
 
 def test_particle_state_is_not_aliased_after_resampling() -> None:

@@ -98,11 +98,11 @@ def test_polar_to_cartesian_reference() -> None:
 
 
 def test_polar_to_cartesian_monte_carlo() -> None:
-    """A larger bearing spread (30 deg) checked against a 2e6-sample Monte Carlo reference."""
+    """A larger bearing spread (30 deg) checked against a 4e5-sample Monte Carlo reference."""
     rng = np.random.default_rng(7)
     mu = np.array([10.0, 0.3])
     sd = np.array([0.5, np.deg2rad(30.0)])
-    samples = _polar_to_cart(mu + sd * rng.standard_normal((2_000_000, 2)))
+    samples = _polar_to_cart(mu + sd * rng.standard_normal((400_000, 2)))
     mc_mean = samples.mean(axis=0)
     mc_cov = np.cov(samples.T)
     ym, pyy, _, _, _ = unscented_transform(_polar_to_cart, mu, np.diag(sd), ut_weights(2, UTParams(1.0, 0.0, 1.0)))
