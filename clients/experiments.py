@@ -951,6 +951,21 @@ def markdown_tables(summary: Mapping[str, Any], timing: bool = False) -> str:
             c2 = _dfmt(d["sofastslam-ufastslam"]["position_rmse_m"]) if "sofastslam-ufastslam" in d else ""
             lines.append(f"| {s['setting']} | {c1} | {c2} | {s['more_accurate']} |")
         lines.append("")
+        lines += ["### Other metrics: final position error (m, mean) / heading RMSE (deg, mean) / mean pose NEES "
+                  "(median over seeds; 3 if consistent)", ""]
+        head = ["setting", "M"] + [LABELS.get(e, e) for e in ests]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for s in summary["settings"]:
+            cells = [s["setting"], str(s["particles"])]
+            for e in ests:
+                st = s["estimators"].get(e)
+                if st is None:
+                    cells.append("")
+                    continue
+                cells.append(f"{st['final_position_error_m'].mean:.2f} / {math.degrees(st['heading_rmse_rad'].mean):.2f} / "
+                             f"{st['nees_pose_mean'].median:.3g}")  # fmt: skip
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
     lines += ["### Wall time per run (s) and per control step (ms): mean [95 % CI]", ""]
     head = ["setting", "M"] + [LABELS.get(e, e) for e in ests]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -1179,6 +1194,30 @@ def plot_vs_m(summary: Mapping[str, Any], path: Path, key: str, ylabel: str, tit
     fig.savefig(path, dpi=120)
 
 
+def plot_differences(summary: Mapping[str, Any], path: Path, key: str, unit: str, title: str) -> None:
+    """Paired differences SOFastSLAM - FastSLAM 2.0 / - UFastSLAM per setting with 95 % CIs (below 0 = SOFastSLAM better)."""
+    from matplotlib.figure import Figure
+
+    settings = summary["settings"]
+    fig = Figure(figsize=(8, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    x = np.arange(len(settings))
+    for j, (a, b) in enumerate(COMPARISONS):
+        k = f"{a}-{b}"
+        ivs = [s["differences"][k][key].diff if k in s["differences"] else None for s in settings]
+        means = [iv.mean if iv else np.nan for iv in ivs]
+        yerr = np.array([_err(iv) if iv else (0.0, 0.0) for iv in ivs]).T
+        ax.errorbar(x + (j - 0.5) * 0.2, means, yerr=yerr, fmt="o", capsize=4, color=_COLORS.get(b),
+                    label=f"{LABELS[a]} − {LABELS[b]}")  # fmt: skip
+    ax.axhline(0.0, color="k", linewidth=0.8)
+    ax.set_xticks(x, [s["setting"] for s in settings])
+    ax.set_ylabel(f"paired difference ({unit}), mean and 95 % CI")
+    ax.set_title(title)
+    ax.legend(fontsize="small")
+    ax.grid(axis="y", alpha=0.3)
+    fig.savefig(path, dpi=120)
+
+
 def write_plots(out_dir: Path, rows: list[Row], summary: Mapping[str, Any], experiment: str) -> list[Path]:
     paths: list[Path] = []
     if experiment == "noise":
@@ -1187,6 +1226,10 @@ def write_plots(out_dir: Path, rows: list[Row], summary: Mapping[str, Any], expe
         paths.append(p)
         p = out_dir / "rmse_box.png"
         plot_rmse_box(rows, summary, p, "Per-seed position RMSE against measurement noise")
+        paths.append(p)
+    if experiment in ("noise", "particles"):
+        p = out_dir / "rmse_differences.png"
+        plot_differences(summary, p, "position_rmse_m", "m", "Paired position-RMSE differences (below 0: SOFastSLAM more accurate)")
         paths.append(p)
     if experiment in ("particles", "timing"):
         if experiment == "particles":
@@ -1198,6 +1241,10 @@ def write_plots(out_dir: Path, rows: list[Row], summary: Mapping[str, Any], expe
         plot_vs_m(summary, p, "wall_time_s", "wall time per run (s), mean and 95 % CI",
                   "Run time against the number of particles", logy=True)  # fmt: skip
         paths.append(p)
+        if experiment == "timing":
+            p = out_dir / "time_differences.png"
+            plot_differences(summary, p, "wall_time_s", "s", "Paired wall-time differences (below 0: SOFastSLAM faster)")
+            paths.append(p)
         p = out_dir / "time_per_step_vs_m.png"
         plot_vs_m(summary, p, "time_per_step_ms", "wall time per control step (ms)",
                   "Time per control step against the number of particles", logy=True)  # fmt: skip

@@ -247,7 +247,7 @@ METRICS = ("position_rmse_m", "final_position_error_m", "heading_rmse_rad", "nee
 
 
 def test_noise_experiment_outputs_and_direct_run(noise_out, tmp_path, short_map, capsys):
-    rows, md = _check_structure(noise_out, "noise", ["0.1 m, 1 deg", "0.4 m, 5 deg"], ["rmse_bars.png", "rmse_box.png"])
+    rows, md = _check_structure(noise_out, "noise", ["0.1 m, 1 deg", "0.4 m, 5 deg"], ["rmse_bars.png", "rmse_box.png", "rmse_differences.png"])
     assert "SOFastSLAM − FastSLAM 2.0" in md and "SOFastSLAM − UFastSLAM" in md
     assert all(r["particles"] == 100 for r in rows)
     # references are per (scenario, seed): identical across estimators, different across noise levels
@@ -273,7 +273,7 @@ def test_noise_experiment_outputs_and_direct_run(noise_out, tmp_path, short_map,
 
 def test_particles_experiment_outputs_and_direct_run(particles_out, tmp_path, short_map, capsys):
     rows, md = _check_structure(particles_out, "particles", ["M=5", "M=20"],
-                                ["rmse_vs_m.png", "time_vs_m.png", "time_per_step_vs_m.png"])  # fmt: skip
+                                ["rmse_vs_m.png", "rmse_differences.png", "time_vs_m.png", "time_per_step_vs_m.png"])  # fmt: skip
     assert {r["particles"] for r in rows} == {5, 20}
     # one data set for every M: the references of a seed are shared by all settings
     for seed in (1, 2):
@@ -285,7 +285,7 @@ def test_particles_experiment_outputs_and_direct_run(particles_out, tmp_path, sh
 
 
 def test_timing_experiment_outputs(timing_out, tmp_path, short_map, capsys):
-    rows, md = _check_structure(timing_out, "timing", ["M=5", "M=10"], ["time_vs_m.png", "time_per_step_vs_m.png"])
+    rows, md = _check_structure(timing_out, "timing", ["M=5", "M=10"], ["time_vs_m.png", "time_differences.png", "time_per_step_vs_m.png"])
     assert "Wall time per run" in md and "SOFastSLAM fastest?" in md
     meta = __import__("json").loads((timing_out / "meta.json").read_text())
     assert meta["jobs"] == 1 and meta["machine"]["cpu_count"] >= 1  # timing runs one at a time by default
