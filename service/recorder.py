@@ -40,6 +40,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from multiprocessing.connection import Connection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,7 +79,8 @@ OUTPUT_TOPICS: dict[str, str] = {
 
 InputMessage = RunConfig | Control | Observations | GroundTruth | TrueMap
 _INPUT_TOPIC: dict[type, str] = {v: k for k, v in TOPICS.items()}
-_SEND_BATCH = 1024
+_SEND_BATCH = 4096  # items per pipe message
+_BACKPRESSURE = 100_000  # buffered items at which producers ship themselves (blocking on the pipe)
 
 
 class RecorderError(RuntimeError):
@@ -272,8 +274,7 @@ class Recorder:
         chunk_size: int = 256 * 1024,
     ) -> None:
         self.path = Path(path)
-        self._buf: list[tuple[Any, ...]] = []
-        self._lock = threading.Lock()
+        self._buf: deque[tuple[Any, ...]] = deque()
         self._ship_lock = threading.Lock()
         self._closed = False
         self._finished = False
@@ -290,17 +291,18 @@ class Recorder:
     # -- producers
     def write_input(self, msg: InputMessage, raw: bytes | None = None) -> None:
         """Record an accepted input message on its log topic (``raw``: its validated JSON as received)."""
-        if isinstance(msg, RunConfig):
+        topic = _INPUT_TOPIC[type(msg)]
+        if topic == "/config":
             self._put(("config", msg.to_json()))
             return
-        self._put(("in", _INPUT_TOPIC[type(msg)], int(msg.stamp_ns), raw if raw is not None else msg.to_json()))
+        self._put(("in", topic, msg.stamp_ns, raw if raw is not None else msg.to_json()))
 
     def write_estimate(
         self, stamp_ns: int, data: bytes, x: float, y: float, theta: float, *, foxglove_pose: bool = True
     ) -> None:
         """Record ``/slam/estimate`` (``data``: a PoseEstimate's JSON) and, with ``foxglove_pose``,
         the Foxglove ``/slam/pose`` of one update."""
-        self._put(("pose", int(stamp_ns), data, float(x), float(y), float(theta), bool(foxglove_pose)))
+        self._put(("pose", stamp_ns, data, x, y, theta, foxglove_pose))
 
     def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
         """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``."""
@@ -310,29 +312,27 @@ class Recorder:
     def _put(self, item: tuple[Any, ...]) -> None:
         if self._closed:
             raise RecorderError(f"recorder {self.path} is closed")
-        with self._lock:
-            self._buf.append(item)
-            full = len(self._buf) >= _SEND_BATCH
-        if full:
+        buf = self._buf
+        buf.append(item)  # deque.append is atomic: no lock on the producers' hot path
+        if len(buf) >= _BACKPRESSURE:  # the sender thread is not keeping up: ship from here
             try:
                 self._ship()
             except RecorderError:
                 pass
 
     def _ship(self) -> None:
-        with self._ship_lock:  # keeps batches in order
-            with self._lock:
-                if not self._buf:
-                    return
-                batch, self._buf = self._buf, []
-            try:
-                self._host._send(("items", self._rid, batch))
-            except RecorderError:
-                with self._lock:
+        with self._ship_lock:  # one shipper at a time keeps batches in order
+            buf = self._buf
+            while buf:
+                batch = [buf.popleft() for _ in range(min(len(buf), _SEND_BATCH))]
+                try:
+                    self._host._send(("items", self._rid, batch))
+                except RecorderError:
                     if self.dropped == 0:
                         log.error("recorder %s: writer process unavailable; dropping items", self.path)
-                    self.dropped += len(batch)
-                raise
+                    self.dropped += len(batch) + len(buf)
+                    buf.clear()
+                    raise
 
     # -- control
     @property

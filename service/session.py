@@ -28,7 +28,6 @@ import hashlib
 import heapq
 import logging
 import math
-import queue
 import secrets
 import threading
 import time
@@ -78,7 +77,6 @@ KEY_PREFIX = "sofastslam"
 INPUT_KINDS = ("control", "observations", "truth", "truth_map")
 _RANK = {"control": 0, "observations": 1}
 _STOP = object()
-_WAKE = object()
 _RECENT_SEQS = 4096
 _BATCH = 64
 
@@ -188,7 +186,14 @@ class RobotSession:
         self._zs = zenoh_session
         self._lock = threading.RLock()
         self._rlog = RateLimitedLog(log)
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=options.queue_size)
+        # Bounded input queue: a deque (append/popleft are atomic) plus a wake-up event, cheaper
+        # than queue.Queue on the ingest hot path; the bound is checked by submit().
+        self._queue: deque[Any] = deque()
+        self._wake_ev = threading.Event()
+        self._sleeping = False
+        self._in_lock = threading.Lock()  # counters written by producers (ingest threads)
+        self._in_dropped: Counter[str] = Counter()
+        self._inflight = 0  # items popped from the queue and not yet processed
         self._commands: deque[tuple[str, Any, threading.Event]] = deque()
         self._started_unix = time.time()
         self._closed = False
@@ -257,7 +262,7 @@ class RobotSession:
         base = f"{KEY_PREFIX}/slam/{self.robot_id}"
         try:
             self._pub_pose = self._zs.declare_publisher(
-                f"{base}/pose", congestion_control=zenoh.CongestionControl.DROP, express=True
+                f"{base}/pose", congestion_control=zenoh.CongestionControl.DROP
             )
             self._pub_map = self._zs.declare_publisher(f"{base}/map", congestion_control=zenoh.CongestionControl.DROP)
             self._queryable = self._zs.declare_queryable(f"{base}/state", self._on_query)
@@ -306,26 +311,30 @@ class RobotSession:
                 self.robot_id, msg.seq, len(msg.u), self._k, self.config.motion_model.name,
             )
             return False
-        with self._lock:
+        with self._in_lock:  # never the session lock: the worker holds that while processing
             self._received += 1
             if self._closed:
-                self._dropped["session_closed"] += 1
+                self._in_dropped["session_closed"] += 1
                 return False
-        try:
-            self._queue.put_nowait(("msg", kind, msg, raw))
-            return True
-        except queue.Full:
-            with self._lock:
-                self._dropped["queue_full"] += 1
+            if len(self._queue) >= self.options.queue_size:
+                self._in_dropped["queue_full"] += 1
+                full = True
+            else:
+                self._queue.append(("msg", kind, msg, raw))
+                full = False
+        if full:
             self._rlog.warning(
                 f"queue_full:{self.robot_id}", "robot %s: session queue full (%d); dropping input",
                 self.robot_id, self.options.queue_size,
             )
             return False
+        if self._sleeping:
+            self._wake_ev.set()
+        return True
 
     def count_rejected(self, reason: str) -> None:
         """Count a message for this robot that failed validation (it changes no state)."""
-        with self._lock:
+        with self._in_lock:
             self._received += 1
             self._rejected[reason] += 1
 
@@ -336,7 +345,10 @@ class RobotSession:
             state, reason, nis_mean, bound = self._tracking_state()
             n_eff = None if self._estimate is None else float(max(0.0, self._estimate.n_eff))
             age = None if self._last_processed_wall is None else max(0.0, time.monotonic() - self._last_processed_wall)
-            dropped = dict(self._dropped)
+            with self._in_lock:
+                received, rejected = self._received, dict(self._rejected)
+                dropped = dict(self._dropped + self._in_dropped)
+                pending = len(self._queue) + self._inflight + len(self._heap)
             if self._estimator_errors:
                 dropped["estimator_error"] = self._estimator_errors
             return SessionStatus(
@@ -360,9 +372,9 @@ class RobotSession:
                 controls_processed=self._controls,
                 observations_processed=self._epochs,
                 truth_received=self._truth,
-                received=self._received,
-                pending=self._queue.qsize() + len(self._heap),
-                rejected=dict(self._rejected),
+                received=received,
+                pending=pending,
+                rejected=rejected,
                 dropped=dropped,
                 late=dict(self._late),
                 seq_gaps=dict(self._gaps),
@@ -441,7 +453,7 @@ class RobotSession:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self._lock:
-                idle = self._queue.qsize() == 0 and not self._heap and not self._busy
+                idle = not self._queue and not self._inflight and not self._heap and not self._busy
             if idle:
                 return True
             time.sleep(0.005)
@@ -467,12 +479,8 @@ class RobotSession:
                 self._closed = True
                 first = True
         if first:
-            try:
-                self._queue.put(_STOP, timeout=timeout)
-            except queue.Full:
-                log.error("robot %s: queue still full at close; pending inputs are dropped", self.robot_id)
-                self._closing.set()
-                self._wake()
+            self._queue.append(_STOP)
+            self._wake()
         self._thread.join(timeout)
         if self._thread.is_alive():
             log.error("robot %s: worker did not finish within %.0f s; abandoning the rest", self.robot_id, timeout)
@@ -500,10 +508,7 @@ class RobotSession:
             raise TimeoutError(f"robot {self.robot_id}: {name} not applied within {timeout} s")
 
     def _wake(self) -> None:
-        try:
-            self._queue.put_nowait(_WAKE)
-        except queue.Full:
-            pass  # the worker is busy and checks commands before every item
+        self._wake_ev.set()
 
     # ------------------------------------------------------------------ worker
     def _reset_stream_state(self) -> None:
@@ -531,18 +536,21 @@ class RobotSession:
 
     def _run(self) -> None:
         opts = self.options
-        get, get_nowait = self._queue.get, self._queue.get_nowait
+        q, ev = self._queue, self._wake_ev
+        popleft = q.popleft
         try:
             while True:
-                try:
-                    batch = [get(timeout=self._next_timeout())]
-                except queue.Empty:
-                    batch = []
-                while len(batch) < _BATCH:
-                    try:
-                        batch.append(get_nowait())
-                    except queue.Empty:
-                        break
+                if not q and not self._commands:
+                    self._sleeping = True
+                    ev.clear()
+                    if not q and not self._commands:  # re-check after clear: no lost wake-up
+                        ev.wait(self._next_timeout())
+                    self._sleeping = False
+                batch = []
+                with self._in_lock:  # popped items stay "pending" until their batch is processed
+                    while q and len(batch) < _BATCH:
+                        batch.append(popleft())
+                    self._inflight = len(batch)
                 if self._commands:
                     self._run_commands()
                 if self._closing.is_set():
@@ -555,15 +563,15 @@ class RobotSession:
                             if item is _STOP:
                                 stop = True
                                 break
-                            if item is not _WAKE:
-                                self._accept(item[1], item[2], item[3])
-                                self._release_ready()
+                            self._accept(item[1], item[2], item[3])
+                            self._release_ready()
                         if stop:
                             while self._heap:
                                 self._release_one()
                         else:
                             self._release_ready()
                     finally:
+                        self._inflight = 0
                         self._busy = False
                 if stop:
                     break
@@ -966,11 +974,13 @@ class SessionManager:
         return new
 
     def get(self, robot_id: str) -> RobotSession | None:
-        with self._lock:
-            return self._sessions.get(robot_id)
+        return self._sessions.get(robot_id)  # a dict read is atomic; writers hold the lock
 
     def get_or_create(self, robot_id: str) -> RobotSession:
         """The robot's session; a new one with the default config if it has none."""
+        s = self._sessions.get(robot_id)
+        if s is not None:
+            return s
         with self._lock:
             s = self._sessions.get(robot_id)
             if s is not None:
