@@ -185,3 +185,21 @@ def test_channel_names_match_ingest():
     from service.ingest import CHANNELS
 
     assert set(CHANNEL.values()) | {"config"} == set(CHANNELS)
+
+
+def test_replay_command_streams_a_log(live, tmp_path, capsys):
+    from clients.cmd_replay import main as replay_main
+    from service.mcaplog import write_sequence
+
+    svc, ep = live
+    cfg, seq = scenario("logged", n_controls=80)
+    path = tmp_path / "run.mcap"
+    write_sequence(path, cfg, seq)
+    assert replay_main(path, robot="replayed", rate=0.0, connect=[ep], wait_timeout=WAIT) == 0
+    assert "replayed" in capsys.readouterr().out
+    s = svc.manager.get("replayed")
+    assert s is not None and s.config.robot_id == "replayed" and s.config.seed == cfg.seed
+    st = s.status()
+    assert st.controls_processed == seq.n_controls and st.observations_processed == seq.n_epochs
+    assert_same_estimate(s.estimate(), offline(cfg, seq))
+
