@@ -444,12 +444,11 @@ def _writer_main(conn: Any) -> None:
     """The writer process: apply requests in order, flush periodically, finish files at the end."""
     files: dict[int, _File] = {}
     stop = [False]
-
-    def _term(_sig: int, _frm: Any) -> None:
-        stop[0] = True
-
-    signal.signal(signal.SIGTERM, _term)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service handles Ctrl-C and closes us
+    # SIGTERM/SIGINT sent to the whole process group (Ctrl-C, systemd, `timeout`) are for the
+    # service, which then closes every recording and asks us to exit; if the service dies
+    # instead, the socket closes and we finish every file. So both signals are ignored here.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         while not stop[0]:
             now = time.monotonic()
