@@ -46,7 +46,6 @@ from estimators.base import Estimate, Estimator, FilterConfig, make_estimator
 from .mcaplog import Log, sequence_from_log
 from .messages import (
     Control,
-    GroundTruth,
     LandmarkEstimate,
     MapEstimate,
     Observations,
@@ -55,7 +54,6 @@ from .messages import (
     SessionState,
     SessionStatus,
     Trajectory,
-    TrueMap,
 )
 from .recorder import Recorder, RecorderError, RecorderHost
 
