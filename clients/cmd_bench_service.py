@@ -8,7 +8,7 @@ its own stalls):
 1. **one robot as fast as possible**: the simulated scenario published with ``--rate 0``;
    messages/s ingested, wall time until the last message is processed, and the ratio to the
    offline run of the same sequence (``estimators.runner.run_sequence``, compile excluded);
-2. **N robots at real time** (default 10): each streams its own seeded scenario for
+2. **N robots at real time** (``--robots 1,10``: 1, then 10 at once): each streams its own seeded scenario for
    ``--duration`` seconds at 1x; latency from each observation's ``put`` to the arrival of the
    ``sofastslam/slam/<id>/pose`` message of that observation epoch (median, p99, max).
 
@@ -38,7 +38,8 @@ log = logging.getLogger(__name__)
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-service", help="benchmark the live service over Zenoh (throughput, latency)")
-    p.add_argument("--robots", type=int, default=10, help="robots streaming at once at real time (default %(default)s)")
+    p.add_argument("--robots", type=_counts, default=[1, 10],
+                   help="comma-separated numbers of robots streaming at once at real time (default 1,10)")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of data per robot in the real-time test (default %(default)s)")
     p.add_argument("--particles", type=int, default=100, help="particles (default %(default)s)")
     p.add_argument("--estimator", default="sofastslam", help="estimator (default %(default)s)")
@@ -52,6 +53,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="benchmark a running service at ENDPOINT instead of starting one")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
+
+
+def _counts(text: str) -> list[int]:
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        out = []
+    if not out or any(v < 1 for v in out):
+        raise argparse.ArgumentTypeError(f"--robots {text!r}: expected positive integers separated by commas, e.g. 1,10")
+    return out
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -165,9 +176,12 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                         results["fast"] = _bench_fast(zs, probe, base_cfg, seq, args, publish_messages,
                                                       make_estimator, run_sequence, filter_config_for,
                                                       None if proc is None else proc.pid)
-                    if not args.skip_realtime and args.robots > 0:
-                        results["realtime"] = _bench_realtime(endpoint, probe, args, simulate, SimConfig,
-                                                              publish_messages, open_client_session)
+                    if not args.skip_realtime:
+                        results["realtime"] = [
+                            _bench_realtime(endpoint, probe, args, n, simulate, SimConfig, publish_messages,
+                                            open_client_session)
+                            for n in args.robots
+                        ]
                 finally:
                     sub.undeclare()
         finally:
@@ -240,20 +254,20 @@ def _summary(lat: list[float]) -> dict[str, float]:
     return {"n": len(lat), "median": statistics.median(lat), "p99": _percentile(lat, 99), "max": max(lat)}
 
 
-def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespace, simulate: Any, SimConfig: Any,
-                    publish_messages: Any, open_client_session: Any) -> dict[str, Any]:
-    n = args.robots
+def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespace, n: int, simulate: Any,
+                    SimConfig: Any, publish_messages: Any, open_client_session: Any) -> dict[str, Any]:
     streams = []
+    prefix = f"rt{n}x"
     for i in range(n):
         cfg, seq = simulate(SimConfig(seed=10 + i, loops=1))
         cfg = cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 100 + i})
-        streams.append(_messages(cfg, seq, f"rt{i:02d}", not args.no_truth, args.duration))
+        streams.append(_messages(cfg, seq, f"{prefix}{i:02d}", not args.no_truth, args.duration))
     errors: list[BaseException] = []
     sent = [0] * n
     results: list[Any] = [None] * n
 
     def go(i: int) -> None:
-        rid = f"rt{i:02d}"
+        rid = f"{prefix}{i:02d}"
         try:
             with open_client_session([endpoint]) as zs:
                 r = publish_messages(zs, streams[i], rate=1.0, wait_timeout=120, on_put=probe.hook(rid))
@@ -270,7 +284,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
         t.join(args.duration * 3 + 180)
     wall = time.perf_counter() - t0
     time.sleep(0.2)
-    lat, missing = probe.latencies_ms("rt")
+    lat, missing = probe.latencies_ms(prefix)
     return {
         "robots": n,
         "duration_s": args.duration,
@@ -301,8 +315,7 @@ def _print(res: dict[str, Any]) -> None:
         if lat.get("n"):
             print(f"    observation put -> pose (queueing under saturation): median {lat['median']:.1f} ms, "
                   f"p99 {lat['p99']:.1f} ms")
-    r = res.get("realtime")
-    if r:
+    for r in res.get("realtime") or []:
         lat = r["latency_ms"]
         print(f"  {r['robots']} robots at real time for {r['duration_s']:.0f} s: {r['messages']} messages, "
               f"{r['messages_per_s']:.0f} msg/s ingested")
@@ -314,13 +327,11 @@ def _print(res: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.robots < 0 or args.duration <= 0 or args.particles < 1 or args.repeat < 1:
-        raise ValueError("--robots must be >= 0, --duration > 0, --particles >= 1 and --repeat >= 1")
+    if args.duration <= 0 or args.particles < 1 or args.repeat < 1:
+        raise ValueError("--duration must be > 0, --particles >= 1 and --repeat >= 1")
     res = main(args)
     _print(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=str))
-    ok = True
-    if "realtime" in res and res["realtime"]["errors"]:
-        ok = False
+    ok = not any(r["errors"] for r in res.get("realtime") or [])
     return 0 if ok else 1

@@ -203,3 +203,18 @@ def test_replay_command_streams_a_log(live, tmp_path, capsys):
     assert st.controls_processed == seq.n_controls and st.observations_processed == seq.n_epochs
     assert_same_estimate(s.estimate(), offline(cfg, seq))
 
+
+
+def test_bench_service_smoke(tmp_path):
+    """bench-service end to end on a tiny budget: its own service subprocess, 1 robot for 1 s at real time."""
+    from clients.cli import build_parser
+    from clients.cmd_bench_service import main as bench_main
+
+    args = build_parser().parse_args(
+        ["bench-service", "--skip-fast", "--robots", "1", "--duration", "1", "--particles", "10", "--no-record"]
+    )
+    res = bench_main(args)
+    rt = res["realtime"][0]
+    assert rt["errors"] == [] and rt["all_processed"]
+    assert rt["latency_ms"]["n"] >= 4 and rt["latency_ms"]["p99"] < 1000.0
+    assert res["service_exit_code"] == 0  # stopped cleanly on SIGTERM

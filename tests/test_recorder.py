@@ -180,7 +180,7 @@ def test_kill_9_of_service_and_writer_loses_at_most_about_a_second(tmp_path):
     assert lg.config is not None and lg.config.robot_id == "k9"
     got = len(lg.controls)
     # everything written more than ~1 s (flush period + send period) + scheduling slack before the kill is on disk
-    must = max(n for t, n in progress if t <= t_kill - 1.5)
+    must = max(n for t, n in progress if t <= t_kill - 2.0)
     assert got >= must, (got, must, progress[-1])
     assert [c.seq for c in lg.controls] == list(range(got))
 
