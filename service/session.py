@@ -562,7 +562,6 @@ class RobotSession:
                                 stop = True
                                 break
                             self._accept(item[1], item[2], item[3])
-                            self._release_ready()
                         if stop:
                             while self._heap:
                                 self._release_one()
