@@ -360,6 +360,7 @@ def sequence_from_log(lg: Log) -> Sequence:
         obs_true_ids=true_ids,
         robot_id=cfg.robot_id,
         seed=cfg.seed,
+        extra={"source": cfg.source},
     )
 
 
