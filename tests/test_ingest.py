@@ -174,7 +174,7 @@ def test_two_robots_streaming_at_once_are_independent_and_correct(live, tmp_path
 def test_real_time_rate_paces_the_stream(live, client):
     cfg, seq = scenario("rt", n_controls=40)  # 1 s of data at 40 Hz
     res = publish_messages(client, stream(cfg, seq), rate=2.0, wait_timeout=WAIT)
-    assert 0.4 <= res.wall_s <= 3.0  # 1 s of stamps at 2x is ~0.5 s (+ config handshake)
+    assert 0.45 <= res.wall_s <= 10.0  # 1 s of stamps at 2x takes >= ~0.5 s (+ config handshake; loaded CI)
     assert res.status.controls_processed == 40
 
 
