@@ -208,7 +208,7 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
     from estimators.runner import warm_up
 
     updates = seq.n_controls + seq.n_epochs
-    best: dict[str, Any] = {}
+    runs: list[dict[str, Any]] = []
     for rep in range(args.repeat):
         est = make_estimator(cfg.estimator, filter_config_for(cfg), np.random.default_rng(cfg.seed))
         warm_up(est, seq)
@@ -242,8 +242,16 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
             "latency_ms": _summary(lat),
         }
         log.info("fast run %d: %s", rep, out)
-        if not best or out["speed_ratio"] > best["speed_ratio"]:
-            best = out
+        runs.append(out)
+    # best (smallest) live and offline times taken independently: the machine's load varies between runs
+    best = dict(min(runs, key=lambda r: r["live_wall_s"]))
+    off_best = min(runs, key=lambda r: r["offline_wall_s"])
+    best["offline_wall_s"] = off_best["offline_wall_s"]
+    best["offline_updates_per_s"] = off_best["offline_updates_per_s"]
+    best["speed_ratio"] = best["offline_wall_s"] / best["live_wall_s"]
+    cpus = [r["service_cpu_s"] for r in runs if r["service_cpu_s"] is not None]
+    best["service_cpu_s"] = min(cpus) if cpus else None
+    best["offline_cpu_s"] = min(r["offline_cpu_s"] for r in runs)
     best["repeats"] = args.repeat
     return best
 
@@ -308,7 +316,7 @@ def _print(res: dict[str, Any]) -> None:
         print(f"  1 robot as fast as possible: {f['messages']} messages in {f['live_wall_s']:.2f} s = "
               f"{f['live_messages_per_s']:.0f} msg/s ({f['live_updates_per_s']:.0f} updates/s); offline run "
               f"{f['offline_wall_s']:.2f} s ({f['offline_updates_per_s']:.0f} updates/s): "
-              f"{100 * f['speed_ratio']:.0f} % of offline speed (target >= 80 %), best of {f['repeats']}")
+              f"{100 * f['speed_ratio']:.0f} % of offline speed (target >= 80 %), best times of {f['repeats']}")
         if f.get("service_cpu_s"):
             print(f"    CPU: service process {f['service_cpu_s']:.2f} s vs offline run {f['offline_cpu_s']:.2f} s "
                   f"({100 * f['offline_cpu_s'] / f['service_cpu_s']:.0f} %; the MCAP writer runs in its own process)")
