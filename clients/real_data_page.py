@@ -185,9 +185,10 @@ def write_page(res: dict[str, Any], out: Path, command: str) -> Path:
       "residuals over the first 400 s of robots 1-3 (robust std of range 0.08-0.11 m, bearing 0.010-0.012 rad; "
       "per-command speed 0.03-0.05 m/s, yaw rate 0.12-0.22 rad/s over 1 s windows; smoothers fit tighter than the truth). "
       "Dataset 1 has no robot ground truth here, so `--estimate-noise` (which needs it) was not used.")
-    a("- Victoria Park: the importer's defaults (`clients/importers/victoria.py`): sigma_range 0.5 m, sigma_bearing 0.02 rad, "
+    a("- Victoria Park: the importer's defaults (`clients/importers/victoria.py`): sigma_range 1.0 m, sigma_bearing 0.03 rad, "
       "speed 0.447 m/s and steer 0.158 rad per 25 ms input (RFS-SLAM's `varuv` 0.2 and `varur` 0.025; RFS-SLAM's "
-      "measurement variances, 0.025 m² and 2.5e-5 rad², are used there with a 75x inflation, which these sigmas approximate).")
+      "measurement variances, 0.025 m² and 2.5e-5 rad², are used there with a 75x inflation, i.e. 1.37 m and 0.043 rad). "
+      "On the first 600 s, 1.0 m / 0.03 rad mapped 272 landmarks at 1.33 m GPS RMSE, 0.5 m / 0.02 rad 358 at 1.49 m.")
     a("- GTSAM graph: the file's own sigmas (odometry 0.01 m, 0.002 m, 0.002 rad; LANDMARK v1 = 0.4 read as GTSAM does, "
       "sigma_range 0.632 m, sigma_bearing 0.2 rad).")
     a("")

@@ -52,11 +52,13 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Default noise (std). RFS-SLAM's Victoria Park configuration (cfg/fastslam_VictoriaPark.xml:
-#: var(range) 0.025 m^2, var(bearing) 2.5e-5 rad^2, var(speed) 0.2, var(steer) 0.025) inflated as
-#: documented in docs/results/real-data.md ("noise defaults").
-DEFAULT_SIGMA_RANGE_M = 0.5
-DEFAULT_SIGMA_BEARING_RAD = 0.02
+#: Default noise (std), from RFS-SLAM's Victoria Park configuration (cfg/fastslam_VictoriaPark.xml):
+#: var(speed) 0.2 and var(steer) 0.025 per input; var(range) 0.025 m^2 and var(bearing) 2.5e-5 rad^2,
+#: which it uses with a measurement-noise inflation factor of 75 (std 1.37 m and 0.043 rad). The
+#: sensor sigmas here sit between the raw and the inflated values (a 600 s check: 1.0 m / 0.03 rad
+#: gave 272 landmarks and 1.33 m GPS RMSE, 0.5 m / 0.02 rad 358 landmarks and 1.49 m).
+DEFAULT_SIGMA_RANGE_M = 1.0
+DEFAULT_SIGMA_BEARING_RAD = 0.03
 DEFAULT_CONTROL_NOISE = (math.sqrt(0.2), math.sqrt(0.025))  # (speed [m/s], steer [rad]) per 25 ms input
 MAX_RANGE_M = 80.0  # detections reach 75.3 m
 FOV_RAD = math.pi  # SICK LMS at 180 degrees
