@@ -249,7 +249,7 @@ def _send_config(zs: Any, pub: Any, config: RunConfig, rid: str, timeout: float)
     deadline = time.monotonic() + timeout
     while True:
         pub.put(payload)
-        poll_until = min(deadline, time.monotonic() + 0.5)
+        poll_until = min(deadline, time.monotonic() + 1.0)  # a resend restarts the session: not too eager
         while time.monotonic() < poll_until:
             st = query_status(zs, rid, timeout=0.5)
             if st is not None and st.config_digest == digest:
