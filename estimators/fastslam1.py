@@ -257,9 +257,10 @@ class FastSLAM1(FastSLAMBase):
             return
         kind, slot, new_ids = self._associate(zz, ii)
         known = np.where(kind == da.KNOWN, slot, -1)
+        best = pc.best_index(ps)  # before weighting: see SOFastSLAM.update (NIS selection bias)
         nis = self._landmark_update(known, zz, ps.log_weights)
         pc.normalise(ps)
-        nis_best = self._nis_of(nis, pc.best_index(ps))
+        nis_best = self._nis_of(nis, best)
         idx = self._resample()
         if idx is not None:
             kind, slot = kind[idx], slot[idx]

@@ -170,6 +170,7 @@ class FastSLAM2(FastSLAMBase):
         nis_best = np.zeros(0)
         has_known = (known >= 0).any(axis=1)
         if has_known.any():
+            best = pc.best_index(ps)  # before weighting: see SOFastSLAM.update (NIS selection bias)
             noise = self.rng.standard_normal((m, 3))
             if self._numba:
                 flags = np.empty(m, dtype=np.bool_)
@@ -185,7 +186,7 @@ class FastSLAM2(FastSLAMBase):
             # Landmark update at the sampled pose; its likelihood is already in the weight.
             nis = self._landmark_update(known, zz, np.zeros(m))
             pc.normalise(ps)
-            nis_best = self._nis_of(nis, pc.best_index(ps))
+            nis_best = self._nis_of(nis, best)
             idx = self._resample()
             if idx is not None:
                 kind, slot, has_known = kind[idx], slot[idx], has_known[idx]

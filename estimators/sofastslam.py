@@ -614,6 +614,10 @@ class SOFastSLAM(ParticleEstimator):
             kind[full] = da.OUTLIER
         slot = da.allocate_new(ps, kind, slot, np.asarray(ids, dtype=np.int64) if known else None)
         normals = self.rng.standard_normal((ps.m, 3))
+        # The NIS is reported for the particle that had the highest weight *before* this epoch: the
+        # highest-weight one after weighting by the same innovations is selected for small ones
+        # (mean NIS ~1.4 instead of 2 on the test bed, for every estimator).
+        best = pc.best_index(ps)
         if self.backend == "numba":
             loglik = np.empty(ps.m)
             nis = np.empty((ps.m, k))
@@ -628,7 +632,6 @@ class SOFastSLAM(ParticleEstimator):
             )  # fmt: skip
         ps.log_weights += loglik
         pc.normalise(ps)
-        best = pc.best_index(ps)
         self._last_nis = nis[best][kind[best] == da.KNOWN]
         if c.prune_misses > 0:
             da.update_misses(ps, kind, slot, c.max_range_m, c.fov_rad, c.prune_misses, c.prune_max_count)

@@ -342,6 +342,7 @@ class UFastSLAM(ParticleEstimator):
         known_slots = np.ascontiguousarray(np.where(kind == da.KNOWN, slot, -1), dtype=np.int64)
         any_known = bool((kind == da.KNOWN).any())
         normals = self.rng.standard_normal((ps.m, 3))
+        best = pc.best_index(ps)  # before weighting: see SOFastSLAM.update (NIS selection bias)
         w = self._w_prop
         if self._numba:
             nis = np.empty(known_slots.shape)
@@ -354,7 +355,6 @@ class UFastSLAM(ParticleEstimator):
                 ps.poses, ps.extra["pose_cov"], ps.lm_mean, ps.lm_sqrt, known_slots, zz, self._r, w, normals
             )
             ps.log_weights = ps.log_weights + ll
-        best = pc.best_index(ps)
         self._last_nis = nis[best][np.isfinite(nis[best])]
         if any_known:
             wl = self._w_lm

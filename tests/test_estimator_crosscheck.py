@@ -285,3 +285,21 @@ def test_per_step_nis_is_chi2_2(name: str) -> None:
     nis = np.concatenate(v)
     assert nis.size == 1500
     assert abs(nis.mean() - 2.0) < 0.2, nis.mean()
+
+
+@pytest.mark.parametrize("name", ["fastslam1", "fastslam2", "ufastslam", "sofastslam"])
+def test_reported_nis_on_a_whole_loop_is_not_selection_biased(name: str, one_loop) -> None:
+    """One loop of the default scenario, M = 50: the mean of ``Estimate.nis`` over the run is in
+    [1.8, 3.2]. It is reported for the particle that had the highest weight before the epoch; taking
+    the highest-weight particle after weighting by the same innovations (as before) gave 1.26-1.41 for
+    all four estimators although the per-step NIS is chi-square(2) (``test_per_step_nis_is_chi2_2``);
+    ~2.4 is FastSLAM's usual mild overconfidence of path-conditioned maps."""
+    from estimators.base import FilterConfig, make_estimator
+    from estimators.runner import run_sequence
+
+    seq = one_loop[1]
+    est = make_estimator(name, FilterConfig.from_sequence(seq, particles=50), np.random.default_rng(0))
+    vals: list[float] = []
+    run_sequence(est, seq, on_epoch=lambda e, es: vals.extend(es.estimate().nis.tolist()), warmup=False)
+    assert len(vals) > 900
+    assert 1.8 < float(np.mean(vals)) < 3.2, np.mean(vals)
