@@ -43,7 +43,7 @@ __all__ = [
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def motion_jacobians(
     code: int, prm: np.ndarray, th: float, u0: float, u1: float, dt: float, fx: np.ndarray, fu: np.ndarray
 ) -> None:
@@ -123,7 +123,7 @@ def motion_jacobians(
         fu[2, 2] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fs1_predict(
     poses: np.ndarray, u: np.ndarray, sig: np.ndarray, noise: np.ndarray, code: int, prm: np.ndarray, dt: float
 ) -> None:
@@ -142,7 +142,7 @@ def fs1_predict(
         poses[i, 2] = kn.wrap(th)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fs2_predict(
     poses: np.ndarray,
     cov: np.ndarray,
@@ -248,7 +248,7 @@ def fs2_predict(
         poses[i, 2] = kn.wrap(th)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _landmark_update(
     px: float,
     py: float,
@@ -327,7 +327,7 @@ def _landmark_update(
     return ll, e0 * e0 + e1 * e1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def landmark_update_epoch(
     poses: np.ndarray,
     log_weights: np.ndarray,
@@ -368,7 +368,7 @@ def landmark_update_epoch(
         log_weights[i] += acc
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def new_landmarks(
     poses: np.ndarray, rows: np.ndarray, cols: np.ndarray, z: np.ndarray, sr: float, sb: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -400,7 +400,7 @@ def new_landmarks(
     return means, sq
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _chol3_logdet(p: np.ndarray, out: np.ndarray) -> float:
     """Lower Cholesky factor of 3x3 SPD ``p`` into ``out``; returns ``sum log diag`` (-inf if singular)."""
     kn.chol3(p, out)
@@ -410,7 +410,7 @@ def _chol3_logdet(p: np.ndarray, out: np.ndarray) -> float:
     return math.log(out[0, 0]) + math.log(out[1, 1]) + math.log(out[2, 2])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _quad3(l: np.ndarray, d0: float, d1: float, d2: float) -> float:
     """``d^T (L L^T)^-1 d`` by forward substitution."""
     y0 = d0 / l[0, 0]
@@ -419,7 +419,7 @@ def _quad3(l: np.ndarray, d0: float, d1: float, d2: float) -> float:
     return y0 * y0 + y1 * y1 + y2 * y2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fs2_proposal(
     poses: np.ndarray,
     cov: np.ndarray,
@@ -549,7 +549,7 @@ def fs2_proposal(
                 cov[i, a, b] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fs2_sample_prior(poses: np.ndarray, cov: np.ndarray, rows: np.ndarray, jitter: float, noise: np.ndarray) -> None:
     """Sample the pose of particles ``rows`` from their predicted ``N(x, P + jitter I)`` and zero ``P``.
 

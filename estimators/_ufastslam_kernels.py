@@ -26,7 +26,7 @@ from . import kernels as kn
 __all__ = ["ut_predict", "ut_proposal", "ut_landmark_update", "ut_new_landmarks"]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _moments3(ys: np.ndarray, ns: int, wm: np.ndarray, wc: np.ndarray, mean: np.ndarray, cov: np.ndarray, dev: np.ndarray) -> None:
     """Mean (heading wrapped) and covariance of ``ns`` pose images ``ys (ns, 3)``; deviations into ``dev``."""
     for s in range(ns):
@@ -65,7 +65,7 @@ def _moments3(ys: np.ndarray, ns: int, wm: np.ndarray, wc: np.ndarray, mean: np.
     cov[2, 1] = cov[1, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _moments2(zs: np.ndarray, ns: int, wm: np.ndarray, wc: np.ndarray, angle: bool, dev: np.ndarray):
     """Mean ``(m0, m1)`` and covariance ``(c00, c01, c11)`` of 2-d images ``zs (ns, 2)``.
 
@@ -96,7 +96,7 @@ def _moments2(zs: np.ndarray, ns: int, wm: np.ndarray, wc: np.ndarray, angle: bo
     return m0, m1, c00, c01, c11
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ut_predict(
     poses: np.ndarray,
     pcov: np.ndarray,
@@ -184,7 +184,7 @@ def ut_predict(
                 pcov[i, a, b] = cov[a, b]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _ut_predict_bicycle(
     poses: np.ndarray,
     pcov: np.ndarray,
@@ -283,7 +283,7 @@ def _ut_predict_bicycle(
                 pcov[i, a, b] = cov[a, b]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ut_proposal(
     poses: np.ndarray,
     pcov: np.ndarray,
@@ -422,7 +422,7 @@ def ut_proposal(
         log_w[i] += ll
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ut_landmark_update(
     poses: np.ndarray,
     lm_mean: np.ndarray,
@@ -523,7 +523,7 @@ def ut_landmark_update(
             lm_count[i, s] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def ut_new_landmarks(
     poses: np.ndarray,
     rows: np.ndarray,

@@ -89,13 +89,13 @@ def motion_params(name: str, params: Mapping[str, float] | None) -> np.ndarray:
     raise ValueError(f"motion model {name!r} has no compiled kernel")
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def wrap(a: float) -> float:
     """Wrap to [-pi, pi): ``a - 2 pi floor((a + pi) / 2 pi)`` (bit-identical to ``estimators.angles.wrap``)."""
     return a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def motion(code: int, prm: np.ndarray, x: float, y: float, th: float, u0: float, u1: float, u2: float, dt: float):
     """One motion step ``(x, y, th_unwrapped)`` for model ``code`` (u2 only used by odometry)."""
     if code == 0:  # bicycle (Bailey's vehicle_model.m)
@@ -121,7 +121,7 @@ def motion(code: int, prm: np.ndarray, x: float, y: float, th: float, u0: float,
         return x + u0 * c - u1 * s, y + u0 * s + u1 * c, th + u2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def observe(x: float, y: float, th: float, mx: float, my: float):
     """Range and (wrapped) bearing of landmark (mx, my) from pose (x, y, th)."""
     dx = mx - x
@@ -129,14 +129,14 @@ def observe(x: float, y: float, th: float, mx: float, my: float):
     return math.sqrt(dx * dx + dy * dy), wrap(math.atan2(dy, dx) - th)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def observe_inverse(x: float, y: float, th: float, r: float, b: float):
     """Landmark position from a pose and a range/bearing: ``p + r (cos(th + b), sin(th + b))``."""
     a = th + b
     return x + r * math.cos(a), y + r * math.sin(a)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def observe_jacobians(x: float, y: float, th: float, mx: float, my: float, hv: np.ndarray, hm: np.ndarray):
     """Predicted (range, bearing) and the Jacobians w.r.t. pose ``hv`` (2, 3) and landmark ``hm`` (2, 2)."""
     dx = mx - x
@@ -156,7 +156,7 @@ def observe_jacobians(x: float, y: float, th: float, mx: float, my: float, hv: n
     return d, wrap(math.atan2(dy, dx) - th)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def chol2(a: float, b: float, c: float):
     """Lower Cholesky factor (l00, l10, l11) of [[a, b], [b, c]] (l11 clipped at 0 if not PD)."""
     l00 = math.sqrt(a) if a > 0.0 else 0.0
@@ -166,14 +166,14 @@ def chol2(a: float, b: float, c: float):
     return l00, l10, l11
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def solve_lower2(l00: float, l10: float, l11: float, b0: float, b1: float):
     """Solve L y = b for lower-triangular L = [[l00, 0], [l10, l11]]."""
     y0 = b0 / l00
     return y0, (b1 - l10 * y0) / l11
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def gauss_loglik2(l00: float, l10: float, l11: float, e0: float, e1: float) -> float:
     """``log N(e; 0, L L^T)`` for a 2-vector, L lower triangular (paper eq. 27 per landmark)."""
     y0 = e0 / l00
@@ -181,7 +181,7 @@ def gauss_loglik2(l00: float, l10: float, l11: float, e0: float, e1: float) -> f
     return -0.5 * (y0 * y0 + y1 * y1) - math.log(abs(l00 * l11)) - LOG_2PI
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def chol3(p: np.ndarray, out: np.ndarray) -> None:
     """Lower Cholesky factor of a 3x3 SPD matrix into ``out`` (non-positive pivots -> 0 column)."""
     for j in range(3):
@@ -199,7 +199,7 @@ def chol3(p: np.ndarray, out: np.ndarray) -> None:
             out[i, j] = 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tria_inplace(a: np.ndarray, n: int) -> None:
     """Triangularise ``a`` (n, m), m >= n, in place by Householder reflections from the right.
 
@@ -236,7 +236,7 @@ def tria_inplace(a: np.ndarray, n: int) -> None:
                 a[i, j] = -a[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def weighted_mean_pose(poses: np.ndarray, log_weights: np.ndarray, out: np.ndarray) -> None:
     """Weighted mean of (x, y) and circular mean of theta into ``out`` (3,), from log weights."""
     m = poses.shape[0]

@@ -56,7 +56,7 @@ Array = NDArray[np.float64]
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _predict_kernel(poses, sx, code, prm, u, sw, dt, h, a):
     """DD2 time update of every particle's pose and pose square root, in place (eqs. 9-19).
 
@@ -208,7 +208,7 @@ def _predict_kernel(poses, sx, code, prm, u, sw, dt, h, a):
                 sx[i, r, c] = a[r, c]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gain2(q00, q10, q11, p0, p1):
     """Row of K = P_xy (L L^T)^-1 for one row (p0, p1) of P_xy (two triangular solves)."""
     t0 = p0 / q00
@@ -218,7 +218,7 @@ def _gain2(q00, q10, q11, p0, p1):
     return k0, k1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, normals, h, loglik, nis):
     """SOFastSLAM observation step for every particle, in place (eqs. 11-16, 20-37).
 
