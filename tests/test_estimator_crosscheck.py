@@ -184,6 +184,23 @@ def test_two_landmarks_sequential_update(backend: str) -> None:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_landmark_uncertainty_enters_proposal_and_weight(backend: str) -> None:
+    """Landmark sd (0.5, 0.4) m, innovation (0.3 m, 1.5 deg): every proposal within 0.05 sd of the
+    brute-force posterior (which draws the landmark) and every weight within 0.015 of ``log p(z)``;
+    dropping the landmark covariance (1e-10 m^2) would move the mean by > 0.5 sd and the weight by > 2."""
+    case = Case(lm_cov=np.array([np.diag([0.5**2, 0.4**2])]))
+    case.z = case.measurements() + np.array([[0.3, np.deg2rad(1.5)]])
+    mc = mc_pose_posterior(case)
+    point = dataclasses.replace(case, lm_cov=np.array([np.eye(2) * 1e-10]))
+    for n in GAUSSIAN:
+        r = run_step(n, case, backend)
+        assert mahalanobis(r.proposal_mean - mc.mean, mc.cov) < 0.05, n
+        assert abs(r.log_weight - mc.log_marginal) < 0.015, (n, r.log_weight, mc.log_marginal)
+        r0 = run_step(n, point, backend)
+        assert mahalanobis(r0.proposal_mean - mc.mean, mc.cov) > 0.5 and r.log_weight - r0.log_weight > 2.0, n
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_large_motion_noise_dd2_closer_to_brute_force_than_ekf(backend: str, big_mc) -> None:
     """(1 m/s, 10 deg; 0.05 m, 0.5 deg): DD2's proposal mean within 0.05 sd of the brute-force
     posterior and at least 3x closer than the EKF's; DD2's weight within 0.01 of ``log p(z)``, the
@@ -303,3 +320,55 @@ def test_reported_nis_on_a_whole_loop_is_not_selection_biased(name: str, one_loo
     run_sequence(est, seq, on_epoch=lambda e, es: vals.extend(es.estimate().nis.tolist()), warmup=False)
     assert len(vals) > 900
     assert 1.8 < float(np.mean(vals)) < 3.2, np.mean(vals)
+
+
+# ------------------------------------------------------------------------------------------------
+# the regime where the observation-driven proposal pays
+# ------------------------------------------------------------------------------------------------
+
+
+def test_regime_one_particle_proposal_beats_motion_model_proposal() -> None:
+    """Two loops of the default scenario, M = 1, sim seeds 0-7 (paired: same data for every estimator).
+
+    Derivation. With one particle the normalised weight is 1 whatever the observations, and FastSLAM
+    1.0's proposal is the motion model: the observations never move its pose, so its estimate is dead
+    reckoning with the received control plus its own draw from Q (2 Q in all relative to the truth).
+    Asserted exactly below: removing every observation leaves its path bit-identical. Its heading
+    is a random walk of intensity ``q = 2 (V sigma_G / WB)^2 dt = 7.7e-5 rad^2/s`` (V = 3 m/s,
+    sigma_G = 3 deg, WB = 4 m, dt = 0.025 s), so the lateral error after t seconds has variance
+    ``V^2 q t^3 / 3`` and the RMS over a loop of T = 217 s is ``V sqrt(q T^3 / 12)`` ~ 24 m on a
+    straight path (measured over 20 seeds, two loops: 14-34 m, median 20 m). FastSLAM 2.0 and
+    SOFastSLAM move the single particle by ``K (z - z_hat)`` with ``K = P H^T T^-1 != 0`` at every epoch
+    with a known landmark, so their error is that of the particle's map (2.7-13.6 m, median 7 m, about
+    the M = 100 level). Bound: each wins on >= 7 of the 8 seeds and the median paired ratio
+    RMSE / RMSE(FastSLAM 1.0) is < 0.6 (measured over 20 seeds: 20/20 wins, median ratio ~0.33;
+    the same 20/20 at (1 m/s, 10 deg; 0.05 m, 0.5 deg), medians 11-13 vs 65 m).
+    At M >= 3 no such regime was found (test-bed noise, large motion noise, precise sensor, 1 s
+    observation period, a 4x denser map, at M = 10 and 3; ``docs/results/estimator_audit.md``): there the
+    per-epoch ESS of FastSLAM 1.0's weights, ``M sqrt(1 + 2 rho^2) / (1 + rho^2)`` per constrained
+    direction for a prior/likelihood sd ratio rho, is 0.999 M at the test bed's rho ~ 0.2.
+    """
+    import dataclasses as dc
+
+    from clients.simulator import SimConfig, simulate
+    from estimators.base import FilterConfig, make_estimator
+    from estimators.runner import run_sequence, position_rmse
+
+    def rmse(seq, name: str, seed: int) -> tuple[float, np.ndarray]:
+        est = make_estimator(name, FilterConfig.from_sequence(seq, particles=1), np.random.default_rng(seed))
+        r = run_sequence(est, seq, warmup=False)
+        return position_rmse(r.mean_poses, seq)[0], r.mean_poses
+
+    res: dict[str, list[float]] = {"fastslam1": [], "fastslam2": [], "sofastslam": []}
+    for seed in range(8):
+        seq = simulate(SimConfig(seed=seed))[1]
+        for name in res:
+            val, path = rmse(seq, name, seed)
+            res[name].append(val)
+            if name == "fastslam1" and seed == 0:
+                blind = dc.replace(seq, obs_offsets=np.zeros_like(seq.obs_offsets), obs_z=np.zeros((0, 2)), obs_ids=np.zeros(0, np.int64), obs_true_ids=None)
+                np.testing.assert_array_equal(rmse(blind, name, seed)[1], path)
+    f1 = np.array(res["fastslam1"])
+    for name in ("fastslam2", "sofastslam"):
+        v = np.array(res[name])
+        assert np.sum(v < f1) >= 7 and np.median(v / f1) < 0.6, (name, v, f1)
