@@ -31,9 +31,9 @@ What the numbers say (all tolerances below are a few times what was measured):
   initialisation has 0.29 of the true variance there and its mean is 0.6 sd off; DD2 is exact to
   0.5 % (h^2 = 3 makes its mean exact to 4th order), the UT (alpha = 0.9) overestimates by 30 %.
 - Per-step NIS of the innovations of the model's own draws is 2 (chi-square, 2 dof) for DD2 and
-  the UT: the innovation covariance is right. (The mean NIS ~1.4 seen on whole runs for every
-  estimator is the reported particle: the highest-weight one *after* weighting by the same
-  innovations, which selects small innovations.)
+  the UT: the innovation covariance is right. The mean NIS ~1.4 seen on whole runs for every
+  estimator came from the reported particle, the highest-weight one *after* weighting by the same
+  innovations, which selects small innovations; it is now the highest-weight one before the epoch.
 """
 
 from __future__ import annotations
