@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import socket
 from collections.abc import Sequence
 
 import uvicorn
 
 from .api import Extra, ServiceConfig, create_app
 
-__all__ = ["serve", "check_bind", "is_loopback_host", "parse_host_port"]
+__all__ = ["serve", "check_bind", "check_ports_free", "is_loopback_host", "parse_host_port"]
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +52,48 @@ def parse_host_port(text: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+def _tcp_port_free(host: str, port: int) -> OSError | None:
+    """Try to bind ``host:port`` (then release it); the error if it cannot be bound."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            return exc
+    return None
+
+
+def check_ports_free(config: ServiceConfig) -> None:
+    """Raise ``ValueError`` naming the flag when the HTTP port or a TCP Zenoh listen port is taken.
+
+    A check before start-up gives a one-line error instead of a Zenoh or uvicorn traceback
+    (a port taken in between is still reported by them).
+    """
+    if config.http_port:
+        err = _tcp_port_free(config.http_host, config.http_port)
+        if err is not None:
+            raise ValueError(
+                f"--http {config.http_host}:{config.http_port}: cannot listen ({err.strerror}); "
+                "stop the other process or pick another port"
+            )
+    for endpoint in config.zenoh_listen:
+        proto, _, addr = endpoint.partition("/")
+        host, sep, port = addr.split("#")[0].rpartition(":")
+        if proto != "tcp" or not sep or not port.isdigit() or int(port) == 0:
+            continue
+        err = _tcp_port_free(host.strip("[]"), int(port))
+        if err is not None:
+            raise ValueError(
+                f"--zenoh-listen {endpoint}: cannot listen ({err.strerror}); "
+                "stop the other process or pick another endpoint"
+            )
+
+
 def serve(config: ServiceConfig, *, extras: Sequence[Extra] = (), log_level: str = "info") -> int:
     """Run the service until SIGTERM/SIGINT (then the signal ends the process) or a failed start (returns 1)."""
     check_bind(config.http_host, config.token)
+    check_ports_free(config)
     app = create_app(config, extras=extras)
     server = uvicorn.Server(
         uvicorn.Config(

@@ -362,3 +362,21 @@ def test_serve_flags_and_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: 
     assert cmd_serve.demo_connect_endpoint(("tcp/0.0.0.0:7447",)) == "tcp/127.0.0.1:7447"
     with pytest.raises(ValueError, match="--demo needs a zenoh listen endpoint"):
         cmd_serve.demo_connect_endpoint(("tcp/127.0.0.1:0",))
+
+
+def test_serve_refuses_taken_ports_with_a_clear_error():
+    """A taken HTTP or Zenoh port is reported naming the flag, before anything starts."""
+    import socket
+
+    from service.api import ServiceConfig
+    from service.app import check_ports_free
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(ValueError, match=r"--http 127\.0\.0\.1:\d+: cannot listen"):
+            check_ports_free(ServiceConfig(http_host="127.0.0.1", http_port=port, zenoh_listen=()))
+        with pytest.raises(ValueError, match=r"--zenoh-listen tcp/127\.0\.0\.1:\d+: cannot listen"):
+            check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tcp/127.0.0.1:{port}",)))
+    check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tcp/127.0.0.1:{port}",)))
