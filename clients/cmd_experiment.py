@@ -45,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("name", choices=sorted(ex.EXPERIMENTS), help="which experiment")
     p.add_argument("--runs", type=int, default=None,
-                   help="seeds per setting (default: noise 30, particles 30, timing 5)")  # fmt: skip
+                   help="seeds per setting (default: noise 30, particles 30, timing 10)")  # fmt: skip
     p.add_argument("--seed0", type=int, default=1, help="first seed; seeds are seed0 .. seed0+runs-1 (default 1)")
     p.add_argument("--jobs", type=int, default=None,
                    help="worker processes (default: the number of cores; timing: 1, since runs sharing "

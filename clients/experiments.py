@@ -227,7 +227,7 @@ def particles_experiment(
 
 
 def timing_experiment(
-    runs: int = 5,
+    runs: int = 10,
     seed0: int = 1,
     loops: int = 2,
     map_path: str | None = None,
@@ -244,7 +244,7 @@ EXPERIMENTS: dict[str, Callable[..., Experiment]] = {
     "particles": particles_experiment,
     "timing": timing_experiment,
 }
-DEFAULT_RUNS: dict[str, int] = {"noise": 30, "particles": 30, "timing": 5}
+DEFAULT_RUNS: dict[str, int] = {"noise": 30, "particles": 30, "timing": 10}
 
 
 def make_experiment(name: str, **kw: Any) -> Experiment:
@@ -1003,7 +1003,7 @@ def claims_text(summary: Mapping[str, Any], experiment: str) -> str:
         )
         for b in ("fastslam2", "ufastslam"):
             g = c.get(f"gap_grows_{b}")
-            if g is None:
+            if g is None or experiment != "noise":  # the paper's claim is about noise, not M
                 continue
             gaps = ", ".join(f"{x:+.2f}" for x in g["mean_gaps"])
             out.append(
@@ -1160,8 +1160,9 @@ def plot_rmse_box(rows: list[Row], summary: Mapping[str, Any], path: Path, title
 
 
 def plot_vs_m(summary: Mapping[str, Any], path: Path, key: str, ylabel: str, title: str, logy: bool = False,
-              references: bool = False) -> None:  # fmt: skip
-    """``key``'s mean and 95 % CI band against M (log axis)."""
+              references: bool = False, rows: list[Row] | None = None) -> None:  # fmt: skip
+    """``key`` against M (log axis): mean and 95 % CI band, or with ``rows`` the median and the
+    min-max band over seeds (robust for wall times on a shared machine)."""
     from matplotlib.figure import Figure
 
     ests: list[str] = summary["estimators"]
@@ -1170,10 +1171,17 @@ def plot_vs_m(summary: Mapping[str, Any], path: Path, key: str, ylabel: str, tit
     fig = Figure(figsize=(7, 4.5), layout="constrained")
     ax = fig.add_subplot()
     for e in ests:
-        ivs = [s["estimators"].get(e, {}).get(key) for s in settings]
-        mean = np.array([iv.mean if iv else np.nan for iv in ivs])
-        lo = np.array([iv.lo if iv else np.nan for iv in ivs])
-        hi = np.array([iv.hi if iv else np.nan for iv in ivs])
+        if rows is None:
+            ivs = [s["estimators"].get(e, {}).get(key) for s in settings]
+            mean = np.array([iv.mean if iv else np.nan for iv in ivs])
+            lo = np.array([iv.lo if iv else np.nan for iv in ivs])
+            hi = np.array([iv.hi if iv else np.nan for iv in ivs])
+        else:
+            vals = [_values([r for r in rows if r["setting"] == s["setting"] and r["estimator"] == e], key) for s in settings]
+            vals = [v[np.isfinite(v)] for v in vals]
+            mean = np.array([np.median(v) if v.size else np.nan for v in vals])
+            lo = np.array([v.min() if v.size else np.nan for v in vals])
+            hi = np.array([v.max() if v.size else np.nan for v in vals])
         ax.plot(m, mean, marker="o", label=LABELS.get(e, e), color=_COLORS.get(e))
         ax.fill_between(m, lo, hi, alpha=0.2, color=_COLORS.get(e))
     if references:
@@ -1238,16 +1246,16 @@ def write_plots(out_dir: Path, rows: list[Row], summary: Mapping[str, Any], expe
                       "Position RMSE against the number of particles", references=True)  # fmt: skip
             paths.append(p)
         p = out_dir / "time_vs_m.png"
-        plot_vs_m(summary, p, "wall_time_s", "wall time per run (s), mean and 95 % CI",
-                  "Run time against the number of particles", logy=True)  # fmt: skip
+        plot_vs_m(summary, p, "wall_time_s", "wall time per run (s): median, band min-max",
+                  "Run time against the number of particles", logy=True, rows=rows)  # fmt: skip
         paths.append(p)
         if experiment == "timing":
             p = out_dir / "time_differences.png"
             plot_differences(summary, p, "wall_time_s", "s", "Paired wall-time differences (below 0: SOFastSLAM faster)")
             paths.append(p)
         p = out_dir / "time_per_step_vs_m.png"
-        plot_vs_m(summary, p, "time_per_step_ms", "wall time per control step (ms)",
-                  "Time per control step against the number of particles", logy=True)  # fmt: skip
+        plot_vs_m(summary, p, "time_per_step_ms", "wall time per control step (ms): median, band min-max",
+                  "Time per control step against the number of particles", logy=True, rows=rows)  # fmt: skip
         paths.append(p)
     return paths
 
