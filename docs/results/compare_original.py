@@ -2,7 +2,7 @@
 
 The original figures: GNU Octave 7.3, the same map, two loops, control noise (0.3 m/s, 3 deg),
 N_eff threshold 0.75 M, weighted-mean estimate, 5 seeds per setting. Ours: docs/results/noise and
-docs/results/particles (30+ seeds). Prints a markdown table with both, and Welch's t-test p-value
+docs/results/particles (30 seeds); our times from docs/results/timing (one job). Prints a markdown table with both, and Welch's t-test p-value
 of the difference of the means (the original's mean and std over its 5 seeds).
 Run: ``.venv/bin/python docs/results/compare_original.py``.
 """
@@ -45,7 +45,9 @@ def main() -> None:
         p = HERE / sub / "runs.csv"
         if p.exists():
             rows += read_rows(p)
-    print("| algorithm | M | σ_r, σ_b | original: mean ± std (median), 5 seeds | ours: mean ± std (median), n | Welch p | time/run original (Octave) / ours |")
+    timing = read_rows(HERE / "timing" / "runs.csv") if (HERE / "timing" / "runs.csv").exists() else []
+    print("| algorithm | M | σ_r, σ_b | original: mean ± std (median), 5 seeds | ours: mean ± std (median), n | Welch p "
+          "| time/run: original (Octave) / ours (timing/, 0.2 m, 2°, one job) |")
     print("|---|---|---|---|---|---|---|")
     for (alg, m, sr, sb), (om, osd, omed, ot) in ORIGINAL.items():
         sel = [r for r in rows if r["estimator"] == alg and r["particles"] == m
@@ -54,14 +56,14 @@ def main() -> None:
         by_seed = {r["seed"]: r for r in sel}
         v = np.array([r["position_rmse_m"] for r in by_seed.values()], dtype=float)
         v = v[np.isfinite(v)]
-        t = np.array([r["wall_time_s"] for r in by_seed.values()], dtype=float)
+        t = np.array([r["wall_time_s"] for r in timing if r["estimator"] == alg and r["particles"] == m], dtype=float)
         if v.size < 2:
             continue
         mean, sd, med = float(v.mean()), float(v.std(ddof=1)), float(np.median(v))
         p = welch_p(om, osd, N_ORIGINAL, mean, sd, v.size)
         name = {"fastslam1": "FastSLAM 1.0", "fastslam2": "FastSLAM 2.0"}[alg]
         print(f"| {name} | {m} | {sr:g} m, {sb:g}° | {om:.2f} ± {osd:.2f} ({omed:.2f}) | {mean:.2f} ± {sd:.2f} ({med:.2f}), "
-              f"{v.size} | {p:.2f} | {ot:.0f} s / {np.nanmean(t):.2f} s |")  # fmt: skip
+              f"{v.size} | {p:.2f} | {ot:.0f} s / " + (f"{np.mean(t):.2f} s |" if t.size else "- |"))  # fmt: skip
 
 
 if __name__ == "__main__":
