@@ -18,44 +18,50 @@ def add_simulation_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--loops", type=int, default=d.loops, help="loops through the waypoints (default %(default)s)")
     g.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
     g.add_argument("--sigma-v", type=float, default=d.sigma_v_mps, help="control noise on speed, m/s (default %(default)s)")
-    g.add_argument("--sigma-g", type=float, default=math.degrees(d.sigma_g_rad), help="control noise on steer, degrees (default %(default)s)")
+    g.add_argument("--sigma-g", type=float, default=None, help="control noise on steer, degrees (default %g)" % math.degrees(d.sigma_g_rad))
     g.add_argument("--sigma-r", type=float, default=d.sigma_r_m, help="range noise, m (default %(default)s)")
-    g.add_argument("--sigma-b", type=float, default=math.degrees(d.sigma_b_rad), help="bearing noise, degrees (default %(default)s)")
+    g.add_argument("--sigma-b", type=float, default=None, help="bearing noise, degrees (default %g)" % math.degrees(d.sigma_b_rad))
     g.add_argument("--speed", type=float, default=d.speed_mps, help="vehicle speed V, m/s (default %(default)s)")
-    g.add_argument("--max-steer", type=float, default=math.degrees(d.max_steer_rad), help="max steer MAXG, degrees (default %(default)s)")
-    g.add_argument("--rate-steer", type=float, default=math.degrees(d.rate_steer_radps), help="max steer rate RATEG, degrees/s (default %(default)s)")
+    g.add_argument("--max-steer", type=float, default=None, help="max steer MAXG, degrees (default %g)" % math.degrees(d.max_steer_rad))
+    g.add_argument("--rate-steer", type=float, default=None, help="max steer rate RATEG, degrees/s (default %g)" % math.degrees(d.rate_steer_radps))
     g.add_argument("--wheelbase", type=float, default=d.wheelbase_m, help="wheelbase, m (default %(default)s)")
     g.add_argument("--dt-controls", type=float, default=d.dt_controls_s, help="control period, s (default %(default)s)")
     g.add_argument("--dt-observe", type=float, default=d.dt_observe_s, help="observation period, s (default %(default)s; literal dtsum timing)")
     g.add_argument("--max-range", type=float, default=d.max_range_m, help="sensor max range, m (default %(default)s)")
-    g.add_argument("--fov", type=float, default=math.degrees(d.fov_rad), help="sensor field of view, degrees (default %(default)s)")
+    g.add_argument("--fov", type=float, default=None, help="sensor field of view, degrees (default %g)" % math.degrees(d.fov_rad))
     g.add_argument("--at-waypoint", type=float, default=d.at_waypoint_m, help="waypoint reached within, m (default %(default)s)")
     g.add_argument("--no-ids", action="store_true", help="leave landmark ids out of the observations (truth keeps them)")
     g.add_argument("--robot", default=d.robot_id, help="robot id (default %(default)s)")
 
 
+def _radians_or_default(value_deg: float | None, default_rad: float) -> float:
+    """Degrees from a flag to radians; an absent flag keeps the exact default (no round trip)."""
+    return default_rad if value_deg is None else math.radians(value_deg)
+
+
 def sim_config_from_args(args: argparse.Namespace) -> SimConfig:
+    d = SimConfig()
     for name in ("loops", "speed", "wheelbase", "dt_controls", "dt_observe", "max_range", "fov", "at_waypoint"):
-        if getattr(args, name) <= 0:
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("sigma_v", "sigma_g", "sigma_r", "sigma_b"):
-        if getattr(args, name) < 0:
+        if getattr(args, name) is not None and getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if args.sigma_r == 0 or args.sigma_b == 0:
+    if args.sigma_r == 0 or args.sigma_b == 0:  # None (default) is fine
         raise ValueError("--sigma-r and --sigma-b must be > 0 (a zero-noise sensor has no likelihood)")
     return SimConfig(
         speed_mps=args.speed,
-        max_steer_rad=math.radians(args.max_steer),
-        rate_steer_radps=math.radians(args.rate_steer),
+        max_steer_rad=_radians_or_default(args.max_steer, d.max_steer_rad),
+        rate_steer_radps=_radians_or_default(args.rate_steer, d.rate_steer_radps),
         wheelbase_m=args.wheelbase,
         dt_controls_s=args.dt_controls,
         dt_observe_s=args.dt_observe,
         sigma_v_mps=args.sigma_v,
-        sigma_g_rad=math.radians(args.sigma_g),
+        sigma_g_rad=_radians_or_default(args.sigma_g, d.sigma_g_rad),
         sigma_r_m=args.sigma_r,
-        sigma_b_rad=math.radians(args.sigma_b),
+        sigma_b_rad=_radians_or_default(args.sigma_b, d.sigma_b_rad),
         max_range_m=args.max_range,
-        fov_rad=math.radians(min(args.fov, 360.0)),
+        fov_rad=_radians_or_default(None if args.fov is None else min(args.fov, 360.0), d.fov_rad),
         at_waypoint_m=args.at_waypoint,
         loops=args.loops,
         seed=args.seed,

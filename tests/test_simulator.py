@@ -86,3 +86,16 @@ def test_360_sensor_sees_behind():
     _, full = simulate(SimConfig(seed=0, loops=1, fov_rad=2 * math.pi))
     assert full.n_observations > front.n_observations
     assert np.abs(full.obs_z[:, 1]).max() > math.pi / 2
+
+
+def test_cli_defaults_equal_simconfig_exactly():
+    """Flags in degrees must not round-trip the defaults (degrees(radians(3)) != 3 in the last bit)."""
+    from clients.cli import build_parser
+    from clients.cmd_simulate import sim_config_from_args
+
+    parser = build_parser()
+    assert sim_config_from_args(parser.parse_args(["simulate", "-o", "x.mcap"])) == SimConfig()
+    explicit = parser.parse_args(["simulate", "-o", "x.mcap", "--sigma-g", "3", "--sigma-b", "1", "--fov", "180"])
+    assert sim_config_from_args(explicit) == SimConfig()
+    with pytest.raises(ValueError, match="--sigma-r"):
+        sim_config_from_args(parser.parse_args(["simulate", "--sigma-r", "-1"]))
