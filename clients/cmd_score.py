@@ -25,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plots", metavar="DIR", help="write trajectories.png and errors.png into DIR")
     p.add_argument("--huber", type=float, metavar="K", help="Huber loss with threshold K on the references' observations (default: 1.345 on real "
         "'dataset:' logs, off on others; 0 switches it off)")
+    p.add_argument("--single-start", action="store_true", help="start the batch smoother from dead reckoning only (default: "
+        "also from the iSAM2 pass and the filter's best particle, keeping the lowest final error)")
     p.add_argument("--quiet", action="store_true", help="no progress on the terminal")
     p.set_defaults(func=run)
 
@@ -87,6 +89,10 @@ def summary_lines(report: dict) -> list[str]:
         f"path RMSE {_fmt(fr['path_rmse_m'], ' m')}, map RMSE {_fmt(fr['landmark_rmse_m'], ' m')}, "
         f"NEES final pose {_fmt(fr['nees_final_pose'])}"
     )
+    sm = report.get("smoother") or {}
+    if sm.get("starts"):
+        tried = ", ".join(f"{k} {'failed' if v is None else f'{v:.6g}'}" for k, v in sm["starts"].items())
+        lines.append(f"smoother start: {sm.get('start_used')} (final error: {tried})")
     lines.append(f"filter vs iSAM2 (online, per epoch): position RMSE {_fmt(report['filter_vs_causal_reference']['position_rmse_m'], ' m')}")
     t = report["timing"]
     lines.append(
@@ -101,9 +107,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.particles < 1:
         raise ValueError(f"--particles must be >= 1, got {args.particles}")
-    opts = {"huber_k": args.huber} if args.huber is not None else None
+    opts: dict = {}
+    if args.huber is not None:
+        opts["huber_k"] = args.huber
+    if args.single_start:
+        opts["multi_start"] = False
     progress = None if args.quiet else _TerminalProgress()
-    report = score_log(args.log, args.estimator, args.particles, args.seed, progress, args.plots, opts)
+    report = score_log(args.log, args.estimator, args.particles, args.seed, progress, args.plots, opts or None)
     if args.report:
         with open(args.report, "w", encoding="utf-8") as f:
             json.dump(report, f, indent=2, allow_nan=False)

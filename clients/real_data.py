@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from estimators.runner import RunResult
 from estimators.sequence import Sequence
 from reference import metrics as M
-from reference.smoother import SmootherResult, smooth
+from reference.smoother import SmootherResult
 from service.scoring import filter_association, run_filter
 
 from .importers import import_gtsam_graph, import_mrclam, import_victoria
@@ -131,47 +131,39 @@ def _densify(seq: Sequence, kf_control_index: NDArray[np.int64], kf_poses: Array
 def _smoother(
     seq: Sequence, association: NDArray[np.int64] | None = None, runs: dict[str, RunResult] | None = None
 ) -> tuple[SmootherResult, dict[str, Any]]:
-    """The reference: Levenberg-Marquardt (Huber) from several starts, the lowest final error kept.
+    """The reference: Levenberg-Marquardt (Huber) from several starts, the lowest final error kept
+    (``reference.smoother.smooth_multistart``, as ``sofastslam score`` does).
 
-    Starts: dead reckoning (what ``sofastslam score`` uses), the causal iSAM2 pass's estimate
+    Starts: dead reckoning, the causal iSAM2 pass's estimate
     (keyframe poses densified with the dead-reckoned motion, its final landmarks), and each given
     filter run's weighted-mean path and map. Batch LM from dead reckoning alone gets caught in local
     minima on these long runs (GTSAM's victoria_park.txt: error 1.7e5 from dead reckoning against
     2.3e3 from the iSAM2 start).
     """
-    from reference.smoother import causal_reference
+    from reference.smoother import Start, causal_reference, smooth_multistart
 
-    tried: dict[str, Any] = {}
-    best: tuple[float, str, SmootherResult] | None = None
+    isam_wall: list[float] = []
 
-    def attempt(name: str, **kw: Any) -> None:
-        nonlocal best
+    def isam2_start() -> Start:
         t0 = time.perf_counter()
-        try:
-            sm = smooth(seq, association=association, huber_k=HUBER_K, pose_cov_count=0, max_iterations=200, **kw)
-        except Exception as exc:  # noqa: BLE001 - a failed start is reported, the others still count
-            tried[name] = {"error": str(exc)}
-            return
-        tried[name] = {"final_error": _f(sm.final_error, 2), "iterations": sm.iterations, "wall_time_s": _f(time.perf_counter() - t0, 2)}
-        if best is None or sm.final_error < best[0] * (1.0 - 1e-9):  # ties keep the earlier start
-            best = (sm.final_error, name, sm)
-
-    attempt("dead reckoning")
-    t0 = time.perf_counter()
-    try:
         ca = causal_reference(seq, association=association, huber_k=HUBER_K, pose_covs=False)
         init = _densify(seq, ca.keyframe_control_index, ca.poses)
-        isam_wall = time.perf_counter() - t0
-        attempt("iSAM2 pass", initial_poses=init, initial_landmarks=(ca.landmark_ids, ca.landmarks))
-        tried["iSAM2 pass"]["isam2_wall_time_s"] = _f(isam_wall, 2)
-    except Exception as exc:  # noqa: BLE001
-        tried["iSAM2 pass"] = {"error": str(exc)}
+        isam_wall.append(time.perf_counter() - t0)
+        return Start(init, (ca.landmark_ids, ca.landmarks))
+
+    starts: dict[str, Any] = {"dead reckoning": Start(), "iSAM2 pass": isam2_start}
     for name, run in (runs or {}).items():
-        fin = run.final
-        attempt(f"filter {name}", initial_poses=run.mean_poses, initial_landmarks=(fin.landmark_ids, fin.landmarks))
-    if best is None:
-        raise RuntimeError(f"every smoother start failed: {tried}")
-    return best[2], {"start": best[1], "starts": tried}
+        starts[f"filter {name}"] = Start(run.mean_poses, (run.final.landmark_ids, run.final.landmarks))
+    ms = smooth_multistart(seq, starts, association=association, huber_k=HUBER_K, pose_cov_count=0, max_iterations=200)
+    tried: dict[str, Any] = {}
+    for name, o in ms.starts.items():
+        if o.error is not None:
+            tried[name] = {"error": o.error}
+        else:
+            tried[name] = {"final_error": _f(o.final_error, 2), "iterations": o.iterations, "wall_time_s": _f(o.wall_time_s, 2)}
+    if isam_wall:
+        tried["iSAM2 pass"]["isam2_wall_time_s"] = _f(isam_wall[0], 2)
+    return ms.result, {"start": ms.start_used, "starts": tried}
 
 
 # ---------------------------------------------------------------------------------------------

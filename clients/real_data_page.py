@@ -226,7 +226,7 @@ def _mrclam_section(m: dict[str, Any], a) -> None:  # noqa: ANN001
               f"{_n(t['wall_time_s'], '{:.2f}')} s | {_n(t['real_time_factor'], '{:.0f}')} |")
     a("")
     a("The GTSAM smoother itself (Huber), same alignment. It is run by Levenberg-Marquardt from three kinds of start "
-      "(dead reckoning, as `sofastslam score` does; the causal iSAM2 pass; each filter's path and map) and the lowest "
+      "(dead reckoning; the causal iSAM2 pass; each filter's path and map; `sofastslam score` does the same) and the lowest "
       "final error is kept: from dead reckoning alone LM can stop in a local minimum on these 25-minute runs.")
     a("")
     a("| robot | controls | epochs | detections | landmarks | smoother map vs Vicon (aligned RMSE, max) | with the files' 11/17 | errors of 11 and 17 with the files' mapping | kept start (final errors of the starts) | smoother wall |")

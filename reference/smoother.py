@@ -7,6 +7,10 @@
 - :func:`causal_reference` answers "the best estimate a filter could have had online": the same
   graph fed keyframe by keyframe to iSAM2, recording each keyframe's estimate (and marginal) right
   after its data arrived.
+- :func:`smooth_multistart` runs the batch solve from several initial guesses (dead reckoning,
+  the iSAM2 pass via :func:`causal_start`, a filter's path via :func:`path_start`) and keeps the
+  lowest final graph error: from dead reckoning alone LM stops in local minima on long real runs
+  (MRCLAM robot 1, Victoria Park).
 
 GTSAM holds the GIL while it optimises: run these in a worker process inside a service.
 """
@@ -14,8 +18,9 @@ GTSAM holds the GIL while it optimises: run these in a worker process inside a s
 from __future__ import annotations
 
 import logging
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import gtsam
@@ -28,8 +33,22 @@ from estimators.sequence import Sequence
 from . import se2
 from .errors import ReferenceInputError, ReferenceSolveError
 from .graph import GraphBuilder, GraphData, L, X, first_sightings, pose2, pose_array, prepare
+from .keyframes import control_increments, dead_reckoning
 
-__all__ = ["SmootherResult", "CausalResult", "smooth", "causal_reference", "Progress"]
+__all__ = [
+    "SmootherResult",
+    "CausalResult",
+    "smooth",
+    "causal_reference",
+    "Progress",
+    "Start",
+    "StartOutcome",
+    "MultiStartResult",
+    "smooth_multistart",
+    "densify",
+    "causal_start",
+    "path_start",
+]
 
 log = logging.getLogger(__name__)
 
@@ -133,6 +152,129 @@ def _cov_keyframes(n_keyframes: int, count: int) -> NDArray[np.int64]:
     return np.unique(np.linspace(0, n_keyframes - 1, min(count, n_keyframes)).round().astype(np.int64))
 
 
+class _Problem:
+    """The reference graph of one sequence, built once and solved from any number of initial guesses."""
+
+    def __init__(
+        self,
+        seq: Sequence,
+        association: ArrayLike | None,
+        max_gap: int,
+        floor_sigma: float,
+        prior_sigmas: ArrayLike,
+        huber_k: float | None,
+    ) -> None:
+        t0 = time.perf_counter()
+        self.seq = seq
+        self.data = prepare(seq, association, max_gap=max_gap, floor_sigma=floor_sigma)
+        builder = GraphBuilder(data=self.data, initial_pose=seq.initial_pose, sigma_range_m=seq.sigma_range_m,
+                               sigma_bearing_rad=seq.sigma_bearing_rad, prior_sigmas=prior_sigmas, huber_k=huber_k)
+        self.graph = builder.full_graph()
+        self.build_s = time.perf_counter() - t0
+
+    def values(self, initial_poses: ArrayLike | None, initial_landmarks: tuple[ArrayLike, ArrayLike] | None) -> gtsam.Values:
+        kf_init = _initial_keyframe_poses(self.seq, self.data, initial_poses)
+        values = gtsam.Values()
+        for k, p in enumerate(kf_init):
+            values.insert(X(k), pose2(p))
+        lm_guess = _initial_landmarks(self.data, kf_init, initial_landmarks)
+        for i in self.data.landmark_ids:
+            values.insert(L(int(i)), lm_guess[int(i)])
+        return values
+
+    def optimize(
+        self,
+        values: gtsam.Values,
+        max_iterations: int,
+        relative_error_tol: float,
+        absolute_error_tol: float,
+        progress: Progress | None,
+    ) -> tuple[gtsam.Values, int, float, float]:
+        """Levenberg-Marquardt from ``values``: (result, iterations, initial error, final error)."""
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(int(max_iterations))
+        params.setRelativeErrorTol(relative_error_tol)
+        params.setAbsoluteErrorTol(absolute_error_tol)
+        params.setVerbosityLM("SILENT")
+        params.setOrderingType("COLAMD")
+        if progress is not None:
+
+            def hook(iteration: int, error_before: float, error_after: float) -> None:
+                progress(
+                    min(1.0, (iteration + 1) / max_iterations),
+                    f"LM iteration {iteration + 1}: error {error_before:.6g} -> {error_after:.6g}",
+                )
+
+            params.iterationHook = hook
+        initial_error = float(self.graph.error(values))
+        try:
+            optimizer = gtsam.LevenbergMarquardtOptimizer(self.graph, values, params)
+            result = optimizer.optimize()
+        except RuntimeError as exc:
+            raise ReferenceSolveError(f"Levenberg-Marquardt failed on the reference graph: {str(exc).strip()}") from exc
+        return result, int(optimizer.iterations()), initial_error, float(self.graph.error(result))
+
+    def finish(
+        self,
+        result: gtsam.Values,
+        iterations: int,
+        initial_error: float,
+        final_error: float,
+        pose_cov_count: int,
+        t0: float,
+        build_s: float,
+        optimize_s: float,
+    ) -> SmootherResult:
+        """Marginals and the result arrays of the solution ``result``."""
+        t_opt = time.perf_counter()
+        data, graph = self.data, self.graph
+        n_kf = data.keyframes.n_keyframes
+        poses = np.array([pose_array(result.atPose2(X(k))) for k in range(n_kf)])
+        lm_ids = data.landmark_ids
+        lms = np.array([result.atPoint2(L(int(i))) for i in lm_ids]).reshape(-1, 2)
+        cov_kf = _cov_keyframes(n_kf, pose_cov_count)
+        if cov_kf[-1] != n_kf - 1:
+            cov_kf = np.append(cov_kf, n_kf - 1)
+        try:
+            marginals = gtsam.Marginals(graph, result)
+            body = np.array([marginals.marginalCovariance(X(int(k))) for k in cov_kf])
+            lm_covs = np.array([marginals.marginalCovariance(L(int(i))) for i in lm_ids]).reshape(-1, 2, 2)
+            pose_covs = se2.world_cov_from_body(poses[cov_kf], body)
+        except RuntimeError as exc:
+            log.warning("marginal covariances of the reference are undefined (%s); reporting NaN", str(exc).strip())
+            pose_covs = np.full((cov_kf.shape[0], 3, 3), np.nan)
+            lm_covs = np.full((lm_ids.shape[0], 2, 2), np.nan)
+        t_marg = time.perf_counter()
+        log.info(
+            "smoother: %d keyframes, %d landmarks, %d factors, %d LM iterations, error %.6g -> %.6g, %.3f s",
+            n_kf, lm_ids.shape[0], graph.size(), iterations, initial_error, final_error, t_marg - t0,
+        )
+        return SmootherResult(
+            keyframe_stamps_ns=data.keyframes.stamps_ns,
+            keyframe_control_index=data.keyframes.control_index,
+            epoch_keyframe=data.keyframes.epoch_keyframe,
+            poses=poses,
+            control_poses=_densify(self.seq, data, poses),
+            dead_reckoning=data.keyframes.dead_reckoning,
+            landmark_ids=lm_ids,
+            landmarks=lms,
+            landmark_covs=lm_covs,
+            final_pose_cov=pose_covs[-1],
+            pose_cov_keyframes=cov_kf,
+            pose_covs=pose_covs,
+            iterations=iterations,
+            initial_error=initial_error,
+            final_error=final_error,
+            n_factors=int(graph.size()),
+            timings={
+                "build_s": build_s,
+                "optimize_s": optimize_s,
+                "marginals_s": t_marg - t_opt,
+                "total_s": t_marg - t0,
+            },
+        )
+
+
 def smooth(
     seq: Sequence,
     association: ArrayLike | None = None,
@@ -159,90 +301,184 @@ def smooth(
     covariance measurably conservative (mean final-pose NEES 2.16 instead of 2.38 over 40
     one-loop runs of the paper's scenario, 95 % band [2.29, 3.81]).
     ``progress(fraction, message)`` is called at every LM iteration (fraction of ``max_iterations``).
+    A single start can stop in a local minimum on long real runs: see :func:`smooth_multistart`.
     """
     t0 = time.perf_counter()
-    data = prepare(seq, association, max_gap=max_gap, floor_sigma=floor_sigma)
-    builder = GraphBuilder(data, seq.initial_pose, seq.sigma_range_m, seq.sigma_bearing_rad, prior_sigmas, huber_k)
-    graph = builder.full_graph()
-    kf_init = _initial_keyframe_poses(seq, data, initial_poses)
-    values = gtsam.Values()
-    for k, p in enumerate(kf_init):
-        values.insert(X(k), pose2(p))
-    lm_guess = _initial_landmarks(data, kf_init, initial_landmarks)
-    for i in data.landmark_ids:
-        values.insert(L(int(i)), lm_guess[int(i)])
-    t_build = time.perf_counter()
+    problem = _Problem(seq, association, max_gap, floor_sigma, prior_sigmas, huber_k)
+    values = problem.values(initial_poses, initial_landmarks)
+    t1 = time.perf_counter()
+    result, iterations, e0, e1 = problem.optimize(values, max_iterations, relative_error_tol, absolute_error_tol, progress)
+    return problem.finish(result, iterations, e0, e1, pose_cov_count, t0, t1 - t0, time.perf_counter() - t1)
 
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(int(max_iterations))
-    params.setRelativeErrorTol(relative_error_tol)
-    params.setAbsoluteErrorTol(absolute_error_tol)
-    params.setVerbosityLM("SILENT")
-    params.setOrderingType("COLAMD")
-    if progress is not None:
 
-        def hook(iteration: int, error_before: float, error_after: float) -> None:
-            progress(
-                min(1.0, (iteration + 1) / max_iterations),
-                f"LM iteration {iteration + 1}: error {error_before:.6g} -> {error_after:.6g}",
-            )
+# ---------------------------------------------------------------------------------------------
+# Several initial guesses, the lowest final error kept
 
-        params.iterationHook = hook
-    initial_error = float(graph.error(values))
-    try:
-        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        result = optimizer.optimize()
-    except RuntimeError as exc:
-        raise ReferenceSolveError(f"Levenberg-Marquardt failed on the reference graph: {str(exc).strip()}") from exc
-    final_error = float(graph.error(result))
-    t_opt = time.perf_counter()
 
-    n_kf = data.keyframes.n_keyframes
-    poses = np.array([pose_array(result.atPose2(X(k))) for k in range(n_kf)])
-    lm_ids = data.landmark_ids
-    lms = np.array([result.atPoint2(L(int(i))) for i in lm_ids]).reshape(-1, 2)
-    cov_kf = _cov_keyframes(n_kf, pose_cov_count)
-    if cov_kf[-1] != n_kf - 1:
-        cov_kf = np.append(cov_kf, n_kf - 1)
-    try:
-        marginals = gtsam.Marginals(graph, result)
-        body = np.array([marginals.marginalCovariance(X(int(k))) for k in cov_kf])
-        lm_covs = np.array([marginals.marginalCovariance(L(int(i))) for i in lm_ids]).reshape(-1, 2, 2)
-        pose_covs = se2.world_cov_from_body(poses[cov_kf], body)
-    except RuntimeError as exc:
-        log.warning("marginal covariances of the reference are undefined (%s); reporting NaN", str(exc).strip())
-        pose_covs = np.full((cov_kf.shape[0], 3, 3), np.nan)
-        lm_covs = np.full((lm_ids.shape[0], 2, 2), np.nan)
-    t_marg = time.perf_counter()
-    iterations = int(optimizer.iterations())
-    log.info(
-        "smoother: %d keyframes, %d landmarks, %d factors, %d LM iterations, error %.6g -> %.6g, %.3f s",
-        n_kf, lm_ids.shape[0], graph.size(), iterations, initial_error, final_error, t_marg - t0,
-    )
-    return SmootherResult(
-        keyframe_stamps_ns=data.keyframes.stamps_ns,
-        keyframe_control_index=data.keyframes.control_index,
-        epoch_keyframe=data.keyframes.epoch_keyframe,
-        poses=poses,
-        control_poses=_densify(seq, data, poses),
-        dead_reckoning=data.keyframes.dead_reckoning,
-        landmark_ids=lm_ids,
-        landmarks=lms,
-        landmark_covs=lm_covs,
-        final_pose_cov=pose_covs[-1],
-        pose_cov_keyframes=cov_kf,
-        pose_covs=pose_covs,
-        iterations=iterations,
-        initial_error=initial_error,
-        final_error=final_error,
-        n_factors=int(graph.size()),
-        timings={
-            "build_s": t_build - t0,
-            "optimize_s": t_opt - t_build,
-            "marginals_s": t_marg - t_opt,
-            "total_s": t_marg - t0,
-        },
-    )
+@dataclass(frozen=True)
+class Start:
+    """An initial guess for :func:`smooth_multistart`.
+
+    ``poses``: the pose after each control, (N, 3) or (N + 1, 3) with the initial pose first;
+    None = dead reckoning. ``landmarks``: ``(ids, xy)`` guesses; landmarks missing from it (or
+    None) start at the inverse observation of their first sighting from the start's poses.
+    """
+
+    poses: ArrayLike | None = None
+    landmarks: tuple[ArrayLike, ArrayLike] | None = None
+
+
+@dataclass(frozen=True)
+class StartOutcome:
+    """What one start gave: errors and LM iterations, or why it was skipped (``error``).
+
+    ``wall_time_s``: the solve (initial values and LM); ``build_time_s``: building the start (its callable).
+    """
+
+    initial_error: float | None
+    final_error: float | None
+    iterations: int | None
+    wall_time_s: float
+    build_time_s: float = 0.0
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class MultiStartResult:
+    """The kept solution (``result``, from the start ``start_used``) and every start's outcome, in the order tried."""
+
+    result: SmootherResult
+    start_used: str
+    starts: dict[str, StartOutcome]
+
+    def final_errors(self) -> dict[str, float | None]:
+        """Final graph error per start (None for a start that could not be built or solved)."""
+        return {name: o.final_error for name, o in self.starts.items()}
+
+
+StartSpec = Start | Callable[[], Start]
+
+
+def smooth_multistart(
+    seq: Sequence,
+    starts: Mapping[str, StartSpec],
+    association: ArrayLike | None = None,
+    max_gap: int = 50,
+    floor_sigma: float = 1e-4,
+    prior_sigmas: ArrayLike = (1e-4, 1e-4, 1e-4),
+    huber_k: float | None = None,
+    max_iterations: int = 100,
+    relative_error_tol: float = 1e-9,
+    absolute_error_tol: float = 1e-12,
+    pose_cov_count: int = 50,
+    tie_rtol: float = 1e-9,
+    progress: Progress | None = None,
+) -> MultiStartResult:
+    """:func:`smooth` from each of ``starts`` (name -> :class:`Start`, or a callable building one), keeping the
+    solution with the lowest final graph error.
+
+    The graph is built once; marginals are computed for the kept solution only, which is the
+    solution :func:`smooth` gives from that start. A start whose callable raises, whose guess is
+    malformed or whose LM fails is skipped (its ``error`` says why); a later start replaces the
+    kept one only when its final error is lower by more than ``tie_rtol`` (relative), so ties keep
+    the earlier start. Raises :class:`ReferenceSolveError` when no start could be solved.
+    Other arguments as in :func:`smooth`.
+    """
+    t0 = time.perf_counter()
+    if not starts:
+        raise ReferenceInputError("smooth_multistart needs at least one start")
+    problem = _Problem(seq, association, max_gap, floor_sigma, prior_sigmas, huber_k)
+    outcomes: dict[str, StartOutcome] = {}
+    best: tuple[float, str, gtsam.Values, int, float] | None = None
+    optimize_s = 0.0
+    n = len(starts)
+    for j, (name, spec) in enumerate(starts.items()):
+        tb = time.perf_counter()
+        ts: float | None = None
+        sub = None
+        if progress is not None:
+            def sub(fraction: float, message: str, j: int = j, name: str = name) -> None:
+                progress((j + min(max(fraction, 0.0), 1.0)) / n, f"start {name}: {message}")
+
+            progress(j / n, f"smoother start {name} ({j + 1}/{n})")
+        try:
+            start = spec() if callable(spec) else spec
+            ts = time.perf_counter()
+            values = problem.values(start.poses, start.landmarks)
+            result, iterations, e0, e1 = problem.optimize(values, max_iterations, relative_error_tol, absolute_error_tol, sub)
+        except Exception as exc:  # noqa: BLE001 - a start that cannot be built or solved is skipped, the others count
+            now = time.perf_counter()
+            built = now if ts is None else ts
+            outcomes[name] = StartOutcome(None, None, None, now - built, built - tb, str(exc) or type(exc).__name__)
+            log.warning("smoother start %r skipped: %s", name, exc)
+            continue
+        assert ts is not None
+        dt = time.perf_counter() - ts
+        optimize_s += dt
+        outcomes[name] = StartOutcome(e0, e1, iterations, dt, ts - tb)
+        log.info("smoother start %r: error %.6g -> %.6g in %d iterations, %.3f s", name, e0, e1, iterations, dt)
+        if math.isfinite(e1) and (best is None or e1 < best[0] * (1.0 - tie_rtol)):
+            best = (e1, name, result, iterations, e0)
+    if best is None:
+        raise ReferenceSolveError(
+            "every smoother start failed: " + "; ".join(f"{k}: {o.error}" for k, o in outcomes.items())
+        )
+    e1, name, result, iterations, e0 = best
+    sm = problem.finish(result, iterations, e0, e1, pose_cov_count, t0, problem.build_s, optimize_s)
+    return MultiStartResult(sm, name, outcomes)
+
+
+def densify(seq: Sequence, anchor_control_index: ArrayLike, anchor_poses: ArrayLike) -> Array:
+    """Pose after every number of controls (N + 1, 3) from poses known after some numbers of controls.
+
+    Each control's pose is the latest anchor at or before it (the last of equal indices) composed
+    with the dead-reckoned motion since; before the first anchor, the initial pose.
+    """
+    ci = np.asarray(anchor_control_index, dtype=np.int64)
+    ap = np.asarray(anchor_poses, dtype=np.float64).reshape(-1, 3)
+    if ci.shape != (ap.shape[0],):
+        raise ReferenceInputError(f"anchors: {ci.shape[0]} control indices for {ap.shape[0]} poses")
+    n = seq.n_controls
+    if ci.size and (ci.min() < 0 or ci.max() > n):
+        raise ReferenceInputError(f"anchor control indices must lie in [0, {n}]")
+    order = np.argsort(ci, kind="stable")
+    ci = np.concatenate(([0], ci[order]))
+    ap = np.vstack([np.asarray(seq.initial_pose, dtype=np.float64)[None], ap[order]])
+    dr = dead_reckoning(seq.initial_pose, control_increments(seq))
+    c = np.arange(n + 1)
+    k = np.searchsorted(ci, c, side="right") - 1
+    return se2.compose(ap[k], se2.between(dr[ci[k]], dr[c]))
+
+
+def causal_start(seq: Sequence, causal: CausalResult) -> Start:
+    """Start from the iSAM2 pass: its keyframe poses densified with the dead-reckoned motion, its final map."""
+    return Start(densify(seq, causal.keyframe_control_index, causal.poses), (causal.landmark_ids, causal.landmarks))
+
+
+def path_start(
+    seq: Sequence,
+    path: ArrayLike,
+    path_epoch_index: ArrayLike,
+    landmark_ids: ArrayLike | None = None,
+    landmarks: ArrayLike | None = None,
+) -> Start:
+    """Start from a filter's path (pose after epoch ``path_epoch_index[i]``, e.g. its best particle's) and map.
+
+    Keyframes between epochs follow the dead-reckoned motion; landmarks without a guess start at
+    their first sighting from these poses.
+    """
+    p = np.asarray(path, dtype=np.float64).reshape(-1, 3)
+    e = np.asarray(path_epoch_index, dtype=np.int64)
+    if e.shape != (p.shape[0],):
+        raise ReferenceInputError(f"path: {p.shape[0]} poses for {e.shape[0]} epoch indices")
+    ok = (e >= 0) & (e < seq.n_epochs) & np.isfinite(p).all(axis=1)
+    if not ok.any():
+        raise ReferenceInputError("the path has no finite pose at an epoch of the sequence")
+    poses = densify(seq, seq.epoch_control_index()[e[ok]], p[ok])
+    lm = None
+    if landmark_ids is not None and landmarks is not None:
+        lm = (np.asarray(landmark_ids, dtype=np.int64), np.asarray(landmarks, dtype=np.float64).reshape(-1, 2))
+    return Start(poses, lm)
 
 
 def causal_reference(

@@ -17,7 +17,14 @@ for undefined values). Keys (docs/design.md):
   filter's, the smoother's and iSAM2's maps, raw and after SE(2) alignment of the matched landmarks,
   with the transform;
 - ``timing``: ``filter_wall_time_s``, ``smoother_wall_time_s``, ``log_duration_s`` (+ more);
-- ``smoother``: iterations, errors, keyframes, factors.
+- ``smoother``: iterations, errors, keyframes, factors; ``start_used`` and ``starts`` (final graph
+  error per initial guess, None where a start could not be built or solved: ``starts_failed``).
+
+The batch smoother runs Levenberg-Marquardt from several initial guesses and keeps the lowest final
+error (``reference.smoother.smooth_multistart``): dead reckoning, the causal iSAM2 pass, and the
+filter's highest-weight particle path and map. From dead reckoning alone LM stops in local minima
+on long real runs. ``smoother_options={"multi_start": False}`` (``score --single-start``) starts
+from dead reckoning only.
 
 Which estimate is compared (``shared/docs/conventions.md``): the filter's weighted mean after every
 control against the truth (paper eq. 39, the same numbers as ``estimators.runner.position_rmse``);
@@ -50,7 +57,18 @@ from estimators.sequence import Sequence
 from reference import metrics as M
 from reference.association import associate_to_map
 from reference.errors import MetricInputError
-from reference.smoother import CausalResult, SmootherResult, causal_reference, smooth
+from reference.smoother import (
+    CausalResult,
+    MultiStartResult,
+    SmootherResult,
+    Start,
+    StartSpec,
+    causal_reference,
+    causal_start,
+    path_start,
+    smooth,
+    smooth_multistart,
+)
 
 __all__ = [
     "score_sequence",
@@ -66,6 +84,7 @@ __all__ = [
     "build_report",
     "truth_at",
     "reference_position_rmse",
+    "reference_starts",
     "LANDMARK_MATCH_M",
 ]
 
@@ -95,6 +114,7 @@ class ScoreRun:
     smoother: SmootherResult
     causal: CausalResult
     huber_k: float | None = None
+    smoother_starts: MultiStartResult | None = None  # None: single start (dead reckoning)
 
 
 def _f(x: Any) -> float | None:
@@ -188,22 +208,54 @@ def run_all(
     progress: Progress | None = None,
     smoother_options: dict[str, Any] | None = None,
 ) -> ScoreRun:
-    """Run the estimator (:func:`run_filter_with_moments`), then the batch smoother and the iSAM2 pass."""
+    """Run the estimator (:func:`run_filter_with_moments`), then the iSAM2 pass and the batch smoother.
+
+    The smoother starts from dead reckoning, the iSAM2 estimate and the filter's best particle
+    (:func:`reference_starts`), keeping the lowest final error, unless ``smoother_options`` has
+    ``multi_start=False``.
+    """
     if progress is not None:
         progress(0.0, f"running {estimator} with {particles} particles (seed {seed})")
     fr = run_filter_with_moments(seq, estimator, particles, seed, _scaled(progress, 0.0, 0.5))
     run, means, covs, filter_wall = fr.run, fr.epoch_pose_means, fr.epoch_pose_covs, fr.wall_time_s
 
     association = filter_association(seq, run)
+    opts, multi_start = _smoother_opts(seq, smoother_options)
+    causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
+    ca = causal_reference(seq, association=association, progress=_scaled(progress, 0.5, 0.7), **causal_opts)
+    ms = None
+    if multi_start:
+        ms = smooth_multistart(
+            seq, reference_starts(seq, ca, run), association=association, progress=_scaled(progress, 0.7, 0.95), **opts
+        )
+        sm = ms.result
+    else:
+        sm = smooth(seq, association=association, progress=_scaled(progress, 0.7, 0.95), **opts)
+    return ScoreRun(seq, run, covs, means, filter_wall, association, sm, ca, opts["huber_k"], ms)
+
+
+def _smoother_opts(seq: Sequence, smoother_options: dict[str, Any] | None) -> tuple[dict[str, Any], bool]:
+    """``smooth`` keyword arguments (Huber by default on real logs) and whether to use several starts."""
     opts = dict(smoother_options or {})
+    multi_start = bool(opts.pop("multi_start", True))
     huber = opts.pop("huber_k", None)
     if huber is None and str(seq.extra.get("source", "")).startswith("dataset:"):
         huber = DATASET_HUBER_K  # real data: robust observations unless switched off with huber_k=0
     opts["huber_k"] = float(huber) if huber else None
-    sm = smooth(seq, association=association, progress=_scaled(progress, 0.5, 0.7), **opts)
-    causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
-    ca = causal_reference(seq, association=association, progress=_scaled(progress, 0.7, 0.95), **causal_opts)
-    return ScoreRun(seq, run, covs, means, filter_wall, association, sm, ca, opts["huber_k"])
+    return opts, multi_start
+
+
+def reference_starts(seq: Sequence, causal: CausalResult | None = None, run: RunResult | None = None) -> dict[str, StartSpec]:
+    """The smoother's initial guesses, in the order tried (ties keep the earlier): ``dead_reckoning``,
+    ``causal`` (the iSAM2 pass densified with the dead-reckoned motion, its map) and ``filter`` (the
+    highest-weight particle's path at the epochs, its map; other landmarks from their first sighting)."""
+    starts: dict[str, StartSpec] = {"dead_reckoning": Start()}
+    if causal is not None:
+        starts["causal"] = lambda: causal_start(seq, causal)
+    if run is not None:
+        fin = run.final
+        starts["filter"] = lambda: path_start(seq, fin.path, fin.path_stamps_index, fin.landmark_ids, fin.landmarks)
+    return starts
 
 
 def filter_association(seq: Sequence, run: RunResult) -> NDArray[np.int64] | None:
@@ -322,12 +374,20 @@ def _map_vs_truth(seq: Sequence, est_ids: Array, est_xy: Array) -> dict[str, Any
 def reference_position_rmse(
     seq: Sequence, association: NDArray[np.int64] | None = None, **smoother_options: Any
 ) -> tuple[float, float]:
-    """Position RMSE against the truth of the batch smoother and the causal iSAM2 pass, as ``score`` computes them."""
+    """Position RMSE against the truth of the batch smoother and the causal iSAM2 pass, as ``score`` computes them
+    (without a filter run: the smoother starts from dead reckoning and from the iSAM2 pass, ``multi_start=False``
+    for dead reckoning only). ``huber_k`` as given (no dataset default).
+    """
     if seq.truth_poses is None:
         raise ValueError("the sequence has no ground truth; expected truth_stamps_ns/truth_poses")
-    sm = smooth(seq, association=association, **smoother_options)
-    causal_opts = {k: v for k, v in smoother_options.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
+    opts = dict(smoother_options)
+    multi_start = bool(opts.pop("multi_start", True))
+    causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
     ca = causal_reference(seq, association=association, pose_covs=False, **causal_opts)
+    if multi_start:
+        sm = smooth_multistart(seq, reference_starts(seq, ca), association=association, **opts).result
+    else:
+        sm = smooth(seq, association=association, **opts)
     t_ctrl = truth_at(seq, seq.control_stamps_ns)
     t_kf = truth_at(seq, ca.keyframe_stamps_ns)
     ok_s, ok_c = _paired(sm.control_poses[1:], t_ctrl), _paired(ca.poses, t_kf)
@@ -450,6 +510,18 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
         "final_error": _f(sm.final_error),
         "huber_k": _f(sr.huber_k),
     }
+    if sr.smoother_starts is not None:
+        ms = sr.smoother_starts
+        report["smoother"].update(
+            multi_start=True,
+            start_used=ms.start_used,
+            starts={k: _f(v) for k, v in ms.final_errors().items()},
+            starts_failed={k: o.error for k, o in ms.starts.items() if o.error is not None},
+        )
+    else:
+        report["smoother"].update(
+            multi_start=False, start_used="dead_reckoning", starts={"dead_reckoning": _f(sm.final_error)}, starts_failed={}
+        )
     return report
 
 
