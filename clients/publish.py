@@ -206,8 +206,7 @@ def publish_messages(
         _send_config(zs, pubs["config"], config, rid, config_timeout)
         result.sent["config"] = 1
         sent = 0
-        handled = 0
-        next_check = max(1, window // 4)
+        next_check = max(1, window // 4)  # the sent count at which the window is checked next
         t0_wall: float | None = None
         t0_stamp: int | None = None
         for msg in it:
@@ -227,9 +226,9 @@ def publish_messages(
                 on_put(ch, msg, time.perf_counter())
             result.sent[ch] = result.sent.get(ch, 0) + 1
             sent += 1
-            if sent - handled >= next_check:
-                handled = _throttle(zs, rid, sent, window, stall_timeout)
-                next_check = handled + max(1, window // 4)
+            if sent >= next_check:  # every window/4 messages: block while `window` are in flight
+                _throttle(zs, rid, sent, window, stall_timeout)
+                next_check = sent + max(1, window // 4)
         result.wall_s = time.perf_counter() - t_start
         if wait:
             result.status = _wait_handled(zs, rid, sent, wait_timeout)
@@ -267,22 +266,35 @@ def _handled(st: SessionStatus) -> int:
 
 
 def _throttle(zs: Any, rid: str, sent: int, window: int, stall_timeout: float) -> int:
-    """Wait until fewer than ``window`` messages are in flight; returns the handled count."""
+    """Wait until fewer than ``window`` messages are in flight; returns the handled count.
+
+    While the window is full, the next status query is timed from the service's measured
+    rate (when about a quarter of the window has drained, 2-50 ms), so a saturated service
+    answers a few dozen queries per second instead of one every 2 ms.
+    """
     last_handled = -1
-    last_progress = time.monotonic()
+    last_progress = first_t = time.monotonic()
+    first_h = -1
     while True:
         st = query_status(zs, rid, timeout=2.0)
+        now = time.monotonic()
         h = _handled(st) if st is not None else last_handled
         if h >= 0 and sent - h < window:
             return h
         if h > last_handled:
-            last_handled, last_progress = h, time.monotonic()
-        elif time.monotonic() - last_progress > stall_timeout:
+            last_handled, last_progress = h, now
+        elif now - last_progress > stall_timeout:
             raise PublishError(
                 f"robot {rid}: the service handled nothing for {stall_timeout:.0f} s "
                 f"({sent} sent, {max(h, 0)} handled)"
             )
-        time.sleep(0.002)
+        if first_h < 0 <= h:
+            first_h, first_t = h, now
+        delay = 0.002
+        if 0 <= first_h < h and now > first_t:
+            rate = (h - first_h) / (now - first_t)  # messages handled per second
+            delay = min(0.05, max(0.002, (sent - h - (window - max(1, window // 4))) / rate))
+        time.sleep(delay)
 
 
 def _wait_handled(zs: Any, rid: str, sent: int, timeout: float) -> SessionStatus:

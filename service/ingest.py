@@ -12,10 +12,14 @@ across channels: a config sent before the first control is applied before it). T
 ``.../<id>/truth/map``        :class:`~service.messages.TrueMap` (recorded)
 ============================  =============================================================
 
-Payloads are JSON, parsed with :func:`service.messages.parse`. A message that fails
-validation is rejected, counted per reason (on the robot's session when the robot id is
-valid, else in :meth:`Ingest.stats`), logged at most once per reason per minute, and changes
-no state. A robot that streams without a config gets the default config (see
+Payloads are JSON, validated with :func:`service.messages.parse` (pydantic), each exactly once
+and never re-serialised. A message that fails validation is rejected, counted per reason (on
+the robot's session when it has one, else in :meth:`Ingest.stats`), logged at most once per
+reason per minute, and changes no state. Configs, and the first message of a robot without a
+session, are validated on the subscriber's callback thread; every other data message is only
+routed there (one dict lookup) and validated by its session's worker
+(:meth:`~service.session.RobotSession.submit_raw`), so the callback thread and the worker do not
+compete for the GIL per message. A robot that streams without a config gets the default config (see
 :meth:`service.session.SessionManager.get_or_create`). A config whose ``robot_id`` differs
 from the key's is rejected (``robot_id_mismatch``).
 
@@ -45,6 +49,8 @@ log = logging.getLogger(__name__)
 
 ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
+_MAX_ROUTES = 4096
+
 #: channel suffix -> (session kind, model)
 CHANNELS: dict[str, tuple[str, type]] = {
     "config": ("config", RunConfig),
@@ -68,6 +74,12 @@ class Ingest:
         self._rlog = RateLimitedLog(log)
         self._stats: Counter[str] = Counter()
         self._lock = threading.Lock()
+        # key -> (robot_id, channel, kind, model) of keys already seen to be valid: the hot path
+        # is one dict lookup instead of a prefix check, a split, a regex and a channel lookup.
+        self._routes: dict[str, tuple[str, str, str, type]] = {}
+        # Messages handled; not under the lock: handle() runs on the subscriber's single callback
+        # thread (direct callers from several threads at once may undercount this statistic only).
+        self._received = 0
         self._sub = (
             None if zenoh_session is None else zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
         )
@@ -75,7 +87,9 @@ class Ingest:
     def stats(self) -> dict[str, int]:
         """Counters of messages that could not be attributed to a robot, and totals."""
         with self._lock:
-            return dict(self._stats)
+            out = dict(self._stats)
+        out["received"] = self._received
+        return out
 
     def _count(self, key: str) -> None:
         with self._lock:
@@ -89,48 +103,83 @@ class Ingest:
             self._count("internal_error")
 
     def handle(self, key: str, payload: bytes) -> bool:
-        """Validate and route one message; returns True when it was accepted into a session."""
-        self._count("received")
-        if not key.startswith(self._prefix):
-            self._count("unknown_key")
-            return False
-        robot_id, _, channel = key[len(self._prefix):].partition("/")
-        if not ROBOT_ID_RE.match(robot_id):
-            self._count("invalid_robot_id")
-            self._rlog.warning(
-                "invalid_robot_id", "ingest: key %r: robot id must match %s; message rejected", key, ROBOT_ID_RE.pattern
-            )
-            return False
-        spec = CHANNELS.get(channel)
-        if spec is None:
-            self._reject(robot_id, "unknown_channel", f"key {key!r}: expected one of the channels {sorted(CHANNELS)}")
-            return False
-        kind, model = spec
+        """Route one message; returns True when it was taken by a session.
+
+        A config is validated here (it starts or restarts the session before the next
+        message is routed), and so is the first message of a robot without a session (only a
+        valid one starts a default-config session). Any other data message is queued as
+        received and validated by its session's worker
+        (:meth:`~service.session.RobotSession.submit_raw`): rejected there, counted per reason
+        on the session, and it changes no state.
+        """
+        self._received += 1
+        route = self._routes.get(key)
+        if route is None:
+            route = self._route(key)
+            if route is None:
+                return False
+        robot_id, channel, kind, model = route
+        if kind == "config":
+            return self._configure(robot_id, payload)
+        session = self.manager.get(robot_id)
+        if session is None:  # the robot's first message: only a valid one starts a (default) session
+            return self._first_message(robot_id, channel, kind, model, payload)
+        return session.submit_raw(kind, model, payload, channel)
+
+    def _first_message(self, robot_id: str, channel: str, kind: str, model: type, payload: bytes) -> bool:
         try:
             msg = parse(model, payload)
         except MessageError as exc:
             self._reject(robot_id, exc.reason, f"{channel}: {exc}")
             return False
-        if kind == "config":
-            if msg.robot_id != robot_id:
-                self._reject(
-                    robot_id, "robot_id_mismatch",
-                    f"config robot_id {msg.robot_id!r} does not match the key's robot id {robot_id!r}",
-                )
-                return False
-            try:
-                self.manager.configure(msg)
-            except Exception as exc:  # noqa: BLE001 - e.g. an estimator that cannot be built
-                self._reject(robot_id, "config_error", f"config: cannot start the session: {exc}")
-                return False
-            self._count("configs")
-            return True
         try:
             session = self.manager.get_or_create(robot_id)
         except RuntimeError:  # manager closing
             self._count("closed")
             return False
         return session.submit(kind, msg, payload)
+
+    def _configure(self, robot_id: str, payload: bytes) -> bool:
+        try:
+            msg = parse(RunConfig, payload)
+        except MessageError as exc:
+            self._reject(robot_id, exc.reason, f"config: {exc}")
+            return False
+        if msg.robot_id != robot_id:
+            self._reject(
+                robot_id, "robot_id_mismatch",
+                f"config robot_id {msg.robot_id!r} does not match the key's robot id {robot_id!r}",
+            )
+            return False
+        try:
+            self.manager.configure(msg)
+        except Exception as exc:  # noqa: BLE001 - e.g. an estimator that cannot be built
+            self._reject(robot_id, "config_error", f"config: cannot start the session: {exc}")
+            return False
+        self._count("configs")
+        return True
+
+    def _route(self, key: str) -> tuple[str, str, str, type] | None:
+        """Check a key not seen before: its route, or None (rejected and counted)."""
+        if not key.startswith(self._prefix):
+            self._count("unknown_key")
+            return None
+        robot_id, _, channel = key[len(self._prefix):].partition("/")
+        if not ROBOT_ID_RE.match(robot_id):
+            self._count("invalid_robot_id")
+            self._rlog.warning(
+                "invalid_robot_id", "ingest: key %r: robot id must match %s; message rejected", key, ROBOT_ID_RE.pattern
+            )
+            return None
+        spec = CHANNELS.get(channel)
+        if spec is None:
+            self._reject(robot_id, "unknown_channel", f"key {key!r}: expected one of the channels {sorted(CHANNELS)}")
+            return None
+        route = (robot_id, channel, spec[0], spec[1])
+        if len(self._routes) >= _MAX_ROUTES:  # bounded: many robot ids only cost a re-check
+            self._routes.clear()
+        self._routes[key] = route
+        return route
 
     def _reject(self, robot_id: str, reason: str, text: str) -> None:
         session = self.manager.get(robot_id)

@@ -304,6 +304,22 @@ class Recorder:
         the Foxglove ``/slam/pose`` of one update."""
         self._put(("pose", stamp_ns, data, x, y, theta, foxglove_pose))
 
+    def write_update(
+        self, topic: str, stamp_ns: int, raw: bytes, data: bytes, x: float, y: float, theta: float, foxglove_pose: bool
+    ) -> None:
+        """One processed input and the estimate after it, as one item (the session's hot path):
+        ``raw`` (the input's JSON as received) on the input ``topic``, then what
+        :meth:`write_estimate` records."""
+        if self._closed:
+            raise RecorderError(f"recorder {self.path} is closed")
+        buf = self._buf
+        buf.append(("upd", topic, stamp_ns, raw, data, x, y, theta, foxglove_pose))
+        if len(buf) >= _BACKPRESSURE:
+            try:
+                self._ship()
+            except RecorderError:
+                pass
+
     def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
         """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``."""
         path = None if path_poses is None else np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
@@ -402,7 +418,13 @@ class _File:
     def write(self, item: tuple[Any, ...]) -> None:
         w = self.w
         kind = item[0]
-        if kind == "in":
+        if kind == "upd":
+            _k, topic, stamp, raw, data, x, y, th, fox = item
+            w.write_raw(topic, stamp, raw)
+            w.write_raw("/slam/estimate", stamp, data)
+            if fox:
+                w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
+        elif kind == "in":
             _k, topic, stamp, raw = item
             w.write_raw(topic, stamp, raw)
         elif kind == "config":

@@ -20,10 +20,21 @@ Stream handling (documented in docs/design.md, "Service internals"):
 
 All public methods are thread-safe; estimator state is only touched by the worker thread
 (under the session lock, which readers take for a consistent snapshot).
+
+Throughput (one robot as fast as possible; ``sofastslam bench-service``): the worker drains
+its queue in batches of up to 64 under one lock hold; data from Zenoh arrives unparsed
+(:meth:`RobotSession.submit_raw`) and is validated by the worker, so per message there is one
+pydantic validation, routing by one dict lookup, no lock besides the queue's, and, per update, one
+hand-built pose JSON shared by the Zenoh put and the recording (one recorder item for the
+input and its estimate). The estimators' numba kernels release the GIL. A full cyclic garbage
+collection would walk the ~120k objects of the imported modules and loaded kernels every few
+thousand messages; they are frozen (``gc.freeze``) once the first session of an estimator
+kind has warmed up.
 """
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import heapq
 import logging
@@ -48,12 +59,14 @@ from .messages import (
     Control,
     LandmarkEstimate,
     MapEstimate,
+    MessageError,
     Observations,
     PoseEstimate,
     RunConfig,
     SessionState,
     SessionStatus,
     Trajectory,
+    parse,
 )
 from .recorder import Recorder, RecorderError, RecorderHost
 
@@ -73,10 +86,30 @@ log = logging.getLogger(__name__)
 
 KEY_PREFIX = "sofastslam"
 INPUT_KINDS = ("control", "observations", "truth", "truth_map")
-_RANK = {"control": 0, "observations": 1}
 _STOP = object()
 _RECENT_SEQS = 4096
+_INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
 _BATCH = 64
+_GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator kind counts as warmed up
+_gc_frozen: set[str] = set()
+_gc_lock = threading.Lock()
+
+
+def _freeze_gc_once(estimator: str) -> None:
+    """Move every object alive now out of the cyclic garbage collector's generations (``gc.freeze``).
+
+    Once per estimator kind and process, when its first session has warmed up: the imported
+    modules and the estimator's numba kernels (loaded at their first call) are ~120k tracked
+    objects that every full collection would walk again (40 ms to over 100 ms, holding the
+    GIL, every few thousand messages at full rate). A young collection first, so short-lived
+    cycles are not frozen. Frozen objects are still freed by reference counting.
+    """
+    with _gc_lock:
+        if estimator in _gc_frozen:
+            return
+        _gc_frozen.add(estimator)
+        gc.collect(1)
+        gc.freeze()
 
 
 @dataclass(frozen=True)
@@ -129,6 +162,15 @@ class RateLimitedLog:
             self._log.warning(msg + " (%d similar suppressed)", *args, n)
         else:
             self._log.warning(msg, *args)
+
+
+def _message_error(model: type, payload: bytes) -> MessageError:
+    """The :class:`MessageError` that :func:`service.messages.parse` raises for an invalid payload."""
+    try:
+        parse(model, payload)
+    except MessageError as exc:
+        return exc
+    return MessageError(f"{model.__name__}: invalid message", reason="schema")  # validation is deterministic
 
 
 def config_digest(config: RunConfig) -> str:
@@ -238,6 +280,8 @@ class RobotSession:
         self._hist_y = array("d")
         self._hist_th = array("d")
         self._hist_truncated = False
+        self._hist_max = options.mean_history_max
+        self._pose_head = f'{{"robot_id":"{self.robot_id}","stamp_ns":'
 
         self.recording_path: Path | None = None
         self._recorder: Recorder | None = None
@@ -301,14 +345,28 @@ class RobotSession:
         """
         if kind not in INPUT_KINDS:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
-        if kind == "control" and len(msg.u) != self._k:
-            self.count_rejected("shape")
-            self._rlog.warning(
-                f"shape:{self.robot_id}",
-                "robot %s: control seq %d has %d values; expected %d for motion model %r",
-                self.robot_id, msg.seq, len(msg.u), self._k, self.config.motion_model.name,
-            )
+        item = self._prepare(kind, msg, raw)
+        if item is None:
+            with self._in_lock:
+                self._received += 1
             return False
+        return self._enqueue(item)
+
+    def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
+        """Queue one input as received, to be validated as ``model`` by the worker (never blocks).
+
+        What the Zenoh ingest uses for data channels: the subscriber's callback only routes the
+        payload, and the pydantic validation runs on this session's worker, so one robot's
+        stream never has two threads competing for the GIL per message. A payload that fails
+        validation is counted in ``rejected`` (by reason) and changes no state, exactly as a
+        message rejected by :func:`service.messages.parse` before queueing. False when the
+        queue is full or the session closed.
+        """
+        if kind not in INPUT_KINDS:
+            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
+        return self._enqueue((kind, None, payload, (model, channel or kind)))
+
+    def _enqueue(self, item: tuple[str, Any, Any, Any]) -> bool:
         with self._in_lock:  # never the session lock: the worker holds that while processing
             self._received += 1
             if self._closed:
@@ -318,7 +376,7 @@ class RobotSession:
                 self._in_dropped["queue_full"] += 1
                 full = True
             else:
-                self._queue.append(("msg", kind, msg, raw))
+                self._queue.append(item)
                 full = False
         if full:
             self._rlog.warning(
@@ -335,6 +393,45 @@ class RobotSession:
         with self._in_lock:
             self._received += 1
             self._rejected[reason] += 1
+
+    def _prepare(self, kind: str, msg: Any, raw: bytes | None) -> tuple[str, Any, Any, Any] | None:
+        """The queue item of a validated message: (kind, msg, raw, the estimator's input arrays);
+        None (counted as rejected ``shape``) for a control whose size does not fit the motion model."""
+        if kind == "control":
+            if len(msg.u) != self._k:
+                with self._in_lock:
+                    self._rejected["shape"] += 1
+                self._rlog.warning(
+                    f"shape:{self.robot_id}",
+                    "robot %s: control seq %d has %d values; expected %d for motion model %r",
+                    self.robot_id, msg.seq, len(msg.u), self._k, self.config.motion_model.name,
+                )
+                return None
+            return kind, msg, raw, np.array(msg.u, dtype=np.float64)
+        if kind == "observations":
+            obs = msg.observations
+            return kind, msg, raw, (
+                np.array([(o.range_m, o.bearing_rad) for o in obs], dtype=np.float64).reshape(-1, 2),
+                np.array([-1 if o.landmark_id is None else o.landmark_id for o in obs], dtype=np.int64),
+            )
+        return kind, msg, raw, None
+
+    def _validate(self, item: tuple[str, Any, Any, Any]) -> tuple[str, Any, Any, Any] | None:
+        """Worker side of :meth:`submit_raw`: parse the payload; None when it is rejected (counted)."""
+        kind, _none, payload, (model, channel) = item
+        try:
+            # The one validation of the message (no re-serialisation): what parse() does, minus
+            # two Python frames. A failure is re-run through parse() for its reason and text.
+            msg = model.__pydantic_validator__.validate_json(payload)
+        except Exception:  # noqa: BLE001 - ValidationError, or undecodable bytes
+            exc = _message_error(model, payload)
+            with self._in_lock:
+                self._rejected[exc.reason] += 1
+            self._rlog.warning(
+                f"reject:{exc.reason}", "ingest: robot %s: rejected (%s): %s", self.robot_id, exc.reason, f"{channel}: {exc}"
+            )
+            return None
+        return self._prepare(kind, msg, payload)
 
     # ------------------------------------------------------------------ readers
     def status(self) -> SessionStatus:
@@ -527,7 +624,8 @@ class RobotSession:
         self._last_processed_wall: float | None = None
         self._jump_stamp: int | None = None
         self._last_cap_wall: float | None = None
-        self._nis: deque[tuple[float, int]] = deque(maxlen=self.options.nis_window)
+        self._nis_sum: deque[float] = deque(maxlen=self.options.nis_window)  # per update: sum of NIS values
+        self._nis_n: deque[int] = deque(maxlen=self.options.nis_window)  # per update: number of values
         self._epochs_unassociated = 0
         self._update_stamps: list[int] = []
         self._busy = False
@@ -557,11 +655,16 @@ class RobotSession:
                 with self._lock:
                     self._busy = True
                     try:
+                        accept, validate, now = self._accept, self._validate, time.monotonic()
                         for item in batch:
                             if item is _STOP:
                                 stop = True
                                 break
-                            self._accept(item[1], item[2], item[3])
+                            if item[1] is None:  # from submit_raw: validate here
+                                item = validate(item)
+                                if item is None:
+                                    continue
+                            accept(item, now)
                         if stop:
                             while self._heap:
                                 self._release_one()
@@ -631,47 +734,61 @@ class RobotSession:
         log.info("robot %s: reset to %s", self.robot_id, "initial pose" if pose is None else pose)
 
     # -- acceptance and ordering
-    def _accept(self, kind: str, msg: Any, raw: bytes | None) -> None:
+    # The hot path (every input message): _accept -> heap -> _release_one -> _process -> _emit_pose.
+    # Heap entries are lists [stamp, rank, seq, counter, accepted_wall, kind, msg, alive, raw, data]
+    # (``data``: the estimator's input arrays, built by _prepare()).
+    def _accept(self, item: tuple[str, Any, bytes | None, Any], now: float) -> None:
+        kind, msg, raw, data = item
         if kind == "truth_map":
             if self._recorder is not None:
                 self._recorder.write_input(msg, raw)
             return
-        seq = int(msg.seq)
-        if self._is_duplicate(kind, seq):
+        seq = msg.seq
+        seen = self._seen[kind]
+        # The last _RECENT_SEQS seqs per channel; an older duplicate also has an old stamp (late).
+        if seq in seen:
             self._dropped["duplicate"] += 1
             self._rlog.warning(f"duplicate:{self.robot_id}", "robot %s: duplicate %s seq %d dropped", self.robot_id, kind, seq)
             return
-        stamp = int(msg.stamp_ns)
-        if kind != "truth" and self._reject_old(kind, stamp, seq):
-            return
-        self._remember(kind, seq)
+        stamp = msg.stamp_ns
+        if kind != "truth":
+            last = self._last_processed_stamp
+            if last is not None and (
+                stamp < last or (stamp == last and kind == "control" and self._last_processed_kind == "observations")
+            ):
+                self._reject_old(kind, stamp, seq)  # counts it (late or time_jump_back)
+                return
+        # remember the seq
+        seen.add(seq)
+        recent = self._recent[kind]
+        recent.append(seq)
+        if len(recent) > _RECENT_SEQS:
+            seen.discard(recent.popleft())
+        top = self._max_seq[kind]
+        if top is None or seq > top:
+            self._max_seq[kind] = seq
         if kind == "truth":
             self._truth += 1
-            self._last_truth_stamp = stamp if self._last_truth_stamp is None else max(stamp, self._last_truth_stamp)
+            lt = self._last_truth_stamp
+            if lt is None or stamp > lt:
+                self._last_truth_stamp = stamp
             if self._recorder is not None:
                 self._recorder.write_input(msg, raw)
             return
         if kind == "control":
-            self._last_control_stamp_seen = stamp if self._last_control_stamp_seen is None else max(self._last_control_stamp_seen, stamp)
+            w = self._last_control_stamp_seen
+            if w is None or stamp > w:
+                self._last_control_stamp_seen = stamp
+            rank = 0
         else:
-            self._last_obs_stamp_seen = stamp if self._last_obs_stamp_seen is None else max(self._last_obs_stamp_seen, stamp)
-        entry = [stamp, _RANK[kind], seq, self._counter, time.monotonic(), kind, msg, True, raw]
+            w = self._last_obs_stamp_seen
+            if w is None or stamp > w:
+                self._last_obs_stamp_seen = stamp
+            rank = 1
+        entry = [stamp, rank, seq, self._counter, now, kind, msg, True, raw, data]
         self._counter += 1
         heapq.heappush(self._heap, entry)
         self._arrivals.append(entry)
-
-    def _is_duplicate(self, kind: str, seq: int) -> bool:
-        # The last _RECENT_SEQS seqs per channel; an older duplicate also has an old stamp (late).
-        return seq in self._seen[kind]
-
-    def _remember(self, kind: str, seq: int) -> None:
-        self._seen[kind].add(seq)
-        recent = self._recent[kind]
-        recent.append(seq)
-        if len(recent) > _RECENT_SEQS:
-            self._seen[kind].discard(recent.popleft())
-        top = self._max_seq[kind]
-        self._max_seq[kind] = seq if top is None else max(top, seq)
 
     def _reject_old(self, kind: str, stamp: int, seq: int) -> bool:
         last = self._last_processed_stamp
@@ -698,43 +815,54 @@ class RobotSession:
 
     def _release_ready(self) -> None:
         opts = self.options
-        while len(self._heap) > opts.reorder_max:
-            self._release_one()
+        heap = self._heap
+        release = self._release_one
+        while len(heap) > opts.reorder_max:
+            release()
         wm_c, wm_o = self._last_control_stamp_seen, self._last_obs_stamp_seen
         if wm_c is not None and wm_o is not None:
-            wm = min(wm_c, wm_o)
-            while self._heap and self._heap[0][0] <= wm:
-                self._release_one()
+            wm = wm_c if wm_c < wm_o else wm_o
+            while heap and heap[0][0] <= wm:
+                release()
+        arrivals = self._arrivals
+        if not arrivals:
+            return
         now = time.monotonic()
-        while self._arrivals:
-            front = self._arrivals[0]
+        while arrivals:
+            front = arrivals[0]
             if not front[7]:
-                self._arrivals.popleft()
+                arrivals.popleft()
                 continue
             if now - front[4] < opts.reorder_window_s:
                 break
             key = front[:4]
-            while self._heap and self._heap[0][:4] <= key:
-                self._release_one()
+            while heap and heap[0][:4] <= key:
+                release()
 
     def _release_one(self) -> None:
         entry = heapq.heappop(self._heap)
         entry[7] = False
-        stamp, _rank, seq, _c, _t, kind, msg, _alive, raw = entry
-        while self._arrivals and not self._arrivals[0][7]:
-            self._arrivals.popleft()
-        if self._reject_old(kind, stamp, seq):
+        arrivals = self._arrivals
+        while arrivals and not arrivals[0][7]:
+            arrivals.popleft()
+        stamp, _rank, seq, _c, _t, kind, msg, _alive, raw, data = entry
+        last = self._last_processed_stamp
+        if last is not None and (
+            stamp < last or (stamp == last and kind == "control" and self._last_processed_kind == "observations")
+        ):
+            self._reject_old(kind, stamp, seq)  # counts it
             return
-        prev = self._released_seq[kind]
-        if prev is not None and seq > prev + 1:
-            self._gaps[kind] += seq - prev - 1
+        released = self._released_seq
+        prev = released[kind]
         if prev is None or seq > prev:
-            self._released_seq[kind] = seq
-        self._process(kind, msg, raw)
+            if prev is not None and seq > prev + 1:
+                self._gaps[kind] += seq - prev - 1
+            released[kind] = seq
+        self._process(kind, msg, raw, data)
 
     # -- estimation
-    def _process(self, kind: str, msg: Control | Observations, raw: bytes | None = None) -> None:
-        stamp = int(msg.stamp_ns)
+    def _process(self, kind: str, msg: Control | Observations, raw: bytes | None, data: Any) -> None:
+        stamp = msg.stamp_ns
         try:
             if kind == "control":
                 prev = self._last_control_stamp
@@ -747,20 +875,20 @@ class RobotSession:
                         self.robot_id, msg.seq, dt, self.options.max_dt_s,
                     )
                     dt = self.options.max_dt_s
-                self._est.predict(np.asarray(msg.u, dtype=np.float64), dt)
+                self._est.predict(data, dt)
                 self._last_control_stamp = stamp
                 self._controls += 1
                 self._controls_since_reset += 1
             else:
-                obs = msg.observations  # type: ignore[union-attr]
-                z = np.array([(o.range_m, o.bearing_rad) for o in obs], dtype=np.float64).reshape(-1, 2)
-                ids = np.array([-1 if o.landmark_id is None else o.landmark_id for o in obs], dtype=np.int64)
+                z, ids = data
                 if self._controls_since_reset == 0:
                     self._obs_before_control += 1
                 self._est.update(z, ids)
                 self._update_stamps.append(stamp)
                 self._epochs += 1
-                self._track_nis(len(obs))
+                self._track_nis(len(ids))
+                if self._epochs == _GC_FREEZE_EPOCHS and self.config.estimator not in _gc_frozen:
+                    _freeze_gc_once(self.config.estimator)
         except Exception as exc:  # noqa: BLE001 - a bad input must not kill the session
             self._estimator_errors += 1
             self._rlog.warning(
@@ -770,10 +898,8 @@ class RobotSession:
         self._last_processed_stamp = stamp
         self._last_processed_kind = kind
         self._last_processed_wall = time.monotonic()
-        if self._recorder is not None:
-            self._recorder.write_input(msg, raw)
         self._update_index += 1
-        self._emit_pose(stamp, kind, int(msg.seq), self._est.mean_pose())
+        self._emit_pose(stamp, kind, msg.seq, self._est.mean_pose(), msg, raw)
 
     def _track_nis(self, n_obs: int) -> None:
         nis = getattr(self._est, "last_nis", None)
@@ -783,7 +909,8 @@ class RobotSession:
         v = np.asarray(values, dtype=np.float64).reshape(-1)
         v = v[np.isfinite(v)]
         if v.size:
-            self._nis.append((float(v.sum()), int(v.size)))
+            self._nis_sum.append(float(v.sum()))
+            self._nis_n.append(int(v.size))
             self._epochs_unassociated = 0
         elif n_obs:
             self._epochs_unassociated += 1
@@ -791,8 +918,8 @@ class RobotSession:
     def _tracking_state(self) -> tuple[str, str, float | None, float | None]:
         if self._nonfinite:
             return "lost", "the estimator produced a non-finite pose; reset the session", None, None
-        total = sum(s for s, _ in self._nis)
-        q = sum(n for _, n in self._nis)
+        total = sum(self._nis_sum)
+        q = sum(self._nis_n)
         mean = total / q if q else None
         bound = _chi2_mean_bound(q, 0.99) if q else None
         if mean is not None and bound is not None and mean > 5.0 * bound:
@@ -816,18 +943,26 @@ class RobotSession:
         return "tracking", "", mean, bound
 
     # -- outputs
-    def _emit_pose(self, stamp: int, trigger: str, seq: int | None, p: np.ndarray) -> None:
+    def _emit_pose(
+        self, stamp: int, trigger: str, seq: int | None, p: np.ndarray, msg: Any = None, raw: bytes | None = None
+    ) -> None:
+        """Publish and record the pose after one update; ``msg`` (with ``raw``, its JSON as
+        received): the processed input, recorded first, in the same recorder item."""
+        rec = self._recorder
         x, y, th = p.tolist()
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
             self._nonfinite = True
             self._rlog.warning(f"nonfinite:{self.robot_id}", "robot %s: estimator produced a non-finite pose", self.robot_id)
+            if rec is not None and msg is not None:
+                rec.write_input(msg, raw)
             return
-        if (self._update_index & 7) == 0 or self._last_pose_json is None:
+        ui = self._update_index
+        if (ui & 7) == 0 or self._last_pose_json is None:
             self._state = self._tracking_state()[0]
         # Hand-built JSON of PoseEstimate (same fields and order as the model; the session's
         # robot id matches [A-Za-z0-9_-]); tests check it validates as PoseEstimate.
         data = (
-            f'{{"robot_id":"{self.robot_id}","stamp_ns":{stamp},"update_index":{self._update_index},'
+            f'{self._pose_head}{stamp},"update_index":{ui},'
             f'"trigger":"{trigger}","trigger_seq":{"null" if seq is None else seq},'
             f'"x":{x!r},"y":{y!r},"theta":{th!r},"covariance":{self._cov_json},'
             f'"covariance_stamp_ns":{self._cov_stamp_json},"state":"{self._state}",'
@@ -835,20 +970,26 @@ class RobotSession:
         ).encode()
         self._last_pose_json = data
         self._last_pose_stamp = stamp
-        if len(self._hist_t) >= self.options.mean_history_max:
-            half = len(self._hist_t) // 2
-            for arr in (self._hist_t, self._hist_x, self._hist_y, self._hist_th):
+        hist_t = self._hist_t
+        if len(hist_t) >= self._hist_max:
+            half = len(hist_t) // 2
+            for arr in (hist_t, self._hist_x, self._hist_y, self._hist_th):
                 del arr[:half]
             self._hist_truncated = True
-        self._hist_t.append(stamp)
+        hist_t.append(stamp)
         self._hist_x.append(x)
         self._hist_y.append(y)
         self._hist_th.append(th)
-        if self._recorder is not None:
+        if rec is not None:
             fox = trigger != "control" or stamp - self._fox_stamp >= self._fox_period_ns
             if fox:
                 self._fox_stamp = stamp
-            self._recorder.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
+            if msg is None:
+                rec.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
+            else:
+                rec.write_update(
+                    _INPUT_TOPICS[trigger], stamp, raw if raw is not None else msg.to_json(), data, x, y, th, fox
+                )
         pub = self._pub_pose
         if pub is not None:
             try:
