@@ -86,6 +86,7 @@ log = logging.getLogger(__name__)
 
 KEY_PREFIX = "sofastslam"
 INPUT_KINDS = ("control", "observations", "truth", "truth_map")
+_INPUT_KIND_SET = frozenset(INPUT_KINDS)
 _STOP = object()
 _RECENT_SEQS = 4096
 _INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
@@ -362,7 +363,7 @@ class RobotSession:
         message rejected by :func:`service.messages.parse` before queueing. False when the
         queue is full or the session closed.
         """
-        if kind not in INPUT_KINDS:
+        if kind not in _INPUT_KIND_SET:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
         return self._enqueue((kind, None, payload, (model, channel or kind)))
 
