@@ -4,13 +4,19 @@ Result of every association: ``kind (M, k)`` int8 and ``slot (M, k)`` int64 per 
 observation: ``KNOWN`` (update landmark ``slot``), ``NEW`` (start a landmark; ``slot`` filled
 by :func:`allocate_new`), ``OUTLIER`` (ignored).
 
-- Known ids (the paper's setting): :func:`associate_known` maps each id to the particle's slot.
+- Known ids (the paper's setting): :func:`associate_known` maps each id to the particle's slot
+  (a compiled scan, ``_association_kernels.find_slots_kernel``, same result as
+  ``particles.find_slots``).
 - Unknown: :func:`associate_ml` per particle maximum likelihood: the squared Mahalanobis
   distance ``d2 = nu^T S^-1 nu`` with ``S = H_m P_m H_m^T + H_v P_v H_v^T + R`` (first-order
   innovation covariance, used only for gating) of every observation to every landmark; the
   smallest ``d2 < gate_chi2`` associates (landmarks already taken in this epoch are excluded),
   ``d2 >= new_landmark_chi2`` for all landmarks starts a new one, anything in between is
-  ambiguous and rejected as an outlier.
+  ambiguous and rejected as an outlier. Backends: ``"numba"`` (default,
+  ``_association_kernels.associate_ml_epoch``: a range/Euclidean pre-gate, then the exact distance
+  for the few pairs that can pass; particles whose decision is within 1e-9 of a tie are redone by the
+  reference, so the decisions are always the reference's) and ``"numpy"`` (the reference,
+  :func:`associate_ml_numpy`: all (M, k, n) distances). ``BACKEND`` holds the default.
 - Optional pruning (:func:`update_misses`): landmarks seen at most ``max_count`` times that are
   predicted inside the sensor's range and FOV but missed in ``misses`` consecutive epochs are
   deleted (spurious landmarks from outliers).
@@ -21,10 +27,22 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _association_kernels as ak
 from . import particles as pc
 from .angles import wrap
 
-__all__ = ["KNOWN", "NEW", "OUTLIER", "associate_known", "associate_ml", "allocate_new", "update_misses", "mahalanobis2"]
+__all__ = [
+    "KNOWN",
+    "NEW",
+    "OUTLIER",
+    "BACKEND",
+    "associate_known",
+    "associate_ml",
+    "associate_ml_numpy",
+    "allocate_new",
+    "update_misses",
+    "mahalanobis2",
+]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -32,6 +50,16 @@ IntArray = NDArray[np.int64]
 OUTLIER = 0
 KNOWN = 1
 NEW = 2
+assert (ak.OUTLIER, ak.KNOWN, ak.NEW) == (OUTLIER, KNOWN, NEW)
+
+#: default backend of :func:`associate_ml` ("numba" | "numpy"); tests switch it to compare the two
+BACKEND = "numba"
+#: relative distance to a tie (a gate, or the runner-up of a match) below which the numba backend
+#: hands a particle to the numpy reference (its distances may differ from numpy's in the last bits)
+TIE_TOL = 1e-9
+#: counters of the numba backend (pairs evaluated exactly, landmarks inside the range ring,
+#: particles handed to the reference), accumulated over the process; for tests and profiling
+STATS = np.zeros(3, dtype=np.int64)
 
 
 def associate_known(ps: pc.ParticleSet, ids: IntArray) -> tuple[NDArray[np.int8], IntArray]:
@@ -40,8 +68,14 @@ def associate_known(ps: pc.ParticleSet, ids: IntArray) -> tuple[NDArray[np.int8]
     Repeated ids within one epoch: the first occurrence of a new id is ``NEW``, later ones
     are ``OUTLIER`` (a landmark cannot be created twice).
     """
-    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-    slot = pc.find_slots(ps, ids)
+    ids = np.ascontiguousarray(ids, dtype=np.int64).reshape(-1)
+    slot = np.full((ps.m, ids.shape[0]), -1, dtype=np.int64)
+    if ids.shape[0] == 0 or ps.max_landmarks == 0:
+        pass
+    elif ids.min() < 0 or ids.max() > 1 << 16:
+        slot = pc.find_slots(ps, ids)  # the reference (ids -1 match free slots; huge ids: no table)
+    else:
+        ak.find_slots_kernel(ps.lm_ids, ps.max_landmarks, ids, slot)  # == pc.find_slots(ps, ids)
     kind = np.where(slot >= 0, KNOWN, NEW).astype(np.int8)
     _, first = np.unique(ids, return_index=True)
     dup = np.ones(ids.shape[0], dtype=bool)
@@ -111,18 +145,67 @@ def associate_ml(
     new_landmark_chi2: float = 25.0,
     pose_sqrt: Array | None = None,
     poses: Array | None = None,
+    backend: str | None = None,
 ) -> tuple[NDArray[np.int8], IntArray]:
-    """Per-particle maximum-likelihood association with a chi-square gate (see module docstring)."""
-    z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+    """Per-particle maximum-likelihood association with a chi-square gate (see module docstring).
+
+    ``backend``: "numba" | "numpy" (default :data:`BACKEND`); both give the same decisions.
+    """
+    z = np.ascontiguousarray(z, dtype=np.float64).reshape(-1, 2)
     m, k = ps.m, z.shape[0]
+    n = ps.max_landmarks
+    p = ps.poses if poses is None else np.asarray(poses, dtype=np.float64)
+    backend = BACKEND if backend is None else backend
+    if backend not in ("numba", "numpy"):
+        raise ValueError(f"association backend must be 'numba' or 'numpy', got {backend!r}")
+    if n == 0 or k == 0:
+        return np.full((m, k), NEW, dtype=np.int8), np.full((m, k), -1, dtype=np.int64)
+    if backend == "numpy" or not np.all(np.isfinite(z)):
+        return associate_ml_numpy(
+            p, ps.lm_mean, ps.lm_sqrt, ps.lm_ids, n, z, sigma_r, sigma_b, gate_chi2, new_landmark_chi2, pose_sqrt
+        )
+    kind = np.empty((m, k), dtype=np.int8)
+    slot = np.empty((m, k), dtype=np.int64)
+    flag = np.empty(m, dtype=np.bool_)
+    has_pose = pose_sqrt is not None
+    psq = np.ascontiguousarray(pose_sqrt, dtype=np.float64) if has_pose else np.zeros((1, 3, 3))
+    ak.associate_ml_epoch(
+        np.ascontiguousarray(p), ps.lm_mean, ps.lm_sqrt, ps.lm_ids, n, z, float(sigma_r), float(sigma_b),
+        float(gate_chi2), float(new_landmark_chi2), psq, has_pose, TIE_TOL, kind, slot, flag, STATS,
+    )  # fmt: skip
+    if flag.any():
+        r = np.flatnonzero(flag)
+        kr, sr_ = associate_ml_numpy(
+            p[r], ps.lm_mean[r], ps.lm_sqrt[r], ps.lm_ids[r], n, z, sigma_r, sigma_b, gate_chi2, new_landmark_chi2,
+            None if pose_sqrt is None else pose_sqrt[r],
+        )  # fmt: skip
+        kind[r] = kr
+        slot[r] = sr_
+    return kind, slot
+
+
+def associate_ml_numpy(
+    poses: Array,
+    lm_mean: Array,
+    lm_sqrt: Array,
+    lm_ids: IntArray,
+    n: int,
+    z: Array,
+    sigma_r: float,
+    sigma_b: float,
+    gate_chi2: float = 9.21,
+    new_landmark_chi2: float = 25.0,
+    pose_sqrt: Array | None = None,
+) -> tuple[NDArray[np.int8], IntArray]:
+    """The numpy reference of :func:`associate_ml` on arrays (particles' first ``n`` slots): every distance."""
+    z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+    m, k = poses.shape[0], z.shape[0]
     kind = np.full((m, k), NEW, dtype=np.int8)
     slot = np.full((m, k), -1, dtype=np.int64)
-    n = ps.max_landmarks
     if n == 0 or k == 0:
         return kind, slot
-    p = ps.poses if poses is None else poses
-    d2 = mahalanobis2(p, ps.lm_mean[:, :n], ps.lm_sqrt[:, :n], z, sigma_r, sigma_b, pose_sqrt)
-    d2 = np.where((ps.lm_ids[:, :n] >= 0)[:, None, :], d2, np.inf)
+    d2 = mahalanobis2(poses, lm_mean[:, :n], lm_sqrt[:, :n], z, sigma_r, sigma_b, pose_sqrt)
+    d2 = np.where((lm_ids[:, :n] >= 0)[:, None, :], d2, np.inf)
     rows = np.arange(m)
     for j in range(k):
         dj = d2[:, j, :]

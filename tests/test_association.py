@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from estimators import association as da
 from estimators import particles as pc
@@ -104,3 +105,178 @@ def test_pruning_seen_once_then_missed_in_view() -> None:
     ids = ps.lm_ids[:, :4]
     assert np.all(ids[:, 0] == -1) and np.all(ids[:, 1:] >= 0)
     assert np.all(ps.lm_misses[:, 2] == 0) and np.all(ps.lm_misses[:, 3] == 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Compiled ML association (estimators._association_kernels) against the numpy reference
+
+
+def _random_case(rng: np.random.Generator, with_pose: bool, ties: bool = False):
+    """Particles scattered about a true pose, maps of jittered true landmarks (some deleted, some
+    duplicated), observations of visible landmarks with noise, plus clutter and unmapped ones."""
+    m = int(rng.integers(1, 25))
+    n_true = int(rng.integers(1, 60))
+    k = int(rng.integers(1, 15))
+    spread = rng.choice([0.5, 3.0, 15.0])
+    lms = rng.uniform(-spread * 4, spread * 4, (n_true, 2))
+    pose = np.array([0.0, 0.0, rng.uniform(-math.pi, math.pi)])
+    ps = pc.make_particles(m, pose)
+    ps.poses[:] = pose + rng.normal(0, [0.3, 0.3, 0.03], (m, 3)) * rng.choice([0.1, 1.0, 5.0])
+    ps.poses[:, 2] = (ps.poses[:, 2] + math.pi) % (2 * math.pi) - math.pi
+    for j in range(n_true):
+        sc = rng.choice([0.02, 0.3, 2.0])
+        sq = np.zeros((m, 2, 2))
+        sq[:, 0, 0] = rng.uniform(0.2, 1.0, m) * sc
+        sq[:, 1, 1] = rng.uniform(0.2, 1.0, m) * sc
+        sq[:, 1, 0] = rng.normal(0, 0.5, m) * sc
+        pc.add_landmarks(ps, np.arange(m), lms[j] + rng.normal(0, 0.5 * sc, (m, 2)), sq)
+        if ties and rng.random() < 0.3:  # an exact duplicate: d2 ties, argmin takes the first slot
+            last = int(ps.n_lm[0]) - 1
+            pc.add_landmarks(ps, np.arange(m), ps.lm_mean[:, last].copy(), sq)
+    n = ps.max_landmarks
+    ps.lm_ids[:, :n][rng.random((m, n)) < 0.1] = -1
+    sr, sb = float(rng.choice([0.1, 1.0])), float(rng.choice([math.radians(1.0), 0.03]))
+    pick = rng.integers(0, n_true, k)
+    z = observe(pose, lms[pick]) + rng.normal(0, 1.0, (k, 2)) * [sr, sb] * rng.choice([1.0, 3.0, 6.0])
+    clutter = rng.random(k) < 0.3
+    z[clutter] = np.column_stack([rng.uniform(0.5, spread * 6, clutter.sum()), rng.uniform(-math.pi, math.pi, clutter.sum())])
+    z[:, 1] = (z[:, 1] + math.pi) % (2 * math.pi) - math.pi
+    psq = None
+    if with_pose:
+        a = rng.normal(0, 1.0, (m, 3, 3)) * rng.choice([0.01, 0.1, 0.5])
+        psq = np.linalg.cholesky(a @ np.swapaxes(a, 1, 2) + 1e-6 * np.eye(3))
+    return ps, z, sr, sb, psq
+
+
+@pytest.mark.parametrize("with_pose", [False, True])
+def test_ml_numba_equals_numpy_on_random_inputs(with_pose: bool) -> None:
+    rng = np.random.default_rng(7 + with_pose)
+    counts = np.zeros(3, dtype=np.int64)
+    stats0 = da.STATS.copy()
+    for t in range(300):
+        ps, z, sr, sb, psq = _random_case(rng, with_pose, ties=t % 3 == 0)
+        gate, new = [(9.21, 25.0), (9.21, 9.21), (2.0, 100.0), (13.8, 13.8 + 1e-9)][t % 4]
+        k1, s1 = da.associate_ml(ps, z, sr, sb, gate, new, psq, backend="numpy")
+        k2, s2 = da.associate_ml(ps, z, sr, sb, gate, new, psq, backend="numba")
+        np.testing.assert_array_equal(k2, k1)
+        np.testing.assert_array_equal(s2, s1)
+        counts += np.bincount(k1.ravel(), minlength=3)
+    assert counts.min() > 100, counts  # every kind of decision occurs
+    exact, ring, handed = da.STATS - stats0
+    assert handed > 0  # the duplicates' ties went to the reference (and still agree)
+    assert exact > 0
+
+
+def test_ml_reference_on_a_subset_of_particles_is_the_full_reference() -> None:
+    """The numba backend redoes flagged particles alone: the reference per row must not depend on the batch."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        ps, z, sr, sb, psq = _random_case(rng, True)
+        n = ps.max_landmarks
+        full = da.mahalanobis2(ps.poses, ps.lm_mean[:, :n], ps.lm_sqrt[:, :n], z, sr, sb, psq)
+        r = np.flatnonzero(rng.random(ps.m) < 0.5)
+        sub = da.mahalanobis2(ps.poses[r], ps.lm_mean[r, :n], ps.lm_sqrt[r, :n], z, sr, sb, psq[r])
+        np.testing.assert_array_equal(sub, full[r])
+
+
+def test_ml_pregate_bound_is_below_the_distance() -> None:
+    """The kernel's pre-gate lower bounds (module docstring of _association_kernels) hold for every pair."""
+    rng = np.random.default_rng(11)
+    m, n, k = 200, 40, 8
+    poses = rng.normal(0, [5, 5, 2], (m, 3))
+    lm = rng.normal(0, 20, (m, n, 2)) * rng.choice([0.05, 1.0], (m, n, 1))
+    sq = np.tril(rng.normal(0, 1, (m, n, 2, 2)) * rng.choice([0.01, 0.3, 3.0], (m, n, 1, 1)))
+    a = rng.normal(0, 1.0, (m, 3, 3)) * rng.choice([0.0, 0.05, 0.5, 2.0], (m, 1, 1))
+    sv = np.linalg.cholesky(a @ np.swapaxes(a, 1, 2) + 1e-9 * np.eye(3))
+    z = np.column_stack([rng.uniform(0, 60, k), rng.uniform(-math.pi, math.pi, k)])
+    sr, sb = 0.5, 0.02
+    d2 = da.mahalanobis2(poses, lm, sq, z, sr, sb, sv)  # (m, k, n)
+    dx, dy = lm[..., 0] - poses[:, None, 0], lm[..., 1] - poses[:, None, 1]
+    q = dx * dx + dy * dy
+    rho = np.sqrt(q)
+    tm = sq[..., 0, 0] ** 2 + sq[..., 1, 0] ** 2 + sq[..., 1, 1] ** 2
+    txy = (sv[:, :2] ** 2).sum((1, 2))[:, None]
+    tv = (sv**2).sum((1, 2))[:, None]
+    a0 = tm + txy + sr * sr
+    a1 = (tm + tv) / q + tv + sb * sb
+    er = z[None, :, None, 0] - rho[:, None, :]
+    assert np.all(er**2 / a0[:, None, :] <= d2 * (1 + 1e-9))
+    th = poses[:, None, 2] + z[None, :, 1]
+    px = poses[:, None, 0] + z[None, :, 0] * np.cos(th)
+    py = poses[:, None, 1] + z[None, :, 0] * np.sin(th)
+    dd = (lm[:, None, :, 0] - px[..., None]) ** 2 + (lm[:, None, :, 1] - py[..., None]) ** 2
+    bound = dd / (a0[:, None, :] + rho[:, None, :] * z[None, :, None, 0] * a1[:, None, :])
+    assert np.all(bound <= d2 * (1 + 1e-9))
+    assert np.mean(bound > 0.05 * d2) > 0.3  # and it is not vacuous (trace bounds: loose, cheap)
+
+
+def test_known_association_scan_equals_find_slots() -> None:
+    rng = np.random.default_rng(5)
+    ps = pc.make_particles(30, np.zeros(3))
+    for _ in range(25):
+        rows = np.flatnonzero(rng.random(30) < 0.7)
+        pc.add_landmarks(ps, rows, np.zeros((rows.size, 2)), np.zeros((rows.size, 2, 2)), rng.integers(0, 40, rows.size))
+    pc.delete_landmarks(ps, np.array([0, 3, 3]), np.array([1, 0, 2]))
+    ids = np.array([3, 7, 7, 39, 100, 0])
+    kind, slot = da.associate_known(ps, ids)
+    np.testing.assert_array_equal(slot, pc.find_slots(ps, ids))
+    np.testing.assert_array_equal(kind[:, 2][slot[:, 2] < 0], da.OUTLIER)
+
+
+def _run_with_association_check(name: str, seq, particles: int, backend: str):
+    """Run ``name`` with association ``backend``; every associate_ml call is checked against the other backend."""
+    from estimators.base import FilterConfig, make_estimator
+    from estimators.runner import run_sequence
+
+    calls = [0, 0]
+    real = da.associate_ml
+
+    def checked(*a, **kw):
+        kw.pop("backend", None)
+        k1, s1 = real(*a, backend="numpy", **kw)
+        k2, s2 = real(*a, backend="numba", **kw)
+        np.testing.assert_array_equal(k1, k2)
+        np.testing.assert_array_equal(s1, s2)
+        calls[0] += 1
+        calls[1] += int((k1 == da.KNOWN).sum())
+        return (k1, s1) if backend == "numpy" else (k2, s2)
+
+    est = make_estimator(name, FilterConfig.from_sequence(seq, particles=particles), np.random.default_rng(1))
+    da.associate_ml = checked
+    try:
+        res = run_sequence(est, seq, warmup=False)
+    finally:
+        da.associate_ml = real
+    return res, calls
+
+
+@pytest.fixture(scope="module")
+def sim_no_ids():
+    from clients.simulator import SimConfig, simulate
+
+    return simulate(SimConfig(loops=1, ids=False, seed=4))[1]
+
+
+@pytest.fixture(scope="module")
+def victoria_excerpt():
+    from pathlib import Path
+
+    from clients.importers import import_victoria
+
+    return import_victoria(Path(__file__).parent / "data" / "victoria").sequence
+
+
+@pytest.mark.parametrize("name", ["sofastslam", "fastslam2", "fastslam1", "ufastslam"])
+@pytest.mark.parametrize("log", ["sim_no_ids", "victoria_excerpt"])
+def test_ml_backends_give_identical_runs(name: str, log: str, request: pytest.FixtureRequest) -> None:
+    """Same decisions at every epoch, and bit-identical estimates, with either association backend."""
+    seq = request.getfixturevalue(log)
+    assert not seq.has_ids
+    a, calls = _run_with_association_check(name, seq, 20, "numba")
+    b, _ = _run_with_association_check(name, seq, 20, "numpy")
+    assert calls[0] > 30 and calls[1] > 100
+    np.testing.assert_array_equal(a.mean_poses, b.mean_poses)
+    fa, fb = a.final, b.final
+    for f in ("pose", "pose_cov", "landmark_ids", "landmarks", "landmark_covs", "path", "nis"):
+        np.testing.assert_array_equal(getattr(fa, f), getattr(fb, f))
+    assert fa.landmarks.shape[0] > 3
