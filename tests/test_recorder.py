@@ -199,3 +199,27 @@ def test_kill_9_of_service_alone_lets_the_writer_finish_the_file(tmp_path):
     assert not lg.recovered
     must = max(n for t, n in progress if t <= t_kill - 0.3)
     assert len(lg.controls) >= must
+
+
+def test_fast_message_records_are_the_librarys_bytes():
+    """The writer process's message-record encoder (recorder._fast_message_write) matches mcap's own."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Message
+
+    from service import recorder
+
+    original = Message.write
+    try:
+        assert recorder._install_fast_message_write()
+    finally:
+        installed, Message.write = Message.write, original
+    assert installed is recorder._fast_message_write
+    for m in [
+        Message(channel_id=1, log_time=0, data=b"", publish_time=0, sequence=0),
+        Message(channel_id=7, log_time=218_925_000_000, data=b'{"stamp_ns":1,"seq":2,"u":[3.0,0.0]}',
+                publish_time=218_925_000_000, sequence=123_456),
+    ]:
+        ref, fast = RecordBuilder(), RecordBuilder()
+        original(m, ref)
+        recorder._fast_message_write(m, fast)
+        assert ref.end() == fast.end()
