@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from estimators.angles import wrap
 from estimators.models import bicycle
 from estimators.sequence import Sequence
+from service.mcaplog import sequence_fields
 from service.messages import Bicycle, RunConfig, SensorModel
 
 __all__ = ["SimConfig", "WorldMap", "load_map", "default_map_path", "simulate"]
@@ -181,31 +182,6 @@ def simulate(cfg: SimConfig = SimConfig()) -> tuple[RunConfig, Sequence]:
 
     stamps = np.arange(1, step + 1, dtype=np.int64) * dt_ns
     true_ids = np.array(obs_ids, dtype=np.int64)
-    seq = Sequence(
-        motion_model="bicycle",
-        motion_params=params,
-        control_noise=np.array([cfg.sigma_v_mps, cfg.sigma_g_rad]),
-        sigma_range_m=cfg.sigma_r_m,
-        sigma_bearing_rad=cfg.sigma_b_rad,
-        max_range_m=cfg.max_range_m,
-        fov_rad=cfg.fov_rad,
-        has_ids=cfg.ids,
-        start_stamp_ns=0,
-        initial_pose=np.zeros(3),
-        control_stamps_ns=stamps,
-        controls=np.array(controls, dtype=np.float64).reshape(-1, 2),
-        epoch_stamps_ns=np.array(epoch_steps, dtype=np.int64) * dt_ns,
-        obs_offsets=np.array(offsets, dtype=np.int64),
-        obs_z=np.array(obs_z, dtype=np.float64).reshape(-1, 2),
-        obs_ids=true_ids if cfg.ids else np.full(len(true_ids), -1, dtype=np.int64),
-        truth_stamps_ns=stamps.copy(),
-        truth_poses=np.array(truth, dtype=np.float64).reshape(-1, 3),
-        true_landmark_ids=np.arange(len(lm), dtype=np.int64),
-        true_landmarks=lm.copy(),
-        obs_true_ids=true_ids,
-        robot_id=cfg.robot_id,
-        seed=cfg.seed,
-    )
     run_config = RunConfig(
         robot_id=cfg.robot_id,
         motion_model=Bicycle(wheelbase_m=cfg.wheelbase_m),
@@ -221,5 +197,19 @@ def simulate(cfg: SimConfig = SimConfig()) -> tuple[RunConfig, Sequence]:
         initial_pose=(0.0, 0.0, 0.0),
         seed=cfg.seed,
         source="bailey-simulator",
+    )
+    seq = Sequence(
+        **sequence_fields(run_config),
+        control_stamps_ns=stamps,
+        controls=np.array(controls, dtype=np.float64).reshape(-1, 2),
+        epoch_stamps_ns=np.array(epoch_steps, dtype=np.int64) * dt_ns,
+        obs_offsets=np.array(offsets, dtype=np.int64),
+        obs_z=np.array(obs_z, dtype=np.float64).reshape(-1, 2),
+        obs_ids=true_ids if cfg.ids else np.full(len(true_ids), -1, dtype=np.int64),
+        truth_stamps_ns=stamps.copy(),
+        truth_poses=np.array(truth, dtype=np.float64).reshape(-1, 3),
+        true_landmark_ids=np.arange(len(lm), dtype=np.int64),
+        true_landmarks=lm.copy(),
+        obs_true_ids=true_ids,
     )
     return run_config, seq

@@ -55,6 +55,7 @@ __all__ = [
     "read_log",
     "read_sequence",
     "sequence_from_log",
+    "sequence_fields",
     "messages_from_sequence",
     "write_sequence",
     "file_sha256",
@@ -306,6 +307,29 @@ def read_log(
     return out
 
 
+def sequence_fields(cfg: RunConfig) -> dict[str, Any]:
+    """The :class:`~estimators.sequence.Sequence` fields that come from a run's config.
+
+    Producers of a Sequence (the log reader, the simulator, the importers) build it as
+    ``Sequence(**sequence_fields(config), control_stamps_ns=..., ...)``, so the two never disagree.
+    """
+    return {
+        "motion_model": cfg.motion_model.name,
+        "motion_params": {key: float(v) for key, v in cfg.motion_model.model_dump().items() if key != "name"},
+        "control_noise": np.array(cfg.control_noise, dtype=np.float64),
+        "sigma_range_m": cfg.sensor.sigma_range_m,
+        "sigma_bearing_rad": cfg.sensor.sigma_bearing_rad,
+        "max_range_m": cfg.sensor.max_range_m,
+        "fov_rad": cfg.sensor.fov_rad,
+        "has_ids": cfg.observations_have_ids,
+        "start_stamp_ns": cfg.start_stamp_ns,
+        "initial_pose": np.array(cfg.initial_pose, dtype=np.float64),
+        "robot_id": cfg.robot_id,
+        "seed": cfg.seed,
+        "extra": {"source": cfg.source},
+    }
+
+
 def sequence_from_log(lg: Log) -> Sequence:
     """Arrays of a log, in the estimators' :class:`~estimators.sequence.Sequence` form."""
     cfg = lg.config
@@ -333,20 +357,10 @@ def sequence_from_log(lg: Log) -> Sequence:
     if lg.true_map is not None and lg.true_map.landmarks:
         lid = np.array([m.id for m in lg.true_map.landmarks], dtype=np.int64)
         lm = np.array([[m.x, m.y] for m in lg.true_map.landmarks], dtype=np.float64)
-    params: dict[str, float] = {
-        key: float(v) for key, v in cfg.motion_model.model_dump().items() if key != "name"
-    }
+    fields = sequence_fields(cfg)
+    fields["has_ids"] = bool(cfg.observations_have_ids) and bool(ids.size == 0 or np.all(ids >= 0))
     return Sequence(
-        motion_model=cfg.motion_model.name,
-        motion_params=params,
-        control_noise=np.array(cfg.control_noise, dtype=np.float64),
-        sigma_range_m=cfg.sensor.sigma_range_m,
-        sigma_bearing_rad=cfg.sensor.sigma_bearing_rad,
-        max_range_m=cfg.sensor.max_range_m,
-        fov_rad=cfg.sensor.fov_rad,
-        has_ids=bool(cfg.observations_have_ids) and bool(ids.size == 0 or np.all(ids >= 0)),
-        start_stamp_ns=cfg.start_stamp_ns,
-        initial_pose=np.array(cfg.initial_pose, dtype=np.float64),
+        **fields,
         control_stamps_ns=np.array([c.stamp_ns for c in controls], dtype=np.int64),
         controls=np.array([c.u for c in controls], dtype=np.float64).reshape(-1, k),
         epoch_stamps_ns=np.array([o.stamp_ns for o in obs], dtype=np.int64),
@@ -358,9 +372,6 @@ def sequence_from_log(lg: Log) -> Sequence:
         true_landmark_ids=lid,
         true_landmarks=lm,
         obs_true_ids=true_ids,
-        robot_id=cfg.robot_id,
-        seed=cfg.seed,
-        extra={"source": cfg.source},
     )
 
 

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from estimators.sequence import Sequence
+from service.mcaplog import sequence_fields
 from service.messages import Odometry, RunConfig, SensorModel
 
 from .common import DatasetFormatError, ImportResult
@@ -259,23 +260,13 @@ def import_gtsam_graph(
         source=f"dataset:gtsam-graph:{p.name}",
     )
     seq = Sequence(
-        motion_model="odometry",
-        motion_params={},
-        control_noise=np.array(cn),
-        sigma_range_m=sr,
-        sigma_bearing_rad=sb,
-        max_range_m=max_range,
-        fov_rad=fov,
-        has_ids=True,
-        start_stamp_ns=0,
-        initial_pose=np.array(initial, dtype=np.float64),
+        **sequence_fields(config),
         control_stamps_ns=c_stamps,
         controls=controls,
         epoch_stamps_ns=epoch_stamps,
         obs_offsets=offsets,
         obs_z=z,
         obs_ids=ids,
-        robot_id=config.robot_id,
     )
     read = {f"{tag} lines": n for tag, n in counts.items() if tag in FIELDS}
     read["poses on the chain"] = len(order)

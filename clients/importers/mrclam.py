@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from estimators.angles import wrap
 from estimators.models import unicycle
 from estimators.sequence import Sequence
+from service.mcaplog import sequence_fields
 from service.messages import RunConfig, SensorModel, Unicycle
 
 from .common import (
@@ -323,16 +324,7 @@ def import_mrclam(
         source=f"dataset:utias-mrclam:{name}:robot{robot}",
     )
     seq = Sequence(
-        motion_model="unicycle",
-        motion_params={},
-        control_noise=np.array(cn),
-        sigma_range_m=sr,
-        sigma_bearing_rad=sb,
-        max_range_m=MAX_RANGE_M,
-        fov_rad=FOV_RAD,
-        has_ids=True,
-        start_stamp_ns=start,
-        initial_pose=np.asarray(initial, dtype=np.float64),
+        **sequence_fields(config),
         control_stamps_ns=c_stamps,
         controls=controls,
         epoch_stamps_ns=epoch_stamps,
@@ -343,7 +335,6 @@ def import_mrclam(
         truth_poses=t_poses,
         true_landmark_ids=lm_ids,
         true_landmarks=lm_xy,
-        robot_id=config.robot_id,
     )
     read = {
         f"{odo.path.name} rows": len(odo),

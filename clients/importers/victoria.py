@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 
 from estimators.models import acfr
 from estimators.sequence import Sequence
+from service.mcaplog import sequence_fields
 from service.messages import Acfr, RunConfig, SensorModel
 
 from .common import DatasetFormatError, ImportResult, epochs_from_rows, read_table, require_nondecreasing, zero_order_hold
@@ -218,16 +219,7 @@ def import_victoria(
     )
     truth = np.column_stack([g_xy, np.full(g_xy.shape[0], np.nan)])
     seq = Sequence(
-        motion_model="acfr",
-        motion_params=params,
-        control_noise=np.array(cn),
-        sigma_range_m=sr,
-        sigma_bearing_rad=sb,
-        max_range_m=mr,
-        fov_rad=FOV_RAD,
-        has_ids=False,
-        start_stamp_ns=start,
-        initial_pose=np.array(initial),
+        **sequence_fields(config),
         control_stamps_ns=c_stamps,
         controls=controls,
         epoch_stamps_ns=epoch_stamps,
@@ -236,7 +228,6 @@ def import_victoria(
         obs_ids=np.full(z.shape[0], -1, dtype=np.int64),
         truth_stamps_ns=g_stamps,
         truth_poses=truth,
-        robot_id=config.robot_id,
     )
     read = {
         "measurements.dat rows": len(meas),
