@@ -918,75 +918,83 @@ def _dfmt(d: PairedDifference, digits: int = 2) -> str:
     return f"{d.diff.fmt(digits)}, p={_pfmt(d.p_wilcoxon)}, {d.wins}/{d.n_pairs}"
 
 
-def markdown_tables(summary: Mapping[str, Any], timing: bool = False) -> str:
-    """The result tables (RMSE per estimator, paired differences with verdicts, wall time)."""
+def _estimator_table(
+    summary: Mapping[str, Any],
+    cell: Callable[[Mapping[str, Any]], str],
+    extra_head: tuple[str, ...] = (),
+    extra_cells: Callable[[Mapping[str, Any]], list[str]] = lambda s: [],
+) -> list[str]:
+    """A markdown table with one row per setting and one column per estimator (``cell(stats)``)."""
     ests: list[str] = summary["estimators"]
-    lines: list[str] = []
-    if not timing:
-        lines += ["### Position RMSE (m): mean [95 % CI]", ""]
-        head = ["setting", "M"] + [LABELS.get(e, e) for e in ests] + ["GTSAM smoother", "causal iSAM2"]
-        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for s in summary["settings"]:
-            cells = [s["setting"], str(s["particles"])]
-            for e in ests:
-                st = s["estimators"].get(e)
-                if st is None:
-                    cells.append("")
-                    continue
-                bad = st["diverged"] + st["failed"]
-                note = f" ({st['diverged']} div., {st['failed']} failed)" if bad else ""
-                cells.append(st["position_rmse_m"].fmt() + note)
-            cells += [s["references"]["smoother_position_rmse_m"].fmt(), s["references"]["causal_position_rmse_m"].fmt()]
-            lines.append("| " + " | ".join(cells) + " |")
-        lines += [
-            "",
-            "### Paired differences of position RMSE (m): mean [95 % CI], Wilcoxon p, SOFastSLAM wins / pairs",
-            "",
-            "| setting | SOFastSLAM − FastSLAM 2.0 | SOFastSLAM − UFastSLAM | SOFastSLAM most accurate? |",
-            "|---|---|---|---|",
-        ]
-        for s in summary["settings"]:
-            d = s["differences"]
-            c1 = _dfmt(d["sofastslam-fastslam2"]["position_rmse_m"]) if "sofastslam-fastslam2" in d else ""
-            c2 = _dfmt(d["sofastslam-ufastslam"]["position_rmse_m"]) if "sofastslam-ufastslam" in d else ""
-            lines.append(f"| {s['setting']} | {c1} | {c2} | {s['more_accurate']} |")
-        lines.append("")
-        lines += ["### Other metrics: final position error (m, mean) / heading RMSE (deg, mean) / mean pose NEES "
-                  "(median over seeds; 3 if consistent)", ""]
-        head = ["setting", "M"] + [LABELS.get(e, e) for e in ests]
-        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for s in summary["settings"]:
-            cells = [s["setting"], str(s["particles"])]
-            for e in ests:
-                st = s["estimators"].get(e)
-                if st is None:
-                    cells.append("")
-                    continue
-                cells.append(f"{st['final_position_error_m'].mean:.2f} / {math.degrees(st['heading_rmse_rad'].mean):.2f} / "
-                             f"{st['nees_pose_mean'].median:.3g}")  # fmt: skip
-            lines.append("| " + " | ".join(cells) + " |")
-        lines.append("")
-    lines += ["### Wall time per run (s) and per control step (ms): mean [95 % CI]", ""]
-    head = ["setting", "M"] + [LABELS.get(e, e) for e in ests]
-    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = ["setting", "M"] + [LABELS.get(e, e) for e in ests] + list(extra_head)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summary["settings"]:
         cells = [s["setting"], str(s["particles"])]
         for e in ests:
             st = s["estimators"].get(e)
-            cells.append("" if st is None else f"{st['wall_time_s'].fmt(2)} s; {st['time_per_step_ms'].fmt(3)} ms")
+            cells.append("" if st is None else cell(st))
+        cells += extra_cells(s)
         lines.append("| " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "### Paired differences of wall time per run (s): mean [95 % CI], Wilcoxon p, SOFastSLAM faster / pairs",
-        "",
-        "| setting | SOFastSLAM − FastSLAM 2.0 | SOFastSLAM − UFastSLAM | SOFastSLAM fastest? |",
+    return lines
+
+
+def _difference_table(summary: Mapping[str, Any], metric: str, verdict: str, question: str) -> list[str]:
+    """Paired differences SOFastSLAM − FastSLAM 2.0 / − UFastSLAM of ``metric`` and the verdict per setting."""
+    lines = [
+        f"| setting | SOFastSLAM − FastSLAM 2.0 | SOFastSLAM − UFastSLAM | {question} |",
         "|---|---|---|---|",
     ]
     for s in summary["settings"]:
         d = s["differences"]
-        c1 = _dfmt(d["sofastslam-fastslam2"]["wall_time_s"]) if "sofastslam-fastslam2" in d else ""
-        c2 = _dfmt(d["sofastslam-ufastslam"]["wall_time_s"]) if "sofastslam-ufastslam" in d else ""
-        lines.append(f"| {s['setting']} | {c1} | {c2} | {s['fastest']} |")
+        c1 = _dfmt(d["sofastslam-fastslam2"][metric]) if "sofastslam-fastslam2" in d else ""
+        c2 = _dfmt(d["sofastslam-ufastslam"][metric]) if "sofastslam-ufastslam" in d else ""
+        lines.append(f"| {s['setting']} | {c1} | {c2} | {s[verdict]} |")
+    return lines
+
+
+def _rmse_cell(st: Mapping[str, Any]) -> str:
+    bad = st["diverged"] + st["failed"]
+    note = f" ({st['diverged']} div., {st['failed']} failed)" if bad else ""
+    return st["position_rmse_m"].fmt() + note
+
+
+def markdown_tables(summary: Mapping[str, Any], timing: bool = False) -> str:
+    """The result tables (RMSE per estimator, paired differences with verdicts, wall time)."""
+    lines: list[str] = []
+    if not timing:
+        lines += ["### Position RMSE (m): mean [95 % CI]", ""]
+        lines += _estimator_table(
+            summary,
+            _rmse_cell,
+            extra_head=("GTSAM smoother", "causal iSAM2"),
+            extra_cells=lambda s: [
+                s["references"]["smoother_position_rmse_m"].fmt(),
+                s["references"]["causal_position_rmse_m"].fmt(),
+            ],
+        )
+        lines += [
+            "",
+            "### Paired differences of position RMSE (m): mean [95 % CI], Wilcoxon p, SOFastSLAM wins / pairs",
+            "",
+        ]
+        lines += _difference_table(summary, "position_rmse_m", "more_accurate", "SOFastSLAM most accurate?")
+        lines.append("")
+        lines += ["### Other metrics: final position error (m, mean) / heading RMSE (deg, mean) / mean pose NEES "
+                  "(median over seeds; 3 if consistent)", ""]
+        lines += _estimator_table(
+            summary,
+            lambda st: f"{st['final_position_error_m'].mean:.2f} / {math.degrees(st['heading_rmse_rad'].mean):.2f} / "
+            f"{st['nees_pose_mean'].median:.3g}",
+        )
+        lines.append("")
+    lines += ["### Wall time per run (s) and per control step (ms): mean [95 % CI]", ""]
+    lines += _estimator_table(summary, lambda st: f"{st['wall_time_s'].fmt(2)} s; {st['time_per_step_ms'].fmt(3)} ms")
+    lines += [
+        "",
+        "### Paired differences of wall time per run (s): mean [95 % CI], Wilcoxon p, SOFastSLAM faster / pairs",
+        "",
+    ]
+    lines += _difference_table(summary, "wall_time_s", "fastest", "SOFastSLAM fastest?")
     lines.append("")
     return "\n".join(lines)
 
