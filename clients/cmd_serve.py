@@ -4,6 +4,9 @@ Every flag's default is also an environment variable (listed in ``--help``). ``-
 also starts a simulated robot ``sim`` that streams the paper's world over the service's
 own Zenoh session at ``--demo-rate`` times real time (4 by default), round after round
 with a new seed each time, so ``/v1/robots/sim/pose`` shows live estimates within seconds.
+Each round restarts the demo session and so starts a recording; only the newest
+``--demo-keep`` (3) of them are kept. ``--keep-recordings N`` bounds every robot's recordings
+the same way (default: keep all).
 """
 
 from __future__ import annotations
@@ -70,6 +73,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"also stream a simulated robot '{DEMO_ROBOT}' (the paper's world) ($SOFASTSLAM_DEMO=1)")
     p.add_argument("--demo-rate", type=float, default=float(_env("SOFASTSLAM_DEMO_RATE", "4")),
                    help="demo speed, times real time ($SOFASTSLAM_DEMO_RATE, default %(default)s)")
+    p.add_argument("--demo-keep", type=int, default=int(_env("SOFASTSLAM_DEMO_KEEP", "3")),
+                   help=f"recordings of the demo robot '{DEMO_ROBOT}' kept, newest first; it starts one per round "
+                        "($SOFASTSLAM_DEMO_KEEP, default %(default)s; 0 keeps all)")
+    p.add_argument("--keep-recordings", type=int, default=int(_env("SOFASTSLAM_KEEP_RECORDINGS", "0")),
+                   help="recordings kept per robot, newest first, the live one included; older ones are deleted "
+                        "when a session restarts ($SOFASTSLAM_KEEP_RECORDINGS, default %(default)s: keep all)")
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
                    choices=["debug", "info", "warning", "error"], help="($SOFASTSLAM_LOG_LEVEL, default %(default)s)")
     p.set_defaults(func=run)
@@ -90,6 +99,11 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         raise ValueError(f"--max-upload-mb: expected a positive size, got {args.max_upload_mb}")
     if args.demo and args.demo_rate <= 0:
         raise ValueError(f"--demo-rate: expected a positive factor, got {args.demo_rate}")
+    if args.keep_recordings < 0 or args.demo_keep < 0:
+        raise ValueError(f"--keep-recordings and --demo-keep: expected counts >= 0 (0 keeps all), got "
+                         f"{args.keep_recordings} and {args.demo_keep}")
+    from service.session import SessionOptions
+
     return ServiceConfig(
         data_dir=args.data_dir,
         http_host=host,
@@ -101,6 +115,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         zenoh_connect=tuple(connect),
         zenoh_config_file=args.zenoh_config,
         zenoh_overrides=tuple(cfg),
+        session_options=SessionOptions(keep_recordings=args.keep_recordings),
     )
 
 
@@ -151,8 +166,10 @@ class DemoRobot:
     off the service's GIL, and talks to the service like any external robot would.
     """
 
-    def __init__(self, services: Services, rate: float, robot_id: str = DEMO_ROBOT) -> None:
+    def __init__(self, services: Services, rate: float, robot_id: str = DEMO_ROBOT, keep: int = 3) -> None:
         import multiprocessing
+
+        services.live.manager.set_keep_recordings(robot_id, keep)  # one recording per round: bounded
 
         ctx = multiprocessing.get_context("spawn")
         self._stop = ctx.Event()
@@ -181,8 +198,8 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
     extras = []
     if args.demo:
-        rate = args.demo_rate
-        extras.append(lambda services: DemoRobot(services, rate))
+        rate, keep = args.demo_rate, args.demo_keep
+        extras.append(lambda services: DemoRobot(services, rate, keep=keep))
     return main(config, extras=extras, log_level=args.log_level)
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
-import re
 import shutil
 import time
 import uuid
@@ -53,7 +52,7 @@ from .api_models import (
 )
 from .jobs import DEFAULT_SCORE_FN, PLOT_NAME, JobRunner, JobsConfig
 from .messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory, software_version
-from .session import RobotSession, SessionOptions
+from .session import RobotSession, SessionOptions, recording_files
 from .storage import Job, JobStore
 from .uploads import LogCheck, UploadRejected, UploadTooLarge, check_log, receive_body
 from .zenoh_config import DEFAULT_ENDPOINT, make_config  # LiveService logs exposure warnings
@@ -290,10 +289,8 @@ def _snapshot(s: RobotSession, dest: Path) -> None:
 
 def latest_recording(services: Services, robot_id: str) -> Path | None:
     """The newest recording file of ``robot_id`` under ``<data_dir>/recordings`` (``<robot>-<UTC time>.mcap``)."""
-    d = Path(services.config.data_dir) / "recordings"
-    pattern = re.compile(rf"^{re.escape(robot_id)}-\d{{8}}T\d{{6}}(\.\d+)?Z\.mcap$")
-    names = sorted(p.name for p in d.glob(f"{robot_id}-*.mcap") if pattern.match(p.name)) if d.is_dir() else []
-    return d / names[-1] if names else None
+    files = recording_files(Path(services.config.data_dir) / "recordings", robot_id)
+    return files[-1] if files else None
 
 
 def _recording_to(services: Services, robot_id: str, dest: Path) -> None:

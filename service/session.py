@@ -35,10 +35,12 @@ kind has warmed up.
 from __future__ import annotations
 
 import gc
+import glob
 import hashlib
 import heapq
 import logging
 import math
+import re
 import secrets
 import threading
 import time
@@ -131,10 +133,14 @@ class SessionOptions:
     stale_after_s: float = 5.0
     publish: bool = True
     mean_history_max: int = 1_000_000
+    #: recordings kept per robot (the newest, the live one included); 0 keeps every recording
+    keep_recordings: int = 0
 
     def __post_init__(self) -> None:
         if self.queue_size < 1 or self.reorder_max < 1:
             raise ValueError("queue_size and reorder_max must be >= 1")
+        if self.keep_recordings < 0:
+            raise ValueError(f"keep_recordings: expected a count >= 0 (0 keeps all), got {self.keep_recordings}")
         for name in ("reorder_window_s", "max_dt_s", "time_jump_back_s", "map_period_s", "flush_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -201,6 +207,17 @@ def _chi2_mean_bound(q: int, p: float) -> float:
 
 def _utc_name() -> str:
     return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+
+
+def recording_files(recordings_dir: str | Path, robot_id: str) -> list[Path]:
+    """The recordings of ``robot_id`` in ``recordings_dir``, oldest first: the files named
+    ``<robot_id>-<UTC time>.mcap`` as sessions name them (another robot's files never match,
+    even when its id starts with this one's)."""
+    d = Path(recordings_dir)
+    if not d.is_dir():
+        return []
+    pattern = re.compile(rf"^{re.escape(robot_id)}-\d{{8}}T\d{{6}}(\.\d+)?Z\.mcap$")
+    return sorted((p for p in d.glob(f"{glob.escape(robot_id)}-*.mcap") if pattern.match(p.name)), key=lambda p: p.name)
 
 
 class RobotSession:
@@ -1067,6 +1084,8 @@ class SessionManager:
         self._sessions: dict[str, RobotSession] = {}
         self._lock = threading.Lock()
         self._closers: list[threading.Thread] = []
+        self._finishing: list[RobotSession] = []  # restarted sessions, until their close finishes
+        self._keep: dict[str, int] = {}  # per-robot keep_recordings overrides
         self._closed = False
         self._host: RecorderHost | None = None
         if self.data_dir is not None and options.record:
@@ -1099,10 +1118,11 @@ class SessionManager:
             old = self._sessions.get(config.robot_id)
             if old is not None:
                 old.detach()
+                self._finishing.append(old)
             new = self._new_session(config, False, digest)
             self._sessions[config.robot_id] = new
             if old is not None:
-                t = threading.Thread(target=old.close, name=f"close:{config.robot_id}", daemon=True)
+                t = threading.Thread(target=self._close_old, args=(old,), name=f"close:{config.robot_id}", daemon=True)
                 self._closers = [c for c in self._closers if c.is_alive()] + [t]
                 t.start()
         log.info(
@@ -1114,6 +1134,52 @@ class SessionManager:
 
     def get(self, robot_id: str) -> RobotSession | None:
         return self._sessions.get(robot_id)  # a dict read is atomic; writers hold the lock
+
+    def set_keep_recordings(self, robot_id: str, keep: int) -> None:
+        """Keep only the newest ``keep`` recordings of ``robot_id`` (0: all), overriding
+        ``options.keep_recordings`` for this robot; applied whenever one of its sessions finishes."""
+        if keep < 0:
+            raise ValueError(f"keep: expected a count >= 0 (0 keeps all), got {keep}")
+        with self._lock:
+            self._keep[robot_id] = int(keep)
+
+    def _close_old(self, old: RobotSession) -> None:
+        try:
+            old.close()
+        finally:
+            with self._lock:
+                self._finishing = [c for c in self._finishing if c is not old]
+        self.prune_recordings(old.robot_id)
+
+    def prune_recordings(self, robot_id: str) -> list[Path]:
+        """Delete the oldest finished recordings of ``robot_id`` beyond its keep count; returns them.
+
+        Never deletes the live session's file, nor one a restarted session is still finishing.
+        Evaluations started from a recording work on a copy, so they are not affected.
+        """
+        if self.data_dir is None or not self.options.record:
+            return []
+        with self._lock:
+            keep = self._keep.get(robot_id, self.options.keep_recordings)
+            if keep <= 0:
+                return []
+            live = self._sessions.get(robot_id)
+            busy = {live.recording_path} if live is not None else set()
+            busy |= {c.recording_path for c in self._finishing if c.recording_path is not None}
+            files = recording_files(self.recordings_dir, robot_id)
+            doomed = [p for p in files[: max(0, len(files) - keep)] if p not in busy]
+        removed = []
+        for p in doomed:
+            try:
+                p.unlink()
+                removed.append(p)
+            except FileNotFoundError:
+                pass
+            except OSError as exc:
+                log.warning("robot %s: could not delete old recording %s: %s", robot_id, p, exc)
+        if removed:
+            log.info("robot %s: deleted %d old recording(s), keeping the newest %d", robot_id, len(removed), keep)
+        return removed
 
     def get_or_create(self, robot_id: str) -> RobotSession:
         """The robot's session; a new one with the default config if it has none."""

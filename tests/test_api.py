@@ -340,6 +340,12 @@ def test_serve_flags_and_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: 
     cfg = cmd_serve.config_from_args(build_parser().parse_args(["serve"]))
     assert (cfg.http_host, cfg.http_port, cfg.zenoh_listen, cfg.token) == ("127.0.0.1", 8000, (DEFAULT_ENDPOINT,), None)
     assert cfg.data_dir == Path("sofastslam-data") and cfg.max_jobs == 1
+    assert cfg.session_options.keep_recordings == 0  # keep every recording unless told otherwise
+    monkeypatch.setenv("SOFASTSLAM_KEEP_RECORDINGS", "4")
+    assert cmd_serve.config_from_args(build_parser().parse_args(["serve"])).session_options.keep_recordings == 4
+    assert build_parser().parse_args(["serve"]).demo_keep == 3
+    with pytest.raises(ValueError, match="--keep-recordings"):
+        cmd_serve.config_from_args(build_parser().parse_args(["serve", "--keep-recordings", "-1"]))
     monkeypatch.setenv("SOFASTSLAM_HTTP", "127.0.0.1:9001")
     monkeypatch.setenv("SOFASTSLAM_DATA_DIR", str(tmp_path))
     monkeypatch.setenv("SOFASTSLAM_TOKEN", "tok")

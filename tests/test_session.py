@@ -213,6 +213,35 @@ def test_new_config_restarts_session_and_old_recording_is_finished(manager, tmp_
     assert len(lg.controls) == seq.n_controls
 
 
+def test_keep_recordings_deletes_only_the_oldest_finished_files_of_that_robot(tmp_path):
+    from service.mcaplog import read_log
+    from service.session import recording_files
+
+    opts = SessionOptions(map_period_s=0.05, keep_recordings=2)
+    with SessionManager(None, tmp_path, opts) as m:
+        m.set_keep_recordings("sim", 1)
+        cfg, seq = scenario("sim", n_controls=30)
+        other, oseq = scenario("sim-2", n_controls=30)  # an id that starts with "sim-": never sim's files
+        paths, other_paths = [], []
+        for k in range(4):
+            s = m.configure(cfg.model_copy(update={"seed": k}))
+            feed(s, stream(cfg, seq)[1:])
+            assert s.wait_idle(WAIT)
+            paths.append(s.recording_path)
+            o = m.configure(other.model_copy(update={"seed": k}))
+            other_paths.append(o.recording_path)
+            time.sleep(0.01)  # distinct UTC names
+        deadline = time.monotonic() + WAIT
+        while len(recording_files(m.recordings_dir, "sim")) > 1 or len(recording_files(m.recordings_dir, "sim-2")) > 2:
+            assert time.monotonic() < deadline, "old recordings not pruned"
+            time.sleep(0.05)
+        assert recording_files(m.recordings_dir, "sim") == [paths[-1]]  # the live one survives
+        assert recording_files(m.recordings_dir, "sim-2") == other_paths[-2:]
+    assert len(read_log(paths[-1], recover=False).controls) == seq.n_controls  # finished on close
+    with pytest.raises(ValueError, match="keep_recordings"):
+        SessionOptions(keep_recordings=-1)
+
+
 def test_two_robots_are_independent_and_correct(manager):
     cfg_a, seq_a = scenario("a", seed=1)
     cfg_b, seq_b = scenario("b", seed=2, n_controls=200)
