@@ -89,8 +89,11 @@ class _LatencyProbe:
 
     def on_pose(self, sample: Any) -> None:
         t = time.perf_counter()
+        payload = sample.payload.to_bytes()
+        if b'"trigger":"observations"' not in payload:  # the session's compact JSON; skip control poses unparsed
+            return
         try:
-            d = json.loads(sample.payload.to_bytes())
+            d = json.loads(payload)
         except ValueError:
             return
         if d.get("trigger") == "observations":
@@ -202,9 +205,33 @@ def _proc_cpu_s(pid: int | None) -> float | None:
         return None
 
 
+def _child_pids(pid: int | None) -> list[int]:
+    """Direct children of ``pid`` (Linux /proc; empty when unavailable): the service's MCAP writer."""
+    if pid is None:
+        return []
+    out = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            if int((p / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(p.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argparse.Namespace,
                 publish_messages: Any, make_estimator: Any, run_sequence: Any, filter_config_for: Any,
                 service_pid: int | None) -> dict[str, Any]:
+    from clients.publish import Encoded
     from estimators.runner import warm_up
 
     updates = seq.n_controls + seq.n_epochs
@@ -217,11 +244,17 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
         off_cpu = time.process_time() - c0
         rid = f"fast{rep}"
         msgs = _messages(cfg, seq, rid, not args.no_truth, None)
-        cpu0 = _proc_cpu_s(service_pid)
+        # encoded before timing: the client's JSON encoding is not the service's work
+        msgs = msgs[:1] + [Encoded(m, m.to_json()) for m in msgs[1:]]
+        kids = _child_pids(service_pid)
+        cpu0, kid0 = _proc_cpu_s(service_pid), [_proc_cpu_s(k) for k in kids]
+        me0 = time.process_time()
         t0 = time.perf_counter()
         res = publish_messages(zs, msgs, rate=0, wait_timeout=600, on_put=probe.hook(rid))
         wall = time.perf_counter() - t0
-        cpu1 = _proc_cpu_s(service_pid)
+        me1 = time.process_time()
+        cpu1, kid1 = _proc_cpu_s(service_pid), [_proc_cpu_s(k) for k in kids]
+        kid_cpu = sum(b - a for a, b in zip(kid0, kid1) if a is not None and b is not None) if kids else None
         st = res.status
         time.sleep(0.2)
         lat, _missing = probe.latencies_ms(rid)
@@ -237,6 +270,8 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
             "speed_ratio": off.wall_time_s / wall,
             "offline_cpu_s": off_cpu,
             "service_cpu_s": None if cpu0 is None or cpu1 is None else cpu1 - cpu0,
+            "writer_cpu_s": kid_cpu,
+            "client_cpu_s": me1 - me0,
             "processed": None if st is None else {"controls": st.controls_processed, "epochs": st.observations_processed,
                                                    "dropped": st.dropped, "rejected": st.rejected},
             "latency_ms": _summary(lat),
@@ -253,6 +288,20 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
     best["service_cpu_s"] = min(cpus) if cpus else None
     best["offline_cpu_s"] = min(r["offline_cpu_s"] for r in runs)
     best["repeats"] = args.repeat
+    best["cores"] = _cores()
+    # Every process's CPU in the best live run (service, its MCAP writer, this client publishing
+    # and subscribing): with this much work, the machine's cores bound the live wall time below.
+    parts = [best["service_cpu_s"], best["writer_cpu_s"], best["client_cpu_s"]]
+    if all(v is not None for v in parts):
+        total = float(sum(parts))  # type: ignore[arg-type]
+        best["total_cpu_s"] = total
+        floor = total / best["cores"]
+        best["cpu_bound_speed_ratio"] = best["offline_wall_s"] / floor if floor > 0 else None
+    best["lossless"] = all(
+        r["processed"] is not None and not r["processed"]["dropped"] and not r["processed"]["rejected"]
+        and r["processed"]["controls"] == r["controls"] and r["processed"]["epochs"] == r["epochs"]
+        for r in runs
+    )
     return best
 
 
@@ -320,6 +369,12 @@ def _print(res: dict[str, Any]) -> None:
         if f.get("service_cpu_s"):
             print(f"    CPU: service process {f['service_cpu_s']:.2f} s vs offline run {f['offline_cpu_s']:.2f} s "
                   f"({100 * f['offline_cpu_s'] / f['service_cpu_s']:.0f} %; the MCAP writer runs in its own process)")
+        if f.get("total_cpu_s") is not None:
+            print(f"    CPU of the live run: service {f['service_cpu_s']:.2f} s + MCAP writer {f['writer_cpu_s']:.2f} s + "
+                  f"this client {f['client_cpu_s']:.2f} s = {f['total_cpu_s']:.2f} s on {f['cores']} cores: "
+                  f"at best {100 * f['cpu_bound_speed_ratio']:.0f} % of offline speed on this machine with this work")
+        if not f.get("lossless", True):
+            print("    WARNING: some messages were dropped or rejected; the speed figures are not comparable")
         if lat.get("n"):
             print(f"    observation put -> pose (queueing under saturation): median {lat['median']:.1f} ms, "
                   f"p99 {lat['p99']:.1f} ms")

@@ -50,6 +50,7 @@ __all__ = [
     "add_publish_arguments",
     "parse_rate",
     "channel_of",
+    "Encoded",
 ]
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,15 @@ _CHANNEL: dict[type, str] = {
 }
 
 PutHook = Callable[[str, Any, float], None]
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """A data message with its JSON already encoded (``msg.to_json()``, or its bytes as read
+    from a log): :func:`publish_messages` puts ``payload`` as is instead of encoding ``msg``."""
+
+    msg: Any
+    payload: bytes
 
 
 class PublishError(RuntimeError):
@@ -168,7 +178,8 @@ def publish_messages(
     on_put: PutHook | None = None,
     wait: bool = True,
 ) -> PublishResult:
-    """Publish ``messages`` (a RunConfig first, then data in stream order) as ``robot_id``.
+    """Publish ``messages`` (a RunConfig first, then data in stream order, each a schema message
+    or an :class:`Encoded` one) as ``robot_id``.
 
     ``on_put(channel, msg, perf_counter_time)`` is called right after each put (latency
     measurement). Raises :class:`PublishError` when the service does not take the config
@@ -209,7 +220,11 @@ def publish_messages(
         next_check = max(1, window // 4)  # the sent count at which the window is checked next
         t0_wall: float | None = None
         t0_stamp: int | None = None
-        for msg in it:
+        for item in it:
+            if type(item) is Encoded:
+                msg, payload = item.msg, item.payload
+            else:
+                msg, payload = item, None
             ch = channel_of(msg)
             if ch == "config":
                 raise ValueError("a second RunConfig in the stream; publish each run separately")
@@ -221,7 +236,7 @@ def publish_messages(
                 delay = due - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-            pubs[ch].put(msg.to_json())
+            pubs[ch].put(msg.to_json() if payload is None else payload)
             if on_put is not None:
                 on_put(ch, msg, time.perf_counter())
             result.sent[ch] = result.sent.get(ch, 0) + 1

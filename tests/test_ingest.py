@@ -147,6 +147,21 @@ def test_bad_payloads_over_zenoh_are_rejected_and_counted(live, client):
     assert_same_estimate(svc.manager.get("z2").estimate(), offline(cfg, seq))
 
 
+def test_encoded_messages_are_put_as_given(live, client):
+    """publish_messages puts an Encoded message's payload unchanged (here: one it must reject)."""
+    from clients.publish import Encoded
+
+    svc, _ep = live
+    cfg, seq = scenario("enc", n_controls=60)
+    msgs = stream(cfg, seq, include_truth=False)
+    first = next(i for i, m in enumerate(msgs) if isinstance(m, Control))
+    items = [msgs[0]] + [Encoded(m, m.to_json()) for m in msgs[1:first]] + [Encoded(msgs[first], b'{"stamp_ns": 1}')]
+    items += [Encoded(m, m.to_json()) for m in msgs[first + 1:]]
+    res = publish_messages(client, items, rate=0, wait_timeout=WAIT)
+    st = res.status
+    assert st.rejected == {"missing_field": 1} and st.controls_processed == seq.n_controls - 1
+
+
 def test_two_robots_streaming_at_once_are_independent_and_correct(live, tmp_path):
     svc, ep = live
     runs = {"ra": scenario("ra", seed=4), "rb": scenario("rb", seed=5, n_controls=200)}
