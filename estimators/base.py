@@ -82,6 +82,8 @@ class FilterConfig:
     prune_misses: int = 0
     prune_max_count: int = 1
     max_landmarks: int = 100_000
+    #: updates of path history kept (0: all, for offline runs); a live session bounds it
+    path_history_max: int = 0
     options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -102,6 +104,8 @@ class FilterConfig:
             raise ValueError("measurement noise sigmas must be > 0")
         if self.new_landmark_chi2 < self.gate_chi2:
             raise ValueError("new_landmark_chi2 must be >= gate_chi2")
+        if self.path_history_max < 0 or self.path_history_max == 1:
+            raise ValueError(f"path_history_max must be 0 (all) or >= 2, got {self.path_history_max}")
 
     @classmethod
     def from_sequence(cls, seq: "Sequence", particles: int = 100, **kw: Any) -> "FilterConfig":
@@ -204,7 +208,10 @@ class ParticleEstimator(Estimator):
 
     def _new_particles(self, pose: Array | None) -> pc.ParticleSet:
         p0 = self.config.initial_pose if pose is None else np.asarray(pose, dtype=np.float64)
-        ps = pc.make_particles(self.config.particles, p0, extra=self._extra_arrays(self.config.particles))
+        ps = pc.make_particles(
+            self.config.particles, p0, extra=self._extra_arrays(self.config.particles),
+            history_max=self.config.path_history_max,
+        )
         cov = self.config.initial_cov
         if np.any(cov != 0.0):
             # Spread the initial particles over the prior (the random draw comes from the injected rng).

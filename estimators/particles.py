@@ -33,7 +33,9 @@ How an estimator uses it:
 Ancestry: ``record_history`` stores the poses after each update in ``hist_poses (H, M, 3)``
 and, for each particle, the index of its ancestor in the previous row (``hist_parent``);
 resampling only composes the pending ancestor map, so no path is copied per resample.
-``best_path`` back-tracks one particle's path on request.
+``best_path`` back-tracks one particle's path on request. With ``hist_max > 0`` (a long-running
+session) the history is bounded: when it holds ``hist_max`` rows the oldest half is dropped
+(``hist_start`` counts the dropped rows), so paths cover the recent updates only.
 """
 
 from __future__ import annotations
@@ -93,6 +95,8 @@ class ParticleSet:
     hist_parent: IntArray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.int64))
     n_hist: int = 0
     pending_parent: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    hist_start: int = 0  # update index of history row 0 (rows dropped so far)
+    hist_max: int = 0  # rows kept at most (0: unbounded); past it the oldest half is dropped
 
     @property
     def m(self) -> int:
@@ -114,8 +118,12 @@ def make_particles(
     capacity: int = 16,
     extra: dict[str, np.ndarray] | None = None,
     history_capacity: int = 256,
+    history_max: int = 0,
 ) -> ParticleSet:
-    """M particles at ``pose`` with equal weights and an empty map."""
+    """M particles at ``pose`` with equal weights and an empty map; ``history_max``: path rows
+    kept (0: all; else at least 2, see the module docstring)."""
+    if history_max < 0 or history_max == 1:
+        raise ValueError(f"history_max: expected 0 (unbounded) or at least 2, got {history_max}")
     p = np.asarray(pose, dtype=np.float64).reshape(3).copy()
     p[2] = float(wrap(p[2]))
     ex = {} if extra is None else dict(extra)
@@ -123,6 +131,7 @@ def make_particles(
         if v.shape[0] != m:
             raise ValueError(f"extra array {k!r} must have leading axis {m}, got {v.shape}")
     cap = max(int(capacity), 1)
+    cap_h = max(int(history_capacity), 1) if not history_max else min(max(int(history_capacity), 1), int(history_max))
     return ParticleSet(
         poses=np.tile(p, (m, 1)),
         log_weights=np.full(m, -np.log(m)),
@@ -133,10 +142,11 @@ def make_particles(
         lm_ids=np.full((m, cap), -1, dtype=np.int64),
         n_lm=np.zeros(m, dtype=np.int64),
         extra=ex,
-        hist_poses=np.zeros((max(history_capacity, 1), m, 3)),
-        hist_parent=np.zeros((max(history_capacity, 1), m), dtype=np.int64),
+        hist_poses=np.zeros((cap_h, m, 3)),
+        hist_parent=np.zeros((cap_h, m), dtype=np.int64),
         n_hist=0,
         pending_parent=np.arange(m, dtype=np.int64),
+        hist_max=int(history_max),
     )
 
 
@@ -315,8 +325,19 @@ def maybe_resample(
 def record_history(ps: ParticleSet) -> None:
     """Store the current poses as a new path row with their ancestors in the previous row."""
     h = ps.n_hist
+    if ps.hist_max and h >= ps.hist_max:
+        # Drop the oldest rows, keeping the newest half: each kept row's ancestors are in the
+        # row before it, so the kept rows back-track on their own (the first one's parents
+        # are never read).
+        keep = ps.hist_max // 2
+        ps.hist_poses[:keep] = ps.hist_poses[h - keep : h].copy()
+        ps.hist_parent[:keep] = ps.hist_parent[h - keep : h].copy()
+        ps.hist_start += h - keep
+        h = keep
     if h >= ps.hist_poses.shape[0]:
         new = 2 * ps.hist_poses.shape[0]
+        if ps.hist_max:
+            new = min(new, ps.hist_max)
         ps.hist_poses = _grow(ps.hist_poses, 0, new, 0.0)
         ps.hist_parent = _grow(ps.hist_parent, 0, new, 0)
     ps.hist_poses[h] = ps.poses
@@ -331,7 +352,8 @@ def best_index(ps: ParticleSet) -> int:
 
 
 def best_path(ps: ParticleSet, i: int | None = None) -> tuple[Array, IntArray]:
-    """Back-track particle ``i``'s path over the recorded updates: ``(path (P, 3), update index (P,))``."""
+    """Back-track particle ``i``'s path over the recorded updates: ``(path (P, 3), update index (P,))``
+    (update indices start at ``ps.hist_start``: 0 unless a bounded history dropped rows)."""
     if i is None:
         i = best_index(ps)
     h = ps.n_hist
@@ -340,7 +362,7 @@ def best_path(ps: ParticleSet, i: int | None = None) -> tuple[Array, IntArray]:
     for t in range(h - 1, -1, -1):
         path[t] = ps.hist_poses[t, j]
         j = int(ps.hist_parent[t, j])
-    return path, np.arange(h, dtype=np.int64)
+    return path, np.arange(ps.hist_start, ps.hist_start + h, dtype=np.int64)
 
 
 def mean_pose(ps: ParticleSet) -> Array:

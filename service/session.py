@@ -46,7 +46,7 @@ import threading
 import time
 from array import array
 from collections import Counter, deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from functools import lru_cache
 from pathlib import Path
@@ -135,10 +135,15 @@ class SessionOptions:
     mean_history_max: int = 1_000_000
     #: recordings kept per robot (the newest, the live one included); 0 keeps every recording
     keep_recordings: int = 0
+    #: observation epochs of the best particle's path kept in memory (M x 32 bytes each; the
+    #: oldest half is dropped past it; 0: all). The recording keeps every estimate.
+    path_history_max: int = 10_000
 
     def __post_init__(self) -> None:
         if self.queue_size < 1 or self.reorder_max < 1:
             raise ValueError("queue_size and reorder_max must be >= 1")
+        if self.path_history_max < 0 or self.path_history_max == 1:
+            raise ValueError(f"path_history_max: expected 0 (all) or at least 2, got {self.path_history_max}")
         if self.keep_recordings < 0:
             raise ValueError(f"keep_recordings: expected a count >= 0 (0 keeps all), got {self.keep_recordings}")
         for name in ("reorder_window_s", "max_dt_s", "time_jump_back_s", "map_period_s", "flush_period_s"):
@@ -257,7 +262,7 @@ class RobotSession:
         self._closed = False
         self._closing = threading.Event()
 
-        self._fcfg = filter_config_for(config)
+        self._fcfg = replace(filter_config_for(config), path_history_max=options.path_history_max)
         self._rng = np.random.default_rng(config.seed)
         self._est: Estimator = make_estimator(config.estimator, self._fcfg, self._rng)
         self._k = len(config.control_noise)
@@ -530,7 +535,8 @@ class RobotSession:
         with self._lock:
             est = self._fresh_estimate()
             idx = np.asarray(est.path_stamps_index, dtype=np.int64)
-            stamps = [self._update_stamps[i] if 0 <= i < len(self._update_stamps) else 0 for i in idx.tolist()]
+            us, start = self._update_stamps, self._update_stamps_start
+            stamps = [us[i - start] if 0 <= i - start < len(us) else 0 for i in idx.tolist()]
             path = [tuple(p) for p in np.asarray(est.path, dtype=np.float64).reshape(-1, 3).tolist()]
             return Trajectory(
                 robot_id=self.robot_id,
@@ -645,7 +651,10 @@ class RobotSession:
         self._nis_sum: deque[float] = deque(maxlen=self.options.nis_window)  # per update: sum of NIS values
         self._nis_n: deque[int] = deque(maxlen=self.options.nis_window)  # per update: number of values
         self._epochs_unassociated = 0
-        self._update_stamps: list[int] = []
+        # stamp of each observation epoch since the reset, from index _update_stamps_start on
+        # (bounded like the estimator's path history)
+        self._update_stamps = array("q")
+        self._update_stamps_start = 0
         self._busy = False
 
     def _run(self) -> None:
@@ -902,7 +911,12 @@ class RobotSession:
                 if self._controls_since_reset == 0:
                     self._obs_before_control += 1
                 self._est.update(z, ids)
-                self._update_stamps.append(stamp)
+                us = self._update_stamps
+                us.append(stamp)
+                cap = self.options.path_history_max
+                if cap and len(us) > 2 * cap:  # the estimator keeps at most the last `cap` epochs
+                    del us[:cap]
+                    self._update_stamps_start += cap
                 self._epochs += 1
                 self._track_nis(len(ids))
                 if self._epochs == _GC_FREEZE_EPOCHS and self.config.estimator not in _gc_frozen:

@@ -126,6 +126,34 @@ def test_delete_and_particle_map() -> None:
     assert pc.find_slots(ps, np.array([11]))[0, 0] == -1
 
 
+def test_bounded_history_keeps_the_recent_path_of_the_unbounded_one() -> None:
+    """history_max bounds memory: the paths are the unbounded ones' last rows, indices offset."""
+    m, steps, hmax = 5, 57, 8
+    full = pc.make_particles(m, np.zeros(3), history_capacity=2)
+    part = pc.make_particles(m, np.zeros(3), history_capacity=2, history_max=hmax)
+    rng = np.random.default_rng(4)
+    for t in range(steps):
+        step = rng.normal(size=(m, 3))
+        for ps in (full, part):
+            ps.poses = ps.poses + step
+        if t % 4 == 1:
+            idx = rng.integers(0, m, m)
+            pc.resample(full, idx)
+            pc.resample(part, idx)
+        pc.record_history(full)
+        pc.record_history(part)
+        assert part.n_hist <= hmax and part.hist_poses.shape[0] <= hmax
+        for i in range(m):
+            p_full, i_full = pc.best_path(full, i)
+            p_part, i_part = pc.best_path(part, i)
+            n = part.n_hist
+            assert part.hist_start + n == t + 1 and n >= min(t + 1, hmax // 2)
+            np.testing.assert_array_equal(p_part, p_full[-n:])
+            np.testing.assert_array_equal(i_part, i_full[-n:])
+    with pytest.raises(ValueError, match="history_max"):
+        pc.make_particles(m, np.zeros(3), history_max=1)
+
+
 def test_ancestry_backtracks_without_copying_paths() -> None:
     m = 4
     ps = pc.make_particles(m, np.zeros(3), history_capacity=1)

@@ -242,6 +242,23 @@ def test_keep_recordings_deletes_only_the_oldest_finished_files_of_that_robot(tm
         SessionOptions(keep_recordings=-1)
 
 
+def test_bounded_path_history_serves_the_recent_path_with_its_stamps(tmp_path):
+    """A session keeps at most path_history_max epochs of path: the offline path's tail, stamped."""
+    cfg, seq = scenario("hist", n_controls=240)  # 30 epochs
+    with SessionManager(None, None, SessionOptions(record=False, path_history_max=6)) as m:
+        s = run_clean(m, cfg, seq)
+        traj = s.trajectory()
+        est = s.estimate()
+    full = offline(cfg, seq)
+    n = len(traj.path)
+    assert 3 <= n <= 6 and est.path_stamps_index[0] == seq.n_epochs - n
+    np.testing.assert_array_equal(np.asarray(traj.path), full.path[-n:])
+    assert traj.path_stamps_ns == seq.epoch_stamps_ns[-n:].tolist()
+    np.testing.assert_array_equal(est.pose, full.pose)  # the filter itself is unchanged
+    with pytest.raises(ValueError, match="path_history_max"):
+        SessionOptions(path_history_max=1)
+
+
 def test_two_robots_are_independent_and_correct(manager):
     cfg_a, seq_a = scenario("a", seed=1)
     cfg_b, seq_b = scenario("b", seed=2, n_controls=200)
