@@ -194,14 +194,20 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     return results
 
 
+def _stat_fields(pid: int | str) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state first), None when unavailable."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
 def _proc_cpu_s(pid: int | None) -> float | None:
     """User + system CPU seconds of process ``pid`` (Linux /proc), None when unavailable."""
-    if pid is None:
-        return None
+    fields = None if pid is None else _stat_fields(pid)
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
+        return None if fields is None else (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (IndexError, ValueError):
         return None
 
 
@@ -211,13 +217,9 @@ def _child_pids(pid: int | None) -> list[int]:
         return []
     out = []
     for p in Path("/proc").iterdir():
-        if not p.name.isdigit():
-            continue
-        try:
-            if int((p / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(p.name))
-        except (OSError, IndexError, ValueError):
-            continue
+        fields = _stat_fields(p.name) if p.name.isdigit() else None
+        if fields is not None and len(fields) > 1 and fields[1] == str(pid):
+            out.append(int(p.name))
     return out
 
 

@@ -131,7 +131,9 @@ def make_particles(
         if v.shape[0] != m:
             raise ValueError(f"extra array {k!r} must have leading axis {m}, got {v.shape}")
     cap = max(int(capacity), 1)
-    cap_h = max(int(history_capacity), 1) if not history_max else min(max(int(history_capacity), 1), int(history_max))
+    cap_h = max(int(history_capacity), 1)
+    if history_max:
+        cap_h = min(cap_h, int(history_max))
     return ParticleSet(
         poses=np.tile(p, (m, 1)),
         log_weights=np.full(m, -np.log(m)),

@@ -1180,8 +1180,8 @@ class SessionManager:
             live = self._sessions.get(robot_id)
             busy = {live.recording_path} if live is not None else set()
             busy |= {c.recording_path for c in self._finishing if c.recording_path is not None}
-            files = recording_files(self.recordings_dir, robot_id)
-            doomed = [p for p in files[: max(0, len(files) - keep)] if p not in busy]
+        files = recording_files(self.recordings_dir, robot_id)  # directory listing: outside the lock
+        doomed = [p for p in files[: max(0, len(files) - keep)] if p not in busy]
         removed = []
         for p in doomed:
             try:
