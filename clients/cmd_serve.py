@@ -102,7 +102,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.keep_recordings < 0 or args.demo_keep < 0:
         raise ValueError(f"--keep-recordings and --demo-keep: expected counts >= 0 (0 keeps all), got "
                          f"{args.keep_recordings} and {args.demo_keep}")
-    from service.session import SessionOptions
+    from service.options import SessionOptions
 
     return ServiceConfig(
         data_dir=args.data_dir,

@@ -52,7 +52,9 @@ from .api_models import (
 )
 from .jobs import DEFAULT_SCORE_FN, PLOT_NAME, JobRunner, JobsConfig
 from .messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory, software_version
-from .session import RobotSession, SessionOptions, recording_files
+from .manager import recording_files
+from .options import SessionOptions
+from .session import RobotSession
 from .storage import Job, JobStore
 from .uploads import LogCheck, UploadRejected, UploadTooLarge, check_log, receive_body
 from .zenoh_config import DEFAULT_ENDPOINT, make_config  # LiveService logs exposure warnings

@@ -20,10 +20,10 @@ session, are validated on the subscriber's callback thread; every other data mes
 routed there (one dict lookup) and validated by its session's worker
 (:meth:`~service.session.RobotSession.submit_raw`), so the callback thread and the worker do not
 compete for the GIL per message. A robot that streams without a config gets the default config (see
-:meth:`service.session.SessionManager.get_or_create`). A config whose ``robot_id`` differs
+:meth:`service.manager.SessionManager.get_or_create`). A config whose ``robot_id`` differs
 from the key's is rejected (``robot_id_mismatch``).
 
-:class:`LiveService` bundles a Zenoh session, a :class:`~service.session.SessionManager` and an
+:class:`LiveService` bundles a Zenoh session, a :class:`~service.manager.SessionManager` and an
 :class:`Ingest` (what ``sofastslam serve`` runs); ``python -m service.ingest`` runs it alone.
 """
 
@@ -40,7 +40,9 @@ from pathlib import Path
 from typing import Any
 
 from .messages import Control, GroundTruth, MessageError, Observations, RunConfig, TrueMap, parse
-from .session import KEY_PREFIX, RateLimitedLog, SessionManager, SessionOptions
+from .manager import SessionManager
+from .options import RateLimitedLog, SessionOptions
+from .session import KEY_PREFIX
 from .zenoh_config import DEFAULT_ENDPOINT, exposure_warnings, make_config
 
 __all__ = ["Ingest", "LiveService", "CHANNELS", "ROBOT_ID_RE", "main"]

@@ -15,7 +15,7 @@ from service.api import ServiceConfig, create_app
 from service.app import check_bind, parse_host_port
 from service.mcaplog import LogWriter, read_log
 from service.messages import Control, Observation, Observations, RunConfig
-from service.session import SessionOptions
+from service.options import SessionOptions
 from service_helpers import wait_for, write_small_log
 
 JOB_TIMEOUT_S = 60.0

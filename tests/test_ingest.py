@@ -17,7 +17,7 @@ from _live import CHANNEL, assert_same_estimate, offline, position_error, scenar
 from clients.publish import PublishError, open_client_session, publish_messages, query_status
 from service.ingest import LiveService
 from service.messages import Control, MapEstimate, PoseEstimate, SessionState, parse
-from service.session import SessionOptions
+from service.options import SessionOptions
 from service.zenoh_config import exposure_warnings, free_endpoint, is_loopback_endpoint, make_config, parse_override
 
 WAIT = 60.0

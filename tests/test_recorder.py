@@ -21,7 +21,8 @@ from service import foxglove
 from service.mcaplog import read_log
 from service.messages import Control, MapEstimate, PoseEstimate, parse
 from service.recorder import OUTPUT_TOPICS, Recorder
-from service.session import SessionManager, SessionOptions
+from service.manager import SessionManager
+from service.options import SessionOptions
 
 REPO = Path(__file__).resolve().parents[1]
 

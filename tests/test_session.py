@@ -12,7 +12,8 @@ import pytest
 from _live import KIND, assert_same_estimate, offline, position_error, scenario, stream
 from service.ingest import Ingest
 from service.messages import Control, Observation, Observations, PoseEstimate, RunConfig
-from service.session import SessionManager, SessionOptions
+from service.manager import SessionManager
+from service.options import SessionOptions
 
 WAIT = 60.0
 
@@ -215,7 +216,7 @@ def test_new_config_restarts_session_and_old_recording_is_finished(manager, tmp_
 
 def test_keep_recordings_deletes_only_the_oldest_finished_files_of_that_robot(tmp_path):
     from service.mcaplog import read_log
-    from service.session import recording_files
+    from service.manager import recording_files
 
     opts = SessionOptions(map_period_s=0.05, keep_recordings=2)
     with SessionManager(None, tmp_path, opts) as m:
