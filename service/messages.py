@@ -399,8 +399,27 @@ class SessionState(_Msg):
     map: MapEstimate | None = None
 
 
+EventKind = Literal[
+    "session_started", "session_restarted", "config_rejected", "diverged", "recorder_restarted", "limit"
+]
+
+
+class SessionEvent(_Msg):
+    """Something a user of a robot's session should know about (``sofastslam/slam/<id>/events``):
+    a session started or restarted, a config was rejected (with its reason), the estimate went
+    non-finite and was restored, the recording moved to a new file, a limit was hit."""
+
+    robot_id: str
+    time_unix_s: Finite = Field(description="wall time of the event, seconds since the Unix epoch")
+    kind: EventKind
+    reason: str = Field(default="", description="short counter key, e.g. the rejection reason")
+    message: str = Field(description="what happened and what was expected, for people")
+    details: dict[str, int | float | str | bool | None] = Field(default_factory=dict)
+
+
 SCHEMA_NAMES.update(
     {
+        SessionEvent: "sofastslam.SessionEvent",
         PoseEstimate: "sofastslam.PoseEstimate",
         MapEstimate: "sofastslam.MapEstimate",
         SessionStatus: "sofastslam.SessionStatus",
@@ -416,4 +435,6 @@ __all__ += [
     "Trajectory",
     "SessionStatus",
     "SessionState",
+    "EventKind",
+    "SessionEvent",
 ]

@@ -14,7 +14,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["SessionOptions", "RateLimitedLog"]
+__all__ = ["SessionOptions", "RateLimitedLog", "ByteBudget"]
 
 
 @dataclass(frozen=True)
@@ -41,9 +41,43 @@ class SessionOptions:
     #: oldest half is dropped past it; 0: all). The recording keeps every estimate.
     path_history_max: int = 10_000
 
+    # -- resource limits (docs/limits.md); every one is a `serve` flag and an environment variable.
+    # A config or message over a limit is rejected with a reason and counted, never clamped silently.
+    #: bytes of queued, not yet processed payloads per session (messages over it: dropped ``queue_bytes``)
+    queue_bytes: int = 64 * 1024 * 1024
+    #: bytes of queued payloads over all sessions of a manager (dropped ``total_queue_bytes``)
+    total_queue_bytes: int = 512 * 1024 * 1024
+    #: particles a config may ask for (RunConfig's schema allows up to 100,000)
+    max_particles: int = 5_000
+    #: sessions alive at once (a new robot id beyond it is rejected ``max_sessions``)
+    max_sessions: int = 256
+    #: session starts and restarts per robot in any 60 s (a config beyond it is rejected ``restart_rate``)
+    max_starts_per_minute: int = 6
+    #: largest payload on a data or config key, checked before it is copied out of Zenoh (``too_large``)
+    max_payload_bytes: int = 1024 * 1024
+    #: largest payload on ``.../truth/map`` (a TrueMap of up to 100,000 landmarks)
+    max_map_payload_bytes: int = 16 * 1024 * 1024
+    #: a data stamp more than this many seconds ahead of the session's last processed stamp is rejected
+    #: (``stamp_horizon``); applies once the session has processed an input since its start or reset
+    stamp_horizon_s: float = 3600.0
+    #: memory bound of the best particle's path history: the session keeps at most
+    #: ``max_path_history_bytes // (32 * particles)`` epochs (and at most ``path_history_max``)
+    max_path_history_bytes: int = 256 * 1024 * 1024
+    #: wall seconds between checkpoints of a finite estimator state (restored when the state goes non-finite)
+    checkpoint_period_s: float = 1.0
+
     def __post_init__(self) -> None:
         if self.queue_size < 1 or self.reorder_max < 1:
             raise ValueError("queue_size and reorder_max must be >= 1")
+        for name in (
+            "queue_bytes", "total_queue_bytes", "max_particles", "max_sessions", "max_starts_per_minute",
+            "max_payload_bytes", "max_map_payload_bytes", "max_path_history_bytes",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected a positive limit, got {getattr(self, name)}")
+        for name in ("stamp_horizon_s", "checkpoint_period_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected a positive number of seconds, got {getattr(self, name)}")
         if self.path_history_max < 0 or self.path_history_max == 1:
             raise ValueError(f"path_history_max: expected 0 (all) or at least 2, got {self.path_history_max}")
         if self.keep_recordings < 0:
@@ -76,3 +110,42 @@ class RateLimitedLog:
             self._log.warning(msg + " (%d similar suppressed)", *args, n)
         else:
             self._log.warning(msg, *args)
+
+
+class ByteBudget:
+    """A thread-safe budget of bytes shared by producers (e.g. every session's input queue).
+
+    :meth:`try_acquire` takes ``n`` bytes if they fit and says whether they did; :meth:`release`
+    gives them back. ``used`` and ``peak`` are for status and benchmarks.
+    """
+
+    def __init__(self, limit: int) -> None:
+        if limit < 1:
+            raise ValueError(f"ByteBudget: expected a positive limit in bytes, got {limit}")
+        self.limit = int(limit)
+        self._used = 0
+        self._peak = 0
+        self._lock = threading.Lock()
+
+    def try_acquire(self, n: int) -> bool:
+        with self._lock:
+            if self._used + n > self.limit:
+                return False
+            self._used += n
+            if self._used > self._peak:
+                self._peak = self._used
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self._used -= n
+            if self._used < 0:  # a caller released more than it took: a bug, never negative
+                self._used = 0
+
+    @property
+    def used(self) -> int:
+        return self._used
+
+    @property
+    def peak(self) -> int:
+        return self._peak
