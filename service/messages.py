@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Annotated, Any, Literal, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -30,6 +31,7 @@ __all__ = [
     "Acfr",
     "MotionModel",
     "SensorModel",
+    "InputLimits",
     "RunConfig",
     "Control",
     "Observation",
@@ -41,10 +43,25 @@ __all__ = [
     "parse",
     "control_dim",
     "software_version",
+    "ROBOT_ID_PATTERN",
+    "ROBOT_ID_RE",
+    "is_robot_id",
+    "MAX_ABS_COORD_M",
 ]
 
 MAX_OBSERVATIONS_PER_MESSAGE = 1000
 MAX_LANDMARKS_IN_MAP = 100_000
+
+ROBOT_ID_PATTERN = r"[A-Za-z0-9_\-]{1,64}"
+"""The one robot-id pattern (no anchors): Zenoh key, REST path, file names, ``RunConfig.robot_id``."""
+ROBOT_ID_RE = re.compile(ROBOT_ID_PATTERN)
+MAX_ABS_COORD_M = 1e8
+"""Bound on the absolute value of any input coordinate [m]: initial pose, truth, true map, reset pose."""
+
+
+def is_robot_id(text: object) -> bool:
+    """True when ``text`` is a str that matches :data:`ROBOT_ID_PATTERN` as a whole (``re.fullmatch``)."""
+    return isinstance(text, str) and ROBOT_ID_RE.fullmatch(text) is not None
 
 
 def software_version() -> str:
@@ -146,10 +163,21 @@ class SensorModel(_Msg):
     fov_rad: Annotated[float, Field(gt=0.0, le=2 * math.pi, allow_inf_nan=False)] = math.pi
 
 
+class InputLimits(_Msg):
+    """Per-run model limits on the input values, checked by the live session (reason ``out_of_range``)."""
+
+    max_abs_control: Annotated[float, Field(gt=0.0, le=1e9, allow_inf_nan=False)] = Field(
+        default=1e3, description="bound on each |u_i| of a control, in the control's units"
+    )
+    max_range_m: Annotated[float, Field(gt=0.0, le=1e9, allow_inf_nan=False)] = Field(
+        default=1e4, description="bound on an observation's range [m]"
+    )
+
+
 class RunConfig(_Msg):
     """Configuration of one robot's run: models, noise, and provenance (seed, version)."""
 
-    robot_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]{1,64}$")] = "robot"
+    robot_id: Annotated[str, Field(pattern=f"^{ROBOT_ID_PATTERN}$")] = "robot"
     motion_model: MotionModel = Field(default_factory=Bicycle)
     control_noise: Annotated[list[NonNeg], Field(min_length=1, max_length=6)] = Field(
         default_factory=lambda: [0.3, math.radians(3.0)],
@@ -164,6 +192,7 @@ class RunConfig(_Msg):
     seed: int | None = None
     software_version: str = Field(default_factory=software_version)
     source: str = ""
+    limits: InputLimits = Field(default_factory=InputLimits)
 
     @model_validator(mode="after")
     def _noise_matches_model(self) -> "RunConfig":
@@ -375,7 +404,9 @@ class SessionStatus(_Msg):
     controls_processed: Annotated[int, Field(ge=0)] = 0
     observations_processed: Annotated[int, Field(ge=0)] = 0
     truth_received: Annotated[int, Field(ge=0)] = 0
-    received: Annotated[int, Field(ge=0)] = Field(default=0, description="messages routed to this session, rejected ones included")
+    received: Annotated[int, Field(ge=0)] = Field(
+        default=0, description="data messages routed to this session, rejected ones included (never a config)"
+    )
     pending: Annotated[int, Field(ge=0)] = Field(default=0, description="messages queued or in the reorder buffer")
     rejected: dict[str, int] = Field(default_factory=dict, description="validation failures by reason")
     dropped: dict[str, int] = Field(default_factory=dict, description="valid messages not processed, by reason")
@@ -387,8 +418,17 @@ class SessionStatus(_Msg):
     time_jump_back_stamp_ns: StampNs | None = None
     age_s: NonNeg | None = Field(default=None, description="wall seconds since the last processed input")
     started_unix_s: Finite
-    recording: str | None = None
+    recording: str | None = Field(default=None, description="file name of the current recording (no directory)")
     closed: bool = False
+    diverged: Annotated[int, Field(ge=0)] = Field(
+        default=0, description="times the estimate went non-finite and was restored"
+    )
+    config_errors: Annotated[int, Field(ge=0)] = Field(
+        default=0, description="configs for this robot rejected after parsing (the session kept running)"
+    )
+    last_config_error: str | None = Field(default=None, description="reason and text of the last config error")
+    queue_bytes: Annotated[int, Field(ge=0)] = Field(default=0, description="payload bytes waiting in the input queue")
+    truth_maps_received: Annotated[int, Field(ge=0)] = 0
 
 
 class SessionState(_Msg):
