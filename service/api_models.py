@@ -12,6 +12,11 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = [
+    "ErrorBody",
+    "ValidationIssue",
+    "ValidationErrorBody",
+    "RecorderState",
+    "IngestStats",
     "Health",
     "RobotSummary",
     "RobotList",
@@ -27,13 +32,60 @@ __all__ = [
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
+class ErrorBody(BaseModel):
+    """The body of every error answer (401, 404, 409, 413, 415, 503, and 422 from a check)."""
+
+    detail: str = Field(description="what went wrong and what was expected")
+
+
+class ValidationIssue(BaseModel):
+    """One of FastAPI's request validation errors (pydantic's error format)."""
+
+    model_config = ConfigDict(extra="allow")
+    loc: list[str | int] = Field(description="where: e.g. ['body', 'x'] or ['query', 'particles']")
+    msg: str
+    type: str
+
+
+class ValidationErrorBody(BaseModel):
+    """A 422 answer: the list of validation errors of a bad parameter or body, or the reason as a string
+    (a log that fails the upload check, a reset pose the session refuses)."""
+
+    detail: str | list[ValidationIssue]
+
+
+class RecorderState(BaseModel):
+    """The recorder's writer process (``service.recorder.RecorderHost.health()``)."""
+
+    alive: bool = Field(description="the writer process is running")
+    restarts: int = Field(description="times the writer was restarted after it died")
+    skipped_items: int = Field(description="items the writer could not encode and skipped")
+    reason: str | None = Field(default=None, description="why the writer is down or was last restarted")
+
+
+class IngestStats(BaseModel):
+    """Counters of Zenoh ingest (``service.ingest.Ingest.stats()``) that belong to no robot's session."""
+
+    received: int = Field(description="messages handled by ingest (every key under sofastslam/robots/)")
+    counters: dict[str, int] = Field(
+        default_factory=dict,
+        description="by reason: configs (accepted), unknown_key, invalid_robot_id, rejected_<reason> (a robot "
+        "without a session), internal_error, closed; the other counters of ingest.stats() as they are",
+    )
+
+
 class Health(BaseModel):
-    status: Literal["ok"] = "ok"
+    """``/healthz``: 200 with status ok, or 503 with status unavailable and the reason in ``detail``."""
+
+    status: Literal["ok", "unavailable"] = "ok"
+    detail: str | None = Field(default=None, description="why the service is unavailable (with status unavailable)")
     version: str
     uptime_s: float
     robots: int
     jobs_queued: int
     jobs_running: int
+    recorder: RecorderState | None = Field(default=None, description="the recorder's writer (None: not recording)")
+    ingest: IngestStats | None = Field(default=None, description="ingest counters not attributed to a robot")
 
 
 class RobotSummary(BaseModel):

@@ -1,0 +1,174 @@
+"""The robot routes of the REST API (``/v1/robots``): live estimates, reset and the recording.
+
+Reads (``GET /v1/robots``, ``.../pose|map|trajectory|status``) answer from the session's last
+published snapshot and never wait for its worker. ``GET .../recording`` streams a finished MCAP:
+the live session's recording so far, or the robot's newest recording once it has no session.
+See docs/design.md, "Service: REST API and evaluation jobs".
+"""
+
+from __future__ import annotations
+
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException
+from fastapi.responses import FileResponse
+from starlette.background import BackgroundTask
+
+from .api_deps import RobotId, Services, ServicesDep, errors
+from .api_models import ResetRequest, RobotList, RobotSummary
+from .manager import recording_files
+from .messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory
+from .session import RobotSession
+
+__all__ = ["robot_routes", "latest_recording", "recording_to", "session_or_404"]
+
+RESET_TIMEOUT_S = 5.0
+SNAPSHOT_TIMEOUT_S = 10.0
+
+
+def session_or_404(services: Services, robot_id: str) -> RobotSession:
+    s = services.live.manager.get(robot_id)
+    if s is None:
+        known = services.live.manager.robot_ids()
+        raise HTTPException(404, f"robot {robot_id!r} is unknown; known robots: {known}")
+    return s
+
+
+def latest_recording(services: Services, robot_id: str) -> Path | None:
+    """The newest recording file of ``robot_id`` under ``<data_dir>/recordings`` (``<robot>-<UTC time>.mcap``)."""
+    files = recording_files(Path(services.config.data_dir) / "recordings", robot_id)
+    return files[-1] if files else None
+
+
+def _snapshot(s: RobotSession, dest: Path) -> None:
+    if s.recording_path is None:
+        raise HTTPException(404, f"robot {s.robot_id!r} is not being recorded (recording is off)")
+    try:
+        s.recording_snapshot(dest, timeout=SNAPSHOT_TIMEOUT_S)
+    except TimeoutError:
+        dest.unlink(missing_ok=True)
+        raise HTTPException(
+            503, f"robot {s.robot_id!r}: the recorder did not produce a snapshot within {SNAPSHOT_TIMEOUT_S:g} s"
+        ) from None
+    except BaseException:
+        dest.unlink(missing_ok=True)
+        raise
+
+
+def recording_to(services: Services, robot_id: str, dest: Path) -> None:
+    """Write a finished copy of the robot's recording to ``dest``: its live session's, else its newest file."""
+    s = services.live.manager.get(robot_id)
+    if s is not None:
+        _snapshot(s, dest)
+        return
+    found = latest_recording(services, robot_id)
+    if found is None:
+        known = services.live.manager.robot_ids()
+        raise HTTPException(404, f"robot {robot_id!r} has no session and no recording; live robots: {known}")
+    shutil.copyfile(found, dest)
+
+
+def _summary(st: SessionStatus) -> RobotSummary:
+    base = f"/v1/robots/{st.robot_id}"
+    return RobotSummary(
+        id=st.robot_id,
+        state=st.state,
+        estimator=st.estimator,
+        default_config=st.default_config,
+        controls_processed=st.controls_processed,
+        observations_processed=st.observations_processed,
+        last_processed_stamp_ns=st.last_processed_stamp_ns,
+        closed=st.closed,
+        links={k: f"{base}/{k}" for k in ("pose", "map", "trajectory", "status", "recording")},
+    )
+
+
+def robot_routes(auth: Any) -> APIRouter:
+    """The ``/v1/robots`` router; ``auth`` guards the mutating route (reset)."""
+    r = APIRouter(prefix="/v1/robots", tags=["robots"])
+    unknown = errors(404, 422, e404="no live session of this robot", e422="the robot id does not match the pattern")
+
+    @r.get("", response_model=RobotList, summary="Robots with a session")
+    def list_robots(services: ServicesDep) -> RobotList:
+        return RobotList(robots=[_summary(s.status()) for s in services.live.manager.sessions()])
+
+    @r.get(
+        "/{robot_id}/pose",
+        response_model=PoseEstimate,
+        summary="Latest pose estimate",
+        responses=errors(404, 422, e404="no live session of this robot, or no input processed yet"),
+    )
+    def pose(robot_id: RobotId, services: ServicesDep) -> PoseEstimate:
+        p = session_or_404(services, robot_id).pose()
+        if p is None:
+            raise HTTPException(404, f"robot {robot_id!r} has no pose estimate yet (no input processed)")
+        return p
+
+    @r.get("/{robot_id}/map", response_model=MapEstimate, summary="Map and full pose estimate", responses=unknown)
+    def map_(robot_id: RobotId, services: ServicesDep) -> MapEstimate:
+        return session_or_404(services, robot_id).map()
+
+    @r.get(
+        "/{robot_id}/trajectory",
+        response_model=Trajectory,
+        summary="Smoothed path and causal mean trajectory",
+        responses=unknown,
+    )
+    def trajectory(robot_id: RobotId, services: ServicesDep) -> Trajectory:
+        return session_or_404(services, robot_id).trajectory()
+
+    @r.get("/{robot_id}/status", response_model=SessionStatus, summary="Tracking state and counters", responses=unknown)
+    def status(robot_id: RobotId, services: ServicesDep) -> SessionStatus:
+        return session_or_404(services, robot_id).status()
+
+    @r.post(
+        "/{robot_id}/reset",
+        response_model=SessionStatus,
+        dependencies=[auth],
+        summary="Reset the estimate (optionally to an initial pose)",
+        responses=errors(
+            401, 404, 422, 503,
+            e422="the robot id or the pose is invalid (not finite, beyond the coordinate bounds)",
+            e503="the session did not apply the reset in time",
+        ),
+    )
+    def reset(robot_id: RobotId, services: ServicesDep, body: ResetRequest | None = None) -> SessionStatus:
+        s = session_or_404(services, robot_id)
+        try:
+            s.reset(None if body is None else (body.x, body.y, body.theta), timeout=RESET_TIMEOUT_S)
+        except TimeoutError:
+            raise HTTPException(
+                503, f"robot {robot_id!r}: the session did not apply the reset within {RESET_TIMEOUT_S:g} s"
+            ) from None
+        except ValueError as exc:
+            raise HTTPException(422, f"robot {robot_id!r}: reset refused: {exc}") from None
+        return s.status()
+
+    @r.get(
+        "/{robot_id}/recording",
+        response_class=FileResponse,
+        summary="Download the session's MCAP recording (a finished snapshot while live)",
+        responses={
+            200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
+            **errors(
+                404, 422, 503,
+                e404="the robot has neither a session nor a recording, or recording is off",
+                e503="the recorder did not produce a snapshot in time (or is down)",
+            ),
+        },
+    )
+    def recording(robot_id: RobotId, services: ServicesDep) -> FileResponse:
+        """The live session's recording, or the robot's newest finished recording once it has no session."""
+        dest = services.tmp_dir / f"{robot_id}-{uuid.uuid4().hex}.mcap"
+        recording_to(services, robot_id, dest)
+        return FileResponse(
+            dest,
+            media_type="application/octet-stream",
+            filename=f"{robot_id}.mcap",
+            background=BackgroundTask(dest.unlink, missing_ok=True),
+        )
+
+    return r
