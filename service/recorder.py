@@ -45,6 +45,7 @@ from collections import deque
 from multiprocessing.connection import Connection
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Callable, Iterator
 from typing import IO, Any
 
 import numpy as np
@@ -67,7 +68,7 @@ from .messages import (
     schema_bytes,
 )
 
-__all__ = ["Recorder", "RecorderHost", "RecorderError", "OUTPUT_TOPICS", "copy_finished_prefix"]
+__all__ = ["Recorder", "RecorderHost", "RecorderHealth", "RecorderError", "OUTPUT_TOPICS", "copy_finished_prefix"]
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,17 @@ class RecorderError(RuntimeError):
     """The recorder is closed, or its writer process failed or did not answer in time."""
 
 
+@dataclass(frozen=True)
+class RecorderHealth:
+    """The writer process's state, as ``/healthz`` reports it: ``alive`` False (with ``reason``)
+    while it is down; ``restarts`` so far; ``skipped_items`` the writer could not encode."""
+
+    alive: bool
+    restarts: int
+    skipped_items: int
+    reason: str | None
+
+
 # ---------------------------------------------------------------------------------- parent side
 @dataclass
 class _Pending:
@@ -105,7 +117,14 @@ class RecorderHost:
     recording and stops the process. Thread-safe.
     """
 
-    def __init__(self, *, send_period_s: float = 0.05, start_timeout: float = 60.0) -> None:
+    def __init__(
+        self,
+        on_restart: Callable[[list[tuple[Path, Path]]], None] | None = None,
+        *,
+        send_period_s: float = 0.05,
+        start_timeout: float = 60.0,
+    ) -> None:
+        self.on_restart = on_restart
         # A fresh interpreter (``python -m service.recorder FD``), not multiprocessing's spawn: no
         # fork after Zenoh is open, and no re-import of the caller's __main__ (scripts without a
         # ``__main__`` guard work too).
@@ -220,6 +239,12 @@ class RecorderHost:
     @property
     def alive(self) -> bool:
         return self._failed is None and self._proc.poll() is None
+
+    def health(self) -> RecorderHealth:
+        """The writer's state now (never blocks)."""
+        alive = self.alive
+        reason = None if alive else (self._failed or "the writer process exited")
+        return RecorderHealth(alive=alive, restarts=0, skipped_items=0, reason=reason)
 
     def close(self, timeout: float = 30.0) -> None:
         """Finish every open recording, then stop the writer process. Idempotent."""
@@ -377,6 +402,24 @@ class Recorder:
         copy_finished_prefix(self.path, offset, dest)
         return dest
 
+    def snapshot_stream(self, timeout: float = 10.0) -> Iterator[bytes]:
+        """The bytes of a finished MCAP file of everything recorded up to now (for download).
+
+        Flushes before returning (raises :class:`RecorderError` when the writer does not answer);
+        the bytes are produced as the iterator is consumed.
+        """
+        import tempfile
+
+        fd, tmp = tempfile.mkstemp(suffix=".mcap", dir=self.path.parent)
+        os.close(fd)
+        os.unlink(tmp)
+        try:
+            self.snapshot(tmp, timeout)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return _stream_and_delete(Path(tmp))
+
     def close(self, timeout: float = 30.0) -> None:
         """Write what is buffered and finish the file (summary, footer). Idempotent."""
         if self._closed:
@@ -399,6 +442,15 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _stream_and_delete(path: Path, chunk: int = 1 << 20) -> Iterator[bytes]:
+    try:
+        with open(path, "rb") as f:
+            while block := f.read(chunk):
+                yield block
+    finally:
+        path.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------------------------- writer process
