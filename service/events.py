@@ -43,9 +43,33 @@ class EventPublisher:
         self._lock = threading.Lock()
         self.published = 0
         self.failed = 0
+        #: events not emitted because one of the same robot, kind and reason was emitted within ``throttle_s``
+        self.suppressed = 0
+        self._last: dict[tuple[str, str, str], float] = {}
 
-    def emit(self, robot_id: str, kind: EventKind, message: str, reason: str = "", **details: Any) -> SessionEvent:
-        """Build, keep and publish one event; returns it."""
+    def emit(
+        self, robot_id: str, kind: EventKind, message: str, reason: str = "", *, throttle_s: float = 0.0,
+        **details: Any,
+    ) -> SessionEvent | None:
+        """Build, keep and publish one event; returns it.
+
+        With ``throttle_s`` > 0 an event of the same robot, kind and reason emitted less than
+        ``throttle_s`` ago suppresses this one (returns None, counted in ``suppressed``): a flood
+        of rejected configs costs counters, not a flood of events.
+        """
+        if throttle_s > 0:
+            now = time.monotonic()
+            key = (robot_id, kind, reason)
+            with self._lock:
+                last = self._last.get(key)
+                if last is not None and now - last < throttle_s:
+                    self.suppressed += 1
+                    return None
+                if len(self._last) >= 4 * self._max_robots:
+                    self._last = {k: t for k, t in self._last.items() if now - t < throttle_s}
+                    if len(self._last) >= 4 * self._max_robots:
+                        self._last.clear()
+                self._last[key] = now
         ev = SessionEvent(
             robot_id=robot_id, time_unix_s=time.time(), kind=kind, reason=reason, message=message, details=details
         )

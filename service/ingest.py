@@ -1,4 +1,4 @@
-"""Zenoh ingest: validate every robot message and route it to the robot's session.
+"""Zenoh ingest: route every robot message to the robot's session; the callback only routes and enqueues.
 
 One subscriber on ``sofastslam/robots/**`` (so one publisher's messages keep their order
 across channels: a config sent before the first control is applied before it). The key
@@ -12,44 +12,52 @@ across channels: a config sent before the first control is applied before it). T
 ``.../<id>/truth/map``        :class:`~service.messages.TrueMap` (recorded)
 ============================  =============================================================
 
-Payloads are JSON, validated with :func:`service.messages.parse` (pydantic), each exactly once
-and never re-serialised. A message that fails validation is rejected, counted per reason (on
-the robot's session when it has one, else in :meth:`Ingest.stats`), logged at most once per
-reason per minute, and changes no state. Configs, and the first message of a robot without a
-session, are validated on the subscriber's callback thread; every other data message is only
-routed there (one dict lookup) and validated by its session's worker
-(:meth:`~service.session.RobotSession.submit_raw`), so the callback thread and the worker do not
-compete for the GIL per message. A robot that streams without a config gets the default config (see
-:meth:`service.manager.SessionManager.get_or_create`). A config whose ``robot_id`` differs
-from the key's is rejected (``robot_id_mismatch``).
+On the subscriber's callback thread a message costs a cached route lookup, a size check on
+the Zenoh payload before it is copied out (``len(sample.payload)``: larger than
+``max_payload_bytes``, or ``max_map_payload_bytes`` on ``truth/map``, is rejected
+``too_large``) and, for a robot with a session, :meth:`~service.session.RobotSession.submit_raw`
+(validated by the session's worker). Configs, and the messages of a robot without a session,
+go to one admin thread through a bounded :class:`~service.ingest_queue.AdminQueue` (overflow:
+dropped ``admin_queue_full``); while a robot has admin work pending, its later data queues
+behind it, so order per robot is kept. The admin thread validates a config, checks its
+``robot_id`` against the key's (``robot_id_mismatch``) and hands it to
+:meth:`~service.manager.SessionManager.configure` (limits: :class:`~service.manager.ConfigRejected`);
+a robot's first valid message starts a default-config session
+(:meth:`~service.manager.SessionManager.get_or_create`). Payloads are JSON, validated with
+pydantic exactly once and never re-serialised. Robot ids: :func:`service.messages.is_robot_id`.
 
-:class:`LiveService` bundles a Zenoh session, a :class:`~service.manager.SessionManager` and an
-:class:`Ingest` (what ``sofastslam serve`` runs); ``python -m service.ingest`` runs it alone.
+Every message is counted exactly once: on its robot's session (``routed``, then in the
+session's accounting) or in :meth:`Ingest.stats`; :meth:`LiveService.accounting` sums both
+(docs/limits.md, "Accounting"). :class:`LiveService` bundles a Zenoh session, a
+:class:`~service.manager.SessionManager` and an :class:`Ingest` (what ``sofastslam serve``
+runs); ``python -m service.ingest`` runs it alone.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import re
 import signal
 import sys
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from .messages import Control, GroundTruth, MessageError, Observations, RunConfig, TrueMap, parse
+from .ingest_admin import AdminItem, AdminQueue, AdminWorker
 from .manager import SessionManager
+from .manager_limits import flag_text
+from .messages import (
+    ROBOT_ID_PATTERN, Control, GroundTruth, Observations, RunConfig, TrueMap, is_robot_id,
+)
 from .options import RateLimitedLog, SessionOptions
 from .session import KEY_PREFIX
 from .zenoh_config import DEFAULT_ENDPOINT, exposure_warnings, make_config
 
-__all__ = ["Ingest", "LiveService", "CHANNELS", "ROBOT_ID_RE", "main"]
+__all__ = ["Ingest", "LiveService", "CHANNELS", "combine_accounting", "main"]
 
 log = logging.getLogger(__name__)
-
-ROBOT_ID_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 
 _MAX_ROUTES = 4096
 
@@ -64,140 +72,176 @@ CHANNELS: dict[str, tuple[str, type]] = {
 
 
 class Ingest:
-    """Subscribe to ``sofastslam/robots/**`` and route validated messages to ``manager``.
+    """Subscribe to ``sofastslam/robots/**`` and route messages to ``manager``'s sessions.
 
-    Use as a context manager or call :meth:`close` (undeclares the subscriber). With
-    ``zenoh_session`` None nothing is subscribed and :meth:`handle` is the only input.
+    Use as a context manager or call :meth:`close` (undeclares the subscriber, drains the admin
+    queue). With ``zenoh_session`` None nothing is subscribed and :meth:`handle` is the only
+    input. :meth:`handle` is meant for one thread at a time (the subscriber's callback thread).
     """
 
     def __init__(self, zenoh_session: Any, manager: SessionManager, *, key_prefix: str = KEY_PREFIX) -> None:
         self.manager = manager
+        opts = manager.options
         self._prefix = f"{key_prefix}/robots/"
+        self._max_payload = opts.max_payload_bytes
+        self._max_map_payload = opts.max_map_payload_bytes
         self._rlog = RateLimitedLog(log)
         self._stats: Counter[str] = Counter()
         self._lock = threading.Lock()
-        # key -> (robot_id, channel, kind, model) of keys already seen to be valid: the hot path
-        # is one dict lookup instead of a prefix check, a split, a regex and a channel lookup.
-        self._routes: dict[str, tuple[str, str, str, type]] = {}
-        # Messages handled; not under the lock: handle() runs on the subscriber's single callback
-        # thread (direct callers from several threads at once may undercount this statistic only).
+        # key -> (robot_id, channel, kind, model, payload limit) of keys already seen to be valid:
+        # the hot path is one dict lookup instead of a prefix check, a split, a regex and a channel lookup.
+        self._routes: dict[str, tuple[str, str, str, type, int]] = {}
+        # Written only by the thread that calls handle() (the subscriber's single callback thread), not
+        # under the lock: messages handled, and those taken by a session on that thread.
         self._received = 0
-        self._sub = (
-            None if zenoh_session is None else zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
+        self._routed = 0
+        self._admin = AdminQueue(opts.admin_queue_size, opts.admin_queue_bytes)
+        self._admin_thread = threading.Thread(
+            target=AdminWorker(self._admin, manager, self._count).run, name="ingest-admin", daemon=True
         )
+        self._admin_thread.start()
+        self._sub = None
+        if zenoh_session is not None:
+            try:
+                self._sub = zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
+            except BaseException:
+                self._stop_admin(1.0)
+                raise
 
+    # ------------------------------------------------------------------ counters
     def stats(self) -> dict[str, int]:
-        """Counters of messages that could not be attributed to a robot, and totals."""
+        """Counters of the messages handled: ``received`` (all), ``routed`` (taken by a robot's session:
+        counted there from then on), ``configs`` (applied), ``config_rejected:<reason>``,
+        ``rejected:<reason>`` (data not attributed to a session), ``dropped:<reason>``
+        (``admin_queue_full``, ``closed``), ``internal_error`` and ``admin_pending`` (on the admin
+        queue or being handled). Once idle, ``received`` is the sum of all the others."""
+        pending = self._admin.pending
         with self._lock:
             out = dict(self._stats)
+        out["routed"] = out.get("routed", 0) + self._routed
+        out["admin_pending"] = pending
         out["received"] = self._received
         return out
+
+    @property
+    def admin_queue_bytes(self) -> int:
+        """Payload bytes on the admin queue now."""
+        return self._admin.queued_bytes
 
     def _count(self, key: str) -> None:
         with self._lock:
             self._stats[key] += 1
 
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait until the admin queue is empty and its last item handled."""
+        return self._admin.wait_idle(timeout)
+
+    # ------------------------------------------------------------------ callback side
     def _on_sample(self, sample: Any) -> None:
         try:
-            self.handle(str(sample.key_expr), sample.payload.to_bytes())
+            self._take(str(sample.key_expr), sample.payload)
         except Exception:  # noqa: BLE001 - an exception here would only reach zenoh's thread
             log.exception("ingest: unexpected error on %s", sample.key_expr)
             self._count("internal_error")
 
     def handle(self, key: str, payload: bytes) -> bool:
-        """Route one message; returns True when it was taken by a session.
+        """Take one message as the Zenoh callback does; True when a session or the admin queue took it.
 
-        A config is validated here (it starts or restarts the session before the next
-        message is routed), and so is the first message of a robot without a session (only a
-        valid one starts a default-config session). Any other data message is queued as
-        received and validated by its session's worker
-        (:meth:`~service.session.RobotSession.submit_raw`): rejected there, counted per reason
-        on the session, and it changes no state.
+        False when it was rejected or dropped at once (counted). A config, or a message of a
+        robot without a session, is handled later on the admin thread (:meth:`wait_idle`).
         """
+        return self._take(key, payload)
+
+    def _take(self, key: str, payload: Any) -> bool:
+        """``payload``: bytes, or a Zenoh ``ZBytes`` (copied out only once its size is checked)."""
         self._received += 1
         route = self._routes.get(key)
         if route is None:
             route = self._route(key)
             if route is None:
                 return False
-        robot_id, channel, kind, model = route
-        if kind == "config":
-            return self._configure(robot_id, payload)
-        session = self.manager.get(robot_id)
-        if session is None:  # the robot's first message: only a valid one starts a (default) session
-            return self._first_message(robot_id, channel, kind, model, payload)
-        return session.submit_raw(kind, model, payload, channel)
+        robot_id, channel, kind, model, limit = route
+        n = len(payload)  # ZBytes.__len__ does not copy (docs/limits.md)
+        if n > limit:
+            return self._too_large(robot_id, channel, kind, n, limit)
+        if kind != "config" and not self._admin.has_pending(robot_id):
+            session = self.manager.get(robot_id)
+            if session is not None:
+                self._routed += 1
+                return session.submit_raw(kind, model, bytes(payload), channel)
+        return self._to_admin(AdminItem(robot_id, channel, kind, model, bytes(payload)))
 
-    def _first_message(self, robot_id: str, channel: str, kind: str, model: type, payload: bytes) -> bool:
-        try:
-            msg = parse(model, payload)
-        except MessageError as exc:
-            self._reject(robot_id, exc.reason, f"{channel}: {exc}")
-            return False
-        try:
-            session = self.manager.get_or_create(robot_id)
-        except RuntimeError:  # manager closing
-            self._count("closed")
-            return False
-        return session.submit(kind, msg, payload)
+    def _to_admin(self, item: AdminItem) -> bool:
+        if self._admin.put(item):
+            return True
+        self._count("dropped:admin_queue_full")
+        self._rlog.warning(
+            "admin_queue_full", "ingest: admin queue full (%d messages, %d bytes); dropping a %s message of robot %s",
+            self._admin.max_items, self._admin.max_bytes, item.channel, item.robot_id,
+        )
+        return False
 
-    def _configure(self, robot_id: str, payload: bytes) -> bool:
-        try:
-            msg = parse(RunConfig, payload)
-        except MessageError as exc:
-            self._reject(robot_id, exc.reason, f"config: {exc}")
+    def _too_large(self, robot_id: str, channel: str, kind: str, n: int, limit: int) -> bool:
+        opt = "max_map_payload_bytes" if kind == "truth_map" else "max_payload_bytes"
+        text = f"{channel}: payload of {n} bytes; expected at most {limit} bytes ({flag_text(opt)})"
+        if kind == "config":  # rejected on the admin thread, in order with the robot's other configs
+            self._to_admin(AdminItem(robot_id, channel, kind, RunConfig, None, "too_large", text))
             return False
-        if msg.robot_id != robot_id:
-            self._reject(
-                robot_id, "robot_id_mismatch",
-                f"config robot_id {msg.robot_id!r} does not match the key's robot id {robot_id!r}",
-            )
-            return False
-        try:
-            self.manager.configure(msg)
-        except Exception as exc:  # noqa: BLE001 - e.g. an estimator that cannot be built
-            self._reject(robot_id, "config_error", f"config: cannot start the session: {exc}")
-            return False
-        self._count("configs")
-        return True
+        self._reject(robot_id, "too_large", text)
+        return False
 
-    def _route(self, key: str) -> tuple[str, str, str, type] | None:
+    def _route(self, key: str) -> tuple[str, str, str, type, int] | None:
         """Check a key not seen before: its route, or None (rejected and counted)."""
         if not key.startswith(self._prefix):
-            self._count("unknown_key")
+            self._count("rejected:unknown_key")
+            self._rlog.warning("unknown_key", "ingest: key %r is not under %r; message rejected", key, self._prefix)
             return None
         robot_id, _, channel = key[len(self._prefix):].partition("/")
-        if not ROBOT_ID_RE.match(robot_id):
-            self._count("invalid_robot_id")
+        if not is_robot_id(robot_id):
+            self._count("rejected:invalid_robot_id")
             self._rlog.warning(
-                "invalid_robot_id", "ingest: key %r: robot id must match %s; message rejected", key, ROBOT_ID_RE.pattern
+                "invalid_robot_id", "ingest: key %r: robot id must match %s as a whole; message rejected",
+                key, ROBOT_ID_PATTERN,
             )
             return None
         spec = CHANNELS.get(channel)
         if spec is None:
             self._reject(robot_id, "unknown_channel", f"key {key!r}: expected one of the channels {sorted(CHANNELS)}")
             return None
-        route = (robot_id, channel, spec[0], spec[1])
+        limit = self._max_map_payload if spec[0] == "truth_map" else self._max_payload
+        route = (robot_id, channel, spec[0], spec[1], limit)
         if len(self._routes) >= _MAX_ROUTES:  # bounded: many robot ids only cost a re-check
             self._routes.clear()
         self._routes[key] = route
         return route
 
     def _reject(self, robot_id: str, reason: str, text: str) -> None:
+        """A data message rejected before it was queued: counted on the robot's session if it has one."""
         session = self.manager.get(robot_id)
         if session is not None:
+            with self._lock:
+                self._stats["routed"] += 1
             session.count_rejected(reason)
         else:
-            self._count(f"rejected_{reason}")
+            self._count(f"rejected:{reason}")
         self._rlog.warning(f"reject:{reason}", "ingest: robot %s: rejected (%s): %s", robot_id, reason, text)
 
-    def close(self) -> None:
+    # ------------------------------------------------------------------ shutdown
+    def _stop_admin(self, timeout: float) -> None:
+        self._admin.close()
+        self._admin_thread.join(timeout)
+        if self._admin_thread.is_alive():
+            log.error("ingest: admin thread did not finish within %.0f s (%d items left)", timeout, self._admin.pending)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the subscriber, then handle what is on the admin queue (bounded by ``timeout``)."""
         sub, self._sub = self._sub, None
         if sub is not None:
             try:
                 sub.undeclare()
             except Exception:  # noqa: BLE001 - the zenoh session may be closed already
                 log.debug("ingest: undeclare failed", exc_info=True)
+        self._stop_admin(timeout)
 
     def __enter__(self) -> "Ingest":
         return self
@@ -228,18 +272,49 @@ class LiveService:
         self.zenoh = zenoh.open(zenoh_config)
         try:
             self.manager = SessionManager(self.zenoh, data_dir, options, default_config)
-            self.ingest = Ingest(self.zenoh, self.manager)
+            try:
+                self.ingest = Ingest(self.zenoh, self.manager)
+            except BaseException:
+                self.manager.close()
+                raise
         except BaseException:
             self.zenoh.close()
             raise
         self._closed = False
+
+    def accounting(self) -> dict[str, int]:
+        """Where every message the ingest handled went: ``handled`` and a breakdown that sums to it once idle.
+
+        The breakdown: the ingest's own counters prefixed ``ingest:`` (:meth:`Ingest.stats` without
+        ``received`` and ``routed``) plus the summed accounting of every session, live and
+        retired (:meth:`SessionManager.accounting` without ``received``: ``processed:<kind>``,
+        ``rejected:<reason>``, ``dropped:<reason>``, ``late:<channel>``, ``pending``). Identity
+        (docs/limits.md): ``handled == sum(v for k, v in d.items() if k != "handled")``.
+        """
+        return combine_accounting(self.ingest.stats(), self.manager.accounting())
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait (bounded) until the admin queue and every session have handled what they were given."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if not self.ingest.wait_idle(max(0.0, left)):
+                return False
+            if not self.manager.wait_idle(max(0.0, deadline - time.monotonic())):
+                return False
+            # a session's worker never feeds the admin queue, but the admin thread may have started a
+            # session meanwhile: idle only when both are idle at once
+            if self.ingest.stats()["admin_pending"] == 0:
+                return True
+            if time.monotonic() >= deadline:
+                return False
 
     def close(self, timeout: float = 10.0) -> None:
         if self._closed:
             return
         self._closed = True
         try:
-            self.ingest.close()
+            self.ingest.close(timeout)
             self.manager.close(timeout)
         finally:
             self.zenoh.close()
@@ -249,6 +324,18 @@ class LiveService:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def combine_accounting(ingest_stats: dict[str, int], sessions: dict[str, int]) -> dict[str, int]:
+    """:meth:`LiveService.accounting` from :meth:`Ingest.stats` and :meth:`SessionManager.accounting`."""
+    out: dict[str, int] = {"handled": ingest_stats.get("received", 0)}
+    for k, v in ingest_stats.items():
+        if k not in ("received", "routed"):
+            out[f"ingest:{k}"] = v
+    for k, v in sessions.items():
+        if k != "received":
+            out[k] = out.get(k, 0) + v
+    return out
 
 
 def main(

@@ -1,25 +1,40 @@
 """All robot sessions of a service: :class:`SessionManager` creates, restarts, looks up and closes them.
 
 It owns the recorder's writer process (one :class:`~service.recorder.RecorderHost` for every
-session's recording) and prunes old recordings (:func:`recording_files` lists a robot's files,
-named ``<robot_id>-<UTC time>.mcap``). See docs/design.md, "Service internals".
+session's recording), the :class:`~service.events.EventPublisher` of session events, the byte
+budget shared by every session's input queue, and prunes old recordings (:func:`recording_files`
+lists a robot's files, named ``<robot_id>-<UTC time>.mcap``).
+
+Admission: a config or a robot's first message starts a session only within the limits of
+:class:`~service.options.SessionOptions` (``max_particles``, ``max_sessions``,
+``max_starts_per_minute``); beyond them :class:`ConfigRejected` names the limit and its ``serve``
+flag. A replacement session is built completely before it takes the robot's place, so a config
+that fails (estimator, recorder) leaves the running session untouched; the failure is noted on
+it (``SessionStatus.config_errors``) and published as a ``config_rejected`` event. Sessions that
+were replaced or closed keep counting in :meth:`SessionManager.accounting`. See docs/limits.md
+and docs/design.md, "Service internals".
 """
 
 from __future__ import annotations
 
 import glob
+import inspect
 import logging
 import re
 import threading
+import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from .events import EventPublisher
+from .manager_limits import ConfigRejected, StartLimiter, check_particles, flag_text
 from .messages import RunConfig
-from .options import SessionOptions
-from .recorder import RecorderHost
+from .options import ByteBudget, RateLimitedLog, SessionOptions
+from .recorder import RecorderHealth, RecorderHost
 from .session import RobotSession, config_digest, default_config_for
 
-__all__ = ["SessionManager", "recording_files"]
+__all__ = ["SessionManager", "ConfigRejected", "recording_files"]
 
 log = logging.getLogger(__name__)
 
@@ -32,14 +47,15 @@ def recording_files(recordings_dir: str | Path, robot_id: str) -> list[Path]:
     if not d.is_dir():
         return []
     pattern = re.compile(rf"^{re.escape(robot_id)}-\d{{8}}T\d{{6}}(\.\d+)?Z\.mcap$")
-    return sorted((p for p in d.glob(f"{glob.escape(robot_id)}-*.mcap") if pattern.match(p.name)), key=lambda p: p.name)
+    return sorted((p for p in d.glob(f"{glob.escape(robot_id)}-*.mcap") if pattern.fullmatch(p.name)), key=lambda p: p.name)
 
 
 class SessionManager:
     """All robot sessions of a service: create/restart on config, look up, reset, close.
 
     ``data_dir`` None disables recording. ``default_config`` is the base config of robots that
-    stream without one (``RunConfig()`` when None).
+    stream without one (``RunConfig()`` when None). Thread-safe; session creation is serialised
+    (one at a time) and runs outside the lock that guards lookups and listings.
     """
 
     def __init__(
@@ -49,20 +65,29 @@ class SessionManager:
         options: SessionOptions = SessionOptions(),
         default_config: RunConfig | None = None,
     ) -> None:
+        if default_config is not None:
+            check_particles(default_config, options)
         self._zs = zenoh_session
         self.options = options
         self.data_dir = None if data_dir is None else Path(data_dir)
         self.default_config = default_config
+        self.events = EventPublisher(zenoh_session)
+        #: bytes queued over every session's input queue (``options.total_queue_bytes``)
+        self.budget = ByteBudget(options.total_queue_bytes)
         self._sessions: dict[str, RobotSession] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # guards the dicts and lists below; never held while building a session
+        self._create_lock = threading.Lock()  # one session built at a time (limits checked consistently)
+        self._starts = StartLimiter(options.max_starts_per_minute)
         self._closers: list[threading.Thread] = []
-        self._finishing: list[RobotSession] = []  # restarted sessions, until their close finishes
+        self._finishing: list[RobotSession] = []  # replaced sessions, until their close finishes
+        self._retired: Counter[str] = Counter()  # summed accounting of sessions whose close finished
         self._keep: dict[str, int] = {}  # per-robot keep_recordings overrides
+        self._rlog = RateLimitedLog(log)
         self._closed = False
         self._host: RecorderHost | None = None
         if self.data_dir is not None and options.record:
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
-            self._host = RecorderHost()  # the writer process of every recording (spawned, ~0.5 s)
+            self._host = RecorderHost(on_restart=self._on_recorder_restart)  # the writer process of every recording (~0.5 s)
 
     @property
     def recordings_dir(self) -> Path:
@@ -70,43 +95,172 @@ class SessionManager:
             raise ValueError("no data_dir: this SessionManager does not record")
         return self.data_dir / "recordings"
 
-    def _new_session(self, config: RunConfig, default: bool, digest: str | None) -> RobotSession:
-        return RobotSession(
-            config,
-            options=self.options,
-            zenoh_session=self._zs,
-            recordings_dir=self.recordings_dir if (self.data_dir is not None and self.options.record) else None,
-            is_default_config=default,
-            received_digest=digest,
-            recorder_host=self._host,
-        )
+    @property
+    def _records(self) -> bool:
+        return self.data_dir is not None and self.options.record
 
+    # ------------------------------------------------------------------ creation
     def configure(self, config: RunConfig) -> RobotSession:
-        """Start the robot's session with ``config``, or restart it (the old one finishes in the background)."""
-        digest = config_digest(config)
-        with self._lock:
-            if self._closed:
+        """Start the robot's session with ``config``, or restart it (the old one finishes in the background).
+
+        Raises :class:`ConfigRejected` when the config is over a limit (``max_particles``,
+        ``max_sessions`` for a new robot, ``restart_rate``) or the session cannot be built
+        (``config_error``); the robot's running session, if any, is untouched then, and the
+        rejection is noted on it and published as an event. ``RuntimeError`` once closed.
+        """
+        try:
+            return self._start(config, default=False)
+        except ConfigRejected as exc:
+            self.note_config_rejected(config.robot_id, exc.reason, exc.message)
+            raise
+
+    def get_or_create(self, robot_id: str) -> RobotSession:
+        """The robot's session; a new one with the default config if it has none.
+
+        Raises :class:`ConfigRejected` (``max_sessions``, ``restart_rate``, ``max_particles``,
+        ``config_error``) when no session can be started for it; ``RuntimeError`` once closed.
+        """
+        s = self._sessions.get(robot_id)
+        if s is not None:
+            return s
+        return self._start(default_config_for(robot_id, self.default_config), default=True)
+
+    def _start(self, config: RunConfig, *, default: bool) -> RobotSession:
+        rid = config.robot_id
+        with self._create_lock:
+            with self._lock:
+                if self._closed:
+                    raise RuntimeError("SessionManager is closed")
+                old = self._sessions.get(rid)
+                n_live = len(self._sessions)
+            if default and old is not None:
+                return old  # created meanwhile by another caller
+            check_particles(config, self.options)
+            if old is None and n_live >= self.options.max_sessions:
+                raise ConfigRejected(
+                    "max_sessions",
+                    f"robot {rid}: {n_live} sessions are running; expected at most {self.options.max_sessions} "
+                    f"({flag_text('max_sessions')}); no session started",
+                )
+            self._starts.check(rid)
+            self._starts.record(rid)  # an attempt counts even if the build fails (each costs a build)
+            new = self._build(config, default)
+            with self._lock:
+                closed = self._closed
+                if not closed:
+                    self._sessions[rid] = new
+                    if old is not None:
+                        self._finishing.append(old)
+            if closed:
+                new.close()
                 raise RuntimeError("SessionManager is closed")
-            old = self._sessions.get(config.robot_id)
             if old is not None:
-                old.detach()
-                self._finishing.append(old)
-            new = self._new_session(config, False, digest)
-            self._sessions[config.robot_id] = new
-            if old is not None:
-                t = threading.Thread(target=self._close_old, args=(old,), name=f"close:{config.robot_id}", daemon=True)
-                self._closers = [c for c in self._closers if c.is_alive()] + [t]
+                old.detach()  # after the replacement has declared its outputs: the robot's keys never go dark
+                t = threading.Thread(target=self._close_old, args=(old,), name=f"close:{rid}", daemon=True)
+                with self._lock:
+                    self._closers = [c for c in self._closers if c.is_alive()] + [t]
                 t.start()
+        kind = "session_restarted" if old is not None else "session_started"
+        what = "restarted" if old is not None else "started"
+        if default:
+            log.warning("robot %s: streaming without a config; using the default config", rid)
         log.info(
-            "robot %s: session %s (%s, %d particles, seed %s)",
-            config.robot_id, "restarted" if old is not None else "started", new.config.estimator,
+            "robot %s: session %s (%s, %d particles, seed %s)", rid, what, new.config.estimator,
             new.config.particles, new.config.seed,
+        )
+        self.events.emit(
+            rid, kind, f"robot {rid}: session {what} ({new.config.estimator}, {new.config.particles} particles)",
+            default_config=default, particles=new.config.particles, seed=new.config.seed,
         )
         return new
 
+    def _build(self, config: RunConfig, default: bool) -> RobotSession:
+        """A complete new session, or ConfigRejected(config_error) with nothing left behind (no thread, no file)."""
+        rid = config.robot_id
+        before = set(recording_files(self.recordings_dir, rid)) if self._records else set()
+        try:
+            return RobotSession(
+                config,
+                options=self.options,
+                zenoh_session=self._zs,
+                recordings_dir=self.recordings_dir if self._records else None,
+                is_default_config=default,
+                received_digest=None if default else config_digest(config),
+                recorder_host=self._host,
+                **_session_extras(self.events, self.budget),
+            )
+        except Exception as exc:  # noqa: BLE001 - estimator, RNG or recorder: reported, never fatal
+            if self._records:
+                for p in set(recording_files(self.recordings_dir, rid)) - before:
+                    try:
+                        p.unlink()
+                    except OSError as e:
+                        log.warning("robot %s: could not delete the file of a session that failed: %s", rid, e)
+            raise ConfigRejected(
+                "config_error", f"robot {rid}: cannot start a session with this config: {type(exc).__name__}: {exc}"
+            ) from exc
+
+    def note_config_rejected(self, robot_id: str, reason: str, message: str) -> None:
+        """Note a rejected config on the robot's running session (if any) and publish a ``config_rejected`` event."""
+        s = self._sessions.get(robot_id)
+        if s is not None and hasattr(s, "note_config_error"):  # RobotSession.note_config_error (H-session)
+            s.note_config_error(reason, message)
+        self.events.emit(robot_id, "config_rejected", message, reason=reason, throttle_s=1.0)
+        self._rlog.warning(f"config_rejected:{reason}", "robot %s: config rejected (%s): %s", robot_id, reason, message)
+
+    # ------------------------------------------------------------------ lookups
     def get(self, robot_id: str) -> RobotSession | None:
         return self._sessions.get(robot_id)  # a dict read is atomic; writers hold the lock
 
+    def robot_ids(self) -> list[str]:
+        with self._lock:
+            return sorted(self._sessions)
+
+    def sessions(self) -> list[RobotSession]:
+        with self._lock:
+            return [self._sessions[k] for k in sorted(self._sessions)]
+
+    def reset(self, robot_id: str, pose: tuple[float, float, float] | None = None) -> None:
+        s = self.get(robot_id)
+        if s is None:
+            raise KeyError(robot_id)
+        s.reset(pose)
+
+    def recorder_health(self) -> RecorderHealth | None:
+        """The writer process's :class:`~service.recorder.RecorderHealth`; None when not recording."""
+        return None if self._host is None else self._host.health()
+
+    def _on_recorder_restart(self, moved: list[tuple[Path, Path]]) -> None:
+        """RecorderHost callback after it restarted its writer: one ``recorder_restarted`` event per live session."""
+        new_of = {str(old): new for old, new in moved}
+        for s in self.sessions():
+            old = s.recording_path
+            new = new_of.get(str(old)) if old is not None else None
+            self.events.emit(
+                s.robot_id, "recorder_restarted",
+                f"robot {s.robot_id}: the recording writer restarted; recording continues in a new file",
+                reason="writer_restarted",
+                old_file=None if old is None else Path(old).name, new_file=None if new is None else Path(new).name,
+            )
+
+    # ------------------------------------------------------------------ accounting
+    def accounting(self) -> dict[str, int]:
+        """Summed :meth:`RobotSession.accounting` of every session this manager ran: live, being
+        finished after a restart, and retired (their final counts). Keys as the sessions' own."""
+        with self._lock:  # a session moves from finishing to retired under this lock: never counted twice
+            out = Counter(self._retired)
+            for s in list(self._sessions.values()) + self._finishing:
+                out.update(s.accounting())
+        return dict(out)
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait until every session (live or finishing) has processed what it was given."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            sessions = list(self._sessions.values()) + list(self._finishing)
+        return all(s.wait_idle(max(0.0, deadline - time.monotonic())) for s in sessions)
+
+    # ------------------------------------------------------------------ recordings
     def set_keep_recordings(self, robot_id: str, keep: int) -> None:
         """Keep only the newest ``keep`` recordings of ``robot_id`` (0: all), overriding
         ``options.keep_recordings`` for this robot; applied whenever one of its sessions finishes."""
@@ -118,9 +272,16 @@ class SessionManager:
     def _close_old(self, old: RobotSession) -> None:
         try:
             old.close()
-        finally:
-            with self._lock:
-                self._finishing = [c for c in self._finishing if c is not old]
+        except Exception:  # noqa: BLE001 - a thread of its own: log, and still retire the session
+            log.exception("robot %s: closing the replaced session failed", old.robot_id)
+        try:
+            final = old.accounting()
+        except Exception:  # noqa: BLE001
+            log.exception("robot %s: accounting of the replaced session unavailable", old.robot_id)
+            final = {}
+        with self._lock:  # out of finishing and into retired at once (accounting() never counts it twice)
+            self._finishing = [c for c in self._finishing if c is not old]
+            self._retired.update(final)
         self.prune_recordings(old.robot_id)
 
     def prune_recordings(self, robot_id: str) -> list[Path]:
@@ -153,36 +314,6 @@ class SessionManager:
             log.info("robot %s: deleted %d old recording(s), keeping the newest %d", robot_id, len(removed), keep)
         return removed
 
-    def get_or_create(self, robot_id: str) -> RobotSession:
-        """The robot's session; a new one with the default config if it has none."""
-        s = self._sessions.get(robot_id)
-        if s is not None:
-            return s
-        with self._lock:
-            s = self._sessions.get(robot_id)
-            if s is not None:
-                return s
-            if self._closed:
-                raise RuntimeError("SessionManager is closed")
-            s = self._new_session(default_config_for(robot_id, self.default_config), True, None)
-            self._sessions[robot_id] = s
-        log.warning("robot %s: streaming without a config; using the default config", robot_id)
-        return s
-
-    def robot_ids(self) -> list[str]:
-        with self._lock:
-            return sorted(self._sessions)
-
-    def sessions(self) -> list[RobotSession]:
-        with self._lock:
-            return [self._sessions[k] for k in sorted(self._sessions)]
-
-    def reset(self, robot_id: str, pose: tuple[float, float, float] | None = None) -> None:
-        s = self.get(robot_id)
-        if s is None:
-            raise KeyError(robot_id)
-        s.reset(pose)
-
     def close(self, timeout: float = 10.0) -> None:
         """Close every session (each drains its queue and finishes its recording). Idempotent."""
         with self._lock:
@@ -204,3 +335,8 @@ class SessionManager:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _session_extras(events: EventPublisher, budget: ByteBudget) -> dict[str, Any]:
+    params = inspect.signature(RobotSession).parameters  # events= and budget= (H-session)
+    return {k: v for k, v in (("events", events), ("budget", budget)) if k in params}

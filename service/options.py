@@ -63,6 +63,10 @@ class SessionOptions:
     #: memory bound of the best particle's path history: the session keeps at most
     #: ``max_path_history_bytes // (32 * particles)`` epochs (and at most ``path_history_max``)
     max_path_history_bytes: int = 256 * 1024 * 1024
+    #: messages waiting for the ingest's admin thread (configs, messages of robots without a session);
+    #: beyond it, or beyond ``admin_queue_bytes`` of payloads, a message is dropped ``admin_queue_full``
+    admin_queue_size: int = 10_000
+    admin_queue_bytes: int = 64 * 1024 * 1024
     #: wall seconds between checkpoints of a finite estimator state (restored when the state goes non-finite)
     checkpoint_period_s: float = 1.0
 
@@ -71,7 +75,8 @@ class SessionOptions:
             raise ValueError("queue_size and reorder_max must be >= 1")
         for name in (
             "queue_bytes", "total_queue_bytes", "max_particles", "max_sessions", "max_starts_per_minute",
-            "max_payload_bytes", "max_map_payload_bytes", "max_path_history_bytes",
+            "max_payload_bytes", "max_map_payload_bytes", "max_path_history_bytes", "admin_queue_size",
+            "admin_queue_bytes",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected a positive limit, got {getattr(self, name)}")
