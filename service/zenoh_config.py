@@ -3,14 +3,18 @@
 Zenoh's own defaults (multicast scouting on, listening on every interface) are wrong for a
 service that should be reachable only from this machine, so :func:`make_config` always turns
 multicast and gossip scouting off and sets explicit ``listen``/``connect`` endpoints. A JSON5
-config file may be given first (``--zenoh-config``); ``key:json5`` overrides (``--cfg``) are
-applied last, so they win. :func:`exposure_warnings` names listen endpoints that are reachable
-beyond loopback while no Zenoh authentication is configured (the service logs them as warnings).
+config file may be given first (``--zenoh-config``), then the security part
+(:class:`~service.zenoh_security.ZenohSecurity`: user/password authentication, access control,
+TLS); ``key:json5`` overrides (``--cfg``) are applied last, so they win.
+
+The finished config is checked: listening beyond loopback while nothing authenticates the peers
+is refused with :class:`~service.zenoh_security.ZenohExposureError` unless ``insecure`` is given
+(then :func:`exposure_warnings` names the open endpoints, and the service logs them). A ``tls/``
+listen endpoint without a certificate is a ``ValueError`` naming the flags. See docs/security.md.
 """
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import logging
 import socket
@@ -19,12 +23,22 @@ from pathlib import Path
 
 import zenoh
 
+from .zenoh_security import (
+    ZenohExposureError,
+    ZenohSecurity,
+    check_exposure,
+    is_loopback_endpoint,
+    listen_endpoints,
+)
+
 __all__ = [
     "DEFAULT_ENDPOINT",
     "make_config",
     "parse_override",
     "exposure_warnings",
     "is_loopback_endpoint",
+    "ZenohExposureError",
+    "ZenohSecurity",
     "free_endpoint",
     "free_port",
 ]
@@ -54,12 +68,18 @@ def make_config(
     config_file: str | Path | None = None,
     overrides: Iterable[str] = (),
     mode: str = "peer",
+    security: ZenohSecurity | None = None,
+    insecure: bool = False,
 ) -> zenoh.Config:
-    """A zenoh config: ``mode``, scouting off, the given endpoints, then file-less overrides.
+    """A zenoh config: ``mode``, scouting off, the given endpoints, ``security``, then the overrides.
 
     ``listen``/``connect`` replace the endpoint lists (an empty ``listen`` means "listen
     nowhere"; the peer then only connects). With ``config_file`` the file is the base and the
     endpoints given here replace its endpoint lists only when non-empty.
+
+    Raises :class:`ZenohExposureError` (a ``ValueError``) when the result listens beyond loopback
+    with no authentication, unless ``insecure``; ``ValueError`` for a bad file, override, or a
+    ``tls/``/``quic/`` listen endpoint without a certificate and key.
     """
     listen = list(listen)
     connect = list(connect)
@@ -82,10 +102,30 @@ def make_config(
             _insert(cfg, "listen/endpoints", json.dumps(listen))
     if connect or config_file is None:
         _insert(cfg, "connect/endpoints", json.dumps(connect))
+    if security is not None:
+        for key, value in security.config_entries():
+            _insert(cfg, key, value)
     for item in overrides:
         key, value = parse_override(item)
         _insert(cfg, key, value)
+    _check_tls_endpoints(cfg)
+    check_exposure(cfg, insecure=insecure)  # with insecure: LiveService logs exposure_warnings(cfg)
     return cfg
+
+
+def _check_tls_endpoints(cfg: zenoh.Config) -> None:
+    tls_eps = [e for e in listen_endpoints(cfg) if e.partition("/")[0] in ("tls", "quic")]
+    if not tls_eps:
+        return
+    try:
+        tls = json.loads(cfg.get_json("transport/link/tls")) or {}
+    except Exception:  # noqa: BLE001
+        tls = {}
+    if not (tls.get("listen_certificate") and tls.get("listen_private_key")):
+        raise ValueError(
+            f"zenoh listens on {', '.join(tls_eps)}: a TLS endpoint needs a certificate and its key; "
+            "expected --zenoh-tls-cert FILE and --zenoh-tls-key FILE (PEM)"
+        )
 
 
 def _insert(cfg: zenoh.Config, key: str, value: str) -> None:
@@ -95,69 +135,13 @@ def _insert(cfg: zenoh.Config, key: str, value: str) -> None:
         raise ValueError(f"zenoh config {key}={value}: {exc}") from None
 
 
-def _endpoint_host(endpoint: str) -> str | None:
-    """Host part of ``proto/host:port[#...]``; None when it cannot be parsed."""
-    _proto, sep, rest = endpoint.partition("/")
-    if not sep:
-        return None
-    rest = rest.split("#", 1)[0].split("?", 1)[0]
-    if rest.startswith("["):
-        host, _, _ = rest[1:].partition("]")
-        return host
-    host, _, _ = rest.rpartition(":")
-    return host or rest
-
-
-def is_loopback_endpoint(endpoint: str) -> bool:
-    """True when ``endpoint`` binds only a loopback address (127.0.0.0/8, ::1, localhost)."""
-    host = _endpoint_host(endpoint)
-    if host is None:
-        return False
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def _auth_configured(cfg: zenoh.Config) -> bool:
-    try:
-        auth = json.loads(cfg.get_json("transport/auth"))
-    except Exception:  # noqa: BLE001
-        return False
-    usr = (auth or {}).get("usrpwd") or {}
-    pub = (auth or {}).get("pubkey") or {}
-    if usr.get("user") and (usr.get("password") or usr.get("dictionary_file")):
-        return True
-    if any(pub.get(k) for k in ("public_key_pem", "public_key_file", "known_keys_file")):
-        return True
-    try:
-        tls = json.loads(cfg.get_json("transport/link/tls"))
-        if (tls or {}).get("enable_mtls"):
-            return True
-    except Exception:  # noqa: BLE001
-        pass
-    return False
-
-
 def exposure_warnings(cfg: zenoh.Config) -> list[str]:
-    """Warnings for listen endpoints beyond loopback without Zenoh authentication configured."""
-    try:
-        eps = json.loads(cfg.get_json("listen/endpoints"))
-    except Exception:  # noqa: BLE001
-        return []
-    if isinstance(eps, dict):  # per-mode form {"router": [...], "peer": [...]}
-        mode = json.loads(cfg.get_json("mode") or '"peer"') or "peer"
-        eps = eps.get(mode, [])
-    exposed = [e for e in eps or [] if not is_loopback_endpoint(str(e))]
-    if not exposed or _auth_configured(cfg):
-        return []
-    return [
-        f"zenoh listens on {e}, beyond loopback, with no authentication configured "
-        "(set transport/auth/usrpwd or mTLS in the zenoh config, or listen on tcp/127.0.0.1)"
-        for e in exposed
-    ]
+    """Warnings for listen endpoints beyond loopback that no authentication protects (empty when none).
+
+    The same check as :func:`make_config`'s, reported instead of raised (for configs built with
+    ``insecure=True`` or elsewhere).
+    """
+    return check_exposure(cfg, insecure=True)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
