@@ -15,21 +15,17 @@ listen endpoint without a certificate is a ``ValueError`` naming the flags. See 
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import socket
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
-from .zenoh_security import (
-    ZenohExposureError,
-    ZenohSecurity,
-    check_exposure,
-    is_loopback_endpoint,
-    listen_endpoints,
-)
+from .zenoh_security import ZenohExposureError, ZenohSecurity
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -39,6 +35,9 @@ __all__ = [
     "is_loopback_endpoint",
     "ZenohExposureError",
     "ZenohSecurity",
+    "check_exposure",
+    "unprotected_endpoints",
+    "listen_endpoints",
     "free_endpoint",
     "free_port",
 ]
@@ -133,6 +132,97 @@ def _insert(cfg: zenoh.Config, key: str, value: str) -> None:
         cfg.insert_json5(key, value)
     except Exception as exc:  # noqa: BLE001 - ZError
         raise ValueError(f"zenoh config {key}={value}: {exc}") from None
+
+
+#: protocols whose links carry a TLS client certificate (mutual TLS authenticates them)
+_TLS_PROTOCOLS = ("tls", "quic")
+
+
+def _endpoint_host(endpoint: str) -> str | None:
+    """Host part of ``proto/host:port[#...]``; None when it cannot be parsed."""
+    _proto, sep, rest = endpoint.partition("/")
+    if not sep:
+        return None
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    if rest.startswith("["):
+        host, _, _ = rest[1:].partition("]")
+        return host
+    host, _, _ = rest.rpartition(":")
+    return host or rest
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint`` binds only a loopback address (127.0.0.0/8, ::1, localhost)."""
+    host = _endpoint_host(endpoint)
+    if host is None:
+        return False
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _get(cfg: Any, key: str) -> Any:
+    try:
+        return json.loads(cfg.get_json(key))
+    except Exception:  # noqa: BLE001 - zenoh raises ZError for a key it does not know
+        return None
+
+
+def listen_endpoints(cfg: Any) -> list[str]:
+    """The listen endpoints a zenoh config resolves to for its mode (per-mode form included)."""
+    eps = _get(cfg, "listen/endpoints")
+    if isinstance(eps, dict):  # per-mode form {"router": [...], "peer": [...]}
+        mode = _get(cfg, "mode") or "peer"
+        eps = eps.get(mode, [])
+    return [str(e) for e in eps or []]
+
+
+def _usrpwd_on(cfg: Any) -> bool:
+    usr = _get(cfg, "transport/auth/usrpwd") or {}
+    # a dictionary accepts its users; credentials alone make the handshake refuse every user
+    return bool(usr.get("dictionary_file")) or bool(usr.get("user") and usr.get("password"))
+
+
+def _mtls_on(cfg: Any) -> bool:
+    tls = _get(cfg, "transport/link/tls") or {}
+    return bool(tls.get("enable_mtls")) and bool(tls.get("root_ca_certificate"))
+
+
+def unprotected_endpoints(cfg: Any) -> list[str]:
+    """Listen endpoints beyond loopback that no authentication protects.
+
+    User/password authentication protects every link; mutual TLS protects ``tls/`` and ``quic/`` links
+    only (a ``tcp/`` endpoint beside them stays open).
+    """
+    exposed = [e for e in listen_endpoints(cfg) if not is_loopback_endpoint(e)]
+    if not exposed or _usrpwd_on(cfg):
+        return []
+    mtls = _mtls_on(cfg)
+    return [e for e in exposed if not (mtls and e.partition("/")[0] in _TLS_PROTOCOLS)]
+
+
+FIX_FLAGS = (
+    "--zenoh-auth FILE or --token (user/password authentication), --zenoh-tls-cert/--zenoh-tls-key/--zenoh-tls-ca "
+    "with a tls/ endpoint (mutual TLS), a loopback endpoint such as tcp/127.0.0.1:7447, "
+    "or --insecure-zenoh to accept an open Zenoh port"
+)
+
+
+def check_exposure(cfg: Any, *, insecure: bool = False) -> list[str]:
+    """Raise :class:`ZenohExposureError` for listen endpoints beyond loopback without authentication.
+
+    With ``insecure`` the same findings are returned (to be logged as warnings) instead of raised.
+    """
+    bad = unprotected_endpoints(cfg)
+    if not bad:
+        return []
+    messages = [f"zenoh listens on {e}, beyond loopback, with no authentication configured" for e in bad]
+    if insecure:
+        return [m + " (--insecure-zenoh: anyone who reaches it can start sessions and inject data)" for m in messages]
+    raise ZenohExposureError(f"{'; '.join(messages)}; expected one of: {FIX_FLAGS}")
 
 
 def exposure_warnings(cfg: zenoh.Config) -> list[str]:
