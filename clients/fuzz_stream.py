@@ -1,0 +1,180 @@
+"""Stream a valid robot's messages with hostile ones (``clients.hostile``) interleaved, over Zenoh.
+
+Shared by ``sofastslam fuzz`` and ``tests/test_fuzz_ingest.py``. One Zenoh session sends
+everything with ``CongestionControl.BLOCK`` (nothing is lost on the way), so the service's
+subscriber sees the messages in the order they were put; the valid robot's keys each get one
+declared publisher (a duplicate always arrives after its original). The valid robot's status
+(a callable: the state queryable, or the session itself in a test) gives flow control (at most
+``window`` messages pending in its session) and the stamp its session has processed, from which
+late messages are made (:attr:`clients.hostile.Context.late_stamp_ns`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from clients.hostile import CLASSES, Context, Draw, HostileClass, draw_hostile, reorder_valid
+
+__all__ = ["FuzzResult", "Sender", "stream_with_hostile"]
+
+log = logging.getLogger(__name__)
+
+StatusFn = Callable[[], Any]  # -> SessionStatus | None
+
+
+@dataclass
+class FuzzResult:
+    """What was put: totals, by class and by target (``valid``, ``own``, ``other``); ``refused``:
+    messages whose key Zenoh itself refused (not sent, not counted in ``sent``)."""
+
+    sent: int = 0
+    sent_valid: int = 0
+    sent_hostile: int = 0
+    refused: int = 0
+    by_class: Counter = field(default_factory=Counter)
+    by_target: Counter = field(default_factory=Counter)
+    refused_keys: set[str] = field(default_factory=set)
+    wall_s: float = 0.0
+
+
+class Sender:
+    """Puts with BLOCK congestion control; one declared publisher per key of the valid robot."""
+
+    def __init__(self, zs: Any, valid_robot: str) -> None:
+        import zenoh
+
+        self._zs = zs
+        self._zenoh = zenoh
+        self._own_prefix = f"sofastslam/robots/{valid_robot}/"
+        self._pubs: dict[str, Any] = {}
+
+    def put(self, key: str, payload: bytes) -> bool:
+        """Put one message; False when Zenoh refuses the key (e.g. an empty chunk or a '#')."""
+        z = self._zenoh
+        try:
+            if key.startswith(self._own_prefix) and "*" not in key:
+                pub = self._pubs.get(key)
+                if pub is None:
+                    pub = self._zs.declare_publisher(
+                        key, congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE
+                    )
+                    self._pubs[key] = pub
+                pub.put(payload)
+            else:
+                self._zs.put(key, payload, congestion_control=z.CongestionControl.BLOCK)
+        except z.ZError as exc:
+            log.debug("zenoh refused key %r: %s", key, exc)
+            return False
+        return True
+
+    def close(self) -> None:
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing
+                log.debug("undeclare failed", exc_info=True)
+        self._pubs.clear()
+
+
+def _wait_config(status: StatusFn, digest: str, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = status()
+        if st is not None and st.config_digest == digest:
+            return
+        time.sleep(0.02)
+    raise TimeoutError(f"the valid robot's session did not start with config digest {digest} within {timeout:.0f} s")
+
+
+def stream_with_hostile(
+    sender: Sender,
+    messages: Sequence[Any],
+    ctx: Context,
+    draw: Draw,
+    n_hostile: int,
+    status: StatusFn,
+    *,
+    classes: Sequence[HostileClass] = CLASSES,
+    window: int = 2000,
+    check_every: int = 50,
+    config_timeout: float = 300.0,
+    stall_timeout: float = 300.0,
+    on_hostile: Callable[[Any], None] | None = None,
+) -> FuzzResult:
+    """Put ``messages`` (a RunConfig of ``ctx.valid_robot`` first, then its data as schema
+    messages, sent reordered by :func:`clients.hostile.reorder_valid`) with ``n_hostile`` hostile
+    messages spread evenly between them; returns what was put.
+
+    The config is sent once and awaited (``status().config_digest``) before anything else, so
+    the valid session exists before the first hostile message aims at it.
+    """
+    from clients.publish import channel_of
+    from service.session import config_digest
+
+    res = FuzzResult()
+    t0 = time.perf_counter()
+    config, body = messages[0], reorder_valid(messages[1:], draw)
+    own = ctx.own_key
+
+    def put(key: str, payload: bytes, cls: str, target: str) -> None:
+        if sender.put(key, payload):
+            res.sent += 1
+            res.by_class[cls] += 1
+            res.by_target[target] += 1
+            if target != "valid":
+                res.sent_hostile += 1
+            else:
+                res.sent_valid += 1
+        else:
+            res.refused += 1
+            res.refused_keys.add(key)
+
+    put(own("config"), config.to_json(), "valid", "valid")
+    _wait_config(status, config_digest(config), config_timeout)
+    n = len(body)
+    debt = 0
+    last_progress = time.monotonic()
+    last_handled = -1
+    for i, msg in enumerate(body):
+        debt += (i + 1) * n_hostile // n - i * n_hostile // n
+        misses = 0
+        while debt > 0 and misses < 20:
+            batch = draw_hostile(draw, ctx, classes)
+            if not batch:
+                misses += 1
+                continue
+            for h in batch:
+                put(h.key, h.payload, h.cls, h.target)
+                if on_hostile is not None:
+                    on_hostile(h)
+            debt -= len(batch)
+        ch = channel_of(msg)
+        payload = msg.to_json()
+        put(own(ch), payload, "valid", "valid")
+        ctx.note_valid(ch, payload)
+        if i % check_every == 0 or i == n - 1:
+            while True:  # flow control; the processed stamp for late messages
+                st = status()
+                if st is not None:
+                    ctx.note_processed(st.last_processed_stamp_ns)
+                    handled = st.received - st.pending
+                    if handled > last_handled:
+                        last_handled, last_progress = handled, time.monotonic()
+                    if st.pending < window:
+                        break
+                if time.monotonic() - last_progress > stall_timeout:
+                    raise TimeoutError(f"the valid robot's session made no progress for {stall_timeout:.0f} s")
+                time.sleep(0.01)
+    while debt > 0:  # hostile messages still owed (a valid stream shorter than the count)
+        batch = draw_hostile(draw, ctx, [c for c in classes if c.name not in ("late", "duplicate")])
+        for h in batch:
+            put(h.key, h.payload, h.cls, h.target)
+        debt -= len(batch)
+    res.wall_s = time.perf_counter() - t0
+    return res
+

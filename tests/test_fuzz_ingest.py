@@ -1,0 +1,197 @@
+"""Thousands of hostile Zenoh messages beside a valid robot, over a real loopback Zenoh session.
+
+The generators are ``clients/hostile.py`` (hypothesis draws here, a seeded numpy Generator in
+``sofastslam fuzz``); ``clients/fuzz_stream.py`` interleaves them with the valid robot's stream.
+What must hold afterwards (issue 11): the service and its recorder's writer are alive, every
+session answers, the valid robot's estimate is bit-identical to an offline run of its messages,
+and every message put is accounted for by exactly one counter (``LiveService.accounting()``).
+
+Bounded: a fixed number of derandomized examples of a large batch each, no shrinking (each
+example drives a live service), every wait sized for a cold numba compile on a busy machine.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import pytest
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+from _live import assert_same_estimate, offline, scenario, stream
+from clients.fuzz_stream import Sender, stream_with_hostile
+from clients.hostile import CLASSES, OWN, Context, StrategyDraw, count_by_class, draw_hostile, hostile_messages
+from clients.publish import open_client_session
+from service.ingest import CHANNELS, LiveService
+from service.messages import MessageError, RunConfig, control_dim, parse
+from service.options import SessionOptions
+from service.zenoh_config import free_endpoint, make_config
+
+WAIT = 300.0  # a cold compile on a busy machine; never a race
+EXAMPLES = 5
+HOSTILE_PER_EXAMPLE = 700
+OPTIONS = SessionOptions(
+    map_period_s=0.05,
+    reorder_window_s=0.25,  # the valid stream's swapped pairs are always put back in order
+    max_payload_bytes=64 * 1024,  # the limits' code paths with cheaper oversize payloads
+    max_map_payload_bytes=256 * 1024,
+)
+OTHERS = ("h0", "h1", "h2", "h3")
+
+
+class Env:
+    def __init__(self, svc: LiveService, zs) -> None:
+        self.svc = svc
+        self.zs = zs
+        self.sent = 0
+        self.examples = itertools.count()
+        self.by_class: dict[str, int] = {}
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    ep = free_endpoint()
+    svc = LiveService(make_config(listen=[ep]), tmp_path_factory.mktemp("fuzz"), OPTIONS)
+    try:
+        with open_client_session([ep]) as zs:
+            yield Env(svc, zs)
+    finally:
+        svc.close()
+
+
+def _ctx(robot: str) -> Context:
+    return Context(valid_robot=robot, others=OTHERS, max_payload_bytes=OPTIONS.max_payload_bytes,
+                   max_map_payload_bytes=OPTIONS.max_map_payload_bytes)
+
+
+def _own_changes_nothing(h, ctx: Context, cfg: RunConfig) -> str:
+    """Why this own-target message cannot change the valid robot's estimate (raises if it could)."""
+    rid, _, channel = h.key[len("sofastslam/robots/"):].partition("/")
+    assert rid == ctx.valid_robot, h
+    limit = ctx.max_map_payload_bytes if channel == "truth/map" else ctx.max_payload_bytes
+    if len(h.payload) > limit:
+        return "too_large"
+    if channel not in CHANNELS:
+        return "unknown_channel"
+    model = CHANNELS[channel][1]
+    try:
+        msg = parse(model, h.payload)
+    except MessageError as exc:
+        return exc.reason
+    if channel == "config":
+        assert msg.robot_id != ctx.valid_robot or msg.particles > OPTIONS.max_particles, h
+        return "config_refused"
+    if channel == "control" and len(msg.u) != control_dim(cfg.motion_model.name):
+        return "shape"
+    sent = {s for s, _t, _p in ctx.sent[channel]} if channel in ctx.sent else set()
+    if msg.seq in sent:
+        return "duplicate"
+    assert ctx.processed_ns is not None and msg.stamp_ns < ctx.processed_ns, h
+    return "late"
+
+
+@settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_messages_aimed_at_the_valid_robot_change_nothing_by_construction(data):
+    """No Zenoh: every own-target message is invalid, oversize, on an unknown channel, a refused
+    config, a duplicate seq or a late stamp (the claim the live test relies on)."""
+    cfg, seq = scenario("valid", n_controls=80)
+    ctx = _ctx("valid")
+    for m in stream(cfg, seq)[1:60]:
+        if type(m).__name__ != "TrueMap":
+            ctx.note_valid({"Control": "control", "Observations": "observations", "GroundTruth": "truth"}[type(m).__name__],
+                           m.to_json())
+    ctx.note_processed(ctx.last_stamp_ns - 100_000_000)
+    own = [c for c in CLASSES if c.target == OWN]
+    batch = data.draw(hostile_messages(ctx, own, max_size=30))
+    assert all(h.target == OWN for h in batch)
+    for h in batch:
+        _own_changes_nothing(h, ctx, cfg)
+
+
+@settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    phases=[Phase.generate],  # no shrinking: each example drives the live service
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.data_too_large],
+)
+@given(data=st.data())
+def test_hostile_messages_beside_a_valid_robot(env, data):
+    k = next(env.examples)
+    rid = f"valid{k}"
+    cfg, seq = scenario(rid, seed=k, n_controls=240, particles=10)
+    msgs = stream(cfg, seq)
+    svc = env.svc
+    ctx = _ctx(rid)
+
+    def status():
+        s = svc.manager.get(rid)
+        return None if s is None else s.status()
+
+    checked: list[str] = []
+    sender = Sender(env.zs, rid)
+    try:
+        res = stream_with_hostile(
+            sender, msgs, ctx, StrategyDraw(data.draw), HOSTILE_PER_EXAMPLE, status,
+            on_hostile=lambda h: checked.append(_own_changes_nothing(h, ctx, cfg)) if h.target == OWN else None,
+        )
+    finally:
+        sender.close()
+    env.sent += res.sent
+    for name, n in res.by_class.items():
+        env.by_class[name] = env.by_class.get(name, 0) + n
+    assert res.sent_hostile >= HOSTILE_PER_EXAMPLE and res.sent_valid == len(msgs)
+    assert svc.wait_idle(WAIT), "the service did not become idle"
+
+    # every message put is in exactly one counter
+    acc = svc.accounting()
+    breakdown = {k2: v for k2, v in acc.items() if k2 != "handled"}
+    assert acc["handled"] == env.sent, (acc["handled"], env.sent, res.by_class)
+    assert sum(breakdown.values()) == acc["handled"], breakdown
+
+    # the valid robot: everything processed, nothing else, and exactly the offline estimate
+    s = svc.manager.get(rid)
+    st_ = s.status()
+    assert (st_.controls_processed, st_.observations_processed, st_.truth_received) == (
+        seq.n_controls, seq.n_epochs, seq.n_controls), st_
+    assert not st_.closed and st_.diverged == 0 and not st_.time_jump_back
+    assert_same_estimate(s.estimate(), offline(cfg, seq))
+
+    # the writer is alive and was never restarted; every session answers
+    health = svc.manager.recorder_health()
+    assert health is not None and health.alive and health.restarts == 0, health
+    for sess in svc.manager.sessions():
+        assert not sess.closed, sess.robot_id
+        sst = sess.status()
+        assert not sst.closed
+        sess.map()
+        sess.trajectory()
+        json.loads(sess.snapshot().to_json())
+
+
+def _filled_ctx(cfg: RunConfig, seq) -> Context:
+    ctx = _ctx(cfg.robot_id)
+    for m in stream(cfg, seq)[1:60]:
+        if type(m).__name__ == "Control":
+            ctx.note_valid("control", m.to_json())
+    ctx.note_processed(ctx.last_stamp_ns - 50_000_000)
+    return ctx
+
+
+def test_generators_cover_every_class_and_are_reproducible():
+    """The seeded numpy draw reaches every class of the one description, and replays exactly."""
+    import numpy as np
+
+    from clients.hostile import RngDraw
+
+    cfg, seq = scenario("valid", n_controls=80)
+    runs = []
+    for _ in range(2):
+        ctx, d = _filled_ctx(cfg, seq), RngDraw(np.random.default_rng(0))
+        runs.append([h for _ in range(4000) for h in draw_hostile(d, ctx)])
+    seen = count_by_class(runs[0])
+    assert set(seen) == {c.name for c in CLASSES}, {c.name for c in CLASSES} - set(seen)
+    assert [(h.key, h.payload) for h in runs[0]] == [(h.key, h.payload) for h in runs[1]]
