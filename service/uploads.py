@@ -5,12 +5,15 @@ once when ``Content-Length`` declares too much and aborting mid-stream when a ch
 body grows past the limit (:class:`UploadTooLarge` -> HTTP 413).
 
 :func:`check_log` decides whether a file is a log the scorer can read
-(:class:`UploadRejected` -> HTTP 422, with the reason): MCAP magic; a pass over the raw
-records that validates CRCs and caps each chunk's and the sum of all chunks' declared
-uncompressed sizes *before* anything is decompressed (the Python reader trusts those
-sizes by default); then :func:`service.mcaplog.read_log` with CRC validation and a record
-size cap, and conversion into the estimators' arrays (config present, controls fit the
-motion model). A truncated log (writer killed) is accepted and marked ``recovered``.
+(:class:`UploadRejected` -> HTTP 422, with the reason): one pass of the bounded, verifying
+reader :class:`service.mcap_guard.VerifiedMcap` (record sizes capped, chunks decompressed
+by a streaming decompressor that stops at the declared size, chunk, data section and
+summary CRCs checked, a corrupt chunk named by its byte offset), decoding every message
+of the known topics strictly as it goes (:class:`service.mcap_guard_log.LogTally`: counts,
+not the log, stay in memory), then the checks of ``sequence_from_log`` (a run config; every
+control fits its motion model) and at least one control. Only a clean truncation (writer
+killed: no footer, every complete record valid) is accepted with ``recovered``.
+``docs/uploads.md`` lists the limits and the reasons a log is refused.
 """
 
 from __future__ import annotations
@@ -19,18 +22,17 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.records import Chunk
-from mcap.stream_reader import StreamReader
 from starlette.requests import Request
 
-from .mcaplog import LogError, read_log, sequence_from_log
+from .mcap_guard import GuardLimits, VerifiedMcap
+from .mcap_guard_log import LogTally
+from .mcap_guard_records import MCAP_MAGIC
+from .mcaplog import LogError
 from .messages import MessageError
 
 __all__ = ["MCAP_MAGIC", "UploadTooLarge", "UploadRejected", "LogCheck", "receive_body", "check_log"]
 
 log = logging.getLogger(__name__)
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 class UploadTooLarge(Exception):
@@ -86,34 +88,6 @@ async def receive_body(request: Request, dest: Path, max_bytes: int) -> int:
     return n
 
 
-def _scan_chunks(path: Path, *, max_record_bytes: int, max_decompressed_bytes: int) -> None:
-    """Validate record CRCs and declared chunk sizes without decompressing anything."""
-    total = 0
-    with open(path, "rb") as f:
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=max_record_bytes)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Chunk):
-                    if rec.uncompressed_size > max_record_bytes:
-                        raise UploadRejected(
-                            f"a chunk declares {rec.uncompressed_size} uncompressed bytes; "
-                            f"expected at most {max_record_bytes}"
-                        )
-                    total += rec.uncompressed_size
-                    if total > max_decompressed_bytes:
-                        raise UploadRejected(
-                            f"the chunks declare more than {max_decompressed_bytes} uncompressed bytes in all; "
-                            f"expected at most that"
-                        )
-        except UploadRejected:
-            raise
-        except Exception as exc:  # noqa: BLE001 - mcap raises many types; a cut file is left to recovery
-            name = type(exc).__name__
-            if "crc" in str(exc).lower() or "CRC" in name:
-                raise UploadRejected(f"corrupt MCAP record ({name}: {exc}); expected valid CRCs") from None
-            log.debug("chunk scan of %s stopped early (%s); leaving it to recovery", path, name)
-
-
 def check_log(
     path: str | Path,
     *,
@@ -121,7 +95,11 @@ def check_log(
     max_decompressed_bytes: int = 2 * 1024**3,
     label: str = "upload",
 ) -> LogCheck:
-    """Check that ``path`` is a sofastslam MCAP log that can be scored; raises :class:`UploadRejected`."""
+    """Check that ``path`` is a sofastslam MCAP log that can be scored; raises :class:`UploadRejected`.
+
+    ``max_record_bytes`` caps every record and every chunk's uncompressed content,
+    ``max_decompressed_bytes`` all chunks' together. Messages name ``label``, never the path.
+    """
     p = Path(path)
     size = p.stat().st_size
     with open(p, "rb") as f:
@@ -129,26 +107,34 @@ def check_log(
     if head != MCAP_MAGIC:
         shown = head[:8].hex() if head else "an empty body"
         raise UploadRejected(f"{label}: expected an MCAP file starting with magic 894d434150300d0a, got {shown}")
-    _scan_chunks(p, max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes)
+    limits = GuardLimits(max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes)
+    vm = VerifiedMcap(p, limits)
+    tally = LogTally(label)
     try:
-        lg = read_log(p, validate_crcs=True, max_record_bytes=max_record_bytes, recover=True, strict=True)
-        seq = sequence_from_log(lg)
+        for channel, message in vm.messages():
+            tally.add(channel, message)
+        cfg = tally.config(vm.facts.metadata)
     except (LogError, MessageError) as exc:
-        raise UploadRejected(str(exc).replace(str(p), label)) from None
-    except Exception as exc:  # noqa: BLE001 - decompression and decoding errors of a hostile file
-        raise UploadRejected(f"{label}: unreadable MCAP content ({type(exc).__name__}: {exc})") from None
-    if len(seq.control_stamps_ns) == 0:
+        raise UploadRejected(_named(exc, p, label)) from None
+    if tally.controls == 0:
         raise UploadRejected(f"{label}: the log has no /control messages; expected at least one control to score")
-    assert lg.config is not None  # sequence_from_log checked it
+    if vm.facts.recovered:
+        log.info("%s accepted as a truncated log (cut at %s)", label, vm.facts.cut_at)
     return LogCheck(
         bytes=size,
-        robot_id=lg.config.robot_id,
-        estimator=lg.config.estimator,
-        particles=lg.config.particles,
-        seed=lg.config.seed,
-        controls=len(seq.control_stamps_ns),
-        observation_epochs=len(seq.epoch_stamps_ns),
-        truth=len(lg.truth),
-        has_true_map=lg.true_map is not None,
-        recovered=lg.recovered,
+        robot_id=cfg.robot_id,
+        estimator=cfg.estimator,
+        particles=cfg.particles,
+        seed=cfg.seed,
+        controls=tally.controls,
+        observation_epochs=tally.observation_epochs,
+        truth=tally.truth,
+        has_true_map=tally.has_true_map,
+        recovered=vm.facts.recovered,
     )
+
+
+def _named(exc: Exception, path: Path, label: str) -> str:
+    """The error text with ``label`` in place of any server path, prefixed with the label once."""
+    text = str(exc).replace(str(path), label).replace(path.name, label)
+    return text if text.startswith(label) else f"{label}: {text}"
