@@ -379,4 +379,8 @@ def client_security(
     ca = _existing_file(tls_ca, "--zenoh-tls-ca")
     if user is None and cert is None and ca is None:
         return None
-    return ZenohSecurity(user=user, password=password, tls_certificate=cert, tls_private_key=key, tls_root_ca=ca)
+    if cert is not None and ca is None:
+        raise ValueError("--zenoh-tls-cert: a client certificate (mutual TLS) needs --zenoh-tls-ca too")
+    # zenoh presents the connecting side's certificate only with enable_mtls on that side too
+    return ZenohSecurity(user=user, password=password, tls_certificate=cert, tls_private_key=key, tls_root_ca=ca,
+                         mtls=cert is not None)
