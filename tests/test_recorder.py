@@ -203,15 +203,15 @@ def test_kill_9_of_service_alone_lets_the_writer_finish_the_file(tmp_path):
 
 
 def test_fast_message_records_are_the_librarys_bytes():
-    """The writer process's message-record encoder (recorder._fast_message_write) matches mcap's own."""
+    """The writer process's message-record encoder (recorder_writer._fast_message_write) matches mcap's own."""
     from mcap.data_stream import RecordBuilder
     from mcap.records import Message
 
-    from service import recorder
+    from service import recorder_writer as recorder
 
     original = Message.write
     try:
-        assert recorder._install_fast_message_write()
+        assert recorder.install_fast_message_write()
     finally:
         installed, Message.write = Message.write, original
     assert installed is recorder._fast_message_write
