@@ -68,6 +68,7 @@ def test_every_bad_message_is_rejected_counted_and_changes_nothing(manager):
     key = "sofastslam/robots/bad/"
     msgs = stream(cfg, seq)
     assert ingest.handle(key + "config", msgs[0].to_json())
+    assert ingest.wait_idle(WAIT)  # configs are handled on the ingest's admin thread
     s = manager.get("bad")
     half = len(msgs) // 2
     chan = {"Control": "control", "Observations": "observations", "GroundTruth": "truth", "TrueMap": "truth/map"}
@@ -80,7 +81,7 @@ def test_every_bad_message_is_rejected_counted_and_changes_nothing(manager):
         ("control", b'{"stamp_ns": 1, "seq": '),  # malformed JSON
         ("control", b"\xff\xfe not utf8"),  # malformed (bytes)
         ("control", b'{"stamp_ns": 5, "u": [1.0, 0.0]}'),  # schema: missing seq
-        ("control", b'{"stamp_ns": -5, "seq": 99999, "u": [1.0, 0.0]}'),  # schema: negative stamp
+        ("control", b'{"stamp_ns": -5, "seq": 99999, "u": [1.0, 0.0]}'),  # out_of_range: negative stamp
         ("control", json.dumps({"stamp_ns": last + 1, "seq": 99998, "u": [1.0, 0.0], "extra": 1}).encode()),
         ("control", f'{{"stamp_ns": {last + 1}, "seq": 99997, "u": [NaN, 0.0]}}'.encode()),  # NaN
         ("observations", f'{{"stamp_ns": {last + 1}, "seq": 99996, "observations": [{{"range_m": Infinity, "bearing_rad": 0}}]}}'.encode()),
@@ -95,20 +96,24 @@ def test_every_bad_message_is_rejected_counted_and_changes_nothing(manager):
     for ch, payload in bad:
         ingest.handle(key + ch, payload)  # queued (late, duplicate: dropped by the worker) or rejected
     assert not ingest.handle("sofastslam/robots/bad robot!/control", sent_control[0].to_json())
-    assert not ingest.handle("sofastslam/robots/bad/config", RunConfig(robot_id="other").to_json())
+    ingest.handle("sofastslam/robots/bad/config", RunConfig(robot_id="other").to_json())  # rejected, not data
+    assert ingest.wait_idle(WAIT)
+    assert manager.get("bad") is s  # the running session is untouched
     for m in msgs[half:]:
         assert ingest.handle(key + chan[type(m).__name__], m.to_json())
     assert s.wait_idle(WAIT)
     st = s.status()
     assert st.rejected == {
-        "malformed_json": 2, "missing_field": 1, "schema": 1, "unknown_field": 1, "non_finite": 2,
-        "shape": 1, "unknown_channel": 1, "robot_id_mismatch": 1,
+        "malformed_json": 2, "missing_field": 1, "out_of_range": 1, "unknown_field": 1, "non_finite": 2,
+        "shape": 1, "unknown_channel": 1,
     }
+    assert st.config_errors == 1 and st.last_config_error.startswith("robot_id_mismatch: ")
+    assert st.received == len(msgs) - 1 + len(bad)  # data messages only: the configs are not counted
     assert st.late == {"control": 1, "observations": 1}
     assert st.dropped == {"duplicate": 2}
     assert st.controls_processed == seq.n_controls and st.observations_processed == seq.n_epochs
     assert not st.seq_gaps and not st.time_jump_back
-    assert ingest.stats()["invalid_robot_id"] == 1
+    assert ingest.stats()["rejected:invalid_robot_id"] == 1
     assert_same_estimate(s.estimate(), ref)
 
 
@@ -186,6 +191,7 @@ def test_dt_capped_and_observations_before_control(manager):
 def test_streaming_without_config_gets_default_config(manager):
     ingest = Ingest(None, manager)
     assert ingest.handle("sofastslam/robots/anon/control", Control(stamp_ns=25_000_000, seq=0, u=[3.0, 0.0]).to_json())
+    assert ingest.wait_idle(WAIT)  # a new robot's first message is handled on the admin thread
     s = manager.get("anon")
     assert s is not None and s.is_default_config
     assert s.config.robot_id == "anon" and s.config.estimator == "sofastslam" and s.config.seed is not None

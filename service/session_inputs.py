@@ -1,0 +1,216 @@
+"""A session's input side: the queue bounded in messages and in bytes, validation, and the producers' counters.
+
+One :class:`InputQueue` per :class:`~service.session.RobotSession`. Producers (the ingest
+threads, the REST side) call :meth:`InputQueue.submit`, :meth:`~InputQueue.submit_raw`,
+:meth:`~InputQueue.count_rejected` and :meth:`~InputQueue.note_config_error`; they never wait
+for the worker (only for :attr:`InputQueue.lock`, held for a few counter updates). The worker
+takes batches with :meth:`~InputQueue.pop_batch`, validates raw payloads with
+:meth:`~InputQueue.validate` and gives the bytes back with :meth:`~InputQueue.done`.
+
+Limits (docs/limits.md): ``queue_size`` messages (``dropped["queue_full"]``), ``queue_bytes``
+payload bytes per session (``queue_bytes``), and a :class:`~service.options.ByteBudget` shared by
+every session of a manager (``total_queue_bytes``). A queued payload's bytes are held until its
+batch has been processed. Value limits of the config (``RunConfig.limits``): a control component
+beyond ``max_abs_control`` or a range beyond ``max_range_m`` is rejected ``out_of_range``.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter, deque
+from typing import Any
+
+import numpy as np
+
+from .messages import RunConfig
+from .options import ByteBudget, RateLimitedLog, SessionOptions
+from .session_config import message_error
+
+__all__ = ["InputQueue", "INPUT_KINDS", "STOP", "NOMINAL_ITEM_BYTES"]
+
+INPUT_KINDS = ("control", "observations", "truth", "truth_map")
+_INPUT_KIND_SET = frozenset(INPUT_KINDS)
+#: queue item that ends the worker (never counted as received)
+STOP: Any = object()
+#: bytes counted for a queued message given parsed, without its JSON (submit() without raw)
+NOMINAL_ITEM_BYTES = 1024
+#: items the worker takes per batch (one lock hold)
+BATCH = 64
+
+
+class InputQueue:
+    """Bounded input queue and producer-side counters of one robot's session (see the module docstring)."""
+
+    def __init__(
+        self, config: RunConfig, options: SessionOptions, rlog: RateLimitedLog, budget: ByteBudget | None = None
+    ) -> None:
+        self.robot_id = config.robot_id
+        self.config = config
+        self.options = options
+        self._rlog = rlog
+        self._budget = budget
+        self._k = len(config.control_noise)
+        self._max_u = float(config.limits.max_abs_control)
+        self._max_range = float(config.limits.max_range_m)
+        # a deque (append/popleft are atomic) plus a wake-up event: cheaper than queue.Queue
+        self.queue: deque[Any] = deque()
+        self.wake = threading.Event()
+        self.sleeping = False
+        self.lock = threading.Lock()  # the counters below; never held while processing
+        self.received = 0  # data messages routed to the session (configs never)
+        self.rejected: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.inflight = 0  # items popped by the worker whose batch is not processed yet
+        self.bytes = 0  # payload bytes queued or in flight
+        self.closed = False
+        self.config_errors = 0
+        self.last_config_error: str | None = None
+
+    # -- producers
+    def submit(self, kind: str, msg: Any, raw: bytes | None = None) -> bool:
+        if kind not in _INPUT_KIND_SET:
+            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
+        item = self.prepare(kind, msg, raw)
+        if item is None:
+            with self.lock:
+                self.received += 1
+            return False
+        return self._enqueue(item, NOMINAL_ITEM_BYTES if raw is None else len(raw))
+
+    def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
+        if kind not in _INPUT_KIND_SET:
+            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
+        return self._enqueue((kind, None, payload, (model, channel or kind)), len(payload))
+
+    def _enqueue(self, item: tuple[str, Any, Any, Any], n: int) -> bool:
+        opts = self.options
+        with self.lock:
+            self.received += 1
+            if self.closed:
+                reason = "session_closed"
+            elif len(self.queue) >= opts.queue_size:
+                reason = "queue_full"
+            elif self.bytes + n > opts.queue_bytes:
+                reason = "queue_bytes"
+            elif self._budget is not None and not self._budget.try_acquire(n):
+                reason = "total_queue_bytes"
+            else:
+                self.queue.append(item)
+                self.bytes += n
+                reason = None
+            if reason is not None:
+                self.dropped[reason] += 1
+        if reason is not None:
+            if reason != "session_closed":
+                self._rlog.warning(
+                    f"{reason}:{self.robot_id}", "robot %s: input dropped (%s): %d messages, %d bytes queued",
+                    self.robot_id, reason, len(self.queue), self.bytes,
+                )
+            return False
+        if self.sleeping:
+            self.wake.set()
+        return True
+
+    def count_rejected(self, reason: str) -> None:
+        with self.lock:
+            self.received += 1
+            self.rejected[reason] += 1
+
+    def note_config_error(self, reason: str, text: str) -> None:
+        with self.lock:
+            self.config_errors += 1
+            self.last_config_error = f"{reason}: {text}"[:1000]
+
+    def close(self) -> bool:
+        """Refuse further input and queue the worker's end; False if already closed."""
+        with self.lock:
+            if self.closed:
+                return False
+            self.closed = True
+            self.queue.append(STOP)
+        self.wake.set()
+        return True
+
+    # -- validation (the worker for submit_raw items, the producer for submit)
+    def _reject(self, reason: str, text: str) -> None:
+        with self.lock:
+            self.rejected[reason] += 1
+        self._rlog.warning(f"reject:{reason}:{self.robot_id}", "robot %s: rejected (%s): %s", self.robot_id, reason, text)
+
+    def prepare(self, kind: str, msg: Any, raw: bytes | None) -> tuple[str, Any, Any, Any] | None:
+        """The queue item of a validated message: (kind, msg, raw, the estimator's input arrays);
+        None (counted as rejected) for a control that does not fit the motion model (``shape``)
+        or a value beyond the config's limits (``out_of_range``)."""
+        if kind == "control":
+            u = msg.u
+            if len(u) != self._k:
+                self._reject("shape", f"control seq {msg.seq} has {len(u)} values; expected {self._k} "
+                             f"for motion model {self.config.motion_model.name!r}")
+                return None
+            lim = self._max_u
+            for v in u:
+                if v > lim or v < -lim:
+                    self._reject("out_of_range", f"control seq {msg.seq}: |u| = {abs(v):g} beyond the limit "
+                                 f"max_abs_control = {lim:g} of the config")
+                    return None
+            return kind, msg, raw, np.array(u, dtype=np.float64)
+        if kind == "observations":
+            obs = msg.observations
+            rmax = self._max_range
+            for o in obs:
+                if o.range_m > rmax:
+                    self._reject("out_of_range", f"observations seq {msg.seq}: range {o.range_m:g} m beyond the "
+                                 f"limit max_range_m = {rmax:g} of the config")
+                    return None
+            return kind, msg, raw, (
+                np.array([(o.range_m, o.bearing_rad) for o in obs], dtype=np.float64).reshape(-1, 2),
+                np.array([-1 if o.landmark_id is None else o.landmark_id for o in obs], dtype=np.int64),
+            )
+        return kind, msg, raw, None
+
+    def validate(self, item: tuple[str, Any, Any, Any]) -> tuple[str, Any, Any, Any] | None:
+        """Worker side of :meth:`submit_raw`: parse the payload; None when it is rejected (counted)."""
+        kind, _none, payload, (model, channel) = item
+        try:
+            # The one validation of the message (no re-serialisation): what parse() does, minus
+            # two Python frames. A failure is re-run through parse() for its reason and text.
+            msg = model.__pydantic_validator__.validate_json(payload)
+        except Exception:  # noqa: BLE001 - ValidationError, or undecodable bytes
+            exc = message_error(model, payload)
+            self._reject(exc.reason, f"{channel}: {exc}")
+            return None
+        return self.prepare(kind, msg, payload)
+
+    # -- worker
+    def pop_batch(self) -> tuple[list[Any], int]:
+        """Up to 64 queued items and their bytes; they count as pending until :meth:`done`."""
+        batch: list[Any] = []
+        q = self.queue
+        popleft = q.popleft
+        nbytes = 0
+        with self.lock:
+            while q and len(batch) < BATCH:
+                it = popleft()
+                batch.append(it)
+                if it is not STOP:
+                    raw = it[2]
+                    nbytes += NOMINAL_ITEM_BYTES if raw is None else len(raw)
+            self.inflight = len(batch)
+        return batch, nbytes
+
+    def done(self, nbytes: int) -> None:
+        """The popped batch is processed: no longer pending; its bytes are free."""
+        with self.lock:
+            self.inflight = 0
+            self.bytes -= nbytes
+        if nbytes and self._budget is not None:
+            self._budget.release(nbytes)
+
+    def counts(self) -> tuple[int, dict[str, int], dict[str, int], int, int, int, str | None, bool]:
+        """(received, rejected, dropped, pending in the queue, bytes, config errors, last config error, closed)."""
+        with self.lock:
+            pending = len(self.queue) + self.inflight - (1 if self.closed and self.queue and self.queue[-1] is STOP else 0)
+            return (
+                self.received, dict(self.rejected), dict(self.dropped), max(0, pending), self.bytes,
+                self.config_errors, self.last_config_error, self.closed,
+            )

@@ -1,0 +1,428 @@
+"""The worker thread of a :class:`~service.session.RobotSession`: batches, estimation, outputs, restore.
+
+:class:`SessionWorker` is the part of ``RobotSession`` that runs on the session's own thread
+(the class is split in two modules by job: ``session.py`` holds construction, the producer
+and reader API and control; this module what the worker does). Per batch of up to 64 inputs
+(under the session lock): validate, :class:`~service.reorder.ReorderBuffer` accept and release,
+estimator predict/update, pose JSON, Zenoh put, recorder item; then the status counters are
+published (:class:`~service.session_view.Counters`). The map is built at every ``map_period_s``
+(put on Zenoh, recorded) and once the worker has been idle for ``min(map_period_s, 0.1 s)``
+(for readers only). Restore of a non-finite state: see :mod:`service.session`.
+
+No exception from the data ends the worker: an input whose handling raises is counted
+``dropped["internal_error"]``, an estimator exception ``dropped["estimator_error"]``, anything
+else is logged (rate-limited) and the loop goes on.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from array import array
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from .session_config import freeze_gc_once, gc_frozen, path_history_epochs
+from .session_inputs import STOP
+from .session_view import Counters, build_map, path_stamps
+from .tracking import tracking_state
+
+__all__ = ["SessionWorker"]
+
+log = logging.getLogger("service.session")
+
+_INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
+_GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator kind counts as warmed up
+_IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
+
+
+def _finite_estimate(est: Any) -> bool:
+    return all(
+        bool(np.all(np.isfinite(np.asarray(a, dtype=np.float64))))
+        for a in (est.pose, est.pose_cov, est.landmarks, est.landmark_covs, est.path)
+    ) and math.isfinite(float(est.n_eff))
+
+
+class SessionWorker:
+    """The worker side of :class:`~service.session.RobotSession` (see the module docstring)."""
+
+    robot_id: str
+    _lock: Any
+    _est: Any
+
+    def _init_worker_state(self) -> None:
+        opts = self.options
+        self._wdropped: Counter[str] = Counter()  # estimator_error, internal_error, diverged
+        self._controls = self._epochs = self._truth_maps = 0
+        self._dt_capped = self._obs_before_control = self._diverged = self._internal_errors = 0
+        self._update_index = 0
+        self._last_control_stamp: int | None = self.config.start_stamp_ns
+        self._controls_since_reset = 0
+        # stamp of each observation epoch since the reset, from index _update_stamps_start on
+        # (bounded like the estimator's path history)
+        self._update_stamps = array("q")
+        self._update_stamps_start = 0
+        self._stamps_cap = path_history_epochs(opts, self.config.particles)
+        self._last_cap_wall: float | None = None
+        self._last_processed_wall: float | None = None
+        self._nonfinite = False
+        self._state = "tracking"
+        self._cov_json = "null"
+        self._cov_stamp_json = "null"
+        self._fox_stamp = -(1 << 62)
+        self._fox_period_ns = int(opts.foxglove_pose_period_s * 1e9)
+        self._pose_head = f'{{"robot_id":"{self.robot_id}","stamp_ns":'
+        self._last_pose_stamp: int | None = None
+        self._est_cache: tuple[int, Any] | None = None
+        self._map_cache: tuple[int, Any, Any] | None = None
+        self._map_index = -1  # update index of the readers' map
+        self._pub_map_index = -1  # ... of the map last put on Zenoh and recorded
+        now = time.monotonic()
+        self._next_map = now + opts.map_period_s
+        self._idle_s = min(_IDLE_MAP_S, opts.map_period_s)
+        self._last_batch_wall = now
+        self._checkpoint: Any = None
+        self._ck_epochs = 0
+        self._next_checkpoint = now
+        self._restores = 0  # restores since the last finite map check
+        self._reset_pose: tuple[float, float, float] | None = None
+
+    # ------------------------------------------------------------------ loop
+    def _idle(self) -> bool:
+        inq = self._in
+        with inq.lock:
+            queued = bool(inq.queue) or inq.inflight > 0
+        c = self._view.counters
+        ui = self._update_index
+        return not (queued or self._commands or c.buffered) and c.update_index == ui and self._map_index == ui
+
+    def _run(self) -> None:
+        inq = self._in
+        q, ev = inq.queue, inq.wake
+        stop = False
+        while not stop:
+            try:
+                if not q and not self._commands:
+                    inq.sleeping = True
+                    ev.clear()
+                    if not q and not self._commands:  # re-check after clear: no lost wake-up
+                        ev.wait(self._next_timeout())
+                    inq.sleeping = False
+                batch, nbytes = inq.pop_batch()
+                try:
+                    if self._commands:
+                        self._run_commands()
+                    if self._closing.is_set():
+                        break
+                    if batch or self._order.heap:
+                        stop = self._process_batch(batch)
+                finally:
+                    inq.done(nbytes)
+                now = time.monotonic()
+                if batch:
+                    self._last_batch_wall = now
+                ui = self._update_index
+                if ui != self._pub_map_index and (now >= self._next_map or stop):
+                    with self._lock:
+                        self._refresh_map(publish=True)
+                        if self._view.counters.update_index != self._update_index:  # restored
+                            self._publish_counters()
+                    self._next_map = now + self.options.map_period_s
+                elif ui != self._map_index and not q and now - self._last_batch_wall >= self._idle_s:
+                    with self._lock:
+                        self._refresh_map(publish=False)
+                        if self._view.counters.update_index != self._update_index:
+                            self._publish_counters()
+            except Exception:  # noqa: BLE001 - never end the session: log, count, go on
+                self._internal_errors += 1
+                self._rlog.warning(f"worker:{self.robot_id}", "robot %s: session worker error (continuing)", self.robot_id)
+                log.debug("worker error", exc_info=True)
+                time.sleep(0.01)
+        while self._commands:  # release the waiters of commands that will never run
+            self._commands.pop(0)[2].set()
+
+    def _process_batch(self, batch: list[Any]) -> bool:
+        """Accept the batch, release what is due, publish the counters; True at the end of the stream."""
+        stop = False
+        inq, order, process = self._in, self._order, self._process
+        with self._lock:
+            accept, validate, now = self._accept, inq.validate, time.monotonic()
+            for item in batch:
+                if item is STOP:
+                    stop = True
+                    break
+                try:
+                    if item[1] is None:  # from submit_raw: validate here
+                        item = validate(item)
+                        if item is None:
+                            continue
+                    accept(item, now)
+                except Exception:  # noqa: BLE001 - a bug's victim is counted, the rest goes on
+                    self._wdropped["internal_error"] += 1
+                    self._rlog.warning(f"internal:{self.robot_id}", "robot %s: input handling failed", self.robot_id)
+                    log.debug("input handling failed", exc_info=True)
+            try:
+                if stop:
+                    order.release_all(process)
+                else:
+                    order.release_ready(process)
+            except Exception:  # noqa: BLE001 - the entry being released is lost: counted
+                self._wdropped["internal_error"] += 1
+                self._rlog.warning(f"internal:{self.robot_id}", "robot %s: release failed", self.robot_id)
+                log.debug("release failed", exc_info=True)
+            self._publish_counters()
+        return stop
+
+    def _publish_counters(self) -> None:
+        o = self._order
+        dropped = dict(o.dropped)
+        if self._wdropped:
+            dropped.update(self._wdropped)
+        self._view.counters = Counters(
+            self._update_index, self._controls, self._epochs, o.truth, self._truth_maps, self._dt_capped,
+            self._obs_before_control, self._diverged, len(o.heap), dropped, dict(o.late), dict(o.gaps),
+            dict(o.rejected), o.last_control_stamp_seen, o.last_obs_stamp_seen, o.last_truth_stamp,
+            o.last_processed_stamp, o.max_seq["control"], o.max_seq["observations"], o.jump_stamp,
+            self._nis.summary(), self._nonfinite, self._last_cap_wall, self._last_processed_wall,
+        )
+
+    def _next_timeout(self) -> float | None:
+        t = self._order.next_deadline()
+        ui = self._update_index
+        if ui != self._pub_map_index:
+            t = self._next_map if t is None else min(t, self._next_map)
+        if ui != self._map_index:
+            ti = self._last_batch_wall + self._idle_s
+            t = ti if t is None else min(t, ti)
+        return None if t is None else max(0.0, t - time.monotonic())
+
+    def _run_commands(self) -> None:
+        while self._commands:
+            name, arg, ev = self._commands.pop(0)
+            try:
+                if name == "reset":
+                    with self._lock:
+                        self._do_reset(arg)
+            except Exception:  # noqa: BLE001
+                log.exception("robot %s: command %s failed", self.robot_id, name)
+            finally:
+                ev.set()
+
+    def _do_reset(self, pose: tuple[float, float, float] | None) -> None:
+        self._order.clear(None)  # counts the buffered entries as dropped "reset"
+        self._nis.clear()
+        self._last_control_stamp = None
+        self._controls_since_reset = 0
+        self._update_stamps, self._update_stamps_start = array("q"), 0
+        self._last_cap_wall = self._last_processed_wall = None
+        self._est.reset(None if pose is None else np.asarray(pose, dtype=np.float64))
+        self._reset_pose, self._checkpoint, self._restores = pose, None, 0
+        self._update_index += 1
+        self._cov_json, self._cov_stamp_json, self._nonfinite = "null", "null", False
+        x, y, th = self._est.mean_pose().tolist()
+        stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
+        self._emit_pose(stamp, "reset", None, x, y, th)
+        self._refresh_map(publish=False)
+        self._publish_counters()
+        log.info("robot %s: reset to %s", self.robot_id, "initial pose" if pose is None else pose)
+
+    # ------------------------------------------------------------------ inputs (the hot path)
+    # _accept -> ReorderBuffer -> _process -> _emit_pose, for every input message.
+    def _accept(self, item: tuple[str, Any, bytes | None, Any], now: float) -> None:
+        kind, msg, raw, data = item
+        if kind == "truth_map":
+            self._truth_maps += 1
+            if self._recorder is not None:
+                self._recorder.write_input(msg, raw)
+            return
+        if self._order.accept(kind, msg, raw, data, now) and kind == "truth" and self._recorder is not None:
+            self._recorder.write_input(msg, raw)
+
+    def _process(self, kind: str, msg: Any, raw: bytes | None, data: Any) -> bool:
+        """Apply one control or observation epoch; True when it changed the estimate."""
+        stamp = msg.stamp_ns
+        est = self._est
+        try:
+            if kind == "control":
+                prev = self._last_control_stamp
+                dt = 0.0 if prev is None else (stamp - prev) * 1e-9
+                if dt > self.options.max_dt_s:
+                    self._dt_capped += 1
+                    self._last_cap_wall = time.monotonic()
+                    self._rlog.warning(
+                        f"dt_capped:{self.robot_id}", "robot %s: control seq %d dt %.3f s capped at %.3f s",
+                        self.robot_id, msg.seq, dt, self.options.max_dt_s,
+                    )
+                    dt = self.options.max_dt_s
+                est.predict(data, dt)
+            else:
+                z, ids = data
+                est.update(z, ids)
+                us = self._update_stamps
+                us.append(stamp)
+                cap = self._stamps_cap
+                if len(us) > 2 * cap:  # the estimator keeps at most the last `cap` epochs
+                    del us[:cap]
+                    self._update_stamps_start += cap
+            x, y, th = est.mean_pose().tolist()
+        except Exception as exc:  # noqa: BLE001 - a bad input must not kill the session
+            self._wdropped["estimator_error"] += 1
+            self._rlog.warning(
+                f"estimator:{self.robot_id}", "robot %s: estimator rejected %s seq %d: %s", self.robot_id, kind, msg.seq, exc
+            )
+            return False
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+            if self._recorder is not None:
+                self._recorder.write_input(msg, raw)
+            self._wdropped["diverged"] += 1
+            self._diverge(f"the mean pose after {kind} seq {msg.seq} (stamp {stamp} ns)")
+            return False
+        if kind == "control":
+            self._last_control_stamp = stamp
+            self._controls += 1
+            self._controls_since_reset += 1
+        else:
+            if self._controls_since_reset == 0:
+                self._obs_before_control += 1
+            self._epochs += 1
+            self._nis.track(est, len(data[1]))
+            if self._epochs == _GC_FREEZE_EPOCHS and not gc_frozen(self.config.estimator):
+                freeze_gc_once(self.config.estimator)
+        self._last_processed_wall = time.monotonic()
+        self._update_index += 1
+        try:
+            self._emit_pose(stamp, kind, msg.seq, x, y, th, msg, raw)
+        except Exception:  # noqa: BLE001 - outputs failing never undo an update
+            self._internal_errors += 1
+            self._rlog.warning(f"emit:{self.robot_id}", "robot %s: pose output failed", self.robot_id)
+            log.debug("pose output failed", exc_info=True)
+        return True
+
+    def _emit_pose(
+        self, stamp: int, trigger: str, seq: int | None, x: float, y: float, th: float, msg: Any = None,
+        raw: bytes | None = None,
+    ) -> None:
+        """Publish and record the pose after one update; ``msg`` (with ``raw``, its JSON as
+        received): the processed input, recorded first, in the same recorder item."""
+        rec = self._recorder
+        ui = self._update_index
+        view = self._view
+        if (ui & 7) == 0 or view.pose_json is None:
+            o = self._order
+            self._state = tracking_state(
+                self._nis.summary(), self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
+                jump_stamp=o.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
+                last_processed_wall=self._last_processed_wall,
+            )[0]
+        # Hand-built JSON of PoseEstimate (same fields and order as the model; the session's
+        # robot id matches ROBOT_ID_PATTERN); tests check it validates as PoseEstimate.
+        data = (
+            f'{self._pose_head}{stamp},"update_index":{ui},'
+            f'"trigger":"{trigger}","trigger_seq":{"null" if seq is None else seq},'
+            f'"x":{x!r},"y":{y!r},"theta":{th!r},"covariance":{self._cov_json},'
+            f'"covariance_stamp_ns":{self._cov_stamp_json},"state":"{self._state}",'
+            f'"controls_processed":{self._controls},"observations_processed":{self._epochs}}}'
+        ).encode()
+        view.pose_json = data
+        self._last_pose_stamp = stamp
+        view.append_mean(stamp, x, y, th)
+        if rec is not None:
+            fox = trigger != "control" or stamp - self._fox_stamp >= self._fox_period_ns
+            if fox:
+                self._fox_stamp = stamp
+            if msg is None:
+                rec.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
+            else:
+                rec.write_update(
+                    _INPUT_TOPICS[trigger], stamp, raw if raw is not None else msg.to_json(), data, x, y, th, fox
+                )
+        pub = self._pub_pose
+        if pub is not None:
+            try:
+                pub.put(data)
+            except Exception:  # noqa: BLE001 - zenoh session closing
+                self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
+
+    # ------------------------------------------------------------------ estimate, map, restore
+    def _fresh_estimate(self) -> Any:
+        cache = self._est_cache
+        if cache is not None and cache[0] == self._update_index:
+            return cache[1]
+        est = self._est.estimate()
+        self._est_cache = (self._update_index, est)
+        cov = np.asarray(est.pose_cov, dtype=np.float64).reshape(9)
+        if np.all(np.isfinite(cov)):
+            stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
+            self._cov_json = "[" + ",".join(repr(v) for v in cov.tolist()) + "]"
+            self._cov_stamp_json = str(stamp)
+        return est
+
+    def _refresh_map(self, publish: bool) -> None:
+        """Bring the readers' map and path up to date (checked finite; a checkpoint when due);
+        with ``publish`` also put the map on Zenoh and record it. Worker only, under the lock."""
+        ui = self._update_index
+        try:
+            cache = self._map_cache
+            if cache is None or cache[0] != ui:
+                est = self._fresh_estimate()
+                if not _finite_estimate(est):
+                    self._diverge("the estimate at map publication")
+                    return
+                self._restores = 0
+                stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
+                m = build_map(self.robot_id, est, stamp, ui)
+                self._view.publish_map(m, est, path_stamps(est, self._update_stamps, self._update_stamps_start))
+                cache = self._map_cache = (ui, m, est)
+                now = time.monotonic()
+                if now >= self._next_checkpoint and ui > 0:
+                    self._checkpoint = copy.deepcopy(self._est)
+                    self._ck_epochs = self._update_stamps_start + len(self._update_stamps)
+                    self._next_checkpoint = now + self.options.checkpoint_period_s
+            self._map_index = ui
+            if publish:
+                self._pub_map_index = ui
+                _, m, est = cache
+                if self._recorder is not None and not self._recorder.closed:
+                    self._recorder.write_map(m, np.asarray(est.path, dtype=np.float64))
+                pub = self._pub_map
+                if pub is not None:
+                    try:
+                        pub.put(m.to_json())
+                    except Exception:  # noqa: BLE001
+                        self._rlog.warning(f"publish:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
+        except Exception:  # noqa: BLE001 - readers keep the previous map; not retried before the next update
+            self._internal_errors += 1
+            self._map_index = self._pub_map_index = ui
+            self._rlog.warning(f"map:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
+            log.debug("map publication failed", exc_info=True)
+
+    def _diverge(self, where: str) -> None:
+        """The state went non-finite: restore the checkpoint (or the initial/reset pose), count, tell."""
+        self._diverged += 1
+        if self._checkpoint is not None and self._restores < 2:
+            self._est = copy.deepcopy(self._checkpoint)
+            source = "checkpoint"
+            keep = self._ck_epochs - self._update_stamps_start
+            if keep >= 0:
+                del self._update_stamps[keep:]
+            else:
+                self._update_stamps, self._update_stamps_start = array("q"), self._ck_epochs
+        else:  # no checkpoint yet, or restoring it did not help: the initial (or reset) pose
+            self._checkpoint = None
+            pose = self._reset_pose
+            self._est.reset(None if pose is None else np.asarray(pose, dtype=np.float64))
+            self._update_stamps, self._update_stamps_start = array("q"), 0
+            source = "initial pose" if pose is None else "reset pose"
+        self._restores += 1
+        self._update_index += 1
+        self._est_cache = self._map_cache = None
+        text = f"robot {self.robot_id}: {where} is not finite; restored the {source}"
+        log.warning("%s (diverged %d times)", text, self._diverged)
+        if self._events is not None:
+            self._events.emit(
+                self.robot_id, "diverged", text, reason="non_finite", restored_from=source, diverged=self._diverged
+            )
