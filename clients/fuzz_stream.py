@@ -40,6 +40,7 @@ class FuzzResult:
     by_target: Counter = field(default_factory=Counter)
     refused_keys: set[str] = field(default_factory=set)
     wall_s: float = 0.0
+    stalled: bool = False
 
 
 class Sender:
@@ -91,6 +92,37 @@ def _wait_config(status: StatusFn, digest: str, timeout: float) -> None:
     raise TimeoutError(f"the valid robot's session did not start with config digest {digest} within {timeout:.0f} s")
 
 
+def _processed_valid(st: Any) -> int:
+    """Messages of the valid stream the session has taken (it drops none of them)."""
+    return (st.controls_processed + st.observations_processed + st.truth_received
+            + getattr(st, "truth_maps_received", 0))
+
+
+def _throttle(status: StatusFn, ctx: Context, res: FuzzResult, window: int, stall_timeout: float) -> None:
+    """Wait while ``window`` or more of the valid robot's messages are in flight (put and not yet
+    taken by its session: on the way, on the ingest's admin queue or in the session's queue); note
+    the processed stamp for late messages. A session that makes no progress for ``stall_timeout``
+    (it lost valid messages) ends the throttling for the rest of the run (``res.stalled``)."""
+    if res.stalled:
+        return
+    last, since = -1, time.monotonic()
+    while True:
+        st = status()
+        if st is not None:
+            ctx.note_processed(st.last_processed_stamp_ns)
+            done = _processed_valid(st)
+            if res.sent_valid - 1 - done < window:  # the config is not a data message
+                return
+            if done > last:
+                last, since = done, time.monotonic()
+        if time.monotonic() - since > stall_timeout:
+            log.warning("the valid robot's session took nothing for %.0f s (%d of %d valid messages taken); "
+                        "no more flow control", stall_timeout, max(last, 0), res.sent_valid - 1)
+            res.stalled = True
+            return
+        time.sleep(0.005)
+
+
 def stream_with_hostile(
     sender: Sender,
     messages: Sequence[Any],
@@ -100,10 +132,10 @@ def stream_with_hostile(
     status: StatusFn,
     *,
     classes: Sequence[HostileClass] = CLASSES,
-    window: int = 2000,
-    check_every: int = 50,
+    window: int = 40,
+    check_every: int = 20,
     config_timeout: float = 300.0,
-    stall_timeout: float = 300.0,
+    stall_timeout: float = 120.0,
     on_hostile: Callable[[Any], None] | None = None,
 ) -> FuzzResult:
     """Put ``messages`` (a RunConfig of ``ctx.valid_robot`` first, then its data as schema
@@ -111,7 +143,9 @@ def stream_with_hostile(
     messages spread evenly between them; returns what was put.
 
     The config is sent once and awaited (``status().config_digest``) before anything else, so
-    the valid session exists before the first hostile message aims at it.
+    the valid session exists before the first hostile message aims at it. The small default
+    ``window`` keeps the stream within about half a second of stamps of what the session has
+    processed, so late messages can be made most of the time; hostile messages are not throttled.
     """
     from clients.publish import channel_of
     from service.session import config_digest
@@ -138,8 +172,6 @@ def stream_with_hostile(
     _wait_config(status, config_digest(config), config_timeout)
     n = len(body)
     debt = 0
-    last_progress = time.monotonic()
-    last_handled = -1
     for i, msg in enumerate(body):
         debt += (i + 1) * n_hostile // n - i * n_hostile // n
         misses = 0
@@ -158,18 +190,7 @@ def stream_with_hostile(
         put(own(ch), payload, "valid", "valid")
         ctx.note_valid(ch, payload)
         if i % check_every == 0 or i == n - 1:
-            while True:  # flow control; the processed stamp for late messages
-                st = status()
-                if st is not None:
-                    ctx.note_processed(st.last_processed_stamp_ns)
-                    handled = st.received - st.pending
-                    if handled > last_handled:
-                        last_handled, last_progress = handled, time.monotonic()
-                    if st.pending < window:
-                        break
-                if time.monotonic() - last_progress > stall_timeout:
-                    raise TimeoutError(f"the valid robot's session made no progress for {stall_timeout:.0f} s")
-                time.sleep(0.01)
+            _throttle(status, ctx, res, window, stall_timeout)
     while debt > 0:  # hostile messages still owed (a valid stream shorter than the count)
         batch = draw_hostile(draw, ctx, [c for c in classes if c.name not in ("late", "duplicate")])
         for h in batch:

@@ -114,6 +114,10 @@ class Draw(Protocol):
 
     def blob(self, n: int) -> bytes: ...
 
+    def grouped(self, fn: Callable[["Draw"], T]) -> T:
+        """``fn(draw)`` as one unit (hypothesis: one ``draw`` call, one line in a failure report)."""
+        ...
+
 
 def pick(draw: Draw, options: Sequence[T]) -> T:
     """One of ``options``."""
@@ -134,6 +138,9 @@ class RngDraw:
     def blob(self, n: int) -> bytes:
         return bytes(self.rng.bytes(n))
 
+    def grouped(self, fn: Callable[[Draw], T]) -> T:
+        return fn(self)
+
 
 class StrategyDraw:
     """Draws through hypothesis (``draw`` of ``st.composite`` or ``st.data().draw``); hypothesis is
@@ -151,6 +158,9 @@ class StrategyDraw:
     def blob(self, n: int) -> bytes:
         return bytes(self._draw(self._st.binary(min_size=n, max_size=n)))
 
+    def grouped(self, fn: Callable[[Draw], T]) -> T:
+        return self._draw(self._st.composite(lambda draw: fn(StrategyDraw(draw)))())
+
 
 @dataclass(frozen=True)
 class Hostile:
@@ -160,6 +170,10 @@ class Hostile:
     key: str
     payload: bytes
     target: str
+
+    def __repr__(self) -> str:  # payloads can be megabytes: a failure report shows their start
+        head = self.payload[:96] + (b"..." if len(self.payload) > 96 else b"")
+        return f"Hostile({self.cls}, {self.target}, {self.key!r}, {len(self.payload)} B: {head!r})"
 
 
 @dataclass
@@ -560,6 +574,10 @@ def class_names(target: str | None = None) -> list[str]:
 
 def draw_hostile(draw: Draw, ctx: Context, classes: Sequence[HostileClass] = CLASSES) -> list[Hostile]:
     """One draw: a class by weight, then its messages (a class with nothing to aim at yields [])."""
+    return draw.grouped(lambda d: _draw_one(d, ctx, classes))
+
+
+def _draw_one(draw: Draw, ctx: Context, classes: Sequence[HostileClass]) -> list[Hostile]:
     total = sum(c.weight for c in classes)
     r = draw.integer(0, total - 1)
     for c in classes:
