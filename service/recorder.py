@@ -262,6 +262,8 @@ class Recorder:
                 self._acked_offset = None
             self._sent = 0
             if old is not None:
+                if acked is None and old in self._paths:  # nothing of it flushed: the host removes it
+                    self._paths.remove(old)
                 self._path = new
                 self._paths.append(new)
             self._gen, self._opened = g, True

@@ -101,6 +101,7 @@ class _Writer:
     send_lock: threading.Lock = field(default_factory=threading.Lock)
     last_seen: float = 0.0
     dead: bool = False
+    restarted: bool = False  # started by a restart (not the host's first writer)
     why: str = ""
     kill_reason: str = ""
 
@@ -241,7 +242,7 @@ class WriterHost:
             self._up.clear()
             self._skipped_base += self._skipped_cur
             self._skipped_cur = 0
-            if time.monotonic() - g.started < self._stable_s():
+            if g.restarted and time.monotonic() - g.started < self._stable_s():  # the restart did not hold
                 self._failures += 1
             else:
                 self._failures = 0
@@ -344,6 +345,7 @@ class WriterHost:
                 self._schedule_after_failure()
             log.error("recorder: restart failed: %s", exc)
             return
+        g.restarted = True
         with self._lock:
             if self._closing:
                 self._call(g, ("exit",), 5.0)
