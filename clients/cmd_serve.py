@@ -7,6 +7,13 @@ with a new seed each time, so ``/v1/robots/sim/pose`` shows live estimates withi
 Each round restarts the demo session and so starts a recording; only the newest
 ``--demo-keep`` (3) of them are kept. ``--keep-recordings N`` bounds every robot's recordings
 the same way (default: keep all).
+
+Resource limits (``--max-particles``, ``--max-sessions``, ``--queue-mb``, ...; docs/limits.md) and
+Zenoh security (``--zenoh-auth``, ``--zenoh-publishers``, ``--zenoh-tls-*``, ``--insecure-zenoh``;
+docs/security.md) are flags too, each with its ``SOFASTSLAM_*`` variable. ``--token`` also turns
+on Zenoh user/password authentication (user ``sofastslam``, password = the token) unless
+``--zenoh-auth`` names the users, and listening on Zenoh beyond loopback without authentication
+is refused unless ``--insecure-zenoh``.
 """
 
 from __future__ import annotations
@@ -19,8 +26,17 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from clients.serve_flags import (
+    add_limit_arguments,
+    add_security_arguments,
+    demo_security,
+    session_options_from_args,
+    zenoh_security_from_args,
+)
+
 if TYPE_CHECKING:  # the service stack is imported when `serve` runs, not for every CLI command
     from service.api import ServiceConfig, Services
+    from service.zenoh_security import ZenohSecurity
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-recordings", type=int, default=int(_env("SOFASTSLAM_KEEP_RECORDINGS", "0")),
                    help="recordings kept per robot, newest first, the live one included; older ones are deleted "
                         "when a session restarts ($SOFASTSLAM_KEEP_RECORDINGS, default %(default)s: keep all)")
+    add_limit_arguments(p)
+    add_security_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
                    choices=["debug", "info", "warning", "error"], help="($SOFASTSLAM_LOG_LEVEL, default %(default)s)")
     p.set_defaults(func=run)
@@ -102,8 +120,15 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.keep_recordings < 0 or args.demo_keep < 0:
         raise ValueError(f"--keep-recordings and --demo-keep: expected counts >= 0 (0 keeps all), got "
                          f"{args.keep_recordings} and {args.demo_keep}")
-    from service.options import SessionOptions
+    options = session_options_from_args(args, keep_recordings=args.keep_recordings)
+    security, insecure = zenoh_security_from_args(args)
+    if args.demo:
+        demo_security(security)  # the demo robot needs the service's own credentials
+    from service.zenoh_config import make_config
 
+    # the whole zenoh config is checked now (exposure, TLS files, overrides): a one-line error, not a failed start
+    make_config(listen=listen, connect=connect, config_file=args.zenoh_config, overrides=cfg,
+                security=security, insecure=insecure)
     return ServiceConfig(
         data_dir=args.data_dir,
         http_host=host,
@@ -115,8 +140,22 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         zenoh_connect=tuple(connect),
         zenoh_config_file=args.zenoh_config,
         zenoh_overrides=tuple(cfg),
-        session_options=SessionOptions(keep_recordings=args.keep_recordings),
+        session_options=options,
+        **_security_fields(ServiceConfig, security, insecure),
     )
+
+
+def _security_fields(cls: type, security: ZenohSecurity | None, insecure: bool) -> dict[str, Any]:
+    # TRANSITIONAL until ServiceConfig gains zenoh_security/insecure_zenoh (H-api, issue 11): then pass them always
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(cls)}
+    if "zenoh_security" in names:
+        return {"zenoh_security": security, "insecure_zenoh": insecure}
+    if security is not None or insecure:
+        log.warning("this ServiceConfig has no zenoh_security field yet: the Zenoh security flags are checked "
+                    "but not applied")
+    return {}
 
 
 def demo_connect_endpoint(listen: tuple[str, ...]) -> str:
@@ -131,7 +170,7 @@ def demo_connect_endpoint(listen: tuple[str, ...]) -> str:
     raise ValueError(f"--demo needs a zenoh listen endpoint with a fixed port to connect to; got {list(listen)}")
 
 
-def _demo_process(endpoint: str, robot_id: str, rate: float, stop: Any) -> None:
+def _demo_process(endpoint: str, robot_id: str, rate: float, stop: Any, security: ZenohSecurity | None = None) -> None:
     """Entry point of the demo process: simulated rounds of the paper's world, new seed each round."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s demo: %(message)s")
     from clients.publish import open_client_session, publish_messages
@@ -145,7 +184,7 @@ def _demo_process(endpoint: str, robot_id: str, rate: float, stop: Any) -> None:
                 return
             yield msg
 
-    with open_client_session([endpoint]) as zs:
+    with open_client_session([endpoint], security=security) as zs:
         seed = 0
         while not stop.is_set():
             log.info("robot %r: round with seed %d at %.3g x real time", robot_id, seed, rate)
@@ -174,8 +213,10 @@ class DemoRobot:
         ctx = multiprocessing.get_context("spawn")
         self._stop = ctx.Event()
         endpoint = demo_connect_endpoint(services.config.zenoh_listen)
+        security = demo_security(services.config.zenoh_security)
         self._proc = ctx.Process(
-            target=_demo_process, args=(endpoint, robot_id, rate, self._stop), name="sofastslam-demo", daemon=True
+            target=_demo_process, args=(endpoint, robot_id, rate, self._stop, security), name="sofastslam-demo",
+            daemon=True,
         )
         log.info("demo: robot %r connects to %s, %.3g x real time", robot_id, endpoint, rate)
 

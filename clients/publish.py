@@ -13,8 +13,11 @@ stream on ``sofastslam/robots/<id>/<channel>`` with ``CongestionControl.BLOCK``:
   ``session.close()`` does not flush zenoh's queues, so closing right after the last put
   would lose messages.
 
-Also the shared CLI flags (``--rate``, ``--robot``, ``--zenoh-connect``) for ``replay`` and
-``simulate --publish``.
+Also the shared CLI flags (``--rate``, ``--robot``, ``--zenoh-connect``, and the Zenoh credentials
+``--zenoh-user``/``--zenoh-password``, ``--zenoh-tls-ca``/``--zenoh-tls-cert``/``--zenoh-tls-key``) for
+``replay`` and ``simulate --publish``; :func:`security_from_args` turns them into the
+:class:`~service.zenoh_security.ZenohSecurity` that :func:`open_client_session` takes
+(docs/security.md).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Iterable
 from contextlib import contextmanager
@@ -40,6 +44,7 @@ from service.messages import (
 )
 from service.session import KEY_PREFIX, config_digest
 from service.zenoh_config import DEFAULT_ENDPOINT, make_config
+from service.zenoh_security import ZenohSecurity, client_security
 
 __all__ = [
     "PublishResult",
@@ -48,6 +53,8 @@ __all__ = [
     "query_status",
     "open_client_session",
     "add_publish_arguments",
+    "add_zenoh_client_arguments",
+    "security_from_args",
     "parse_rate",
     "channel_of",
     "Encoded",
@@ -128,15 +135,45 @@ def add_publish_arguments(p: argparse.ArgumentParser, *, robot: bool = True) -> 
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:JSON5", help="zenoh config override")
     p.add_argument("--wait-timeout", type=float, default=60.0,
                    help="seconds to wait for the service to handle the last message (default %(default)s)")
+    add_zenoh_client_arguments(p)
+
+
+def add_zenoh_client_arguments(p: argparse.ArgumentParser) -> None:
+    """``--zenoh-user``/``--zenoh-password`` and the TLS files of a client (docs/security.md)."""
+    p.add_argument("--zenoh-user", default=os.environ.get("SOFASTSLAM_ZENOH_USER"),
+                   help="zenoh user name sent to the service ($SOFASTSLAM_ZENOH_USER; default sofastslam "
+                        "when a password is given)")
+    p.add_argument("--zenoh-password", default=os.environ.get("SOFASTSLAM_ZENOH_PASSWORD"),
+                   help="zenoh password ($SOFASTSLAM_ZENOH_PASSWORD; prefer the variable): the service's "
+                        "--token for user sofastslam, or the user's line of its --zenoh-auth file")
+    p.add_argument("--zenoh-tls-ca", default=os.environ.get("SOFASTSLAM_ZENOH_TLS_CA"), metavar="PEM",
+                   help="CA certificate that signed the service's certificate, for tls/ endpoints ($SOFASTSLAM_ZENOH_TLS_CA)")
+    p.add_argument("--zenoh-tls-cert", default=os.environ.get("SOFASTSLAM_ZENOH_TLS_CERT"), metavar="PEM",
+                   help="client certificate for mutual TLS ($SOFASTSLAM_ZENOH_TLS_CERT; with --zenoh-tls-key)")
+    p.add_argument("--zenoh-tls-key", default=os.environ.get("SOFASTSLAM_ZENOH_TLS_KEY"), metavar="PEM",
+                   help="the client certificate's private key ($SOFASTSLAM_ZENOH_TLS_KEY)")
+
+
+def security_from_args(args: argparse.Namespace) -> ZenohSecurity | None:
+    """The client's :class:`ZenohSecurity` from :func:`add_zenoh_client_arguments`' flags (None: none)."""
+    return client_security(
+        user=getattr(args, "zenoh_user", None) or None,
+        password=getattr(args, "zenoh_password", None) or None,
+        tls_ca=getattr(args, "zenoh_tls_ca", None) or None,
+        tls_cert=getattr(args, "zenoh_tls_cert", None) or None,
+        tls_key=getattr(args, "zenoh_tls_key", None) or None,
+    )
 
 
 @contextmanager
 def open_client_session(connect: Iterable[str] | None = None, *, config_file: str | None = None,
-                        overrides: Iterable[str] = ()) -> Iterator[Any]:
-    """A zenoh peer session that connects (listens nowhere, no scouting); closed on exit."""
+                        overrides: Iterable[str] = (), security: ZenohSecurity | None = None) -> Iterator[Any]:
+    """A zenoh peer session that connects (listens nowhere, no scouting), with ``security``'s
+    credentials and TLS files; closed on exit."""
     import zenoh
 
-    cfg = make_config(connect=list(connect or [DEFAULT_ENDPOINT]), config_file=config_file, overrides=overrides)
+    cfg = make_config(connect=list(connect or [DEFAULT_ENDPOINT]), config_file=config_file, overrides=overrides,
+                      security=security)
     s = zenoh.open(cfg)
     try:
         yield s
