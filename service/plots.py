@@ -1,12 +1,13 @@
 """PNG plots of a score: trajectories with the maps and 2-sigma ellipses, and errors over time.
 
 Uses matplotlib's object API with the Agg canvas (no global backend, no display needed).
+The score's types come from ``service/score_types.py``, which ``service/scoring.py`` also
+imports: the two modules do not import each other.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -16,8 +17,7 @@ from numpy.typing import NDArray
 
 from reference import metrics as M
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .scoring import ScoreRun
+from .score_types import ScoreRun, truth_at
 
 __all__ = ["write_plots", "ellipse_params"]
 
@@ -37,7 +37,7 @@ def _ellipses(ax, xy: NDArray[np.float64], covs: NDArray[np.float64], color: str
             ax.add_patch(Ellipse(tuple(m), w, h, angle=a, fill=False, edgecolor=color, linewidth=0.8))
 
 
-def write_plots(sr: "ScoreRun", out_dir: str | Path, title: str = "") -> list[Path]:
+def write_plots(sr: ScoreRun, out_dir: str | Path, title: str = "") -> list[Path]:
     """Write ``trajectories.png`` and ``errors.png`` into ``out_dir`` (created); return their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -71,8 +71,6 @@ def write_plots(sr: "ScoreRun", out_dir: str | Path, title: str = "") -> list[Pa
     written.append(p)
 
     if seq.truth_poses is not None and seq.truth_stamps_ns is not None:
-        from .scoring import truth_at
-
         t0 = seq.start_stamp_ns
         ts = (seq.control_stamps_ns - t0) * 1e-9
         truth = truth_at(seq, seq.control_stamps_ns)

@@ -3,7 +3,8 @@
 :func:`score_sequence` / :func:`score_log` return a JSON-ready report (plain dicts, floats, None
 for undefined values). Keys (docs/design.md):
 
-- ``estimator``, ``particles``, ``seed``, ``log`` {``path``, ``sha256``}, ``sequence``, ``association``;
+- ``estimator``, ``particles``, ``seed``, ``log`` {``path`` (the file name only), ``sha256``}, ``sequence``,
+  ``association``; ``plots`` (file names in ``plots_dir``) when plots were asked for;
 - ``filter_vs_truth``, ``reference_vs_truth``, ``causal_reference_vs_truth`` (present only when the
   log has ground truth): ``position_rmse_m``, ``heading_rmse_rad``, ``final_position_error_m``,
   ``landmark_rmse_m``, ``nees_pose_mean`` (+ ``nees_pose_count``, ``landmarks_matched``,
@@ -42,7 +43,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -59,8 +59,6 @@ from reference.association import associate_to_map
 from reference.errors import MetricInputError
 from reference.smoother import (
     CausalResult,
-    MultiStartResult,
-    SmootherResult,
     Start,
     StartSpec,
     causal_reference,
@@ -69,6 +67,9 @@ from reference.smoother import (
     smooth,
     smooth_multistart,
 )
+
+from .mcap_guard import GuardLimits
+from .score_types import STAMP_TOLERANCE_NS, Array, Progress, ScoreRun, truth_at
 
 __all__ = [
     "score_sequence",
@@ -83,6 +84,7 @@ __all__ = [
     "filter_association",
     "build_report",
     "truth_at",
+    "STAMP_TOLERANCE_NS",
     "reference_position_rmse",
     "reference_starts",
     "LANDMARK_MATCH_M",
@@ -90,31 +92,11 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-Progress = Callable[[float, str], None]
-Array = NDArray[np.float64]
 
 #: Gate for nearest-neighbour landmark matching when ids are not comparable (no ids in the log).
 LANDMARK_MATCH_M = 5.0
 #: Huber threshold used by default on real logs (``RunConfig.source`` starting with ``dataset:``).
 DATASET_HUBER_K = 1.345
-#: Stamp tolerance when pairing estimates with the truth (evo's default is 10 ms).
-STAMP_TOLERANCE_NS = 10_000_000
-
-
-@dataclass(frozen=True)
-class ScoreRun:
-    """Everything computed for one score: the filter run, the references and per-epoch filter pose moments."""
-
-    seq: Sequence
-    run: RunResult
-    epoch_pose_covs: Array  # (E, 3, 3) weighted particle covariance after each epoch
-    epoch_pose_means: Array  # (E, 3)
-    filter_wall_time_s: float  # run time less the time spent collecting the above
-    association: NDArray[np.int64] | None  # per observation, when the log has no ids
-    smoother: SmootherResult
-    causal: CausalResult
-    huber_k: float | None = None
-    smoother_starts: MultiStartResult | None = None  # None: single start (dead reckoning)
 
 
 def _f(x: Any) -> float | None:
@@ -275,20 +257,6 @@ def run_filter(seq: Sequence, estimator: str, particles: int, seed: int) -> RunR
     """Run ``estimator`` over ``seq`` exactly as :func:`run_all` does (same config and seeding)."""
     est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), estimator_rng(seed))
     return run_sequence(est, seq)
-
-
-def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64], tolerance_ns: int = STAMP_TOLERANCE_NS) -> Array:
-    """Truth pose paired with each stamp: the nearest truth stamp within ``tolerance_ns`` (evo's rule), else NaN.
-
-    No interpolation, so gaps in the truth (GPS outages) are never bridged.
-    """
-    q = np.asarray(stamps_ns, dtype=np.int64)
-    out = np.full((q.shape[0], 3), np.nan)
-    if seq.truth_stamps_ns is None or seq.truth_poses is None:
-        return out
-    ia, ib = M.associate_nearest(q, np.asarray(seq.truth_stamps_ns, dtype=np.int64), tolerance_ns)
-    out[ia] = np.asarray(seq.truth_poses, dtype=np.float64)[ib]
-    return out
 
 
 def _paired(poses: Array, truth: Array) -> NDArray[np.bool_]:
@@ -542,7 +510,8 @@ def score_sequence(
 
         if progress is not None:
             progress(0.96, "writing plots")
-        report["plots"] = [str(p) for p in write_plots(sr, plots_dir, title=f"{estimator}, M={particles}, seed {seed}")]
+        written = write_plots(sr, plots_dir, title=f"{estimator}, M={particles}, seed {seed}")
+        report["plots"] = [p.name for p in written]  # names in plots_dir: a report never shows server paths
     if progress is not None:
         progress(1.0, "done")
     return report
@@ -556,13 +525,21 @@ def score_log(
     progress: Progress | None = None,
     plots_dir: str | Path | None = None,
     smoother_options: dict[str, Any] | None = None,
+    limits: GuardLimits | None = None,
 ) -> dict[str, Any]:
-    """Read an MCAP log (``service.mcaplog.read_sequence``) and :func:`score_sequence` it; adds path and SHA-256."""
-    from .mcaplog import file_sha256, read_sequence
+    """Read an MCAP log and :func:`score_sequence` it; adds the log's file name and SHA-256.
 
+    The log is read by the bounded, verifying reader (``service.mcap_guard_log.read_verified_log``,
+    ``limits`` default :class:`~service.mcap_guard.GuardLimits`), so a job worker scoring an upload
+    never decompresses past the declared chunk sizes. The report names files, never server paths.
+    """
+    from .mcap_guard_log import read_verified_log
+    from .mcaplog import file_sha256, sequence_from_log
+
+    name = Path(path).name
     if progress is not None:
-        progress(0.0, f"reading {path}")
-    seq = read_sequence(path)
+        progress(0.0, f"reading {name}")
+    seq = sequence_from_log(read_verified_log(path, limits))
     report = score_sequence(seq, estimator, particles, seed, progress, plots_dir, smoother_options)
-    report["log"] = {"path": str(path), "sha256": file_sha256(path)}
+    report["log"] = {"path": name, "sha256": file_sha256(path)}
     return report

@@ -1,4 +1,5 @@
-"""Scoring a log: report keys, agreement with a plain run, references vs filters, CLI score/export."""
+"""Scoring a log: report keys (file names, never server paths), agreement with a plain run, references vs
+filters, CLI score/export, and no import cycle between scoring and its plots."""
 
 from __future__ import annotations
 
@@ -48,8 +49,11 @@ def test_score_log_report_agrees_with_a_plain_run(one_loop_log, tmp_path) -> Non
     )
     assert set(report["timing"]) >= {"filter_wall_time_s", "smoother_wall_time_s", "log_duration_s"}
     assert (report["estimator"], report["particles"], report["seed"]) == ("fastslam2", 20, 3)
-    assert report["log"] == {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
-    json.dumps(report, allow_nan=False)  # strict JSON
+    assert report["log"] == {"path": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    text = json.dumps(report, allow_nan=False)  # strict JSON
+    # no server path anywhere in the report: file names only
+    assert report["plots"] == ["trajectories.png", "errors.png"]
+    assert str(path.parent) not in text and str(tmp_path) not in text
     # progress is monotone and ends at 1
     fr = [f for f, _ in calls]
     assert fr[-1] == 1.0 and all(b >= a for a, b in zip(fr, fr[1:]))
@@ -177,3 +181,20 @@ def test_real_log_conventions_gps_truth_map_only_and_huber(one_loop) -> None:
         assert block["aligned_landmark_rmse_m"] <= block["landmark_rmse_m"] + 1e-12
         assert set(block["alignment"]) == {"theta_rad", "tx_m", "ty_m"}
     assert rep["map_vs_truth"]["matching"] == "id"
+
+
+def test_scoring_and_plots_do_not_import_each_other() -> None:
+    import ast
+    from pathlib import Path
+
+    import service
+
+    root = Path(service.__file__).parent
+
+    def imported(name: str) -> set[str]:
+        tree = ast.parse((root / f"{name}.py").read_text())
+        return {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.level == 1}
+
+    # scoring draws through plots (lazily, for matplotlib); plots never reaches back into scoring
+    assert "scoring" not in imported("plots") and "scoring" not in imported("score_types")
+    assert "score_types" in imported("scoring") and "score_types" in imported("plots")

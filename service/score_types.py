@@ -1,0 +1,56 @@
+"""Types shared by scoring and its plots: :class:`ScoreRun` and :func:`truth_at`.
+
+``service/scoring.py`` computes a score and ``service/plots.py`` draws one; both import
+this module, so neither imports the other (docs/design.md: imports point down only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimators.runner import RunResult
+from estimators.sequence import Sequence
+from reference import metrics as M
+from reference.smoother import CausalResult, MultiStartResult, SmootherResult
+
+__all__ = ["ScoreRun", "truth_at", "Progress", "Array", "STAMP_TOLERANCE_NS"]
+
+Progress = Callable[[float, str], None]
+Array = NDArray[np.float64]
+
+#: Stamp tolerance when pairing estimates with the truth (evo's default is 10 ms).
+STAMP_TOLERANCE_NS = 10_000_000
+
+
+@dataclass(frozen=True)
+class ScoreRun:
+    """Everything computed for one score: the filter run, the references and per-epoch filter pose moments."""
+
+    seq: Sequence
+    run: RunResult
+    epoch_pose_covs: Array  # (E, 3, 3) weighted particle covariance after each epoch
+    epoch_pose_means: Array  # (E, 3)
+    filter_wall_time_s: float  # run time less the time spent collecting the above
+    association: NDArray[np.int64] | None  # per observation, when the log has no ids
+    smoother: SmootherResult
+    causal: CausalResult
+    huber_k: float | None = None
+    smoother_starts: MultiStartResult | None = None  # None: single start (dead reckoning)
+
+
+def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64], tolerance_ns: int = STAMP_TOLERANCE_NS) -> Array:
+    """Truth pose paired with each stamp: the nearest truth stamp within ``tolerance_ns`` (evo's rule), else NaN.
+
+    No interpolation, so gaps in the truth (GPS outages) are never bridged.
+    """
+    q = np.asarray(stamps_ns, dtype=np.int64)
+    out = np.full((q.shape[0], 3), np.nan)
+    if seq.truth_stamps_ns is None or seq.truth_poses is None:
+        return out
+    ia, ib = M.associate_nearest(q, np.asarray(seq.truth_stamps_ns, dtype=np.int64), tolerance_ns)
+    out[ia] = np.asarray(seq.truth_poses, dtype=np.float64)[ib]
+    return out
