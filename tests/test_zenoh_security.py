@@ -440,3 +440,51 @@ def test_key_prefix_is_the_sessions() -> None:
     from service.session import KEY_PREFIX as SESSION_KEY_PREFIX
 
     assert KEY_PREFIX == SESSION_KEY_PREFIX
+
+
+# ------------------------------------------------------------------------------------------------
+# the live service behind the ACL: everything it needs still works, nobody else may feed it
+# ------------------------------------------------------------------------------------------------
+LIVE_WAIT_S = 300.0  # a cold numba compile on a busy 2-core machine
+
+
+def test_live_service_with_a_token_streams_for_publishers_only(tmp_path: Path) -> None:
+    from _live import assert_same_estimate, offline, scenario, stream
+    from clients.publish import open_client_session, publish_messages, query_status
+    from service.ingest import LiveService
+    from service.messages import PoseEstimate, parse
+    from service.options import SessionOptions
+
+    users = _users_file(tmp_path, "viewer:view-secret\n")
+    sec = service_security(users_file=users, password="tok", publishers=[])  # publishers: the service's own user
+    assert sec is not None and sec.publishers == ("sofastslam",)
+    ep = free_endpoint()
+    svc = LiveService(make_config(listen=[ep], security=sec), tmp_path, SessionOptions(map_period_s=0.05))
+    try:
+        cfg, seq = scenario("zs1", n_controls=80)
+        # a viewer: authenticated, may read the outputs, may not feed the service
+        poses: list[bytes] = []
+        with open_client_session([ep], security=client_security(user="viewer", password="view-secret")) as viewer:
+            sub = viewer.declare_subscriber("sofastslam/slam/zs1/pose", lambda s: poses.append(s.payload.to_bytes()))
+            assert _wait_peers(viewer) == 1
+            for msg in stream(*scenario("intruder", n_controls=16)):
+                key = "config" if type(msg).__name__ == "RunConfig" else ("control" if type(msg).__name__ == "Control"
+                                                                          else None)
+                if key:
+                    viewer.put(f"sofastslam/robots/intruder/{key}", msg.to_json())
+            assert query_status(viewer, "intruder", timeout=2.0) is None  # no session was started
+            # the publisher (the token's user) streams; its flow control reads the state queryable
+            with open_client_session([ep], security=client_security(password="tok")) as robot:
+                res = publish_messages(robot, stream(cfg, seq), rate=0, window=200, wait_timeout=LIVE_WAIT_S,
+                                       config_timeout=LIVE_WAIT_S)
+            assert res.completed and res.status is not None
+            assert res.status.received == res.sent_data and not res.status.rejected and not res.status.dropped
+            st = query_status(viewer, "zs1", timeout=5.0)  # the viewer reads the state too
+            assert st is not None and st.controls_processed == seq.n_controls
+            assert _wait_for(lambda: bool(poses) and parse(PoseEstimate, poses[-1]).update_index
+                             == seq.n_controls + seq.n_epochs, 10.0)
+            sub.undeclare()
+        assert svc.manager.robot_ids() == ["zs1"]
+        assert_same_estimate(svc.manager.get("zs1").estimate(), offline(cfg, seq))
+    finally:
+        svc.close()
