@@ -1,6 +1,6 @@
 """The evaluation job queue: scoring runs in ``spawn`` worker processes.
 
-GTSAM holds the GIL for a whole solve (``../shared/docs/stack.md``), so scoring never runs
+GTSAM holds the GIL for a whole solve (docs/design.md), so scoring never runs
 in the service process: a :class:`JobRunner` feeds queued jobs from the
 :class:`~service.storage.JobStore` to a ``ProcessPoolExecutor`` built on the ``spawn``
 context (never ``fork`` once Zenoh is open), at most ``max_jobs`` at once.
@@ -19,11 +19,21 @@ thread polls. Cancellation is cooperative: the worker's progress callback raises
 ``cancel`` or ``stop`` exists. A worker that does not stop within ``cancel_grace_s`` is
 killed; that breaks the pool, so the other jobs running in it are re-queued (each job at
 most ``max_attempts`` times) and a fresh pool is built.
+
+Workers die with the service, however it died (``kill -9`` included): each worker sets
+``PR_SET_PDEATHSIG`` (SIGKILL) and runs a watchdog thread that exits once its parent pid
+changes (:func:`_worker_init`). The parent-death signal follows the thread that started the
+worker, so the runner thread starts every worker and stops them all before it ends. Once the
+workers are gone, multiprocessing's resource tracker sees the end of its pipe (the service
+and its workers held the only write ends) and exits too. A job left ``running`` by a dead
+service is re-queued by the next one. Error texts of a job name files inside the job
+folder, never its server path (docs/uploads.md).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import ctypes
 import importlib
 import json
 import logging
@@ -33,6 +43,7 @@ import os
 import re
 import shutil
 import signal
+import sys
 import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
@@ -42,7 +53,17 @@ from typing import Any, Callable
 
 from .storage import Job, JobStore, new_job_id
 
-__all__ = ["JobsConfig", "JobRunner", "JobCancelled", "run_job", "json_safe", "PLOT_NAME"]
+__all__ = [
+    "JobsConfig",
+    "JobRunner",
+    "JobCancelled",
+    "run_job",
+    "json_safe",
+    "without_paths",
+    "set_parent_death_signal",
+    "start_parent_watchdog",
+    "PLOT_NAME",
+]
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +116,13 @@ def json_safe(obj: Any) -> Any:
     raise TypeError(f"report value of type {type(obj).__name__} is not JSON-serialisable; expected numbers, strings, lists, dicts")
 
 
+def without_paths(text: str, job_dir: Path) -> str:
+    """``text`` with the job folder's server path removed (``.../evaluations/<job>/input.mcap`` -> ``input.mcap``)."""
+    for form in {str(job_dir.resolve()), str(job_dir.absolute()), str(job_dir)}:
+        text = text.replace(form + os.sep, "").replace(form, "<job>")
+    return text
+
+
 def _write_json_atomic(path: Path, data: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, allow_nan=False, indent=1))
@@ -109,13 +137,62 @@ def _resolve(spec: str) -> Callable[..., dict[str, Any]]:
     return fn
 
 
-def _worker_init(pid_dir: str) -> None:
-    """Pool initializer: log to stderr, register this worker's pid, leave the parent's process group.
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+WATCHDOG_INTERVAL_S = 0.5
 
-    Signals sent to the service's process group (Ctrl-C in a terminal, ``timeout``, ``kill -- -PGID``)
-    then reach only the service, which stops its jobs cooperatively and re-queues them; the
-    pool's own ``terminate()`` still reaches the worker directly.
+
+def set_parent_death_signal(sig: int = signal.SIGKILL) -> bool:
+    """Ask Linux to send ``sig`` to this process when the thread that started it dies (``prctl``, via ctypes).
+
+    The parent is the service's job-runner thread, which lives until every worker it started
+    has ended (:meth:`JobRunner.close`), so in practice: when the service dies, however it died.
+    False where ``prctl`` is not available (not Linux).
     """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            log.warning("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
+            return False
+    except (OSError, AttributeError) as exc:
+        log.warning("prctl is not available (%s); relying on the parent watchdog", exc)
+        return False
+    return True
+
+
+def start_parent_watchdog(parent_pid: int, interval_s: float = WATCHDOG_INTERVAL_S) -> threading.Thread:
+    """A daemon thread that ends this process (``os._exit(1)``) once its parent is no longer ``parent_pid``.
+
+    The portable half of dying with the service: an orphan is re-parented (to init or a
+    subreaper), so ``os.getppid()`` changes within one ``interval_s`` of the parent's death.
+    """
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)  # no cleanup: the service is gone and re-queues the job when it restarts
+            time.sleep(interval_s)
+
+    t = threading.Thread(target=watch, name="parent-watchdog", daemon=True)
+    t.start()
+    return t
+
+
+def _worker_init(pid_dir: str, parent_pid: int | None = None) -> None:
+    """Pool initializer: die with the service, log to stderr, register this worker's pid, leave the parent's process group.
+
+    Dying with the service: ``PR_SET_PDEATHSIG`` (SIGKILL) plus a watchdog thread on the parent
+    pid, checked once after both are in place (the parent may have died before). Signals sent to
+    the service's process group (Ctrl-C in a terminal, ``timeout``, ``kill -- -PGID``) reach only
+    the service, which stops its jobs cooperatively and re-queues them; the pool's own
+    ``terminate()`` still reaches the worker directly.
+    """
+    parent = os.getppid() if parent_pid is None else parent_pid
+    set_parent_death_signal()
+    start_parent_watchdog(parent)
+    if os.getppid() != parent:
+        os._exit(1)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s worker %(process)d %(name)s: %(message)s")
     Path(pid_dir, str(os.getpid())).touch()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -165,7 +242,7 @@ def run_job(job_dir: str, options: dict[str, Any], score_fn: str) -> dict[str, A
         return {"outcome": "cancelled"}
     except Exception as exc:  # noqa: BLE001 - every failure of a job is reported, not raised
         log.warning("job in %s failed", d, exc_info=True)
-        return {"outcome": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        return {"outcome": "failed", "error": without_paths(f"{type(exc).__name__}: {exc}", d)}
     plots = sorted(p.name for p in plots_dir.iterdir() if p.is_file() and PLOT_NAME.match(p.name))
     write_state(1.0, "done", force=True)
     return {"outcome": "succeeded", "report": "report.json", "plots": plots}
@@ -274,13 +351,18 @@ class JobRunner:
 
     # -- runner thread ----------------------------------------------------------------
     def _loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self._tick()
-            except Exception:  # noqa: BLE001 - the runner must survive any single failure
-                log.exception("job runner step failed")
-            self._wake.wait(self.config.poll_interval_s)
-            self._wake.clear()
+        try:
+            while not self._stop.is_set():
+                try:
+                    self._tick()
+                except Exception:  # noqa: BLE001 - the runner must survive any single failure
+                    log.exception("job runner step failed")
+                self._wake.wait(self.config.poll_interval_s)
+                self._wake.clear()
+        finally:
+            # this thread started every worker, and a worker's parent-death signal fires when its
+            # starting thread ends: so the workers are stopped here, before the thread ends
+            self._shutdown()
 
     def _tick(self) -> None:
         with self._lock:
@@ -305,7 +387,7 @@ class JobRunner:
             max_workers=self.config.max_jobs,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init,
-            initargs=(str(self._pid_dir),),
+            initargs=(str(self._pid_dir), os.getpid()),
         )
 
     def _discard_pool(self) -> None:
@@ -420,8 +502,15 @@ class JobRunner:
         """Stop: running jobs are told to stop and go back to the queue; workers end (bounded)."""
         self._stop.set()
         self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10.0)
+        if self._thread is None:
+            self._shutdown()
+            return
+        self._thread.join(timeout=self.config.stop_grace_s + 30.0)
+        if self._thread.is_alive():
+            log.warning("the job runner thread did not stop within %.0f s", self.config.stop_grace_s + 30.0)
+
+    def _shutdown(self) -> None:
+        """Re-queue the running jobs, let their workers stop cooperatively, kill stragglers (in the runner thread)."""
         with self._lock:
             running = dict(self._running)
             self._running.clear()

@@ -1,13 +1,19 @@
-"""Job store and job runner: lifecycle, progress, cancellation, persistence across restarts."""
+"""Job store and job runner: lifecycle, progress, cancellation, persistence across restarts; workers (and
+multiprocessing's resource tracker) exit within 5 s of a kill -9 of the service; no server paths in job errors."""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from service.jobs import JobRunner, JobsConfig, json_safe
+from service.jobs import JobRunner, JobsConfig, json_safe, without_paths
 from service.storage import JobStore, StorageError
 from service_helpers import load_json, wait_for, write_small_log
 
@@ -149,3 +155,143 @@ def test_running_job_survives_restart(tmp_path: Path) -> None:
         assert load_json(done.report_path) == {"slow": 1.5}
     finally:
         _close(r2)
+
+
+# ---------------------------------------------------------------------------------------
+# workers die with the service, however it died
+# ---------------------------------------------------------------------------------------
+EXIT_WITHIN_S = 5.0  # the property: every worker and the resource tracker gone this soon after a kill -9
+POLL_TIMEOUT_S = 60.0  # generous overall bound on the polling itself
+START_TIMEOUT_S = 300.0  # spawn + imports + a cold start on a loaded machine
+
+_SERVICE = r"""
+import json, sys, time
+from multiprocessing import resource_tracker
+from pathlib import Path
+from service.jobs import JobRunner, JobsConfig
+from service.storage import JobStore
+from service_helpers import write_small_log
+
+d = Path(sys.argv[1])
+r = JobRunner(JobStore(d / "jobs.sqlite3"),
+              JobsConfig(data_dir=d, max_jobs=2, score_fn="service_helpers:dispatch", poll_interval_s=0.05))
+r.start()
+log = write_small_log(d / "in.mcap")
+# "stubborn" jobs report progress once, then compute without calling back (like a GTSAM solve): only the
+# workers' own death mechanisms can end them, not the orphan check of the progress callback
+jobs = [r.submit(log, {"behaviour": "stubborn"}, "upload", move=False) for _ in range(2)]
+deadline = time.monotonic() + float(sys.argv[2])
+while time.monotonic() < deadline and not all(
+    (j := r.get(x.id)).status == "running" and j.progress >= 0.5 for x in jobs
+):
+    time.sleep(0.05)
+workers = sorted(int(p.name) for p in (d / "run" / "workers").iterdir())
+print("PIDS " + json.dumps({"workers": workers, "tracker": resource_tracker._resource_tracker._pid}), flush=True)
+time.sleep(600)
+"""
+
+_MIDDLE = r"""
+import os, subprocess, sys, time
+# a parent that starts one child dying with it by one mechanism, reports the child's pid, then waits to be killed
+mechanism = sys.argv[1]
+code = (
+    "import os, sys, time\n"
+    "from service.jobs import set_parent_death_signal, start_parent_watchdog\n"
+    "ok = set_parent_death_signal() if sys.argv[1] == 'pdeathsig' else start_parent_watchdog(int(sys.argv[2]), 0.1)\n"
+    "print('ready' if ok else 'unavailable', flush=True)\n"
+    "time.sleep(600)\n"
+)
+child = subprocess.Popen([sys.executable, "-c", code, mechanism, str(os.getpid())], stdout=subprocess.PIPE, text=True)
+print(child.stdout.readline().strip(), child.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie waiting for its new parent to reap it counts as exited)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _exit_times(pids: list[int], t0: float) -> dict[int, float]:
+    """Seconds after ``t0`` at which each pid was first seen gone (polled; bounded by POLL_TIMEOUT_S)."""
+    gone: dict[int, float] = {}
+    while len(gone) < len(pids) and time.monotonic() - t0 < POLL_TIMEOUT_S:
+        for pid in pids:
+            if pid not in gone and not _alive(pid):
+                gone[pid] = time.monotonic() - t0
+        time.sleep(0.02)
+    return gone
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).parent), *sys.path]))
+
+
+def _reap(pids: list[int]) -> None:
+    for pid in pids:  # only processes this test started (through its subprocess), if they outlived it
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_and_resource_tracker_die_with_a_killed_service(tmp_path: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SERVICE, str(tmp_path), str(START_TIMEOUT_S)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+    )
+    pids: list[int] = []
+    try:
+        line = proc.stdout.readline()  # the script bounds its own wait, so this returns
+        assert line.startswith("PIDS "), (line, proc.stderr.read() if proc.poll() is not None else "")
+        found = json.loads(line[5:])
+        pids = [*found["workers"], found["tracker"]]
+        assert len(found["workers"]) == 2 and found["tracker"] is not None, found
+        assert all(_alive(p) for p in pids)
+        proc.kill()  # kill -9 of the service: no cleanup of any kind runs in it
+        t0 = time.monotonic()
+        proc.wait(timeout=30)
+        gone = _exit_times(pids, t0)
+        assert set(gone) == set(pids), f"still running {POLL_TIMEOUT_S} s after the kill: {set(pids) - set(gone)}"
+        assert max(gone.values()) < EXIT_WITHIN_S, gone
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        _reap(pids)
+        proc.stdout.close()
+        proc.stderr.close()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl and /proc are Linux")
+@pytest.mark.parametrize("mechanism", ["pdeathsig", "watchdog"])
+def test_each_mechanism_alone_ends_an_orphan(mechanism: str) -> None:
+    middle = subprocess.Popen(
+        [sys.executable, "-c", _MIDDLE, mechanism], stdout=subprocess.PIPE, text=True, env=_env()
+    )
+    child = None
+    try:
+        status, pid = middle.stdout.readline().split()
+        child = int(pid)
+        assert status == "ready" and _alive(child)
+        middle.kill()
+        t0 = time.monotonic()
+        middle.wait(timeout=30)
+        gone = _exit_times([child], t0)
+        assert child in gone and gone[child] < EXIT_WITHIN_S, (mechanism, gone)
+    finally:
+        if middle.poll() is None:
+            middle.kill()
+        if child is not None:
+            _reap([child])
+        middle.stdout.close()
+
+
+def test_job_errors_name_no_server_path(tmp_path: Path) -> None:
+    d = tmp_path / "evaluations" / ("a" * 32)
+    d.mkdir(parents=True)
+    text = f"LogError: {d.resolve()}/input.mcap: bad; also {d}"
+    assert without_paths(text, d) == "LogError: input.mcap: bad; also <job>"
+    assert str(tmp_path) not in without_paths(f"{d.absolute()}/input.mcap", d)
