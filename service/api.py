@@ -75,6 +75,29 @@ def health(services: Services) -> Health:
     )
 
 
+def uniform_tuples(node: Any) -> Any:
+    """Rewrite, in place, every JSON Schema tuple whose items share one schema (``prefixItems: [A, A, A]``
+    with ``minItems == maxItems == 3``, e.g. a pose ``(x, y, theta)``) as ``items: A``: the same
+    constraint, and one that OpenAPI tools without JSON Schema 2020-12 ``prefixItems`` read (schemathesis
+    4.32 turns ``prefixItems`` into a draft-4 ``items`` list and then fails to build a 2020-12 validator)."""
+    if isinstance(node, dict):
+        prefix = node.get("prefixItems")
+        if (
+            isinstance(prefix, list)
+            and prefix
+            and all(p == prefix[0] for p in prefix)
+            and "items" not in node
+            and node.get("minItems") == node.get("maxItems") == len(prefix)
+        ):
+            node["items"] = node.pop("prefixItems")[0]
+        for value in node.values():
+            uniform_tuples(value)
+    elif isinstance(node, list):
+        for value in node:
+            uniform_tuples(value)
+    return node
+
+
 def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAPI:
     """The FastAPI application; resources open in its lifespan (use ``with TestClient(app)``)."""
 
@@ -127,6 +150,14 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
         summary="SOFastSLAM online over Zenoh, MCAP recordings, and GTSAM-cross-checked evaluations",
         lifespan=lifespan,
     )
+    build_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = uniform_tuples(build_openapi())
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     auth = Depends(require_token(config.token))
     app.include_router(robot_routes(auth))
     app.include_router(evaluation_routes(auth))

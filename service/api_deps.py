@@ -21,6 +21,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from .api_models import ErrorBody, ValidationErrorBody
 from .ingest import LiveService
 from .jobs import DEFAULT_SCORE_FN, JobRunner
+from .messages import ROBOT_ID_PATTERN
 from .options import SessionOptions
 from .storage import JobStore
 from .zenoh_config import DEFAULT_ENDPOINT
@@ -38,8 +39,9 @@ __all__ = [
     "errors",
 ]
 
-#: the robot id of a REST path (anchored: pydantic and JSON Schema patterns search, they do not fullmatch)
-ROBOT_ID = r"^[A-Za-z0-9_\-]{1,64}$"
+#: the robot id of a REST path: service.messages.ROBOT_ID_PATTERN, anchored (pydantic's and JSON Schema's
+#: patterns search, they do not fullmatch; pydantic's Rust regex ``$`` matches only at the very end)
+ROBOT_ID = f"^{ROBOT_ID_PATTERN}$"
 JOB_ID = r"^[0-9a-f]{32}$"
 
 
@@ -120,14 +122,22 @@ _DEFAULT_TEXT = {
 }
 
 
-def errors(*codes: int, **texts: str) -> dict[int | str, dict[str, Any]]:
+def errors(*codes: int, by_reference: bool = False, **texts: str) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses`` for error answers: ``errors(404, 422, e404="robot unknown")``.
 
-    Every error body is ``{"detail": str}`` (:class:`ErrorBody`), except 422, which is also
-    FastAPI's list of validation errors (:class:`ValidationErrorBody`).
+    Every error body is JSON ``{"detail": str}`` (:class:`ErrorBody`), except 422, which is also
+    FastAPI's list of validation errors (:class:`ValidationErrorBody`). FastAPI files a response
+    ``model`` under the route's own media type; a route that answers another type on success (an
+    event stream) takes ``by_reference=True``: the JSON content refers to the component schemas
+    (which the other routes' ``model`` entries put into the OpenAPI).
     """
     out: dict[int | str, dict[str, Any]] = {}
     for code in codes:
         model = ValidationErrorBody if code == 422 else ErrorBody
-        out[code] = {"model": model, "description": texts.get(f"e{code}", _DEFAULT_TEXT[code])}
+        text = texts.get(f"e{code}", _DEFAULT_TEXT[code])
+        if by_reference:
+            ref = {"$ref": f"#/components/schemas/{model.__name__}"}
+            out[code] = {"description": text, "content": {"application/json": {"schema": ref}}}
+        else:
+            out[code] = {"model": model, "description": text}
     return out

@@ -202,7 +202,7 @@ def evaluation_routes(auth: Any) -> APIRouter:
         "/{job_id}/events",
         response_class=EventSourceResponse,
         summary="Progress as Server-Sent Events",
-        responses=no_job,
+        responses=errors(404, 422, by_reference=True, e404="no evaluation with this id", e422="the id is not 32 hex digits"),
     )
     async def events(job: JobDep, request: Request, services: ServicesDep) -> AsyncIterator[ServerSentEvent]:
         """One ``progress`` event per change; the last event is named after the final status."""

@@ -6,10 +6,13 @@ The robot routes answer with the live output models of :mod:`service.messages`
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
+
+from .messages import MAX_ABS_COORD_M
 
 __all__ = [
     "ErrorBody",
@@ -105,12 +108,13 @@ class RobotList(BaseModel):
 
 
 class ResetRequest(BaseModel):
-    """Optional initial pose of a reset (world frame, metres and radians)."""
+    """Optional initial pose of a reset (world frame, metres and radians): finite, ``|x|, |y| <=
+    service.messages.MAX_ABS_COORD_M``, ``|theta| <= 2 pi`` (either convention, (-pi, pi] or [0, 2 pi))."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    x: float
-    y: float
-    theta: float
+    x: StrictFloat = Field(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M, description="metres")
+    y: StrictFloat = Field(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M, description="metres")
+    theta: StrictFloat = Field(ge=-2 * math.pi, le=2 * math.pi, description="radians")
 
 
 class EvaluationOptions(BaseModel):

@@ -84,7 +84,7 @@ def test_upload_limit_413_and_no_leftovers(client: TestClient, tmp_path: Path) -
     [
         (b"", "expected an MCAP file"),
         (b"PK\x03\x04 this is a zip, not a log" * 10, "expected an MCAP file"),
-        (b"\x89MCAP0\r\n" + b"\xff" * 64, "MCAP"),
+        (b"\x89MCAP0\r\n" + b"\xff" * 64, "byte offset 8"),
     ],
 )
 def test_non_mcap_422_and_no_leftovers(client: TestClient, tmp_path: Path, body: bytes, reason: str) -> None:
