@@ -41,7 +41,7 @@ import math
 import re
 from typing import Annotated, Literal, Union
 
-from pydantic import Field, model_validator
+from pydantic import Field, Strict, model_validator
 
 from .messages_base import (
     INT64_MAX,
@@ -56,8 +56,8 @@ from .messages_base import (
     parse,
     schema_bytes,
     software_version,
-    strict_float,
-    strict_int,
+    StrictInteger,
+    StrictNumber,
 )
 from .messages_out import (
     OUTPUT_SCHEMA_NAMES,
@@ -156,15 +156,15 @@ def is_robot_id(text: object) -> bool:
     return isinstance(text, str) and ROBOT_ID_RE.fullmatch(text) is not None
 
 
-Coord = strict_float(-MAX_ABS_COORD_M, MAX_ABS_COORD_M, description="coordinate [m]")
-Heading = strict_float(-MAX_ABS_ANGLE_RAD, MAX_ABS_ANGLE_RAD, description="heading [rad]")
-ControlValue = strict_float(-MAX_ABS_CONTROL, MAX_ABS_CONTROL)
-Bearing = strict_float(-2 * math.pi, 2 * math.pi, description="bearing [rad]")
-Range = strict_float(0.0, MAX_RANGE_M, description="range [m]")
-ControlStd = strict_float(0.0, MAX_NOISE_STD)
-Wheelbase = strict_float(MIN_WHEELBASE_M, MAX_VEHICLE_DIM_M)
-Offset = strict_float(-MAX_VEHICLE_DIM_M, MAX_VEHICLE_DIM_M)
-LandmarkId = strict_int(0, INT64_MAX, description="landmark id (0 .. 2**63-1)")
+Coord = Annotated[StrictNumber, Field(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M, description="coordinate [m]")]
+Heading = Annotated[StrictNumber, Field(ge=-MAX_ABS_ANGLE_RAD, le=MAX_ABS_ANGLE_RAD, description="heading [rad]")]
+ControlValue = Annotated[StrictNumber, Field(ge=-MAX_ABS_CONTROL, le=MAX_ABS_CONTROL)]
+Bearing = Annotated[StrictNumber, Field(ge=-2 * math.pi, le=2 * math.pi, description="bearing [rad]")]
+Range = Annotated[StrictNumber, Field(ge=0.0, le=MAX_RANGE_M, description="range [m]")]
+ControlStd = Annotated[StrictNumber, Field(ge=0.0, le=MAX_NOISE_STD)]
+Wheelbase = Annotated[StrictNumber, Field(ge=MIN_WHEELBASE_M, le=MAX_VEHICLE_DIM_M)]
+Offset = Annotated[StrictNumber, Field(ge=-MAX_VEHICLE_DIM_M, le=MAX_VEHICLE_DIM_M)]
+LandmarkId = Annotated[StrictInteger, Field(ge=0, le=INT64_MAX, description="landmark id (0 .. 2**63-1)")]
 Text = Annotated[str, Field(max_length=MAX_TEXT_CHARS)]
 
 
@@ -194,7 +194,7 @@ class Acfr(Msg):
 
     name: Literal["acfr"] = "acfr"
     wheelbase_m: Wheelbase = Field(default=2.83, description="L: rear axle to front axle")
-    encoder_offset_m: strict_float(0.0, MAX_VEHICLE_DIM_M) = Field(
+    encoder_offset_m: Annotated[StrictNumber, Field(ge=0.0, le=MAX_VEHICLE_DIM_M)] = Field(
         default=0.76, description="H: rear-axle centre to the encoder wheel, sideways"
     )
     laser_forward_m: Offset = Field(default=0.95, description="a: laser ahead of the front axle")
@@ -217,10 +217,10 @@ def control_dim(model_name: str) -> int:
 class SensorModel(Msg):
     """Range-bearing sensor: noise std, maximum range and field of view (centred forward)."""
 
-    sigma_range_m: strict_float(MIN_NOISE_STD, MAX_NOISE_STD) = 0.1
-    sigma_bearing_rad: strict_float(MIN_NOISE_STD, 2 * math.pi) = math.radians(1.0)
-    max_range_m: strict_float(0.0, MAX_RANGE_M, lo_open=True) = 30.0
-    fov_rad: strict_float(0.0, 2 * math.pi, lo_open=True) = math.pi
+    sigma_range_m: Annotated[StrictNumber, Field(ge=MIN_NOISE_STD, le=MAX_NOISE_STD)] = 0.1
+    sigma_bearing_rad: Annotated[StrictNumber, Field(ge=MIN_NOISE_STD, le=2 * math.pi)] = math.radians(1.0)
+    max_range_m: Annotated[StrictNumber, Field(gt=0.0, le=MAX_RANGE_M)] = 30.0
+    fov_rad: Annotated[StrictNumber, Field(gt=0.0, le=2 * math.pi)] = math.pi
 
 
 class InputLimits(Msg):
@@ -229,10 +229,10 @@ class InputLimits(Msg):
     Tighter than the schema's bounds; a log without ``limits`` gets these defaults.
     """
 
-    max_abs_control: strict_float(0.0, MAX_ABS_CONTROL, lo_open=True) = Field(
+    max_abs_control: Annotated[StrictNumber, Field(gt=0.0, le=MAX_ABS_CONTROL)] = Field(
         default=1e3, description="bound on each |u_i| of a control, in the control's units (m/s, rad, m, ...)"
     )
-    max_range_m: strict_float(0.0, MAX_RANGE_M, lo_open=True) = Field(
+    max_range_m: Annotated[StrictNumber, Field(gt=0.0, le=MAX_RANGE_M)] = Field(
         default=1e4, description="bound on an observation's range [m]"
     )
 
@@ -247,12 +247,14 @@ class RunConfig(Msg):
         description="std of each control component, in the control's units",
     )
     sensor: SensorModel = Field(default_factory=SensorModel)
-    observations_have_ids: Annotated[bool, Field(strict=True)] = True
+    observations_have_ids: Annotated[bool, Strict()] = True
     start_stamp_ns: StampNs = 0
     initial_pose: tuple[Coord, Coord, Heading] = (0.0, 0.0, 0.0)
     estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] = "sofastslam"
-    particles: strict_int(1, MAX_PARTICLES) = 100
-    seed: strict_int(0, UINT64_MAX, description="RNG seed (0 .. 2**64-1); None: drawn by the service") | None = None
+    particles: Annotated[StrictInteger, Field(ge=1, le=MAX_PARTICLES)] = 100
+    seed: Annotated[StrictInteger, Field(ge=0, le=UINT64_MAX)] | None = Field(
+        default=None, description="RNG seed (0 .. 2**64-1); None: the service draws one"
+    )
     software_version: Annotated[str, Field(max_length=128)] = Field(default_factory=software_version)
     source: Text = ""
     limits: InputLimits = Field(default_factory=InputLimits)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Any, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AllowInfNan, BaseModel, ConfigDict, Field, Strict, ValidationError
 
 __all__ = [
     "MessageError",
@@ -28,8 +28,8 @@ __all__ = [
     "parse",
     "schema_bytes",
     "software_version",
-    "strict_float",
-    "strict_int",
+    "StrictNumber",
+    "StrictInteger",
     "Finite",
     "NonNeg",
     "StampNs",
@@ -130,23 +130,21 @@ class Msg(BaseModel):
         return schema
 
 
-def strict_float(lo: float, hi: float, *, lo_open: bool = False, description: str | None = None) -> Any:
-    """A finite JSON number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``); strings and booleans rejected."""
-    bound = {"gt": lo} if lo_open else {"ge": lo}
-    return Annotated[float, Field(strict=True, allow_inf_nan=False, le=hi, description=description, **bound)]
-
-
-def strict_int(lo: int, hi: int, *, description: str | None = None) -> Any:
-    """A JSON integer in ``[lo, hi]``; strings, booleans and floats (even ``5.0``) rejected."""
-    return Annotated[int, Field(strict=True, ge=lo, le=hi, description=description)]
+StrictNumber = Annotated[float, Strict(), AllowInfNan(False)]
+"""A finite JSON number (an integer becomes a float); strings and booleans rejected. Bound it with
+``Annotated[StrictNumber, Field(ge=..., le=...)]``."""
+StrictInteger = Annotated[int, Strict()]
+"""A JSON integer only: strings, booleans and floats (even ``5.0``) rejected."""
 
 
 # Output models (service.messages_out) are built by the service from its own state: finite but
 # unbounded floats; their stamps come from validated inputs.
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-StampNs = strict_int(0, INT64_MAX, description="stamp, integer nanoseconds (0 .. 2**63-1)")
-Seq = strict_int(0, INT64_MAX, description="sequence number per channel and source (0 .. 2**63-1)")
+StampNs = Annotated[StrictInteger, Field(ge=0, le=INT64_MAX, description="stamp, integer nanoseconds (0 .. 2**63-1)")]
+Seq = Annotated[
+    StrictInteger, Field(ge=0, le=INT64_MAX, description="sequence number per channel and source (0 .. 2**63-1)")
+]
 
 M = TypeVar("M", bound=Msg)
 
