@@ -216,7 +216,16 @@ class Ingest:
         return route
 
     def _reject(self, robot_id: str, reason: str, text: str) -> None:
-        """A data message rejected before it was queued: counted on the robot's session if it has one."""
+        """A data message rejected before it was queued: counted on the robot's session if it has one.
+
+        While the robot has admin work pending (its session may be about to start or restart), the
+        rejection is counted by the admin thread in order, so it lands on the session the robot's
+        messages around it land on.
+        """
+        self._rlog.warning(f"reject:{reason}", "ingest: robot %s: rejected (%s): %s", robot_id, reason, text)
+        if self._admin.has_pending(robot_id):
+            self._to_admin(AdminItem(robot_id, "", "reject", RunConfig, None, reason, text))
+            return
         session = self.manager.get(robot_id)
         if session is not None:
             with self._lock:
@@ -224,7 +233,6 @@ class Ingest:
             session.count_rejected(reason)
         else:
             self._count(f"rejected:{reason}")
-        self._rlog.warning(f"reject:{reason}", "ingest: robot %s: rejected (%s): %s", robot_id, reason, text)
 
     # ------------------------------------------------------------------ shutdown
     def _stop_admin(self, timeout: float) -> None:

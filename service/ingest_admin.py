@@ -32,7 +32,8 @@ class AdminItem(NamedTuple):
     channel: str
     kind: str
     model: type
-    #: the payload as received; None for a config already rejected on the callback (``reason``)
+    #: the payload as received; None for a message already rejected on the callback (``reason``, ``text``):
+    #: kind ``config`` (a config too large) or ``reject`` (a data message, counted in order)
     payload: bytes | None
     reason: str = ""
     text: str = ""
@@ -138,6 +139,8 @@ class AdminWorker:
             try:
                 if item.kind == "config":
                     self._config(item)
+                elif item.kind == "reject":
+                    self._reject(item)
                 else:
                     self._data(item)
             except Exception:  # noqa: BLE001 - one bad item must not stop the admin thread
@@ -174,6 +177,15 @@ class AdminWorker:
             self._count("dropped:closed")
             return
         self._count("configs")
+
+    def _reject(self, item: AdminItem) -> None:
+        """A data message rejected on the callback while its robot had admin work pending."""
+        session = self.manager.get(item.robot_id)
+        if session is not None:
+            self._count("routed")
+            session.count_rejected(item.reason)
+        else:
+            self._count(f"rejected:{item.reason}")
 
     def _data(self, item: AdminItem) -> None:
         rid, channel, kind, model, payload = item.robot_id, item.channel, item.kind, item.model, item.payload

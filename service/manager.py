@@ -18,7 +18,6 @@ and docs/design.md, "Service internals".
 from __future__ import annotations
 
 import glob
-import inspect
 import logging
 import re
 import threading
@@ -135,13 +134,13 @@ class SessionManager:
                 n_live = len(self._sessions)
             if default and old is not None:
                 return old  # created meanwhile by another caller
-            check_particles(config, self.options)
             if old is None and n_live >= self.options.max_sessions:
                 raise ConfigRejected(
                     "max_sessions",
                     f"robot {rid}: {n_live} sessions are running; expected at most {self.options.max_sessions} "
                     f"({flag_text('max_sessions')}); no session started",
                 )
+            check_particles(config, self.options)
             self._starts.check(rid)
             self._starts.record(rid)  # an attempt counts even if the build fails (each costs a build)
             new = self._build(config, default)
@@ -187,7 +186,8 @@ class SessionManager:
                 is_default_config=default,
                 received_digest=None if default else config_digest(config),
                 recorder_host=self._host,
-                **_session_extras(self.events, self.budget),
+                events=self.events,
+                budget=self.budget,
             )
         except Exception as exc:  # noqa: BLE001 - estimator, RNG or recorder: reported, never fatal
             if self._records:
@@ -203,7 +203,7 @@ class SessionManager:
     def note_config_rejected(self, robot_id: str, reason: str, message: str) -> None:
         """Note a rejected config on the robot's running session (if any) and publish a ``config_rejected`` event."""
         s = self._sessions.get(robot_id)
-        if s is not None and hasattr(s, "note_config_error"):  # RobotSession.note_config_error (H-session)
+        if s is not None:
             s.note_config_error(reason, message)
         self.events.emit(robot_id, "config_rejected", message, reason=reason, throttle_s=1.0)
         self._rlog.warning(f"config_rejected:{reason}", "robot %s: config rejected (%s): %s", robot_id, reason, message)
@@ -336,7 +336,3 @@ class SessionManager:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-def _session_extras(events: EventPublisher, budget: ByteBudget) -> dict[str, Any]:
-    params = inspect.signature(RobotSession).parameters  # events= and budget= (H-session)
-    return {k: v for k, v in (("events", events), ("budget", budget)) if k in params}

@@ -19,6 +19,7 @@ from service.ingest import LiveService
 from service.messages import Control, MapEstimate, PoseEstimate, SessionState, parse
 from service.options import SessionOptions
 from service.zenoh_config import exposure_warnings, free_endpoint, is_loopback_endpoint, make_config, parse_override
+from service.zenoh_security import ZenohExposureError
 
 WAIT = 60.0
 
@@ -47,7 +48,9 @@ def test_config_is_loopback_only_and_overridable():
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(cfg.get_json("transport/link/tx/lease")) == 12000
     assert exposure_warnings(cfg) == []
-    wide = make_config(listen=["tcp/0.0.0.0:7447"])
+    with pytest.raises(ZenohExposureError, match="beyond loopback"):
+        make_config(listen=["tcp/0.0.0.0:7447"])
+    wide = make_config(listen=["tcp/0.0.0.0:7447"], insecure=True)
     assert len(exposure_warnings(wide)) == 1 and "beyond loopback" in exposure_warnings(wide)[0]
     authed = make_config(
         listen=["tcp/0.0.0.0:7447"],
