@@ -199,7 +199,11 @@ def _wait_connected(zs: Any, timeout: float) -> None:
         if list(zs.info.peers_zid()) or list(zs.info.routers_zid()):
             return
         time.sleep(0.01)
-    raise PublishError(f"no zenoh peer connected within {timeout:.0f} s; is the service running on the endpoint given?")
+    raise PublishError(
+        f"no zenoh peer connected within {timeout:.0f} s; is the service running on the endpoint given, and "
+        "do --zenoh-user/--zenoh-password (and --zenoh-tls-ca for tls/) match what it accepts? "
+        "(a service with authentication refuses wrong or missing credentials, one without refuses any)"
+    )
 
 
 def publish_messages(
