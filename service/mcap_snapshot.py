@@ -118,8 +118,10 @@ def _read_exact(f: IO[bytes], n: int) -> bytes | None:
     return data if len(data) == n else None
 
 
-def _learn(s: Scan, info: _ChunkInfo, f: IO[bytes], *, count: bool, validate_crc: bool) -> None:
-    """Decompress one chunk: its schema and channel records (and, with ``count``, its message counts)."""
+def _learn(s: Scan, info: _ChunkInfo, f: IO[bytes], *, count: bool, validate_crc: bool, last: bool = False) -> None:
+    """Decompress one chunk: its schema and channel records (and, with ``count``, its message
+    counts; with ``validate_crc``, check its CRC and its message indexes, dropping the
+    indexes of the ``last`` chunk of a cut file when they are incomplete)."""
     ci = info.index
     if ci.uncompressed_size > MAX_CHUNK_BYTES:
         raise SnapshotError(f"chunk at byte {ci.chunk_start_offset} declares {ci.uncompressed_size} bytes; "
@@ -141,20 +143,21 @@ def _learn(s: Scan, info: _ChunkInfo, f: IO[bytes], *, count: bool, validate_crc
             s.channels.setdefault(rec.id, rec)
         elif isinstance(rec, Message):
             counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+    info.decompressed = True
+    s.chunks_decompressed += 1
     if count:
         info.counts = counts
     elif validate_crc and counts != info.counts:
-        raise SnapshotError(f"chunk at byte {ci.chunk_start_offset}: its message indexes do not match its messages")
-    info.decompressed = True
-    s.chunks_decompressed += 1
+        if not last:
+            raise SnapshotError(f"chunk at byte {ci.chunk_start_offset}: its message indexes do not match its messages")
+        # the last chunk of a cut file: complete, but its message indexes are not; drop them
+        ci.message_index_offsets, ci.message_index_length, info.counts = {}, 0, counts
 
 
-def _close_chunk(s: Scan, info: _ChunkInfo | None, f: IO[bytes], validate_crcs: bool) -> None:
-    if info is None:
-        return
+def _close_chunk(s: Scan, info: _ChunkInfo, f: IO[bytes], validate_crcs: bool, last: bool = False) -> None:
     unknown = any(cid not in s.channels for cid in info.counts)
     if validate_crcs or unknown or not info.index.message_index_offsets:
-        _learn(s, info, f, count=not info.index.message_index_offsets, validate_crc=validate_crcs)
+        _learn(s, info, f, count=not info.index.message_index_offsets, validate_crc=validate_crcs, last=last)
 
 
 def scan(f: IO[bytes], limit: int | None = None, *, recover: bool = False) -> Scan:
@@ -162,7 +165,8 @@ def scan(f: IO[bytes], limit: int | None = None, *, recover: bool = False) -> Sc
 
     The scan stops at the end of the data section (DataEnd), at ``limit``, or at the first
     record that is cut short or not a data-section record. The valid prefix (``Scan.end``)
-    never splits a chunk from its message indexes: a chunk whose indexes are cut is dropped.
+    never ends inside a chunk's message indexes: when they are cut (or incomplete, which a
+    check of the chunk's messages shows), the chunk is kept without them.
     ``recover`` (a file whose writer died) also decompresses every chunk, checks its CRC and
     that its message indexes match its messages, and ends the prefix before the first chunk
     that fails. Raises :class:`SnapshotError` when ``f`` does not start with the MCAP magic.
@@ -234,9 +238,10 @@ def scan(f: IO[bytes], limit: int | None = None, *, recover: bool = False) -> Sc
         # the chunk's message indexes may be complete (a clean limit) or cut (a crash): a clean
         # stop at a flush boundary keeps it; otherwise it is checked against its messages
         try:
-            _close_chunk(s, cur, f, bool(s.stopped) or recover)
+            _close_chunk(s, cur, f, bool(s.stopped) or recover, last=True)
             s.chunks.append(cur)
-            group_end = pos
+            ci = cur.index
+            group_end = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
         except Exception as exc:  # noqa: BLE001 - zstd/lz4/CRC errors: the chunk is incomplete
             log.debug("dropping the last chunk at byte %d: %s", cur.index.chunk_start_offset, exc)
             s.stopped = s.stopped or f"last chunk incomplete: {exc}"

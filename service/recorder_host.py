@@ -460,10 +460,12 @@ class WriterHost:
     def stats(self, timeout: float = 10.0) -> dict[str, Any]:
         """The writer's exact counters: ``skipped`` and ``skip_reasons`` (this process), ``files``
         (per open recording: path, items, skipped, skip_reasons, error), plus ``restarts`` and
-        ``skipped_total`` (every writer process so far)."""
+        ``skipped_total`` (every writer process so far). What is buffered is shipped first."""
         g = self._live()
         if g is None:
             raise RecorderError(f"the writer process is down: {self._reason}")
+        for rec in list(self._recorders.values()):
+            rec._ship()  # counters as of now: what is buffered is handed over first
         st = dict(self._call(g, ("stats",), timeout))
         st["restarts"] = self._restarts
         st["skipped_total"] = self._skipped_base + int(st["skipped"])

@@ -74,8 +74,11 @@ def _stamp(v: object) -> int | None:
 
 
 def _pose_ok(x: object, y: object, th: object) -> bool:
-    return (type(x) in _NUMBER and type(y) in _NUMBER and type(th) in _NUMBER
-            and math.isfinite(x) and math.isfinite(y) and math.isfinite(th))  # type: ignore[arg-type]
+    try:
+        return (type(x) in _NUMBER and type(y) in _NUMBER and type(th) in _NUMBER
+                and math.isfinite(x) and math.isfinite(y) and math.isfinite(th))  # type: ignore[arg-type]
+    except OverflowError:  # an int beyond float
+        return False
 
 
 class _File:
