@@ -237,6 +237,8 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
+    security = getattr(config, "zenoh_security", None)
+    log.info("zenoh security: %s", security.describe() if security is not None else "none (loopback only)")
     extras = []
     if args.demo:
         rate, keep = args.demo_rate, args.demo_keep
