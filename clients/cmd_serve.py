@@ -213,7 +213,7 @@ class DemoRobot:
         ctx = multiprocessing.get_context("spawn")
         self._stop = ctx.Event()
         endpoint = demo_connect_endpoint(services.config.zenoh_listen)
-        security = demo_security(services.config.zenoh_security)
+        security = demo_security(getattr(services.config, "zenoh_security", None))  # TRANSITIONAL getattr (H-api)
         self._proc = ctx.Process(
             target=_demo_process, args=(endpoint, robot_id, rate, self._stop, security), name="sofastslam-demo",
             daemon=True,
