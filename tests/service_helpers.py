@@ -15,6 +15,10 @@ from typing import Any, Callable
 from service.mcaplog import LogWriter, read_log
 from service.messages import Control, Observation, Observations, RunConfig
 
+#: seconds any wait on a live session or a job allows: a cold numba compile (empty cache, as on a fresh
+#: clone or in CI) and a spawned worker's imports on a busy 2-core machine. Waits end when their condition holds.
+COLD_START_S = 300.0
+
 
 def write_small_log(path: Path, *, controls: int = 50, robot_id: str = "robot", seed: int = 3) -> Path:
     """A valid log: config, ``controls`` bicycle controls at 40 Hz, an observation epoch every 8 controls."""
@@ -107,12 +111,13 @@ def dispatch(path: str, *, behaviour: str = "count", **kwargs: Any) -> dict[str,
 def gated(path: str, *, progress: Callable[[float, str], None], plots_dir: str, **options: Any) -> dict[str, Any]:
     """Waits (reporting progress, so it can be cancelled) until ``<job dir>/go`` exists, then counts.
 
-    Lets a test hold a job in ``running`` for as long as it needs, bounded at 60 s.
+    Lets a test hold a job in ``running`` for as long as it needs, bounded at :data:`COLD_START_S`
+    (the test may itself be waiting for a cold compile before it opens the gate).
     """
     gate = Path(path).parent / "go"
     t0 = time.monotonic()
     while not gate.exists():
-        if time.monotonic() - t0 > 60.0:
+        if time.monotonic() - t0 > COLD_START_S:
             raise TimeoutError("gate file never appeared; expected the test to create it")
         progress(0.25, "waiting at the gate")
         time.sleep(0.02)

@@ -16,9 +16,12 @@ from service.app import check_bind, parse_host_port
 from service.mcaplog import LogWriter, read_log
 from service.messages import Control, Observation, Observations, RunConfig
 from service.options import SessionOptions
-from service_helpers import wait_for, write_small_log
+from service_helpers import COLD_START_S, wait_for, write_small_log
 
-JOB_TIMEOUT_S = 60.0
+# Every wait allows a cold start on a busy 2-core machine: a fresh clone (and CI) has an empty numba
+# cache, so a session's first update and a job worker's first run compile (measured cold: ~6 s per
+# estimator when idle, several times that under load). A wait ends as soon as its condition holds.
+JOB_TIMEOUT_S = COLD_START_S
 OCTET = {"Content-Type": "application/octet-stream"}
 
 
@@ -171,7 +174,7 @@ def test_cancel_running_and_queued(client: TestClient, small_log: bytes, tmp_pat
     assert r.status_code == 200 and r.json()["status"] == "cancelled"
     r = client.delete(f"/v1/evaluations/{first['id']}")
     assert r.status_code == 202 and r.json()["cancel_requested"] is True
-    body = _wait_status(client, first["id"], "cancelled", timeout_s=15.0)
+    body = _wait_status(client, first["id"], "cancelled", timeout_s=COLD_START_S)
     assert body["links"]["report"] is None
     assert client.get(f"/v1/evaluations/{first['id']}/report.json").status_code == 404
 
@@ -257,8 +260,8 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
         if i % 8 == 0:
             obs = [Observation(range_m=10.0, bearing_rad=0.3, landmark_id=1)]
             assert session.submit("observations", Observations(stamp_ns=t, seq=i // 8 - 1, observations=obs))
-    assert session.wait_idle(30.0)
-    wait_for(lambda: client.get("/v1/robots/r1/status").json()["controls_processed"] == n, 30.0, "controls processed")
+    assert session.wait_idle(COLD_START_S)
+    wait_for(lambda: client.get("/v1/robots/r1/status").json()["controls_processed"] == n, COLD_START_S, "controls processed")
     robots = client.get("/v1/robots").json()["robots"]
     assert [r["id"] for r in robots] == ["r1"] and robots[0]["links"]["pose"] == "/v1/robots/r1/pose"
     pose = client.get("/v1/robots/r1/pose").json()
@@ -307,7 +310,7 @@ def test_finished_recording_after_restart(tmp_path: Path) -> None:
         session = c.app.state.services.live.manager.configure(RunConfig(robot_id="r1", seed=9))
         for i in range(1, 31):
             assert session.submit("control", Control(stamp_ns=i * 25_000_000, seq=i - 1, u=[2.0, 0.0]))
-        assert session.wait_idle(30.0)
+        assert session.wait_idle(COLD_START_S)
     # a decoy recording of another robot whose id starts with "r1-"
     (data / "recordings" / "r1-x-20990101T000000.000000Z.mcap").write_bytes(b"not this one")
     with TestClient(create_app(_config(data))) as c:

@@ -25,12 +25,11 @@ from schemathesis.checks import positive_data_acceptance
 from service.api import ServiceConfig, create_app
 from service.messages import Control, Observation, Observations, RunConfig
 from service.options import SessionOptions
-from service_helpers import write_small_log
+from service_helpers import COLD_START_S, write_small_log
 
 TOKEN = "fuzz-token"
 ROBOT = "fuzzbot"
 EXAMPLES_PER_OPERATION = 8
-COLD_COMPILE_S = 300.0  # a first update compiles numba: allow a cold cache on a busy machine
 
 _known: dict[str, str] = {}
 _state: dict[str, Any] = {}
@@ -78,7 +77,7 @@ def api_schema(tmp_path_factory: pytest.TempPathFactory) -> Iterator[schemathesi
             if i % 8 == 0:
                 obs = [Observation(range_m=8.0, bearing_rad=0.2, landmark_id=3)]
                 assert session.submit("observations", Observations(stamp_ns=t, seq=i // 8 - 1, observations=obs))
-        assert session.wait_idle(COLD_COMPILE_S)
+        assert session.wait_idle(COLD_START_S)
         log = write_small_log(data.parent / "small.mcap")
         seeded = services.runner.submit(log, {"estimator": "sofastslam", "particles": 5, "seed": 0}, "upload")
         _known.update(robot_id=ROBOT, job_id=seeded.id)
