@@ -134,7 +134,7 @@ class VerifiedMcap:
                 raise McapCorrupt(start, "a record with opcode 0x00 (reserved); expected an MCAP record")
             if length > self.limits.max_record_bytes:
                 raise McapCorrupt(
-                    start, f"a record (opcode 0x{opcode:02x}) of {length} bytes; expected at most "
+                    start, f"an MCAP record (opcode 0x{opcode:02x}) of {length} bytes; expected at most "
                     f"{self.limits.max_record_bytes} bytes per record"
                 )
             body = f.read(length)
