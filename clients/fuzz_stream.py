@@ -53,6 +53,7 @@ class Sender:
         self._zenoh = zenoh
         self._own_prefix = f"sofastslam/robots/{valid_robot}/"
         self._pubs: dict[str, Any] = {}
+        self.sent = 0  # puts Zenoh took (also when the stream is interrupted)
 
     def put(self, key: str, payload: bytes) -> bool:
         """Put one message; False when Zenoh refuses the key (e.g. an empty chunk or a '#')."""
@@ -71,6 +72,7 @@ class Sender:
         except z.ZError as exc:
             log.debug("zenoh refused key %r: %s", key, exc)
             return False
+        self.sent += 1
         return True
 
     def close(self) -> None:
@@ -174,12 +176,8 @@ def stream_with_hostile(
     debt = 0
     for i, msg in enumerate(body):
         debt += (i + 1) * n_hostile // n - i * n_hostile // n
-        misses = 0
-        while debt > 0 and misses < 20:
+        while debt > 0:
             batch = draw_hostile(draw, ctx, classes)
-            if not batch:
-                misses += 1
-                continue
             for h in batch:
                 put(h.key, h.payload, h.cls, h.target)
                 if on_hostile is not None:
@@ -192,7 +190,7 @@ def stream_with_hostile(
         if i % check_every == 0 or i == n - 1:
             _throttle(status, ctx, res, window, stall_timeout)
     while debt > 0:  # hostile messages still owed (a valid stream shorter than the count)
-        batch = draw_hostile(draw, ctx, [c for c in classes if c.name not in ("late", "duplicate")])
+        batch = draw_hostile(draw, ctx, classes)
         for h in batch:
             put(h.key, h.payload, h.cls, h.target)
         debt -= len(batch)

@@ -120,8 +120,14 @@ class Draw(Protocol):
 
 
 def pick(draw: Draw, options: Sequence[T]) -> T:
-    """One of ``options``."""
+    """One of ``options`` (a fixed list: its length is part of the draw's shape)."""
     return options[draw.integer(0, len(options) - 1)]
+
+
+def pick_any(draw: Draw, options: Sequence[T]) -> T:
+    """One of ``options`` whose length depends on the run (hypothesis needs the same draws for the
+    same choices whatever the service did: one draw of a fixed range, reduced modulo the length)."""
+    return options[draw.integer(0, 2**16 - 1) % len(options)]
 
 
 class RngDraw:
@@ -174,6 +180,9 @@ class Hostile:
     def __repr__(self) -> str:  # payloads can be megabytes: a failure report shows their start
         head = self.payload[:96] + (b"..." if len(self.payload) > 96 else b"")
         return f"Hostile({self.cls}, {self.target}, {self.key!r}, {len(self.payload)} B: {head!r})"
+
+    def _repr_pretty_(self, p: Any, cycle: bool) -> None:  # hypothesis' failure report uses this
+        p.text(repr(self))
 
 
 @dataclass
@@ -365,7 +374,7 @@ def _bad_json(draw: Draw, ctx: Context, target: str = OWN, robot: str | None = N
             payload = b"\x80" + payload
     else:  # a valid message cut short (strictly before its closing brace: never valid)
         full = json.dumps(_template(draw, ctx, ch if ch in _DATA else "control")).encode()
-        payload = full[: draw.integer(0, len(full) - 2)]
+        payload = full[: draw.integer(0, 2**16 - 1) % (len(full) - 1)]
     rid = ctx.valid_robot if robot is None else robot
     return [Hostile(cls, f"{PREFIX}{rid}/{ch}", payload, target)]
 
@@ -422,15 +431,24 @@ def _bad_config_own(draw: Draw, ctx: Context) -> list[Hostile]:
 
 
 # ---------------------------------------------------------------------------------------------- own: no-ops
+def _fallback(draw: Draw, ctx: Context, cls: str) -> list[Hostile]:
+    """When a class has nothing to aim at yet (no valid message sent, no processed stamp known): an
+    invalid message in its place, made without further draws (the same draws whatever the state)."""
+    obj = {"stamp_ns": -1 - ctx.fresh_seq() % 1000, "seq": ctx.fresh_seq(), "u": [3.0, 0.0]}
+    return _own(cls, ctx, "control", json.dumps(obj).encode())
+
+
 def _duplicate(draw: Draw, ctx: Context) -> list[Hostile]:
     """A seq the valid robot already sent: the same message again, or new content under that seq."""
-    chans = [c for c in _DATA if ctx.sent[c]]
-    if not chans:
-        return []
-    ch = pick(draw, chans)
-    seq, _stamp, payload = pick(draw, list(ctx.sent[ch])[-64:])
-    if draw.integer(0, 1):
-        obj = _template(draw, ctx, ch)
+    ch = pick(draw, _DATA)
+    back = draw.integer(0, 63)
+    new_content = draw.integer(0, 1)
+    obj = _template(draw, ctx, ch)
+    sent = ctx.sent[ch]
+    if not sent:
+        return _fallback(draw, ctx, "duplicate_fallback")
+    seq, _stamp, payload = sent[-1 - back % len(sent)]
+    if new_content:
         obj["seq"] = seq
         payload = json.dumps(obj).encode()
     return _own("duplicate", ctx, ch, payload)
@@ -438,13 +456,13 @@ def _duplicate(draw: Draw, ctx: Context) -> list[Hostile]:
 
 def _late(draw: Draw, ctx: Context) -> list[Hostile]:
     """A fresh seq with a stamp the session has already passed (dropped as late)."""
-    if ctx.late_stamp_ns is None or ctx.late_stamp_ns < 0:
-        return []
     ch = pick(draw, ("control", "observations"))
     obj = _template(draw, ctx, ch)
-    obj["stamp_ns"] = ctx.late_stamp_ns - draw.integer(0, 1000)
-    if obj["stamp_ns"] < 0:
-        return []
+    back = draw.integer(0, 1000)
+    late = ctx.late_stamp_ns
+    if late is None or late - back < 0:
+        return _fallback(draw, ctx, "late_fallback")
+    obj["stamp_ns"] = late - back
     return _own("late", ctx, ch, json.dumps(obj).encode())
 
 
@@ -452,12 +470,12 @@ def _late(draw: Draw, ctx: Context) -> list[Hostile]:
 def _odd_robot_id(draw: Draw, ctx: Context) -> list[Hostile]:
     rid = pick(draw, ODD_ROBOT_IDS)
     ch = pick(draw, ("control", "observations", "truth", "config"))
+    copy = draw.integer(0, 1)
+    payload = json.dumps(_template(draw, ctx, ch if ch in _DATA else "control")).encode()
     if ch == "config":
         payload = json.dumps(_config(rid)).encode()
-    elif ch in ctx.sent and ctx.sent[ch] and draw.integer(0, 1):
+    elif copy and ctx.sent.get(ch):
         payload = ctx.sent[ch][-1][2]  # a valid message of the valid robot, under an odd id
-    else:
-        payload = json.dumps(_template(draw, ctx, ch)).encode()
     return [Hostile("odd_robot_id", f"{PREFIX}{rid}/{ch}", payload, OTHER)]
 
 
@@ -573,7 +591,8 @@ def class_names(target: str | None = None) -> list[str]:
 
 
 def draw_hostile(draw: Draw, ctx: Context, classes: Sequence[HostileClass] = CLASSES) -> list[Hostile]:
-    """One draw: a class by weight, then its messages (a class with nothing to aim at yields [])."""
+    """One draw: a class by weight, then its messages (at least one). The shape of the draws
+    depends only on the values drawn, never on ``ctx`` (what the run has done so far)."""
     return draw.grouped(lambda d: _draw_one(d, ctx, classes))
 
 

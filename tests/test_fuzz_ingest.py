@@ -29,8 +29,8 @@ from service.options import SessionOptions
 from service.zenoh_config import free_endpoint, make_config
 
 WAIT = 300.0  # a cold compile on a busy machine; never a race
-EXAMPLES = 5
-HOSTILE_PER_EXAMPLE = 700
+EXAMPLES = 8
+HOSTILE_PER_EXAMPLE = 600  # about 8 choices each: well within hypothesis' 8192 per example
 OPTIONS = SessionOptions(
     map_period_s=0.05,
     reorder_window_s=0.25,  # the valid stream's swapped pairs are always put back in order
@@ -120,9 +120,8 @@ def test_messages_aimed_at_the_valid_robot_change_nothing_by_construction(data):
 )
 @given(data=st.data())
 def test_hostile_messages_beside_a_valid_robot(env, data):
-    k = next(env.examples)
-    rid = f"valid{k}"
-    cfg, seq = scenario(rid, seed=k, n_controls=240, particles=10)
+    rid = f"valid{next(env.examples)}"  # a fresh session per example (the id shapes no draw)
+    cfg, seq = scenario(rid, seed=data.draw(st.integers(0, 1000), label="scenario seed"), n_controls=240, particles=10)
     msgs = stream(cfg, seq)
     svc = env.svc
     ctx = _ctx(rid)
@@ -131,19 +130,30 @@ def test_hostile_messages_beside_a_valid_robot(env, data):
         s = svc.manager.get(rid)
         return None if s is None else s.status()
 
+    # Nothing raises while drawing (hypothesis replays a failing example and needs the same draws):
+    # problems are collected and asserted once the stream is done.
     checked: list[str] = []
+    violations: list[object] = []
+
+    def check(h) -> None:
+        if h.target == OWN:
+            try:
+                checked.append(_own_changes_nothing(h, ctx, cfg))
+            except AssertionError:
+                violations.append(h)
+
     sender = Sender(env.zs, rid)
     try:
-        res = stream_with_hostile(
-            sender, msgs, ctx, StrategyDraw(data.draw), HOSTILE_PER_EXAMPLE, status,
-            on_hostile=lambda h: checked.append(_own_changes_nothing(h, ctx, cfg)) if h.target == OWN else None,
-        )
+        res = stream_with_hostile(sender, msgs, ctx, StrategyDraw(data.draw), HOSTILE_PER_EXAMPLE, status,
+                                  on_hostile=check)
     finally:
         sender.close()
-    env.sent += res.sent
+    env.sent += sender.sent  # also when the example is interrupted: the service got them
     for name, n in res.by_class.items():
         env.by_class[name] = env.by_class.get(name, 0) + n
-    assert res.sent_hostile >= HOSTILE_PER_EXAMPLE and res.sent_valid == len(msgs)
+    assert not violations, f"own-target messages that could change the valid robot's state: {violations[:5]}"
+    assert res.sent_hostile + res.refused >= HOSTILE_PER_EXAMPLE and res.sent_valid == len(msgs)
+    assert not res.stalled, "the valid robot's session stopped taking its messages"
     assert svc.wait_idle(WAIT), "the service did not become idle"
 
     # every message put is in exactly one counter
@@ -191,7 +201,8 @@ def test_generators_cover_every_class_and_are_reproducible():
     runs = []
     for _ in range(2):
         ctx, d = _filled_ctx(cfg, seq), RngDraw(np.random.default_rng(0))
-        runs.append([h for _ in range(4000) for h in draw_hostile(d, ctx)])
+        runs.append([h for _ in range(10000) for h in draw_hostile(d, ctx)])
     seen = count_by_class(runs[0])
-    assert set(seen) == {c.name for c in CLASSES}, {c.name for c in CLASSES} - set(seen)
+    assert {c.name for c in CLASSES} <= set(seen), {c.name for c in CLASSES} - set(seen)
+    assert set(seen) - {c.name for c in CLASSES} <= {"late_fallback", "duplicate_fallback"}
     assert [(h.key, h.payload) for h in runs[0]] == [(h.key, h.payload) for h in runs[1]]
