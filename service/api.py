@@ -120,6 +120,8 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
                 connect=config.zenoh_connect,
                 config_file=config.zenoh_config_file,
                 overrides=config.zenoh_overrides,
+                security=config.zenoh_security,
+                insecure=config.insecure_zenoh,
             )
             live = stack.enter_context(LiveService(zcfg, data_dir, options=config.session_options))
             services = Services(

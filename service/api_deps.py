@@ -25,6 +25,7 @@ from .messages import ROBOT_ID_PATTERN
 from .options import SessionOptions
 from .storage import JobStore
 from .zenoh_config import DEFAULT_ENDPOINT
+from .zenoh_security import ZenohSecurity
 
 __all__ = [
     "ServiceConfig",
@@ -63,6 +64,10 @@ class ServiceConfig:
     zenoh_overrides: tuple[str, ...] = ()
     score_fn: str = DEFAULT_SCORE_FN
     session_options: SessionOptions = field(default_factory=SessionOptions)
+    #: Zenoh authentication, access control and TLS (docs/security.md); None: none of them
+    zenoh_security: ZenohSecurity | None = None
+    #: allow Zenoh to listen beyond loopback without authentication (``--insecure-zenoh``)
+    insecure_zenoh: bool = False
 
     def __post_init__(self) -> None:
         if self.max_upload_bytes < 1:

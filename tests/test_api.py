@@ -389,3 +389,28 @@ def test_serve_refuses_taken_ports_with_a_clear_error():
         with pytest.raises(ValueError, match=r"--zenoh-listen tcp/127\.0\.0\.1:\d+: cannot listen"):
             check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tcp/127.0.0.1:{port}",)))
     check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tcp/127.0.0.1:{port}",)))
+
+
+def test_zenoh_security_reaches_make_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """ServiceConfig.zenoh_security / insecure_zenoh are what the lifespan's zenoh config is built with;
+    listening beyond loopback without authentication stops the start-up (nothing is opened)."""
+    import service.api as api
+    from service.zenoh_config import ZenohExposureError, free_endpoint
+    from service.zenoh_security import ZenohSecurity
+
+    seen: list[dict] = []
+    real = api.make_config
+
+    def recording_make_config(**kw):
+        seen.append(kw)
+        return real(**kw)
+
+    monkeypatch.setattr(api, "make_config", recording_make_config)
+    security = ZenohSecurity(users=(("robot", "pw-robot-1"),), publishers=("robot",))
+    with TestClient(create_app(_config(tmp_path / "a", zenoh_listen=(free_endpoint(),), zenoh_security=security))) as c:
+        assert c.get("/healthz").status_code == 200
+    assert seen[-1]["security"] is security and seen[-1]["insecure"] is False
+    with pytest.raises(ZenohExposureError):
+        with TestClient(create_app(_config(tmp_path / "b", zenoh_listen=("tcp/0.0.0.0:0",)))):
+            pass
+    assert seen[-1]["security"] is None and seen[-1]["insecure"] is False
