@@ -46,6 +46,7 @@ class Env:
         self.zs = zs
         self.sent = 0
         self.examples = itertools.count()
+        self.done = 0
         self.by_class: dict[str, int] = {}
 
 
@@ -55,7 +56,10 @@ def env(tmp_path_factory):
     svc = LiveService(make_config(listen=[ep]), tmp_path_factory.mktemp("fuzz"), OPTIONS)
     try:
         with open_client_session([ep]) as zs:
-            yield Env(svc, zs)
+            e = Env(svc, zs)
+            yield e
+            hostile = sum(n for c, n in e.by_class.items() if c != "valid")
+            print(f"\nfuzz: {e.done} examples, {e.sent} messages put, {hostile} hostile: {sorted(e.by_class.items())}")
     finally:
         svc.close()
 
@@ -180,6 +184,7 @@ def test_hostile_messages_beside_a_valid_robot(env, data):
         sess.map()
         sess.trajectory()
         json.loads(sess.snapshot().to_json())
+    env.done += 1
 
 
 def _filled_ctx(cfg: RunConfig, seq) -> Context:
