@@ -231,14 +231,16 @@ class SessionManager:
         return None if self._host is None else self._host.health()
 
     def _on_recorder_restart(self, moved: list[tuple[Path, Path]]) -> None:
-        """RecorderHost callback after it restarted its writer: one ``recorder_restarted`` event per live session."""
-        new_of = {str(old): new for old, new in moved}
+        """RecorderHost callback after it restarted its writer: one ``recorder_restarted`` event per live
+        session, naming its old and new file (names only) when its recording is among ``moved``."""
+        by_old = {str(old): (old, new) for old, new in moved}
+        by_new = {str(new): (old, new) for old, new in moved}
         for s in self.sessions():
-            old = s.recording_path
-            new = new_of.get(str(old)) if old is not None else None
+            cur = s.recording_path  # follows the recorder: already the new file, or still the old one
+            old, new = by_new.get(str(cur)) or by_old.get(str(cur)) or (None, None)
             self.events.emit(
                 s.robot_id, "recorder_restarted",
-                f"robot {s.robot_id}: the recording writer restarted; recording continues in a new file",
+                f"robot {s.robot_id}: the recording writer restarted; the recording continues in a new file",
                 reason="writer_restarted",
                 old_file=None if old is None else Path(old).name, new_file=None if new is None else Path(new).name,
             )
@@ -318,7 +320,7 @@ class SessionManager:
         """Close every session (each drains its queue and finishes its recording). Idempotent."""
         with self._lock:
             self._closed = True
-            sessions = list(self._sessions.values())
+            sessions = list(self._sessions.values()) + list(self._finishing)  # close is idempotent
             closers = list(self._closers)
         for s in sessions:
             s.detach()

@@ -3,6 +3,8 @@ max_starts_per_minute, a config that fails after validation, retired accounting,
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 import pytest
@@ -176,13 +178,21 @@ def test_no_recorder_health_without_recording(manager):
     assert manager.recorder_health() is None
 
 
-def test_recorder_restart_is_an_event_per_live_session(tmp_path):
+def test_a_writer_restart_is_an_event_per_live_session(tmp_path):
     with SessionManager(None, tmp_path, SessionOptions(publish=False)) as m:
         a = m.configure(RunConfig(robot_id="a", particles=5))
-        m.configure(RunConfig(robot_id="b", particles=5))
-        new = a.recording_path.with_name("a-20300101T000000.000000Z.mcap")
-        m._on_recorder_restart([(a.recording_path, new)])  # what RecorderHost calls after a writer restart
-        ev_a = [e for e in m.events.recent("a") if e.kind == "recorder_restarted"]
-        ev_b = [e for e in m.events.recent("b") if e.kind == "recorder_restarted"]
-        assert len(ev_a) == 1 and len(ev_b) == 1
-        assert ev_a[0].details["new_file"] == new.name and "/" not in str(ev_a[0].details["old_file"])
+        b = m.configure(RunConfig(robot_id="b", particles=5))
+        first = {s.robot_id: s.recording_path for s in (a, b)}
+        os.kill(m._host.pid, signal.SIGKILL)
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline:
+            events = {rid: [e for e in m.events.recent(rid) if e.kind == "recorder_restarted"] for rid in "ab"}
+            if all(events.values()):
+                break
+            time.sleep(0.02)
+        assert all(len(v) == 1 for v in events.values()), events
+        for rid, s in (("a", a), ("b", b)):
+            d = events[rid][0].details
+            assert d["old_file"] == first[rid].name and d["new_file"] == s.recording_path.name != first[rid].name
+        h = m.recorder_health()
+        assert h.alive and h.restarts == 1
