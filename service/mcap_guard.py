@@ -115,9 +115,9 @@ class VerifiedMcap:
             head = f.read(len(MCAP_MAGIC))
             if head != MCAP_MAGIC:
                 raise McapCorrupt(0, f"expected the MCAP magic 894d434150300d0a, got {head.hex() or 'an empty file'}")
-            yield from self._records(f, ends_with_magic)
+            yield from self._records(f, size, ends_with_magic)
 
-    def _records(self, f: io.BufferedReader, ends_with_magic: bool) -> Iterator[tuple[Channel, Message]]:
+    def _records(self, f: io.BufferedReader, size: int, ends_with_magic: bool) -> Iterator[tuple[Channel, Message]]:
         pos = len(MCAP_MAGIC)
         data_crc = zlib.crc32(MCAP_MAGIC)
         summary_crc = 0
@@ -137,10 +137,12 @@ class VerifiedMcap:
                     start, f"an MCAP record (opcode 0x{opcode:02x}) of {length} bytes; expected at most "
                     f"{self.limits.max_record_bytes} bytes per record"
                 )
-            body = f.read(length)
-            if len(body) < length:
+            if start + RECORD_HEAD.size + length > size:  # known from the file size: nothing is read or allocated
                 self._truncated(start, inside=True, ends_with_magic=ends_with_magic, seen_header=seen_header)
                 return
+            body = f.read(length)
+            if len(body) < length:  # the file shrank while being read
+                raise McapCorrupt(start, f"the file ended while its record was read; expected {length} bytes")
             pos += RECORD_HEAD.size + length
             if not seen_header:
                 if opcode != Opcode.HEADER:
@@ -226,7 +228,8 @@ class VerifiedMcap:
     def _check_end(self, f: io.BufferedReader, pos: int) -> None:
         tail = f.read(len(MCAP_MAGIC) + 1)
         if tail[: len(MCAP_MAGIC)] != MCAP_MAGIC:
-            raise McapCorrupt(pos, f"expected the closing MCAP magic after the Footer, got {tail[:8].hex() or 'the end of the file'}")
+            got = tail[:8].hex() or "the end of the file"
+            raise McapCorrupt(pos, f"expected the closing MCAP magic after the Footer, got {got}")
         if len(tail) > len(MCAP_MAGIC):
             raise McapCorrupt(pos + len(MCAP_MAGIC), "bytes after the closing MCAP magic; expected the end of the file")
 
@@ -250,6 +253,8 @@ class VerifiedMcap:
             (declared,) = struct.unpack("<I", body[end - 4 : end])
             if declared and zlib.crc32(body[: end - 4]) != declared:
                 raise McapCorrupt(start, "attachment CRC mismatch; expected the CRC the Attachment record declares")
+        elif opcode == Opcode.HEADER:
+            raise McapCorrupt(start, "a second Header record; expected exactly one, at the start")
         elif opcode == Opcode.MESSAGE_INDEX or opcode in _SUMMARY_ONLY:
             return  # indexes are not used: the file is read linearly
         elif opcode not in _KNOWN:

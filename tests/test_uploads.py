@@ -24,13 +24,13 @@ import pytest
 import zstandard
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.records import Chunk, DataEnd, Footer
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, Writer
 
 from clients.simulator import SimConfig, simulate
 from service.mcap_guard import GuardLimits, McapCorrupt, VerifiedMcap
 from service.mcap_guard_log import read_verified_log
 from service.mcaplog import LogError, LogWriter, messages_from_sequence, read_log
-from service.messages import Control, RunConfig
+from service.messages import SCHEMA_NAMES, Control, RunConfig, schema_bytes
 from service.uploads import UploadRejected, check_log
 from service_helpers import write_small_log
 
@@ -80,7 +80,7 @@ def _replace_chunk(data: bytes, chunk: Chunk) -> bytes:
 
 
 def _bomb(data: bytes, compression: str, honest: bool) -> bytes:
-    """The real chunk's records, then one private record (opcode 0x80) of BOMB_BYTES zeros: valid chunk content, only huge."""
+    """The real chunk's records, then a private record (opcode 0x80) of BOMB_BYTES zeros: valid content, only huge."""
     _, real = _chunk_at(data)
     content = zstandard.ZstdDecompressor().decompress(real.data, max_output_size=real.uncompressed_size)
     head = content + struct.pack("<BQ", 0x80, BOMB_BYTES)
@@ -380,3 +380,39 @@ def test_score_log_reads_through_the_guard(tmp_path: Path, small: bytes) -> None
         score_log(bomb, "fastslam1", 5, 0)
     with pytest.raises(LogError):
         read_verified_log(_write(tmp_path, "flip.mcap", _flip_in_chunk(small)))
+
+
+@pytest.mark.parametrize("compression", [CompressionType.LZ4, CompressionType.NONE, CompressionType.ZSTD])
+def test_every_compression_reads_as_read_log(tmp_path: Path, compression: CompressionType) -> None:
+    p = tmp_path / "c.mcap"
+    with LogWriter(p, compression=compression, chunk_size=500) as w:
+        w.write(RunConfig(robot_id="r", seed=1))
+        for i in range(1, 200):
+            w.write(Control(stamp_ns=i * 1000, seq=i, u=[1.0, 0.0]))
+    facts = _pass(p)
+    assert facts.chunks > 10 and facts.chunk_crcs_checked == facts.chunks
+    assert read_verified_log(p) == read_log(p)
+    assert check_log(p).controls == 199
+
+
+def test_unchunked_file_with_data_section_crc(tmp_path: Path) -> None:
+    p = tmp_path / "flat.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f, use_chunking=False, enable_data_crcs=True)
+        w.start()
+        ids = {
+            t: w.register_channel(topic, "json", w.register_schema(SCHEMA_NAMES[t], "jsonschema", schema_bytes(t)))
+            for topic, t in (("/config", RunConfig), ("/control", Control))
+        }
+        cfg_ch, ctl_ch = ids[RunConfig], ids[Control]
+        w.add_message(cfg_ch, 0, RunConfig(robot_id="r").to_json(), 0)
+        for i in range(1, 20):
+            w.add_message(ctl_ch, i * 1000, Control(stamp_ns=i * 1000, seq=i, u=[1.0, 0.0]).to_json(), i * 1000)
+        w.finish()
+    facts = _pass(p)
+    assert facts.chunks == 0 and facts.data_section_crc_checked and facts.summary_crc_checked
+    assert read_verified_log(p) == read_log(p)
+    data = p.read_bytes()
+    at = data.index(b'"u":[1.0') + len(b'"u":[')
+    text = _rejected(_write(tmp_path, "flat_bad.mcap", _flip(data, at, 0x01)))  # 1.0 -> 0.0: still valid JSON
+    assert "data section CRC mismatch" in text
