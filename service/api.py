@@ -33,7 +33,7 @@ from fastapi.responses import JSONResponse
 
 from .api_deps import ServiceConfig, Services, ServicesDep, require_token
 from .api_evaluations import evaluation_routes
-from .api_models import Evaluation, EvaluationOptions, Health, IngestStats, RobotSummary
+from .api_models import Evaluation, EvaluationOptions, Health, IngestStats, RecorderState, RobotSummary
 from .api_robots import latest_recording, robot_routes
 from .ingest import LiveService
 from .jobs import JobRunner, JobsConfig
@@ -58,19 +58,28 @@ Extra = Callable[[Services], AbstractContextManager[Any]]
 
 
 def ingest_stats(services: Services) -> IngestStats:
-    stats = dict(services.live.ingest.stats())
-    received = int(stats.pop("received", 0))
-    return IngestStats(received=received, counters=stats)
+    return IngestStats.from_stats(services.live.ingest.stats())
 
 
 def health(services: Services) -> Health:
-    """The service's health: ``unavailable`` (with the reason) while a part it needs is down."""
+    """The service's health: ``unavailable``, with the reason, while the recorder's writer process is
+    down (recordings and new sessions wait for its restart); never blocks on the writer or a session."""
+    rh = services.live.manager.recorder_health()
+    recorder = None if rh is None else RecorderState(
+        alive=rh.alive, restarts=rh.restarts, skipped_items=rh.skipped_items, reason=rh.reason
+    )
+    detail = None
+    if recorder is not None and not recorder.alive:
+        detail = f"recorder: {recorder.reason or 'the writer process is down'} (restarts so far: {recorder.restarts})"
     return Health(
+        status="ok" if detail is None else "unavailable",
+        detail=detail,
         version=software_version(),
         uptime_s=time.time() - services.started,
         robots=len(services.live.manager.robot_ids()),
         jobs_queued=len(services.store.list(status="queued", limit=10_000)),
         jobs_running=len(services.runner.running_ids),
+        recorder=recorder,
         ingest=ingest_stats(services),
     )
 
@@ -184,9 +193,9 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
         summary="Zenoh ingest counters of messages not attributed to a robot, by reason",
     )
     def ingest(services: ServicesDep) -> IngestStats:
-        """Messages under ``sofastslam/robots/`` that reached no robot's session: an unknown key, an invalid
-        robot id, or a rejected first message or config of a robot without a session (``rejected_<reason>``).
-        Rejections of a robot with a session are counted on its ``/v1/robots/{id}/status``."""
+        """Every message under ``sofastslam/robots/`` is counted here once: ``routed`` to a robot's session
+        (then counted on its ``/v1/robots/{id}/status``), or by the reason it reached none (an unknown key,
+        an invalid robot id, a rejected first message of a new robot, a limit) and configs applied or refused."""
         return ingest_stats(services)
 
     return app

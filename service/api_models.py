@@ -63,18 +63,45 @@ class RecorderState(BaseModel):
     alive: bool = Field(description="the writer process is running")
     restarts: int = Field(description="times the writer was restarted after it died")
     skipped_items: int = Field(description="items the writer could not encode and skipped")
-    reason: str | None = Field(default=None, description="why the writer is down or was last restarted")
+    reason: str | None = Field(default=None, description="why the writer is down (None while it is alive)")
 
 
 class IngestStats(BaseModel):
-    """Counters of Zenoh ingest (``service.ingest.Ingest.stats()``) that belong to no robot's session."""
+    """Zenoh ingest counters (``service.ingest.Ingest.stats()``): every message under ``sofastslam/robots/``
+    is counted once here. ``routed`` ones are counted from then on by their robot's session
+    (``/v1/robots/{id}/status``); the others reached no session and are counted here by reason. Once
+    ingest is idle, ``received`` is the sum of all the other counters except ``admin_pending``."""
 
-    received: int = Field(description="messages handled by ingest (every key under sofastslam/robots/)")
-    counters: dict[str, int] = Field(
+    received: int = Field(description="messages handled by ingest")
+    routed: int = Field(default=0, description="taken by a robot's session (counted on its status)")
+    configs: int = Field(default=0, description="configs applied (a session started or restarted)")
+    admin_pending: int = Field(default=0, description="configs and new robots' first messages not yet handled")
+    internal_error: int = Field(default=0, description="messages lost to an unexpected error (a bug)")
+    rejected: dict[str, int] = Field(
         default_factory=dict,
-        description="by reason: configs (accepted), unknown_key, invalid_robot_id, rejected_<reason> (a robot "
-        "without a session), internal_error, closed; the other counters of ingest.stats() as they are",
+        description="data attributed to no session, by reason: unknown_key, invalid_robot_id, unknown_channel, "
+        "too_large, a validation reason of a robot's first message (malformed_json, out_of_range, ...), max_sessions, ...",
     )
+    config_rejected: dict[str, int] = Field(default_factory=dict, description="configs not applied, by reason")
+    dropped: dict[str, int] = Field(default_factory=dict, description="valid messages not handled, by reason")
+    other: dict[str, int] = Field(default_factory=dict, description="any other counter of Ingest.stats(), as it is")
+
+    @classmethod
+    def from_stats(cls, stats: dict[str, int]) -> "IngestStats":
+        """Group the flat ``Ingest.stats()`` keys (``received``, ``rejected:<reason>``, ...)."""
+        plain = {"received", "routed", "configs", "admin_pending", "internal_error"}
+        groups: dict[str, dict[str, int]] = {"rejected": {}, "config_rejected": {}, "dropped": {}, "other": {}}
+        fields: dict[str, Any] = {}
+        for key, value in stats.items():
+            prefix, sep, reason = key.partition(":")
+            if key in plain:
+                fields[key] = int(value)
+            elif sep and prefix in ("rejected", "config_rejected", "dropped"):
+                groups[prefix][reason] = int(value)
+            else:
+                groups["other"][key] = int(value)
+        fields.setdefault("received", 0)
+        return cls(**fields, **groups)
 
 
 class Health(BaseModel):

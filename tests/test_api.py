@@ -414,3 +414,48 @@ def test_zenoh_security_reaches_make_config(tmp_path: Path, monkeypatch: pytest.
         with TestClient(create_app(_config(tmp_path / "b", zenoh_listen=("tcp/0.0.0.0:0",)))):
             pass
     assert seen[-1]["security"] is None and seen[-1]["insecure"] is False
+
+
+def test_healthz_503_while_the_recorder_is_down(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """/healthz answers 503 with the reason while the writer is down, 200 with its counters otherwise."""
+    import os
+    import signal
+
+    from service.recorder import RecorderHealth
+
+    manager = client.app.state.services.live.manager
+    h = client.get("/healthz")
+    assert h.status_code == 200, h.text
+    rec = h.json()["recorder"]
+    assert rec["alive"] is True and rec["reason"] is None and rec["restarts"] == 0
+    assert h.json()["ingest"]["received"] == 0
+    down = RecorderHealth(alive=False, restarts=2, skipped_items=1, reason="the writer process 4242 was killed")
+    with monkeypatch.context() as m:
+        m.setattr(manager, "recorder_health", lambda: down)
+        h = client.get("/healthz")
+        assert h.status_code == 503 and h.json()["status"] == "unavailable", h.text
+        assert h.json()["detail"] == "recorder: the writer process 4242 was killed (restarts so far: 2)"
+        assert h.json()["recorder"] == {"alive": False, "restarts": 2, "skipped_items": 1,
+                                        "reason": "the writer process 4242 was killed"}
+        m.setattr(manager, "recorder_health", lambda: None)  # not recording: nothing to report
+        h = client.get("/healthz")
+        assert h.status_code == 200 and h.json()["recorder"] is None, h.text
+    # the real writer killed: it comes back (restarts counted) and health is ok again
+    os.kill(manager._host.pid, signal.SIGKILL)
+    back = wait_for(lambda: (b := client.get("/healthz").json())["recorder"]["restarts"] == 1 and b["status"] == "ok"
+                    and b, COLD_START_S, "the recorder's writer to be restarted")
+    assert back["recorder"]["alive"] is True
+
+
+def test_ingest_counters(client: TestClient) -> None:
+    """GET /v1/ingest: Ingest.stats() grouped by kind; every message counted once."""
+    ingest = client.app.state.services.live.ingest
+    assert ingest.handle("elsewhere/key", b"{}") is False  # not under sofastslam/robots/
+    assert ingest.handle("sofastslam/robots/bad id/control", b"{}") is False
+    ingest.handle("sofastslam/robots/newbot/control", b"{not json")  # a new robot's first message: admin thread
+    assert ingest.wait_idle(COLD_START_S)
+    body = client.get("/v1/ingest").json()
+    assert body["received"] == 3 and body["routed"] == 0 and body["admin_pending"] == 0, body
+    assert body["rejected"] == {"unknown_key": 1, "invalid_robot_id": 1, "malformed_json": 1}, body
+    assert client.get("/healthz").json()["ingest"] == body
+    assert client.get("/v1/robots/newbot/status").status_code == 404  # an invalid first message starts nothing
