@@ -42,7 +42,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from estimators.base import make_estimator
+from estimators.base import Estimate, make_estimator
 
 from .events import EventPublisher
 from .messages import MAX_ABS_COORD_M, MapEstimate, PoseEstimate, RunConfig, SessionState, SessionStatus, Trajectory
@@ -286,7 +286,7 @@ class RobotSession(SessionWorker):
         publication) and the causal mean poses (up to the last update)."""
         return self._view.trajectory()
 
-    def estimate(self):  # type: ignore[no-untyped-def]
+    def estimate(self) -> Estimate:
         """The estimator's full :class:`~estimators.base.Estimate`, fresh: waits for the worker's
         current batch (scoring and tests; the REST reads use the published snapshot)."""
         with self._lock:

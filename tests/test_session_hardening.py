@@ -138,9 +138,9 @@ def test_reset_rejects_huge_and_non_finite_poses(make):
 
 
 class _Poison:
-    """Make the n-th update of an estimator class leave every particle pose NaN."""
+    """Make the n-th update of an estimator class leave every particle's ``what`` NaN."""
 
-    def __init__(self, monkeypatch, estimator: str, at: int | None = None) -> None:
+    def __init__(self, monkeypatch, estimator: str, at: int | None = None, what: str = "poses") -> None:
         cls = estimator_class(estimator)
         orig = cls.update
         self.at = at
@@ -151,7 +151,7 @@ class _Poison:
             orig(est, z, ids)
             poison.calls += 1
             if poison.at is not None and poison.calls == poison.at:
-                est.ps.poses[:] = np.nan
+                getattr(est.ps, what)[:] = np.nan
 
         monkeypatch.setattr(cls, "update", update)
 
@@ -197,6 +197,27 @@ def test_non_finite_before_any_checkpoint_restores_the_initial_pose(make, monkey
     assert st.diverged == 1 and st.dropped == {"diverged": 1}
     assert st.controls_processed == seq.n_controls and st.observations_processed == seq.n_epochs - 1
     assert [e.details["restored_from"] for e in events.recent("nan0")] == ["initial pose"]
+    assert_serves(s)
+    assert_identity(s)
+
+
+def test_non_finite_map_with_a_finite_pose_is_caught_at_map_publication(make, monkeypatch, events):
+    cfg, seq = scenario("nanmap")
+    msgs = stream(cfg, seq, include_truth=False)[1:]
+    poison = _Poison(monkeypatch, cfg.estimator, what="lm_mean")
+    s = make(cfg, checkpoint_period_s=0.01)
+    half = len(msgs) // 2
+    feed_raw(s, msgs[:half])
+    assert s.wait_idle(WAIT)
+    poison.at = poison.calls + sum(isinstance(m, Observations) for m in msgs[half:])  # the last update
+    feed_raw(s, msgs[half:])
+    assert s.wait_idle(WAIT)
+    st = s.status()
+    assert st.diverged >= 1 and "diverged" not in st.dropped  # no single input to blame
+    assert st.controls_processed == seq.n_controls and st.observations_processed == seq.n_epochs
+    m = s.map()
+    assert all(math.isfinite(lm.x) and math.isfinite(lm.y) for lm in m.landmarks)
+    assert [e.details["restored_from"] for e in events.recent("nanmap")][0] == "checkpoint"
     assert_serves(s)
     assert_identity(s)
 
