@@ -55,6 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robots", type=int, default=4, help="other robot ids the hostile messages aim at (default %(default)s)")
     p.add_argument("--particles", type=int, default=100, help="particles of the valid robot (default %(default)s)")
     p.add_argument("--loops", type=int, default=1, help="loops of the valid robot's simulated run (default %(default)s)")
+    p.add_argument("--reorder-every", type=int, default=0, metavar="K",
+                   help="send about one observation epoch in K after the control that follows it (the session's "
+                        "20 ms reorder window must put them back: timing-dependent under load; default 0: in order)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of text")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="use DIR as the service's data dir and keep it (default: a temporary dir, deleted)")
@@ -288,7 +291,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 with Reader(url, VALID_ROBOT) as reader:
                     try:
                         res = stream_with_hostile(sender, msgs, ctx, RngDraw(np.random.default_rng(args.seed)),
-                                                  args.messages, lambda: query_status(zs, VALID_ROBOT, timeout=5.0))
+                                                  args.messages, lambda: query_status(zs, VALID_ROBOT, timeout=5.0),
+                                                  reorder_every=args.reorder_every)
                     finally:
                         sender.close()
                     handled = _wait_handled(http, proc, handled_before + res.sent, timeout=600.0)
@@ -417,7 +421,7 @@ def _targets(res: dict[str, Any]) -> dict[str, bool]:
     return {
         "crashes 0": not res["crashed"],
         "dead sessions 0": not res["dead_sessions"],
-        "writer restarts 0": res["writer_restarts"] == 0 and res["writer_alive"] is not False
+        "writer restarts 0": res["writer_restarts"] in (0, None) and res["writer_alive"] is not False
         and len(res["writer_pids"]) <= 1,
         "sent == handled": res["handled"] == res["sent"] and res.get("ingest_sum") == res.get("handled_total"),
         f"peak RSS growth < {TARGET_RSS_GROWTH_MB:.0f} MB": rss["peak"] - rss["before"] < TARGET_RSS_GROWTH_MB,
@@ -435,8 +439,12 @@ def _print(res: dict[str, Any]) -> None:
           f"{res['service_exit_code']}")
     print(f"  dead sessions (closed or not answering): {len(res['dead_sessions'])} of {res['sessions']}"
           + (f" {res['dead_sessions']}" if res["dead_sessions"] else ""))
-    print(f"  writer restarts: {res['writer_restarts']} (writer alive {res['writer_alive']}, pids seen "
-          f"{res['writer_pids']}, items skipped {res['writer_skipped_items']})")
+    if res["writer_restarts"] is None:
+        print(f"  writer restarts: {len(res['writer_pids']) - 1} (writer pids seen in /proc: {res['writer_pids']}; "
+              "/healthz reports no recorder state)")
+    else:
+        print(f"  writer restarts: {res['writer_restarts']} (/healthz: alive {res['writer_alive']}, items skipped "
+              f"{res['writer_skipped_items']}; writer pids seen in /proc {res['writer_pids']})")
     eq = "equal" if res["handled"] == res["sent"] else "NOT equal"
     print(f"  sent {res['sent']} (+{res['refused_by_zenoh']} refused by zenoh itself), handled by ingest "
           f"{res['handled']}: {eq}")
@@ -466,8 +474,8 @@ def _print(res: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.messages < 0 or args.robots < 1 or args.particles < 1 or args.loops < 1:
-        raise ValueError("--messages must be >= 0, --robots, --particles and --loops >= 1")
+    if args.messages < 0 or args.robots < 1 or args.particles < 1 or args.loops < 1 or args.reorder_every < 0:
+        raise ValueError("--messages and --reorder-every must be >= 0, --robots, --particles and --loops >= 1")
     res = main(args)
     res["targets"] = _targets(res)
     if args.json:

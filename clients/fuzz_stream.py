@@ -136,13 +136,19 @@ def stream_with_hostile(
     classes: Sequence[HostileClass] = CLASSES,
     window: int = 40,
     check_every: int = 20,
+    reorder_every: int = 3,
     config_timeout: float = 300.0,
     stall_timeout: float = 120.0,
     on_hostile: Callable[[Any], None] | None = None,
 ) -> FuzzResult:
     """Put ``messages`` (a RunConfig of ``ctx.valid_robot`` first, then its data as schema
-    messages, sent reordered by :func:`clients.hostile.reorder_valid`) with ``n_hostile`` hostile
-    messages spread evenly between them; returns what was put.
+    messages) with ``n_hostile`` hostile messages spread evenly between them; returns what was put.
+
+    With ``reorder_every`` k > 0, about one observation epoch in k is sent after the control that
+    follows it (:func:`clients.hostile.reorder_valid`), the two back to back (no hostile message
+    between them): the session's reorder buffer puts them back in order as long as they arrive
+    within its ``reorder_window_s`` of wall time, which a heavily loaded service may not manage
+    (then the observation is late and the estimate differs from the offline run).
 
     The config is sent once and awaited (``status().config_digest``) before anything else, so
     the valid session exists before the first hostile message aims at it. The small default
@@ -154,7 +160,8 @@ def stream_with_hostile(
 
     res = FuzzResult()
     t0 = time.perf_counter()
-    config, body = messages[0], reorder_valid(messages[1:], draw)
+    config = messages[0]
+    body = reorder_valid(messages[1:], draw, reorder_every) if reorder_every > 0 else list(messages[1:])
     own = ctx.own_key
 
     def put(key: str, payload: bytes, cls: str, target: str) -> None:
@@ -174,9 +181,13 @@ def stream_with_hostile(
     _wait_config(status, config_digest(config), config_timeout)
     n = len(body)
     debt = 0
+    prev_stamp = -1
     for i, msg in enumerate(body):
         debt += (i + 1) * n_hostile // n - i * n_hostile // n
-        while debt > 0:
+        stamp = getattr(msg, "stamp_ns", prev_stamp)
+        swapped = stamp < prev_stamp  # the second of a swapped pair: right after the first
+        prev_stamp = max(prev_stamp, stamp)
+        while debt > 0 and not swapped:
             batch = draw_hostile(draw, ctx, classes)
             for h in batch:
                 put(h.key, h.payload, h.cls, h.target)

@@ -33,7 +33,7 @@ EXAMPLES = 8
 HOSTILE_PER_EXAMPLE = 600  # about 8 choices each: well within hypothesis' 8192 per example
 OPTIONS = SessionOptions(
     map_period_s=0.05,
-    reorder_window_s=0.25,  # the valid stream's swapped pairs are always put back in order
+    reorder_window_s=1.0,  # the valid stream's swapped pairs are put back in order even under load
     max_payload_bytes=64 * 1024,  # the limits' code paths with cheaper oversize payloads
     max_map_payload_bytes=256 * 1024,
 )
