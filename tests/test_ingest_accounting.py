@@ -293,3 +293,70 @@ def test_identity_over_real_zenoh_with_hostile_messages():
     zv = svc.manager.get("zv").status()
     assert zv.rejected == {"malformed_json": 1, "too_large": 1, "unknown_channel": 1}
     assert zv.config_errors == 1 and zv.controls_processed == seq.n_controls
+
+
+def test_a_rejected_config_keeps_the_outputs_and_is_published_as_an_event(monkeypatch):
+    """Issue 11, point 7: a config rejected before or after validation leaves the session's
+    pose publication and state queryable as they were; the rejection is an event on Zenoh."""
+    import service.session as session_mod
+    from clients.publish import query_status
+    from service.messages import PoseEstimate, SessionEvent, parse
+
+    real = session_mod.make_estimator
+
+    def failing(name, fcfg, rng):
+        if fcfg.particles == 13:
+            raise RuntimeError("no estimator (test)")
+        return real(name, fcfg, rng)
+
+    monkeypatch.setattr(session_mod, "make_estimator", failing)
+    svc, ep = zenoh_live(options(max_particles=100), RunConfig(particles=5))
+    cfg, seq = scenario("kept", n_controls=120)
+    msgs = stream(cfg, seq)
+    half = len(msgs) // 2
+    poses: list[bytes] = []
+    events: list[bytes] = []
+    try:
+        with open_client_session([ep]) as zs:
+            sub_p = zs.declare_subscriber("sofastslam/slam/kept/pose", lambda s: poses.append(s.payload.to_bytes()))
+            sub_e = zs.declare_subscriber("sofastslam/slam/kept/events", lambda s: events.append(s.payload.to_bytes()))
+            try:
+                time.sleep(0.3)  # declarations propagate asynchronously
+                res1 = publish_messages(zs, msgs[:half], rate=0, wait_timeout=WAIT, config_timeout=WAIT)
+                digest = res1.status.config_digest
+                for bad in (cfg.model_copy(update={"particles": 101}), cfg.model_copy(update={"particles": 13})):
+                    zs.put("sofastslam/robots/kept/config", bad.to_json(), congestion_control=zenoh.CongestionControl.BLOCK)
+                deadline = time.monotonic() + WAIT
+                while time.monotonic() < deadline:
+                    st = query_status(zs, "kept")
+                    if st is not None and st.config_errors == 2:
+                        break
+                    time.sleep(0.02)
+                n_before = len(poses)
+                pubs = {ch: zs.declare_publisher(f"sofastslam/robots/kept/{ch}",
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+                        for ch in set(CHANNEL.values())}
+                for m in msgs[half:]:
+                    pubs[CHANNEL[type(m)]].put(m.to_json())
+                deadline = time.monotonic() + WAIT
+                while time.monotonic() < deadline:
+                    st = query_status(zs, "kept")
+                    if st is not None and st.received == len(msgs) - 1 and st.pending == 0:
+                        break
+                    time.sleep(0.02)
+                deadline = time.monotonic() + 10.0
+                while time.monotonic() < deadline and len(events) < 3:
+                    time.sleep(0.02)
+            finally:
+                sub_p.undeclare()
+                sub_e.undeclare()
+        session = svc.manager.get("kept")
+        estimate = session.estimate()
+    finally:
+        svc.close()
+    assert st.config_digest == digest and st.config_errors == 2 and "config_error" in (st.last_config_error or "")
+    assert st.controls_processed == seq.n_controls and st.received == len(msgs) - 1
+    assert len(poses) > n_before and parse(PoseEstimate, poses[-1]).controls_processed == seq.n_controls
+    assert_same_estimate(estimate, offline(cfg, seq))
+    got = [(e.kind, e.reason) for e in (parse(SessionEvent, b) for b in events)]
+    assert ("config_rejected", "max_particles") in got and ("config_rejected", "config_error") in got
