@@ -38,14 +38,8 @@ import numpy as np
 from .mcap_snapshot import SnapshotStream, copy_finished_prefix, finished_file_stream, prefix_stream
 from .mcaplog import TOPICS
 from .messages import Control, GroundTruth, MapEstimate, Observations, RunConfig, TrueMap
-from .recorder_host import (
-    RecorderError,
-    RecorderHealth,
-    RecorderTimeout,
-    WriterHost,
-    _Writer,
-    next_recording_path,
-)
+from .recorder_host import RecorderHealth, WriterHost, next_recording_path
+from .recorder_proc import RecorderError, RecorderTimeout, WriterProcess
 from .recorder_writer import OUTPUT_TOPICS
 
 __all__ = [
@@ -110,7 +104,7 @@ class Recorder:
         self._sent = 0  # items shipped to the current file
         self._acked_offset: int | None = None  # the current file's last flushed prefix
         self._config_item: tuple[Any, ...] | None = None
-        self._gen: _Writer | None = None  # the writer process that has the current file open
+        self._gen: WriterProcess | None = None  # the writer process that has the current file open
         self._opened = False
         self._done = False  # finished, given up, or failed: the host no longer reopens it
         self._failed: str | None = None
@@ -185,7 +179,7 @@ class Recorder:
             except RecorderError:
                 pass  # the writer died: what was sent is kept for the restart
 
-    def _send_buffer(self, g: _Writer) -> None:
+    def _send_buffer(self, g: WriterProcess) -> None:
         buf = self._buf
         while buf:
             batch = [buf.popleft() for _ in range(min(len(buf), _SEND_BATCH))]
@@ -197,7 +191,7 @@ class Recorder:
                     _end, old = self._unacked.popleft()
                     self._unacked_n -= len(old)
                     self.dropped += len(old)
-            self._host._send(g, ("items", self._rid, batch))
+            g.send(("items", self._rid, batch))
 
     def _acked(self, items: int, offset: int) -> None:
         """The writer flushed the current file: its first ``items`` items are in its first ``offset`` bytes."""
@@ -230,7 +224,7 @@ class Recorder:
             self._buf.popleft()
         self.dropped += n
 
-    def _reopen(self, g: _Writer) -> tuple[Path | None, Path | None, int | None] | None:
+    def _reopen(self, g: WriterProcess) -> tuple[Path | None, Path | None, int | None] | None:
         """Continue on writer ``g``: open a new file (or this recorder's own path, if it never
         had one), write the config, then what the old writer had not flushed and what was
         buffered. Returns ``(old file | None, new file | None (failed), old file's flushed bytes)``,
@@ -246,7 +240,7 @@ class Recorder:
             if old is not None and self._config_item is not None and not (replay and replay[0] is self._config_item):
                 replay.insert(0, self._config_item)
             try:
-                self._host._call(g, ("open", self._rid, str(new), self.flush_period_s, self.chunk_size), 30.0)
+                g.call(("open", self._rid, str(new), self.flush_period_s, self.chunk_size), 30.0)
             except RecorderError as exc:
                 if g.dead:
                     raise
@@ -297,7 +291,7 @@ class Recorder:
             raise RecorderError(f"recorder {path}: {self._failed}")
         if g is None or g is not self._host._live():
             raise RecorderError(f"recorder {path}: the writer process is down ({self._host.health().reason})")
-        return path, int(self._host._call(g, ("flush", self._rid), timeout))
+        return path, int(g.call(("flush", self._rid), timeout))
 
     def flush(self, timeout: float = 10.0) -> int:
         """Write what is buffered and end the open chunk; returns the byte offset of the flushed prefix."""
@@ -343,7 +337,7 @@ class Recorder:
                     continue
                 try:
                     self._ship()
-                    self._host._call(g, ("close", self._rid), max(0.1, deadline - time.monotonic()))
+                    g.call(("close", self._rid), max(0.1, deadline - time.monotonic()))
                     self._finished = True
                 except RecorderTimeout:
                     break

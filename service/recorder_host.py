@@ -23,23 +23,17 @@ from __future__ import annotations
 
 import itertools
 import logging
-import os
 import re
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from datetime import datetime, timezone
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .mcap_snapshot import recover_in_place
+from .recorder_proc import DEFAULT_COMMAND, RecorderError, RecorderTimeout, WriterProcess
 
 if TYPE_CHECKING:
     from .recorder import Recorder
@@ -64,14 +58,6 @@ def next_recording_path(path: Path) -> Path:
         time.sleep(1e-5)
 
 
-class RecorderError(RuntimeError):
-    """The recorder is closed, or its writer process is down, failed a request or did not answer in time."""
-
-
-class RecorderTimeout(RecorderError, TimeoutError):
-    """The writer process did not answer a request in time."""
-
-
 @dataclass(frozen=True)
 class RecorderHealth:
     """The writer process's state, as ``/healthz`` reports it: ``alive`` False (with ``reason``)
@@ -81,29 +67,6 @@ class RecorderHealth:
     restarts: int
     skipped_items: int
     reason: str | None
-
-
-@dataclass
-class _Pending:
-    gen: "_Writer"
-    done: threading.Event = field(default_factory=threading.Event)
-    value: Any = None
-    error: str | None = None
-
-
-@dataclass(eq=False)
-class _Writer:
-    """One writer process (a generation of the host's writer)."""
-
-    proc: subprocess.Popen  # type: ignore[type-arg]
-    conn: Connection
-    started: float
-    send_lock: threading.Lock = field(default_factory=threading.Lock)
-    last_seen: float = 0.0
-    dead: bool = False
-    restarted: bool = False  # started by a restart (not the host's first writer)
-    why: str = ""
-    kill_reason: str = ""
 
 
 class WriterHost:
@@ -132,14 +95,12 @@ class WriterHost:
         self.on_restart = on_restart
         self.send_period_s = float(send_period_s)
         self.start_timeout = float(start_timeout)
-        self._command = list(writer_command) if writer_command else [sys.executable, "-m", "service.recorder_writer"]
+        self._command = list(writer_command) if writer_command else list(DEFAULT_COMMAND)
         self.restart_backoff_s = float(restart_backoff_s)
         self.max_quick_failures = int(max_quick_failures)
         self.retry_after_s = float(retry_after_s)
         self.hang_timeout_s = float(hang_timeout_s)
         self._lock = threading.RLock()
-        self._pending: dict[int, _Pending] = {}
-        self._tokens = itertools.count(1)
         self._ids = itertools.count(1)
         self._recorders: dict[int, Recorder] = {}
         self._up = threading.Event()
@@ -154,90 +115,27 @@ class WriterHost:
         self._stop = threading.Event()
         self._last_attempt = time.monotonic()
         self._next_attempt = 0.0
-        self._gen: _Writer = self._start_writer()
+        self._gen: WriterProcess = self._start_writer(False)
         self._up.set()
         self._sender = threading.Thread(target=self._supervise, name="recorder-supervisor", daemon=True)
         self._sender.start()
 
     # ---------------------------------------------------------------------- writer processes
-    def _start_writer(self) -> _Writer:
-        ours, theirs = socket.socketpair()
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        try:
-            proc = subprocess.Popen(
-                [*self._command, str(theirs.fileno())],
-                pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, env=env, close_fds=True,
-            )
-        except OSError as exc:
-            ours.close()
-            raise RecorderError(f"could not start the writer process: {exc}") from None
-        finally:
-            theirs.close()
-        g = _Writer(proc=proc, conn=Connection(ours.detach()), started=time.monotonic())
-        g.last_seen = g.started
-        threading.Thread(target=self._read_loop, args=(g,), name=f"recorder-replies:{proc.pid}", daemon=True).start()
-        try:
-            self._call(g, ("ping",), self.start_timeout)
-        except RecorderError as exc:
-            self._kill(g, "did not start")
-            raise RecorderError(f"the writer process did not start: {exc}") from None
-        return g
+    def _start_writer(self, restarted: bool) -> WriterProcess:
+        return WriterProcess(self._on_note, self._on_exit, command=self._command,
+                             start_timeout=self.start_timeout, restarted=restarted)
 
-    def _read_loop(self, g: _Writer) -> None:
-        why = "closed its socket"
-        try:
-            while True:
-                try:
-                    kind, key, value, error = g.conn.recv()
-                except (EOFError, OSError):
-                    break
-                except Exception as exc:  # noqa: BLE001 - an unreadable reply: treat the writer as broken
-                    why = f"sent an unreadable reply ({exc!r})"
-                    self._kill(g, why)
-                    break
-                g.last_seen = time.monotonic()
-                if kind == "reply":
-                    p = self._pending.get(key)
-                    if p is not None:
-                        p.value, p.error = value, error
-                        p.done.set()
-                elif kind == "flushed":
-                    rec = self._recorders.get(key)
-                    if rec is not None and rec._gen is g:
-                        rec._acked(*value)
-                elif kind == "skipped" and g is self._gen:
-                    self._skipped_cur = int(value)
-        finally:
-            self._writer_died(g, why)
-            try:
-                g.conn.close()
-            except OSError:
-                pass
+    def _on_note(self, g: WriterProcess, kind: str, key: Any, value: Any) -> None:
+        if kind == "flushed":
+            rec = self._recorders.get(key)
+            if rec is not None and rec._gen is g:
+                rec._acked(*value)
+        elif kind == "skipped" and g is self._gen:
+            self._skipped_cur = int(value)
 
-    def _kill(self, g: _Writer, why: str) -> None:
-        g.kill_reason = g.kill_reason or why
-        try:
-            g.proc.kill()
-        except OSError:
-            pass
-
-    def _writer_died(self, g: _Writer, why: str) -> None:
+    def _on_exit(self, g: WriterProcess) -> None:
         with self._lock:
-            if g.dead:
-                return
-            g.dead = True
-            try:
-                rc = g.proc.wait(2.0)
-                how = (f"was killed by signal {-rc} ({signal.Signals(-rc).name})" if rc < 0 else f"exited with status {rc}")
-            except (subprocess.TimeoutExpired, ValueError):
-                how = why
-            g.why = f"the writer process {g.proc.pid} {how}" + (f" ({g.kill_reason})" if g.kill_reason else "")
-            for p in list(self._pending.values()):
-                if p.gen is g:
-                    p.error = g.why
-                    p.done.set()
-            if g is not self._gen or self._closing:
+            if g is not self._gen or self._closing or self._closed:
                 return
             self._up.clear()
             self._skipped_base += self._skipped_cur
@@ -260,37 +158,12 @@ class WriterHost:
             self._reason = (f"{self._reason.removesuffix('; restarting') if self._reason else 'writer down'}; "
                             f"{self._failures} restarts failed in a row, next attempt in {self.retry_after_s:g} s")
 
-    # ---------------------------------------------------------------------- plumbing
-    def _send(self, g: _Writer, msg: tuple[Any, ...]) -> None:
-        if g.dead:
-            raise RecorderError(g.why or "the writer process is gone")
-        try:
-            with g.send_lock:
-                g.conn.send(msg)
-        except (OSError, EOFError, ValueError) as exc:
-            self._kill(g, f"send failed: {exc!r}")
-            self._writer_died(g, f"send failed: {exc!r}")
-            raise RecorderError(g.why) from None
-
-    def _call(self, g: _Writer, msg: tuple[Any, ...], timeout: float) -> Any:
-        token = next(self._tokens)
-        p = _Pending(gen=g)
-        self._pending[token] = p
-        try:
-            self._send(g, (msg[0], token) + tuple(msg[1:]))
-            if not p.done.wait(timeout):
-                raise RecorderTimeout(f"the writer process did not answer {msg[0]!r} within {timeout:.0f} s")
-        finally:
-            self._pending.pop(token, None)
-        if p.error is not None:
-            raise RecorderError(p.error)
-        return p.value
-
-    def _live(self) -> _Writer | None:
+    # ---------------------------------------------------------------------- state
+    def _live(self) -> WriterProcess | None:
         g = self._gen
         return g if self._up.is_set() and not g.dead else None
 
-    def _wait_up(self, timeout: float) -> _Writer | None:
+    def _wait_up(self, timeout: float) -> WriterProcess | None:
         """The live writer, waiting up to ``timeout`` for a restart (not once closing)."""
         deadline = time.monotonic() + max(0.0, timeout)
         while True:
@@ -323,21 +196,18 @@ class WriterHost:
                 self._notify(pairs)
             self._heartbeat(g)
 
-    def _heartbeat(self, g: _Writer) -> None:
+    def _heartbeat(self, g: WriterProcess) -> None:
         quiet = time.monotonic() - g.last_seen
         if quiet > self.hang_timeout_s:
-            log.error("recorder: the writer process %d did not answer for %.0f s; killing it", g.proc.pid, quiet)
-            self._kill(g, f"did not answer for {quiet:.0f} s")
+            log.error("recorder: the writer process %d did not answer for %.0f s; killing it", g.pid, quiet)
+            g.kill(f"did not answer for {quiet:.0f} s")
         elif quiet > min(2.0, self.hang_timeout_s / 4):
-            try:
-                self._send(g, ("ping", 0))  # any message back counts as an answer
-            except RecorderError:
-                pass
+            g.ping_async()  # any message back counts as an answer
 
     def _restart(self) -> None:
         self._last_attempt = time.monotonic()
         try:
-            g = self._start_writer()
+            g = self._start_writer(True)
         except RecorderError as exc:
             with self._lock:
                 self._failures += 1
@@ -345,10 +215,9 @@ class WriterHost:
                 self._schedule_after_failure()
             log.error("recorder: restart failed: %s", exc)
             return
-        g.restarted = True
         with self._lock:
             if self._closing:
-                self._call(g, ("exit",), 5.0)
+                g.call(("exit",), 5.0)
                 return
             self._gen = g
         pairs = []
@@ -365,10 +234,10 @@ class WriterHost:
             self._reason = None
             self._up.set()
         log.warning("recorder: writer process restarted (pid %d, restart %d); %d recordings continue in new files",
-                    g.proc.pid, self._restarts, len(pairs))
+                    g.pid, self._restarts, len(pairs))
         self._notify(pairs)
 
-    def _reopen(self, rec: Recorder, g: _Writer) -> tuple[Path, Path] | None:
+    def _reopen(self, rec: Recorder, g: WriterProcess) -> tuple[Path, Path] | None:
         """Move ``rec`` to writer ``g``; its old file is finished in the background."""
         try:
             moved = rec._reopen(g)
@@ -386,7 +255,7 @@ class WriterHost:
             t.start()
         return (old, new) if old is not None and new is not None else None
 
-    def _reopen_now(self, rec: Recorder, g: _Writer) -> None:
+    def _reopen_now(self, rec: Recorder, g: WriterProcess) -> None:
         pair = self._reopen(rec, g)
         if pair is not None:
             self._notify([pair])
@@ -421,7 +290,7 @@ class WriterHost:
         g = self._live()
         if g is not None:
             try:
-                self._call(g, ("open", rid, str(rec.path), rec.flush_period_s, rec.chunk_size), 30.0)
+                g.call(("open", rid, str(rec.path), rec.flush_period_s, rec.chunk_size), 30.0)
                 rec._gen, rec._opened = g, True
             except RecorderError:
                 if not g.dead:
@@ -447,7 +316,7 @@ class WriterHost:
     def pid(self) -> int | None:
         """The current writer process's pid (None while down)."""
         g = self._live()
-        return None if g is None else g.proc.pid
+        return None if g is None else g.pid
 
     def health(self) -> RecorderHealth:
         """The writer's state now (never blocks, never talks to the writer)."""
@@ -466,7 +335,7 @@ class WriterHost:
             raise RecorderError(f"the writer process is down: {self._reason}")
         for rec in list(self._recorders.values()):
             rec._ship()  # counters as of now: what is buffered is handed over first
-        st = dict(self._call(g, ("stats",), timeout))
+        st = dict(g.call(("stats",), timeout))
         st["restarts"] = self._restarts
         st["skipped_total"] = self._skipped_base + int(st["skipped"])
         return st
@@ -489,15 +358,10 @@ class WriterHost:
             self._up.clear()
         if not g.dead:
             try:
-                self._call(g, ("exit",), timeout)
+                g.call(("exit",), timeout)
             except RecorderError as exc:
                 log.error("recorder process: %s", exc)
-        try:
-            g.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            log.error("recorder process did not exit within %.0f s; terminating it", timeout)
-            g.proc.kill()
-            g.proc.wait(5.0)
+        g.wait(timeout)
         for t in list(self._recoveries):
             t.join(timeout)
 

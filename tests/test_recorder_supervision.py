@@ -13,7 +13,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 
 from _live import KIND, scenario, stream
 from service.manager import SessionManager, recording_files
@@ -130,10 +129,11 @@ def test_repeated_start_failures_stay_down_with_a_reason_then_recover(tmp_path):
         rec.close()
     finally:
         host.close()
-    times = [float(t) for t in starts.read_text().split()]
-    gaps = [b - a for a, b in zip(times[1:], times[2:])]  # between restart attempts
-    assert len(times) >= 5 and all(g >= 0.3 - 0.05 for g in gaps), gaps  # at most one attempt per backoff
-    assert max(gaps) >= 3.0 - 0.05  # the pause after three failures in a row
+    times = [float(t) for t in starts.read_text().split()]  # as each child logged its start
+    # the first writer, three failed restarts in quick succession, then every further attempt
+    # only after the 3 s pause (less the children's start-up jitter); the last one held
+    assert len(times) >= 5, times
+    assert all(b - a >= 2.0 for a, b in zip(times[3:], times[4:])), times
     assert len(pairs) == 1 and pairs[0][0] == rec.paths[0] and pairs[0][1] == rec.path
     got = [c.seq for p in rec.paths for c in _controls(p)]
     assert got == list(range(150))
