@@ -16,9 +16,10 @@ On the subscriber's callback thread a message costs a cached route lookup, a siz
 the Zenoh payload before it is copied out (``len(sample.payload)``: larger than
 ``max_payload_bytes``, or ``max_map_payload_bytes`` on ``truth/map``, is rejected
 ``too_large``) and, for a robot with a session, :meth:`~service.session.RobotSession.submit_raw`
-(validated by the session's worker). Configs, and the messages of a robot without a session,
-go to one admin thread through a bounded :class:`~service.ingest_queue.AdminQueue` (overflow:
-dropped ``admin_queue_full``); while a robot has admin work pending, its later data queues
+(validated by the session's worker). A message of a robot without a session while
+``max_sessions`` are running is rejected ``max_sessions`` at once. Configs, and the other
+messages of a robot without a session, go to one admin thread through a bounded
+:class:`~service.ingest_admin.AdminQueue` (overflow: dropped ``admin_queue_full``); while a robot has admin work pending, its later data queues
 behind it, so order per robot is kept. The admin thread validates a config, checks its
 ``robot_id`` against the key's (``robot_id_mismatch``) and hands it to
 :meth:`~service.manager.SessionManager.configure` (limits: :class:`~service.manager.ConfigRejected`);
@@ -169,6 +170,13 @@ class Ingest:
             if session is not None:
                 self._routed += 1
                 return session.submit_raw(kind, model, bytes(payload), channel)
+            if self.manager.at_capacity():  # no session could start for it: refused here, unvalidated and uncopied
+                self._count("rejected:max_sessions")
+                self._rlog.warning(
+                    "max_sessions", "ingest: robot %s: no session: %d sessions are running (%s)",
+                    robot_id, self.manager.options.max_sessions, flag_text("max_sessions"),
+                )
+                return False
         return self._to_admin(AdminItem(robot_id, channel, kind, model, bytes(payload)))
 
     def _to_admin(self, item: AdminItem) -> bool:

@@ -212,6 +212,10 @@ class SessionManager:
     def get(self, robot_id: str) -> RobotSession | None:
         return self._sessions.get(robot_id)  # a dict read is atomic; writers hold the lock
 
+    def at_capacity(self) -> bool:
+        """True while ``options.max_sessions`` sessions are running (a new robot would be refused)."""
+        return len(self._sessions) >= self.options.max_sessions
+
     def robot_ids(self) -> list[str]:
         with self._lock:
             return sorted(self._sessions)
