@@ -8,22 +8,22 @@ See docs/design.md, "Service: REST API and evaluation jobs".
 
 from __future__ import annotations
 
-import shutil
-import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, HTTPException
-from fastapi.responses import FileResponse
-from starlette.background import BackgroundTask
+from fastapi.responses import StreamingResponse
 
 from .api_deps import RobotId, Services, ServicesDep, errors
 from .api_models import ResetRequest, RobotList, RobotSummary
 from .manager import recording_files
+from .mcap_snapshot import SnapshotError, SnapshotStream, finished_file_stream
 from .messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory
+from .recorder import RecorderError, RecorderTimeout
 from .session import RobotSession
 
-__all__ = ["robot_routes", "latest_recording", "recording_to", "session_or_404"]
+__all__ = ["robot_routes", "latest_recording", "recording_stream", "recording_to", "session_or_404"]
 
 RESET_TIMEOUT_S = 5.0
 SNAPSHOT_TIMEOUT_S = 10.0
@@ -43,32 +43,54 @@ def latest_recording(services: Services, robot_id: str) -> Path | None:
     return files[-1] if files else None
 
 
-def _snapshot(s: RobotSession, dest: Path) -> None:
-    if s.recording_path is None:
-        raise HTTPException(404, f"robot {s.robot_id!r} is not being recorded (recording is off)")
-    try:
-        s.recording_snapshot(dest, timeout=SNAPSHOT_TIMEOUT_S)
-    except TimeoutError:
-        dest.unlink(missing_ok=True)
-        raise HTTPException(
-            503, f"robot {s.robot_id!r}: the recorder did not produce a snapshot within {SNAPSHOT_TIMEOUT_S:g} s"
-        ) from None
-    except BaseException:
-        dest.unlink(missing_ok=True)
-        raise
-
-
-def recording_to(services: Services, robot_id: str, dest: Path) -> None:
-    """Write a finished copy of the robot's recording to ``dest``: its live session's, else its newest file."""
+def recording_stream(services: Services, robot_id: str) -> SnapshotStream:
+    """A finished MCAP of the robot's recording as blocks of bytes (``.size`` is the total): its live
+    session's recording so far, else its newest file (recovered up to its last complete chunk when a
+    killed writer left it unfinished). Raises HTTPException 404 / 503."""
     s = services.live.manager.get(robot_id)
     if s is not None:
-        _snapshot(s, dest)
-        return
+        if s.recording_path is None:
+            raise HTTPException(404, f"robot {robot_id!r} is not being recorded (recording is off)")
+        try:
+            return s.recording_stream(timeout=SNAPSHOT_TIMEOUT_S)
+        except FileNotFoundError:
+            raise HTTPException(404, f"robot {robot_id!r} is not being recorded (recording is off)") from None
+        except RecorderTimeout:
+            raise HTTPException(
+                503, f"robot {robot_id!r}: the recorder did not produce a snapshot within {SNAPSHOT_TIMEOUT_S:g} s"
+            ) from None
+        except RecorderError as exc:
+            raise HTTPException(503, f"robot {robot_id!r}: the recorder is unavailable ({exc}); retry shortly") from None
     found = latest_recording(services, robot_id)
     if found is None:
         known = services.live.manager.robot_ids()
         raise HTTPException(404, f"robot {robot_id!r} has no session and no recording; live robots: {known}")
-    shutil.copyfile(found, dest)
+    try:
+        return finished_file_stream(found)
+    except FileNotFoundError:  # pruned in between
+        raise HTTPException(404, f"robot {robot_id!r}: its newest recording was just deleted; retry") from None
+    except SnapshotError as exc:
+        raise HTTPException(503, f"robot {robot_id!r}: its newest recording cannot be read back ({exc})") from None
+
+
+def recording_to(services: Services, robot_id: str, dest: Path) -> None:
+    """Write a finished copy of the robot's recording (as :func:`recording_stream`) to ``dest``."""
+    stream = recording_stream(services, robot_id)
+    try:
+        with open(dest, "wb") as out:
+            for block in stream:
+                out.write(block)
+    except BaseException:
+        stream.close()
+        dest.unlink(missing_ok=True)
+        raise
+
+
+def _blocks(stream: SnapshotStream) -> Iterator[bytes]:
+    try:
+        yield from stream
+    finally:
+        stream.close()  # also when the client goes away mid-download
 
 
 def _summary(st: SessionStatus) -> RobotSummary:
@@ -149,26 +171,28 @@ def robot_routes(auth: Any) -> APIRouter:
 
     @r.get(
         "/{robot_id}/recording",
-        response_class=FileResponse,
-        summary="Download the session's MCAP recording (a finished snapshot while live)",
+        response_class=StreamingResponse,
+        summary="Download the session's MCAP recording (a finished snapshot while live), streamed",
         responses={
             200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}},
             **errors(
                 404, 422, 503,
                 e404="the robot has neither a session nor a recording, or recording is off",
-                e503="the recorder did not produce a snapshot in time (or is down)",
+                e503="the recorder did not produce a snapshot in time, is down, or the file cannot be read back",
             ),
         },
     )
-    def recording(robot_id: RobotId, services: ServicesDep) -> FileResponse:
-        """The live session's recording, or the robot's newest finished recording once it has no session."""
-        dest = services.tmp_dir / f"{robot_id}-{uuid.uuid4().hex}.mcap"
-        recording_to(services, robot_id, dest)
-        return FileResponse(
-            dest,
+    def recording(robot_id: RobotId, services: ServicesDep) -> StreamingResponse:
+        """The live session's recording so far, or the robot's newest recording once it has no session. The
+        first bytes go out at once (the flushed prefix of the file verbatim, then the summary): no copy first."""
+        stream = recording_stream(services, robot_id)
+        return StreamingResponse(
+            _blocks(stream),
             media_type="application/octet-stream",
-            filename=f"{robot_id}.mcap",
-            background=BackgroundTask(dest.unlink, missing_ok=True),
+            headers={
+                "Content-Length": str(stream.size),
+                "Content-Disposition": f'attachment; filename="{robot_id}.mcap"',
+            },
         )
 
     return r

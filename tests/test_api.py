@@ -273,9 +273,19 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
     assert [lm["id"] for lm in m["landmarks"]] == [1]
     tr = client.get("/v1/robots/r1/trajectory").json()
     assert len(tr["mean"]) >= n
-    # the live recording: a finished snapshot holding every input
+    # the live recording: a finished snapshot holding every input, streamed (nothing written before the
+    # first byte: the data dir holds the same files while the download is open)
+    data_files = lambda: sorted(p for p in (tmp_path / "data").rglob("*") if p.is_file())  # noqa: E731
+    before = data_files()
+    with client.stream("GET", "/v1/robots/r1/recording") as s:
+        assert s.status_code == 200 and s.headers["content-type"] == "application/octet-stream"
+        blocks = s.iter_bytes()
+        first = next(blocks)
+        assert first.startswith(b"\x89MCAP0\r\n") and data_files() == before
+        streamed = first + b"".join(blocks)
+    assert int(s.headers["content-length"]) == len(streamed)
     r = client.get("/v1/robots/r1/recording")
-    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    assert r.status_code == 200 and r.content == streamed
     snap = tmp_path / "snap.mcap"
     snap.write_bytes(r.content)
     make_reader(io.BytesIO(r.content)).get_summary()  # finished: has a summary
