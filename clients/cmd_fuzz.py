@@ -131,51 +131,68 @@ class RssSampler:
 
 
 # ------------------------------------------------------------------------------------------ REST reader
-class Reader:
-    """Hits ``GET /v1/robots`` and the valid robot's status in a loop; latencies in ms."""
+def _read_loop(url: str, robot: str, pause_s: float, stop: Any, conn: Any) -> None:
+    """Entry point of the reader process: GET /v1/robots and the robot's status in turn until
+    ``stop``; sends (latencies of the 200s in ms, error counts by code, 404s before the robot existed)."""
+    import httpx
 
-    def __init__(self, url: str, robot: str, pause_s: float = 0.01) -> None:
-        import httpx
-
-        self._http = httpx.Client(base_url=url, timeout=30.0)
-        self._paths = ("/v1/robots", f"/v1/robots/{robot}/status")
-        self._pause = pause_s
-        self.latencies_ms: list[float] = []
-        self.errors: dict[str, int] = {}
-        self.not_yet = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="fuzz-reader", daemon=True)
-
-    def _run(self) -> None:
-        i = 0
-        ok: set[str] = set()
-        while not self._stop.is_set():
-            path = self._paths[i % 2]
+    paths = ("/v1/robots", f"/v1/robots/{robot}/status")
+    lat: list[float] = []
+    errors: dict[str, int] = {}
+    not_yet = 0
+    ok: set[str] = set()
+    i = 0
+    with httpx.Client(base_url=url, timeout=30.0) as http:
+        while not stop.is_set():
+            path = paths[i % 2]
             i += 1
             t0 = time.perf_counter()
             try:
-                r = self._http.get(path)
-                code = str(r.status_code)
+                code = str(http.get(path).status_code)
             except Exception as exc:  # noqa: BLE001 - counted and reported
                 code = type(exc).__name__
             dt = (time.perf_counter() - t0) * 1e3
             if code == "200":
-                self.latencies_ms.append(dt)
+                lat.append(dt)
                 ok.add(path)
             elif code == "404" and path not in ok:  # the valid robot does not exist yet
-                self.not_yet += 1
+                not_yet += 1
             else:
-                self.errors[code] = self.errors.get(code, 0) + 1
-            self._stop.wait(self._pause)
+                errors[code] = errors.get(code, 0) + 1
+            stop.wait(pause_s)
+    conn.send((lat, errors, not_yet))
+    conn.close()
+
+
+class Reader:
+    """A spawned process hitting ``GET /v1/robots`` and the valid robot's status in a loop (its own
+    process: this one's GIL, busy sending, would otherwise add its own stalls to the figures)."""
+
+    def __init__(self, url: str, robot: str, pause_s: float = 0.01) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._stop = ctx.Event()
+        self._recv, send = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_read_loop, args=(url, robot, pause_s, self._stop, send),
+                                 name="sofastslam-fuzz-reader", daemon=True)
+        self.latencies_ms: list[float] = []
+        self.errors: dict[str, int] = {}
+        self.not_yet = 0
 
     def __enter__(self) -> "Reader":
-        self._thread.start()
+        self._proc.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
-        self._thread.join(35.0)
-        self._http.close()
+        if self._recv.poll(60.0):
+            self.latencies_ms, self.errors, self.not_yet = self._recv.recv()
+        else:
+            self.errors["reader_no_answer"] = 1
+        self._proc.join(10.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
 
 
 # ------------------------------------------------------------------------------------------ the service
