@@ -469,3 +469,43 @@ def test_ingest_counters(client: TestClient) -> None:
     assert body["rejected"] == {"unknown_key": 1, "invalid_robot_id": 1, "malformed_json": 1}, body
     assert client.get("/healthz").json()["ingest"] == body
     assert client.get("/v1/robots/newbot/status").status_code == 404  # an invalid first message starts nothing
+
+
+def test_reads_answer_while_the_worker_is_inside_the_filter(client: TestClient) -> None:
+    """GET /v1/robots and a robot's pose/map/trajectory/status/recording answer from the published snapshot
+    while the session's worker is held inside the estimator's predict (as in a big-M update or a cold
+    compile): every read completes before the worker is let go (a read that waited would only return once
+    the hold times out, and the hold would then be seen to have ended)."""
+    import threading
+
+    session = client.app.state.services.live.manager.configure(RunConfig(robot_id="busy", seed=2))
+    for i in range(1, 9):
+        assert session.submit("control", Control(stamp_ns=i * 25_000_000, seq=i - 1, u=[1.0, 0.0]))
+    assert session.wait_idle(COLD_START_S)  # compiled and published
+    est = session._est
+    entered, release, timed_out = threading.Event(), threading.Event(), threading.Event()
+    original = est.predict
+
+    def held_predict(control, dt):
+        entered.set()
+        if not release.wait(60.0):
+            timed_out.set()
+        return original(control, dt)
+
+    est.predict = held_predict
+    try:
+        assert session.submit("control", Control(stamp_ns=9 * 25_000_000, seq=8, u=[1.0, 0.0]))
+        assert entered.wait(COLD_START_S), "the worker never reached predict"
+        for path in ("/v1/robots", "/v1/robots/busy/pose", "/v1/robots/busy/map", "/v1/robots/busy/trajectory",
+                     "/v1/robots/busy/status", "/v1/robots/busy/recording", "/healthz"):
+            r = client.get(path)
+            assert r.status_code == 200, (path, r.text)
+            assert not timed_out.is_set() and not release.is_set(), f"{path} waited for the worker"
+        st = client.get("/v1/robots/busy/status").json()
+        assert st["controls_processed"] == 8, st  # the held update is not visible yet
+    finally:
+        release.set()
+        est.predict = original
+    assert session.wait_idle(COLD_START_S)
+    assert client.get("/v1/robots/busy/status").json()["controls_processed"] == 9
+    assert not timed_out.is_set()
