@@ -19,8 +19,8 @@ the Zenoh payload before it is copied out (``len(sample.payload)``: larger than
 (validated by the session's worker). A message of a robot without a session while
 ``max_sessions`` are running is rejected ``max_sessions`` at once. Configs, and the other
 messages of a robot without a session, go to one admin thread through a bounded
-:class:`~service.ingest_admin.AdminQueue` (overflow: dropped ``admin_queue_full``); while a robot has admin work pending, its later data queues
-behind it, so order per robot is kept. The admin thread validates a config, checks its
+:class:`~service.ingest_admin.AdminQueue` (overflow: dropped ``admin_queue_full``); while a
+robot has admin work pending, its later data queues behind it, so order per robot is kept. The admin thread validates a config, checks its
 ``robot_id`` against the key's (``robot_id_mismatch``) and hands it to
 :meth:`~service.manager.SessionManager.configure` (limits: :class:`~service.manager.ConfigRejected`);
 a robot's first valid message starts a default-config session

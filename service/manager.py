@@ -86,7 +86,8 @@ class SessionManager:
         self._host: RecorderHost | None = None
         if self.data_dir is not None and options.record:
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
-            self._host = RecorderHost(on_restart=self._on_recorder_restart)  # the writer process of every recording (~0.5 s)
+            # the writer process of every recording (~0.5 s to start)
+            self._host = RecorderHost(on_restart=self._on_recorder_restart)
 
     @property
     def recordings_dir(self) -> Path:
@@ -174,7 +175,8 @@ class SessionManager:
         return new
 
     def _build(self, config: RunConfig, default: bool) -> RobotSession:
-        """A complete new session, or ConfigRejected(config_error) with nothing left behind (no thread, no file)."""
+        """A complete new session, or ConfigRejected(config_error); a recording file the failed attempt
+        created is deleted, and the message names no server path (it reaches the status and events)."""
         rid = config.robot_id
         before = set(recording_files(self.recordings_dir, rid)) if self._records else set()
         try:
@@ -196,9 +198,17 @@ class SessionManager:
                         p.unlink()
                     except OSError as e:
                         log.warning("robot %s: could not delete the file of a session that failed: %s", rid, e)
-            raise ConfigRejected(
-                "config_error", f"robot {rid}: cannot start a session with this config: {type(exc).__name__}: {exc}"
-            ) from exc
+            why = f"{type(exc).__name__}: {self._no_paths(str(exc))}"
+            raise ConfigRejected("config_error", f"robot {rid}: cannot start a session with this config: {why}") from exc
+
+    def _no_paths(self, text: str) -> str:
+        """``text`` with the data directory replaced by ``<data-dir>`` (errors shown to clients name no server path)."""
+        if self.data_dir is None:
+            return text
+        forms = {str(self.data_dir.resolve()), str(self.data_dir.absolute()), str(self.data_dir)}
+        for d in sorted(forms, key=len, reverse=True):  # the longest first: no partial replacement
+            text = text.replace(d, "<data-dir>")
+        return text
 
     def note_config_rejected(self, robot_id: str, reason: str, message: str) -> None:
         """Note a rejected config on the robot's running session (if any) and publish a ``config_rejected`` event."""

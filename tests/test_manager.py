@@ -144,12 +144,13 @@ def test_a_session_that_fails_after_opening_its_file_leaves_no_file(tmp_path, mo
         def late_failure(config, **kw):  # a session whose construction fails once its file exists
             if config.particles == 6:
                 (m.recordings_dir / "g-20260101T000000.000000Z.mcap").write_bytes(b"")
-                raise OSError("cannot declare outputs (test)")
+                raise OSError(f"cannot declare outputs for {m.recordings_dir / 'x.mcap'} (test)")
             return real(config, **kw)
 
         monkeypatch.setattr(manager_mod, "RobotSession", late_failure)
-        with pytest.raises(ConfigRejected, match="cannot declare outputs"):
+        with pytest.raises(ConfigRejected, match="cannot declare outputs") as err:
             m.configure(RunConfig(robot_id="g", particles=6))
+        assert "<data-dir>/recordings/x.mcap" in err.value.message and str(tmp_path) not in err.value.message
         assert recording_files(m.recordings_dir, "g") == [ok.recording_path]
         assert m.get("g") is ok
         h = m.recorder_health()
