@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 from estimators.base import estimator_names
 
@@ -121,6 +122,6 @@ def run(args: argparse.Namespace) -> int:
     print("\n".join(summary_lines(report)))
     if args.report:
         print(f"report     {args.report}")
-    for p in report.get("plots", []):
-        print(f"plot       {p}")
+    for p in report.get("plots", []):  # the report names files; they are in --plots
+        print(f"plot       {Path(args.plots) / p if args.plots else p}")
     return 0
