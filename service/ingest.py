@@ -20,10 +20,11 @@ the Zenoh payload before it is copied out (``len(sample.payload)``: larger than
 ``max_sessions`` are running is rejected ``max_sessions`` at once. Configs, and the other
 messages of a robot without a session, go to one admin thread through a bounded
 :class:`~service.ingest_admin.AdminQueue` (overflow: dropped ``admin_queue_full``); while a
-robot has admin work pending, its later data queues behind it, so order per robot is kept. The admin thread validates a config, checks its
-``robot_id`` against the key's (``robot_id_mismatch``) and hands it to
-:meth:`~service.manager.SessionManager.configure` (limits: :class:`~service.manager.ConfigRejected`);
-a robot's first valid message starts a default-config session
+robot has admin work pending, its later data queues behind it, so order per robot is kept.
+The admin thread validates a config, checks its ``robot_id`` against the key's
+(``robot_id_mismatch``) and hands it to :meth:`~service.manager.SessionManager.configure`
+(limits: :class:`~service.manager.ConfigRejected`); a robot's first valid message starts a
+default-config session
 (:meth:`~service.manager.SessionManager.get_or_create`). Payloads are JSON, validated with
 pydantic exactly once and never re-serialised. Robot ids: :func:`service.messages.is_robot_id`.
 

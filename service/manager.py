@@ -199,7 +199,8 @@ class SessionManager:
                     except OSError as e:
                         log.warning("robot %s: could not delete the file of a session that failed: %s", rid, e)
             why = f"{type(exc).__name__}: {self._no_paths(str(exc))}"
-            raise ConfigRejected("config_error", f"robot {rid}: cannot start a session with this config: {why}") from exc
+            raise ConfigRejected("config_error", f"robot {rid}: cannot start a session with this config: {why}") \
+                from exc
 
     def _no_paths(self, text: str) -> str:
         """``text`` with the data directory replaced by ``<data-dir>`` (errors shown to clients name no server path)."""
