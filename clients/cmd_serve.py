@@ -141,21 +141,9 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         zenoh_config_file=args.zenoh_config,
         zenoh_overrides=tuple(cfg),
         session_options=options,
-        **_security_fields(ServiceConfig, security, insecure),
+        zenoh_security=security,
+        insecure_zenoh=insecure,
     )
-
-
-def _security_fields(cls: type, security: ZenohSecurity | None, insecure: bool) -> dict[str, Any]:
-    # TRANSITIONAL until ServiceConfig gains zenoh_security/insecure_zenoh (H-api, issue 11): then pass them always
-    import dataclasses
-
-    names = {f.name for f in dataclasses.fields(cls)}
-    if "zenoh_security" in names:
-        return {"zenoh_security": security, "insecure_zenoh": insecure}
-    if security is not None or insecure:
-        log.warning("this ServiceConfig has no zenoh_security field yet: the Zenoh security flags are checked "
-                    "but not applied")
-    return {}
 
 
 def demo_connect_endpoint(listen: tuple[str, ...]) -> str:
@@ -213,7 +201,7 @@ class DemoRobot:
         ctx = multiprocessing.get_context("spawn")
         self._stop = ctx.Event()
         endpoint = demo_connect_endpoint(services.config.zenoh_listen)
-        security = demo_security(getattr(services.config, "zenoh_security", None))  # TRANSITIONAL getattr (H-api)
+        security = demo_security(services.config.zenoh_security)
         self._proc = ctx.Process(
             target=_demo_process, args=(endpoint, robot_id, rate, self._stop, security), name="sofastslam-demo",
             daemon=True,
@@ -237,8 +225,8 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
-    security = getattr(config, "zenoh_security", None)
-    log.info("zenoh security: %s", security.describe() if security is not None else "none (loopback only)")
+    security = config.zenoh_security
+    log.info("zenoh security: %s", security.describe() if security is not None else "none")
     extras = []
     if args.demo:
         rate, keep = args.demo_rate, args.demo_keep

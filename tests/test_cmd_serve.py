@@ -191,3 +191,16 @@ def test_serve_refuses_an_open_zenoh_port_before_starting(tmp_path: Path) -> Non
     with pytest.raises(ValueError, match="--max-particles"):
         config_from_args(_args("--max-particles", "0"))
     assert config_from_args(_args("--max-particles", "12")).session_options.max_particles == 12
+
+
+def test_config_from_args_carries_the_security_and_limits(tmp_path: Path) -> None:
+    from clients.cmd_serve import config_from_args
+
+    cfg = config_from_args(_args())
+    assert cfg.zenoh_security is None and cfg.insecure_zenoh is False and cfg.session_options == SessionOptions()
+    cfg = config_from_args(_args("--token", "tok", "--queue-mb", "8", "--keep-recordings", "2"))
+    assert cfg.zenoh_security == zenoh_security_from_args(_args("--token", "tok"))[0]
+    assert cfg.zenoh_security is not None and cfg.zenoh_security.users == (("sofastslam", "tok"),)
+    assert cfg.session_options == SessionOptions(queue_bytes=8 * MIB, keep_recordings=2)
+    cfg = config_from_args(_args("--zenoh-listen", "tcp/0.0.0.0:7447", "--insecure-zenoh"))
+    assert cfg.insecure_zenoh is True and cfg.zenoh_security is None
