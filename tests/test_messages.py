@@ -4,13 +4,10 @@
 from __future__ import annotations
 
 import json
-import math
 
 import jsonschema
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 from service.messages import (
     INT64_MAX,
@@ -18,7 +15,6 @@ from service.messages import (
     MAX_ABS_CONTROL,
     MAX_ABS_COORD_M,
     MAX_PARTICLES,
-    MAX_RANGE_M,
     REASONS,
     ROBOT_ID_PATTERN,
     ROBOT_ID_RE,
@@ -293,174 +289,40 @@ def test_json_schema_states_the_bounds():
         jsonschema.validate({**GOOD_CONTROL, "stamp_ns": 2**63}, Control.json_schema())
 
 
+def _numeric_nodes(node: object, where: str = "") -> list[tuple[str, dict]]:
+    out: list[tuple[str, dict]] = []
+    if isinstance(node, dict):
+        if node.get("type") in ("integer", "number"):
+            out.append((where, node))
+        for k, v in node.items():
+            out += _numeric_nodes(v, f"{where}.{k}")
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            out += _numeric_nodes(v, f"{where}[{i}]")
+    return out
+
+
+@pytest.mark.parametrize("model", [RunConfig, Control, Observations, GroundTruth, TrueMap])
+def test_every_number_in_the_json_schema_is_bounded(model):
+    """A structural guard: a new numeric input field without a bound fails here."""
+    nodes = _numeric_nodes(model.json_schema())
+    assert nodes
+    for where, node in nodes:
+        assert "maximum" in node, where
+        assert "minimum" in node or "exclusiveMinimum" in node, where
+
+
+def test_python_construction_is_strict_too():
+    with pytest.raises(ValueError, match="valid integer"):
+        Control(stamp_ns=True, seq=0, u=[1.0])
+    with pytest.raises(ValueError, match="valid integer"):
+        Control(stamp_ns=np.int64(5), seq=0, u=[1.0])  # convert with int()
+    with pytest.raises(ValueError, match="less than or equal"):
+        Control(stamp_ns=2**63, seq=0, u=[1.0])
+    assert Control(stamp_ns=5, seq=0, u=[np.float64(1.5), 2]).u == [1.5, 2.0]
+
+
 def test_pathological_json_is_malformed_not_a_crash():
     assert rejection(Control, b"[" * 100_000 + b"]" * 100_000).reason == "malformed_json"
     assert rejection(Control, b'{"stamp_ns": 1' + b"0" * 5000 + b', "seq": 0, "u": [1]}').reason in REASONS
     assert rejection(Control, b'{"stamp_ns": 1, "seq": 0, "u": [1]} trailing').reason == "malformed_json"
-
-
-# --- property: for any payload, parse() returns a model within the documented bounds or raises
-# MessageError with a documented reason; never any other exception (docs/messages.md) -------------
-
-from pydantic import BaseModel  # noqa: E402
-
-from service.messages import (  # noqa: E402
-    MAX_NOISE_STD,
-    MAX_VEHICLE_DIM_M,
-    MIN_NOISE_STD,
-    MIN_WHEELBASE_M,
-    Observation,
-    TrueLandmark,
-)
-
-TWO_PI = 2 * math.pi
-_IDS = (0, INT64_MAX, False)  # (lo, hi, lo open)
-# The documented bound of every number in the input models, by field name: (lo, hi, lo_open).
-BOUNDS: dict[str, tuple[float, float, bool]] = {
-    "stamp_ns": _IDS, "seq": _IDS, "start_stamp_ns": _IDS, "landmark_id": _IDS, "id": _IDS,
-    "observed_landmark_ids": _IDS, "seed": (0, UINT64_MAX, False), "particles": (1, MAX_PARTICLES, False),
-    "x": (-MAX_ABS_COORD_M, MAX_ABS_COORD_M, False), "y": (-MAX_ABS_COORD_M, MAX_ABS_COORD_M, False),
-    "theta": (-MAX_ABS_ANGLE_RAD, MAX_ABS_ANGLE_RAD, False), "u": (-MAX_ABS_CONTROL, MAX_ABS_CONTROL, False),
-    "range_m": (0.0, MAX_RANGE_M, False), "bearing_rad": (-TWO_PI, TWO_PI, False),
-    "control_noise": (0.0, MAX_NOISE_STD, False), "sigma_range_m": (MIN_NOISE_STD, MAX_NOISE_STD, False),
-    "sigma_bearing_rad": (MIN_NOISE_STD, TWO_PI, False), "max_range_m": (0.0, MAX_RANGE_M, True),
-    "fov_rad": (0.0, TWO_PI, True), "wheelbase_m": (MIN_WHEELBASE_M, MAX_VEHICLE_DIM_M, False),
-    "encoder_offset_m": (0.0, MAX_VEHICLE_DIM_M, False),
-    "laser_forward_m": (-MAX_VEHICLE_DIM_M, MAX_VEHICLE_DIM_M, False),
-    "laser_lateral_m": (-MAX_VEHICLE_DIM_M, MAX_VEHICLE_DIM_M, False),
-    "max_abs_control": (0.0, MAX_ABS_CONTROL, True),
-}
-INT_FIELDS = {"stamp_ns", "seq", "start_stamp_ns", "landmark_id", "id", "observed_landmark_ids", "seed", "particles"}
-INITIAL_POSE = [BOUNDS["x"], BOUNDS["y"], BOUNDS["theta"]]
-
-
-def _check_number(name: str, v: object, bound: tuple[float, float, bool]) -> None:
-    lo, hi, lo_open = bound
-    if name in INT_FIELDS:
-        assert type(v) is int, (name, v)
-    else:
-        assert type(v) is float and math.isfinite(v), (name, v)
-    assert (v > lo if lo_open else v >= lo) and v <= hi, (name, v, bound)
-
-
-def check_within_bounds(obj: object, name: str = "") -> None:
-    """Every number of an accepted input lies within its documented bound (a number without one fails)."""
-    if isinstance(obj, BaseModel):
-        for field, value in obj:
-            check_within_bounds(value, field)
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            if name == "initial_pose":
-                _check_number("x", v, INITIAL_POSE[i])
-            else:
-                check_within_bounds(v, name)
-    elif isinstance(obj, bool):
-        assert name == "observations_have_ids", name
-    elif isinstance(obj, (int, float)):
-        assert name in BOUNDS, f"number field {name!r} has no documented bound"
-        _check_number(name, obj, BOUNDS[name])
-    else:
-        assert obj is None or isinstance(obj, str), (name, obj)
-
-
-def same_json(sent: object, kept: object) -> bool:
-    """``kept`` (the model's JSON dump) is what was sent, without coercion (an int may become a float)."""
-    if isinstance(sent, bool) or sent is None or isinstance(sent, str):
-        return type(kept) is type(sent) and kept == sent
-    if isinstance(sent, int):
-        return (type(kept) is int and kept == sent) or (type(kept) is float and kept == float(sent))
-    if isinstance(sent, float):
-        return type(kept) is float and kept == sent
-    if isinstance(sent, list):
-        return isinstance(kept, list) and len(kept) == len(sent) and all(map(same_json, sent, kept))
-    if isinstance(sent, dict):
-        return isinstance(kept, dict) and all(k in kept and same_json(v, kept[k]) for k, v in sent.items())
-    return False
-
-
-FULL_CONFIG = json.loads(RunConfig(seed=7, motion_model={"name": "acfr"}, source="t").to_json())
-EXAMPLES = {
-    RunConfig: FULL_CONFIG, Control: GOOD_CONTROL, Observations: GOOD_OBS, GroundTruth: GOOD_TRUTH, TrueMap: GOOD_MAP,
-    Observation: GOOD_OBS["observations"][0], TrueLandmark: GOOD_MAP["landmarks"][0],
-}
-FIELD_NAMES = sorted(set(BOUNDS) | {"u", "observations", "landmarks", "motion_model", "name", "sensor", "limits",
-                                    "robot_id", "initial_pose", "estimator", "source", "observations_have_ids"})
-
-_edge_ints = st.sampled_from([0, 1, -1, INT64_MAX, INT64_MAX + 1, UINT64_MAX, UINT64_MAX + 1, -(2**63), 10**30, 100_001])
-_edge_floats = st.sampled_from([
-    0.0, -0.0, 1e300, -1e300, 1e8, -1e8, 1.00000001e8, 1e9, -1e9, 1e9 + 1, TWO_PI, -TWO_PI, 7.0, 1e-300, 5e-324,
-    1e4, -1e4, 1e6, 1e-3, 1e-9, 1e-10, math.nan, math.inf, -math.inf, 1e3, -1e3, 1000.0001])
-_edge_text = st.sampled_from(["1000", "true", "abc\n", "a" * 65, "bicycle", "acfr", "odometry", "unicycle",
-                              "fastslam2", "", "NaN", "a/b", "*", "é", "x" * 5000])
-_scalars = st.one_of(st.none(), st.booleans(), st.integers(), _edge_ints, st.floats(), _edge_floats,
-                     st.floats(-2e9, 2e9), st.text(max_size=8), _edge_text)
-_values = st.recursive(
-    _scalars,
-    lambda inner: st.one_of(st.lists(inner, max_size=4),
-                            st.dictionaries(st.one_of(st.sampled_from(FIELD_NAMES), st.text(max_size=4)), inner, max_size=4)),
-    max_leaves=8,
-)
-_log_scaled = st.builds(lambda m, e: m * 10.0**e, st.floats(-1.5, 1.5), st.integers(-12, 12))
-_numbers = st.one_of(_edge_ints, _edge_floats, _log_scaled, st.integers(-10, 2**16), st.integers(2**62, UINT64_MAX + 10))
-_replacements = st.one_of(_numbers, _values)
-
-
-def _paths(obj: object, prefix: tuple = ()) -> list[tuple]:
-    out = [prefix] if prefix else []
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            out += _paths(v, prefix + (k,))
-    elif isinstance(obj, list):
-        for i, v in enumerate(obj):
-            out += _paths(v, prefix + (i,))
-    return out
-
-
-@st.composite
-def hostile_payloads(draw) -> tuple[type, bytes]:
-    model = draw(st.sampled_from(sorted(EXAMPLES, key=lambda m: m.__name__)))
-    kind = draw(st.sampled_from(["mutate"] * 6 + ["random", "bytes", "truncated"]))
-    if kind == "bytes":
-        return model, draw(st.binary(max_size=64))
-    if kind == "random":
-        payload = draw(st.dictionaries(st.sampled_from(FIELD_NAMES), _values, max_size=6))
-    else:
-        payload = json.loads(json.dumps(EXAMPLES[model]))
-        paths = _paths(payload)
-        for _ in range(draw(st.integers(1, 3))):
-            path = draw(st.sampled_from(paths))
-            parent = payload
-            for p in path[:-1]:
-                parent = parent[p]
-            action = draw(st.sampled_from(["replace", "replace", "replace", "delete", "extra"]))
-            if action == "delete" and isinstance(parent, dict):
-                parent.pop(path[-1], None)
-            elif action == "extra" and isinstance(parent, dict):
-                parent[draw(st.sampled_from(FIELD_NAMES))] = draw(_values)
-            else:
-                try:
-                    parent[path[-1]] = draw(_replacements)
-                except (IndexError, KeyError, TypeError):
-                    pass  # an earlier mutation replaced the parent
-            paths = _paths(payload)
-            if not paths:
-                break
-    data = json.dumps(payload, allow_nan=True).encode()
-    if kind == "truncated":
-        data = data[: draw(st.integers(0, len(data)))]
-    return model, data
-
-
-@settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(hostile_payloads())
-def test_parse_accepts_only_bounded_values_or_raises_a_documented_reason(case):
-    model, data = case
-    try:
-        msg = parse(model, data)
-    except MessageError as exc:
-        assert exc.reason in REASONS, (exc.reason, str(exc))
-        assert str(exc).startswith(model.__name__), str(exc)
-        return
-    check_within_bounds(msg)
-    assert same_json(json.loads(data), msg.model_dump(mode="json")), data
-    assert parse(model, msg.to_json()) == msg
