@@ -197,3 +197,20 @@ def test_a_writer_restart_is_an_event_per_live_session(tmp_path):
             assert d["old_file"] == first[rid].name and d["new_file"] == s.recording_path.name != first[rid].name
         h = m.recorder_health()
         assert h.alive and h.restarts == 1
+
+
+def test_events_are_kept_per_robot_and_a_flood_is_throttled():
+    from service.events import EventPublisher, events_key
+
+    ev = EventPublisher(None, history=3, max_robots=2)
+    assert ev.emit("a", "config_rejected", "x", reason="max_particles", throttle_s=60.0) is not None
+    assert ev.emit("a", "config_rejected", "x", reason="max_particles", throttle_s=60.0) is None
+    assert ev.emit("a", "config_rejected", "y", reason="restart_rate", throttle_s=60.0) is not None
+    assert ev.suppressed == 1
+    for i in range(5):
+        ev.emit("a", "session_restarted", f"r{i}")
+    assert [e.message for e in ev.recent("a")] == ["r2", "r3", "r4"]  # the newest `history`
+    ev.emit("b", "session_started", "b")
+    ev.emit("c", "session_started", "c")  # max_robots: the robot with the oldest newest event is forgotten
+    assert ev.recent("a") == [] and [e.robot_id for e in ev.recent("c")] == ["c"]
+    assert events_key("r1") == "sofastslam/slam/r1/events"
