@@ -118,7 +118,9 @@ class SessionStatus(Msg):
         default=0, description="data messages routed to this session, rejected ones included (never a config)"
     )
     pending: Annotated[int, Field(ge=0)] = Field(default=0, description="messages queued or in the reorder buffer")
-    rejected: dict[str, int] = Field(default_factory=dict, description="validation failures by reason")
+    rejected: dict[str, int] = Field(
+        default_factory=dict, description="validation failures by reason (docs/messages.md, docs/limits.md)"
+    )
     dropped: dict[str, int] = Field(default_factory=dict, description="valid messages not processed, by reason")
     late: dict[str, int] = Field(default_factory=dict, description="messages older than the last processed stamp, by channel")
     seq_gaps: dict[str, int] = Field(default_factory=dict, description="missing sequence numbers, by channel")
