@@ -264,6 +264,9 @@ def _figures(http: Any, res: Any, ingest: dict[str, Any] | None, handled_before:
         out["routed"] = routed
         out["ingest_sum"] = routed + sum(int(v) for v in counters.values())
         out["live_sessions_received"] = live_received  # retired (restarted) sessions hold routed - this
+        acc = ingest.get("accounting")  # LiveService.accounting(), when the API exposes it
+        if isinstance(acc, dict) and "handled" in acc:
+            out["accounting_identity"] = int(acc["handled"]) == sum(int(v) for k, v in acc.items() if k != "handled")
     else:
         out["handled"] = None
     st = statuses.get(VALID_ROBOT)
@@ -309,7 +312,8 @@ def _targets(res: dict[str, Any]) -> dict[str, bool]:
         "dead sessions 0": not res["dead_sessions"],
         "writer restarts 0": res["writer_restarts"] in (0, None) and res["writer_alive"] is not False
         and len(res["writer_pids"]) <= 1,
-        "sent == handled": res["handled"] == res["sent"] and res.get("ingest_sum") == res.get("handled_total"),
+        "sent == handled": res["handled"] == res["sent"] and res.get("ingest_sum") == res.get("handled_total")
+        and res.get("accounting_identity", True),
         f"peak RSS growth < {TARGET_RSS_GROWTH_MB:.0f} MB": rss["peak"] - rss["before"] < TARGET_RSS_GROWTH_MB,
         f"REST read p99 < {TARGET_P99_MS:.0f} ms": p99 is not None and p99 < TARGET_P99_MS and not res["rest"]["errors"],
         "valid robot == offline": bool(res["valid_pose_equal_offline"].get("equal")),
@@ -339,6 +343,8 @@ def _print(res: dict[str, Any]) -> None:
         print(f"    breakdown of all {res['handled_total']} handled (warm-up included): routed to sessions "
               f"{res['routed']} + {parts} = {res['ingest_sum']}; received by live sessions "
               f"{res['live_sessions_received']} (the rest by restarted ones)")
+    if "accounting_identity" in res:
+        print(f"    GET /v1/ingest accounting: handled == sum of its breakdown: {res['accounting_identity']}")
     for k in ("total", "service", "writer"):
         r = rss[k]
         print(f"  RSS {k}: before {r['before']:.0f} MB, peak {r['peak']:.0f} MB (+{r['peak'] - r['before']:.0f}), "
