@@ -8,7 +8,8 @@ byte is ready after the flush and a header scan, not after re-encoding every mes
 - :func:`finished_file_stream` -- a finished file as is (an unfinished one is recovered first);
 - :func:`copy_finished_prefix` -- the same as :func:`prefix_stream`, written to a file;
 - :func:`recover_in_place` -- rewrite an unfinished file (writer killed) as a finished one,
-  up to its last complete chunk whose CRC checks (temporary file, then ``os.replace``).
+  up to its last complete chunk whose CRC checks (temporary file, then ``os.replace``);
+- :func:`finish_unfinished` -- the same for every unfinished file of a directory (at start).
 
 See docs/recording.md.
 """
@@ -32,6 +33,7 @@ __all__ = [
     "finished_file_stream",
     "copy_finished_prefix",
     "recover_in_place",
+    "finish_unfinished",
 ]
 
 log = logging.getLogger(__name__)
@@ -151,3 +153,21 @@ def recover_in_place(path: str | Path, upto: int | None = None) -> Scan:
     log.info("recording %s finished after its writer died: %d messages, %d bytes kept",
              path.name, s.message_count, s.end)
     return s
+
+
+def finish_unfinished(directory: str | Path) -> list[Path]:
+    """Finish (:func:`recover_in_place`) every unfinished ``*.mcap`` in ``directory``: files
+    left by a service and writer killed together. Call it only when no writer has files there
+    open (at service start). Returns the files it finished; one that cannot be read is logged
+    and left as it is."""
+    done = []
+    for p in sorted(Path(directory).glob("*.mcap")):
+        try:
+            with open(p, "rb") as f:
+                if is_finished(f):
+                    continue
+            recover_in_place(p)
+            done.append(p)
+        except (OSError, SnapshotError) as exc:
+            log.warning("recording %s left unfinished: %s", p, exc)
+    return done

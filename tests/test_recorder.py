@@ -475,3 +475,16 @@ def test_live_snapshot_stream_is_sized_and_streams_while_recording_goes_on(tmp_p
         rec.close()
     assert b"".join(rec.snapshot_stream()) == (tmp_path / "live.mcap").read_bytes()
     assert b"".join(finished_file_stream(rec.path)) == rec.path.read_bytes()
+
+
+def test_finish_unfinished_finishes_only_what_is_unfinished(tmp_path):
+    from service.mcap_snapshot import finish_unfinished
+
+    _random_log(tmp_path / "a.mcap", np.random.default_rng(1), 300, 2048)
+    full = (tmp_path / "a.mcap").read_bytes()
+    groups = _chunk_groups(full)
+    (tmp_path / "b.mcap").write_bytes(full[: groups[2][1] + 5])  # killed mid-write
+    (tmp_path / "c.mcap").write_bytes(b"not an mcap file")
+    assert finish_unfinished(tmp_path) == [tmp_path / "b.mcap"]
+    assert (tmp_path / "a.mcap").read_bytes() == full and (tmp_path / "c.mcap").read_bytes() == b"not an mcap file"
+    assert sum(read_log(tmp_path / "b.mcap", recover=False).topic_counts.values()) == sum(n for *_x, n in groups[:3])
