@@ -31,7 +31,7 @@ from typing import Any
 from fastapi import Depends, FastAPI
 from fastapi.responses import JSONResponse
 
-from .api_deps import ServiceConfig, Services, ServicesDep, require_token
+from .api_deps import ServiceConfig, Services, ServicesDep, require_token, without_paths
 from .api_evaluations import evaluation_routes
 from .api_models import Evaluation, EvaluationOptions, Health, IngestStats, RecorderState, RobotSummary
 from .api_robots import latest_recording, robot_routes
@@ -66,7 +66,10 @@ def health(services: Services) -> Health:
     down (recordings and new sessions wait for its restart); never blocks on the writer or a session."""
     rh = services.live.manager.recorder_health()
     recorder = None if rh is None else RecorderState(
-        alive=rh.alive, restarts=rh.restarts, skipped_items=rh.skipped_items, reason=rh.reason
+        alive=rh.alive,
+        restarts=rh.restarts,
+        skipped_items=rh.skipped_items,
+        reason=None if rh.reason is None else without_paths(rh.reason),
     )
     detail = None
     if recorder is not None and not recorder.alive:

@@ -9,6 +9,7 @@ The routers (:mod:`service.api_robots`, :mod:`service.api_evaluations`) and the 
 from __future__ import annotations
 
 import hmac
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ __all__ = [
     "get_services",
     "require_token",
     "errors",
+    "without_paths",
 ]
 
 #: the robot id of a REST path: service.messages.ROBOT_ID_PATTERN, anchored (pydantic's and JSON Schema's
@@ -125,6 +127,17 @@ _DEFAULT_TEXT = {
     422: "invalid input: a list of pydantic errors for a bad parameter or body, else the reason as a string",
     503: "temporarily unavailable (the reason is in 'detail'); retry later",
 }
+
+
+#: an absolute path, or a relative one naming a file with an extension (``data/recordings/r1.mcap``)
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~/-])/(?:[\w.~-]+/)*([\w.~-]+)")
+_RELATIVE_FILE = re.compile(r"(?<![\w.~/-])(?:[\w.~-]+/)+([\w.~-]+\.[A-Za-z0-9]+)\b")
+
+
+def without_paths(text: str) -> str:
+    """``text`` with every file path cut to its last component (``/srv/data/recordings/r1-...mcap`` ->
+    ``r1-...mcap``): answers name files, never where the server keeps them."""
+    return _RELATIVE_FILE.sub(r"\1", _ABSOLUTE_PATH.sub(r"\1", text))
 
 
 def errors(*codes: int, by_reference: bool = False, **texts: str) -> dict[int | str, dict[str, Any]]:

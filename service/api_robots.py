@@ -15,7 +15,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import StreamingResponse
 
-from .api_deps import RobotId, Services, ServicesDep, errors
+from .api_deps import RobotId, Services, ServicesDep, errors, without_paths
 from .api_models import ResetRequest, RobotList, RobotSummary
 from .manager import recording_files
 from .mcap_snapshot import SnapshotError, SnapshotStream, finished_file_stream
@@ -60,7 +60,9 @@ def recording_stream(services: Services, robot_id: str) -> SnapshotStream:
                 503, f"robot {robot_id!r}: the recorder did not produce a snapshot within {SNAPSHOT_TIMEOUT_S:g} s"
             ) from None
         except RecorderError as exc:
-            raise HTTPException(503, f"robot {robot_id!r}: the recorder is unavailable ({exc}); retry shortly") from None
+            raise HTTPException(
+                503, f"robot {robot_id!r}: the recorder is unavailable ({without_paths(str(exc))}); retry shortly"
+            ) from None
     found = latest_recording(services, robot_id)
     if found is None:
         known = services.live.manager.robot_ids()
@@ -70,7 +72,9 @@ def recording_stream(services: Services, robot_id: str) -> SnapshotStream:
     except FileNotFoundError:  # pruned in between
         raise HTTPException(404, f"robot {robot_id!r}: its newest recording was just deleted; retry") from None
     except SnapshotError as exc:
-        raise HTTPException(503, f"robot {robot_id!r}: its newest recording cannot be read back ({exc})") from None
+        raise HTTPException(
+            503, f"robot {robot_id!r}: its newest recording cannot be read back ({without_paths(str(exc))})"
+        ) from None
 
 
 def recording_to(services: Services, robot_id: str, dest: Path) -> None:

@@ -303,6 +303,11 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
     assert done["status"] == "succeeded", done["error"]
     assert client.get(done["links"]["report"]).json()["controls"] == n
     assert client.post("/v1/evaluations/from-recording/nobody").status_code == 404
+    # no answer names where the server keeps its files
+    answers = [client.get(p).text for p in ("/v1/robots", "/v1/robots/r1/status", "/healthz", "/v1/ingest",
+                                             f"/v1/evaluations/{job['id']}", "/v1/evaluations")]
+    assert all(str(tmp_path) not in a and "/recordings/" not in a for a in answers), answers
+    assert client.get("/v1/robots/r1/status").json()["recording"].startswith("r1-")  # a file name only
     # reset to a pose
     r = client.post("/v1/robots/r1/reset", json={"x": 1.0, "y": 2.0, "theta": 0.5})
     assert r.status_code == 200, r.text
@@ -509,3 +514,13 @@ def test_reads_answer_while_the_worker_is_inside_the_filter(client: TestClient) 
     assert session.wait_idle(COLD_START_S)
     assert client.get("/v1/robots/busy/status").json()["controls_processed"] == 9
     assert not timed_out.is_set()
+
+
+def test_without_paths() -> None:
+    from service.api_deps import without_paths
+
+    assert without_paths("recorder /srv/d/recordings/r1-20261216T000000.000000Z.mcap is closed") == (
+        "recorder r1-20261216T000000.000000Z.mcap is closed"
+    )
+    assert without_paths("file sofastslam-data/recordings/r1.mcap: bad (/srv/x)") == "file r1.mcap: bad (x)"
+    assert without_paths("key sofastslam/robots/x at 1/2 m/s") == "key sofastslam/robots/x at 1/2 m/s"
