@@ -19,9 +19,18 @@ Where each class is aimed (``target``; see docs/design.md "Service internals" fo
   restarts, valid-looking data with huge, tiny and negative-zero numbers, huge landmark ids,
   stamps out of order, jumping back, beyond the horizon, at 2**63-1.
 
+When ``duplicate`` or ``late`` has nothing to aim at yet (no message sent, no processed stamp
+known), it sends an invalid message instead, named ``duplicate_fallback`` / ``late_fallback``.
+
 The valid robot's own stream may also be sent out of order (:func:`reorder_valid`: an
-observation swapped with the control that follows it), which the session's reorder buffer
-undoes, so the estimate is still the offline one.
+observation swapped with the control that follows it, the two back to back), which the
+session's reorder buffer undoes within its ``reorder_window_s`` of wall time (20 ms by default:
+the test widens it, ``sofastslam fuzz`` does not reorder unless asked), so the estimate is still
+the offline one.
+
+Modules: ``clients/hostile_base.py`` (the draws, :class:`Hostile`, :class:`Context`),
+``clients/hostile_classes.py`` (the classes), this one (the table and the strategies);
+``clients/fuzz_stream.py`` puts them on Zenoh beside the valid robot.
 """
 
 from __future__ import annotations
