@@ -314,6 +314,15 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
     pose = client.get("/v1/robots/r1/pose").json()
     assert (pose["x"], pose["y"], pose["theta"]) == pytest.approx((1.0, 2.0, 0.5))
     assert client.post("/v1/robots/r1/reset", json={"x": "nan", "y": 0, "theta": 0}).status_code == 422
+    # issue 11 point 2: {"x": 1e308} was taken (200) and left the session closed; now refused, nothing changes
+    for bad in ({"x": 1e308, "y": 0.0, "theta": 0.0}, {"x": 0.0, "y": -1e9, "theta": 0.0},
+                {"x": 0.0, "y": 0.0, "theta": 7.0}, {"x": "1", "y": 0.0, "theta": 0.0},
+                {"x": True, "y": 0.0, "theta": 0.0}, {"x": 0.0, "y": 0.0}, {"x": 0, "y": 0, "theta": 0, "z": 1}):
+        r = client.post("/v1/robots/r1/reset", json=bad)
+        assert r.status_code == 422 and isinstance(r.json()["detail"], list), (bad, r.text)
+    assert client.get("/v1/robots/r1/pose").json()["x"] == pytest.approx(1.0)
+    st = client.get("/v1/robots/r1/status").json()
+    assert st["closed"] is False and st["diverged"] == 0
     assert client.post("/v1/robots/r1/reset").status_code == 200
     assert client.post("/v1/robots/ghost/reset").status_code == 404
     assert client.get("/healthz").json()["robots"] == 1
@@ -524,3 +533,17 @@ def test_without_paths() -> None:
     )
     assert without_paths("file sofastslam-data/recordings/r1.mcap: bad (/srv/x)") == "file r1.mcap: bad (x)"
     assert without_paths("key sofastslam/robots/x at 1/2 m/s") == "key sofastslam/robots/x at 1/2 m/s"
+
+
+def test_reset_refused_by_the_session_is_422(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A ValueError of RobotSession.reset (its own bounds) is a 422 naming the reason, not a 500."""
+    session = client.app.state.services.live.manager.configure(RunConfig(robot_id="r2", seed=1))
+
+    def refuse(pose=None, timeout=5.0):
+        raise ValueError("reset pose: expected 3 finite numbers within +-1e8")
+
+    monkeypatch.setattr(session, "reset", refuse)
+    r = client.post("/v1/robots/r2/reset", json={"x": 1.0, "y": 2.0, "theta": 0.0})
+    assert r.status_code == 422 and r.json()["detail"] == (
+        "robot 'r2': reset refused: reset pose: expected 3 finite numbers within +-1e8"
+    ), r.text
