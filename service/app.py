@@ -65,7 +65,7 @@ def _tcp_port_free(host: str, port: int) -> OSError | None:
 
 
 def check_ports_free(config: ServiceConfig) -> None:
-    """Raise ``ValueError`` naming the flag when the HTTP port or a TCP Zenoh listen port is taken.
+    """Raise ``ValueError`` naming the flag when the HTTP port or a TCP or TLS Zenoh listen port is taken.
 
     A check before start-up gives a one-line error instead of a Zenoh or uvicorn traceback
     (a port taken in between is still reported by them).
@@ -80,7 +80,7 @@ def check_ports_free(config: ServiceConfig) -> None:
     for endpoint in config.zenoh_listen:
         proto, _, addr = endpoint.partition("/")
         host, sep, port = addr.split("#")[0].rpartition(":")
-        if proto != "tcp" or not sep or not port.isdigit() or int(port) == 0:
+        if proto not in ("tcp", "tls") or not sep or not port.isdigit() or int(port) == 0:  # TLS runs over TCP
             continue
         err = _tcp_port_free(host.strip("[]"), int(port))
         if err is not None:

@@ -412,6 +412,8 @@ def test_serve_refuses_taken_ports_with_a_clear_error():
             check_ports_free(ServiceConfig(http_host="127.0.0.1", http_port=port, zenoh_listen=()))
         with pytest.raises(ValueError, match=r"--zenoh-listen tcp/127\.0\.0\.1:\d+: cannot listen"):
             check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tcp/127.0.0.1:{port}",)))
+        with pytest.raises(ValueError, match=r"--zenoh-listen tls/127\.0\.0\.1:\d+: cannot listen"):
+            check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tls/127.0.0.1:{port}",)))
     check_ports_free(ServiceConfig(http_port=0, zenoh_listen=(f"tcp/127.0.0.1:{port}",)))
 
 
