@@ -211,3 +211,26 @@ def test_generators_cover_every_class_and_are_reproducible():
     assert {c.name for c in CLASSES} <= set(seen), {c.name for c in CLASSES} - set(seen)
     assert set(seen) - {c.name for c in CLASSES} <= {"late_fallback", "duplicate_fallback"}
     assert [(h.key, h.payload) for h in runs[0]] == [(h.key, h.payload) for h in runs[1]]
+
+
+@pytest.mark.slow
+def test_fuzz_command_end_to_end(tmp_path):
+    """``sofastslam fuzz`` against a real ``serve`` subprocess (small N; the figures themselves, RSS
+    and latency, are printed by the command, not asserted here)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "clients.cli", "fuzz", "--messages", "1500", "--seed", "3", "--json",
+         "--keep", str(tmp_path / "data")],
+        capture_output=True, text=True, timeout=900,
+    )
+    assert r.returncode in (0, 1), r.stderr[-2000:]  # 1: a target missed (e.g. p99 on a loaded machine)
+    res = json.loads(r.stdout)
+    assert not res["crashed"] and res["service_exit_code"] in (0, -15)
+    assert res["dead_sessions"] == [] and res["sessions"] >= 5
+    assert res["handled"] == res["sent"] and res["ingest_sum"] == res["handled_total"]
+    assert res["sent_hostile"] + res["refused_by_zenoh"] >= 1500
+    assert res["valid_pose_equal_offline"]["equal"], res["valid_pose_equal_offline"]
+    assert res["targets"]["writer restarts 0"] and res["targets"]["crashes 0"]
+    assert (tmp_path / "data" / "recordings").is_dir()
