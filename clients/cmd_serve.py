@@ -221,13 +221,27 @@ class DemoRobot:
             self._proc.join(timeout=5.0)
 
 
+@contextlib.contextmanager
+def _peer_log(services: Services) -> Iterator[None]:
+    """Log every Zenoh peer that connects or disconnects (only authenticated ones can), and the totals
+    at shutdown (service/zenoh_peers.py; docs/security.md says what zenoh does not report)."""
+    from service.zenoh_peers import PeerMonitor
+
+    monitor = PeerMonitor(services.live.zenoh)
+    try:
+        yield
+    finally:
+        monitor.close()
+        log.info("zenoh peers: %s", monitor.stats())
+
+
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
     security = config.zenoh_security
     log.info("zenoh security: %s", security.describe() if security is not None else "none")
-    extras = []
+    extras: list[Any] = [_peer_log]
     if args.demo:
         rate, keep = args.demo_rate, args.demo_keep
         extras.append(lambda services: DemoRobot(services, rate, keep=keep))
