@@ -10,10 +10,11 @@ Where each class is aimed (``target``; see docs/design.md "Service internals" fo
 - ``own``: the valid robot's own keys (``sofastslam/robots/<valid>/...``). Only messages that
   must change no state of its estimate: invalid ones (non-finite and huge numbers, stamps and
   seqs beyond int64 or negative, strings and bools for numbers, unknown and missing fields,
-  wrong shapes, bad JSON and random bytes, payloads over ``max_payload_bytes``, unknown
-  channels, configs the service must refuse), duplicate seqs of messages it already sent, and
-  late stamps (older than what the session has processed; only when the caller knows that
-  stamp: :attr:`Context.late_stamp_ns`). So its estimate stays comparable with an offline run.
+  wrong shapes, bad JSON and random bytes, payloads over ``max_payload_bytes`` and junk just
+  under it, unknown channels, configs the service must refuse), duplicate seqs of messages it
+  already sent, and late stamps (older than what the session has processed; only when the
+  caller knows that stamp: :attr:`Context.late_stamp_ns`). So its estimate stays comparable
+  with an offline run.
 - ``other``: a pool of other robot ids, odd robot ids and keys outside any robot. These may
   change the state of those robots (that is the point): bad and over-limit configs, rapid
   restarts, valid-looking data with huge, tiny and negative-zero numbers, huge landmark ids,
@@ -63,6 +64,7 @@ CLASSES: tuple[HostileClass, ...] = (
     HostileClass("bad_json", OWN, 60, hc.bad_json),
     HostileClass("oversize", OWN, 3, hc.oversize),
     HostileClass("oversize_map", OWN, 1, hc.oversize_map),
+    HostileClass("big_junk", OWN, 3, hc.big_junk),
     HostileClass("unknown_channel", OWN, 30, hc.unknown_channel),
     HostileClass("bad_config_own", OWN, 20, hc.bad_config_own),
     HostileClass("duplicate", OWN, 60, hc.duplicate),

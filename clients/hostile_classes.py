@@ -21,6 +21,7 @@ __all__ = [
     "wrong_shape",
     "bad_json",
     "oversize",
+    "big_junk",
     "oversize_map",
     "unknown_channel",
     "bad_config_own",
@@ -224,6 +225,15 @@ def oversize(draw: Draw, ctx: Context) -> list[Hostile]:
     ch = pick(draw, _DATA)
     size = ctx.max_payload_bytes + 1 + draw.integer(0, 4096)
     return _own("oversize", ctx, ch, _padded(_template(draw, ctx, ch), size))
+
+
+def big_junk(draw: Draw, ctx: Context) -> list[Hostile]:
+    """Invalid payloads just under the size limit: they pass the size check and take queue bytes
+    until the worker rejects them (the byte budgets, and memory returned after a burst)."""
+    ch = pick(draw, _DATA)
+    size = ctx.max_payload_bytes - draw.integer(0, ctx.max_payload_bytes // 2)
+    head = b'{"stamp_ns": 1, "pad": "'
+    return _own("big_junk", ctx, ch, head + b"a" * max(0, size - len(head) - 2) + b'"}')
 
 
 def oversize_map(draw: Draw, ctx: Context) -> list[Hostile]:
