@@ -96,6 +96,32 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float, what: str, interval
         time.sleep(interval_s)
 
 
+def api_config(data_dir: Path, **kw: Any) -> Any:
+    """A ServiceConfig for in-process API tests: gated jobs, Zenoh listening nowhere, no publication."""
+    from service.api import ServiceConfig
+    from service.options import SessionOptions
+
+    kw.setdefault("score_fn", "service_helpers:gated")
+    kw.setdefault("zenoh_listen", ())  # in-process only: no port, no other peer
+    kw.setdefault("session_options", SessionOptions(publish=False))
+    return ServiceConfig(data_dir=data_dir, **kw)
+
+
+def release_job(data_dir: Path, job_id: str) -> None:
+    """Open the gate of a :func:`gated` job."""
+    (Path(data_dir) / "evaluations" / job_id / "go").touch()
+
+
+def wait_job(client: Any, job_id: str, *statuses: str, timeout_s: float = COLD_START_S) -> dict[str, Any]:
+    """Poll ``GET /v1/evaluations/{job_id}`` until its status is one of ``statuses``; the answer."""
+
+    def check() -> dict[str, Any] | None:
+        body = client.get(f"/v1/evaluations/{job_id}").json()
+        return body if body["status"] in statuses else None
+
+    return wait_for(check, timeout_s, f"evaluation {job_id} to be {statuses}")
+
+
 def load_json(path: Path) -> Any:
     return json.loads(Path(path).read_text())
 
