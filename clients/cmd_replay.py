@@ -6,9 +6,13 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from clients.publish import add_publish_arguments, open_client_session, publish_messages
+from clients.publish import add_publish_arguments, open_client_session, publish_messages, security_from_args
 from service.mcaplog import iter_messages_in_order, read_log
+
+if TYPE_CHECKING:
+    from service.zenoh_security import ZenohSecurity
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str] | None,
          zenoh_config: str | None = None, overrides: list[str] = (), include_truth: bool = True,  # type: ignore[assignment]
-         wait_timeout: float = 60.0) -> int:
+         wait_timeout: float = 60.0, security: "ZenohSecurity | None" = None) -> int:
     lg = read_log(path)
     if lg.config is None:
         raise ValueError(f"{path}: no /config in the log; expected a sofastslam log")
@@ -37,7 +41,7 @@ def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str]
         from service.messages import GroundTruth, TrueMap
 
         msgs = (m for m in msgs if not isinstance(m, (GroundTruth, TrueMap)))
-    with open_client_session(connect, config_file=zenoh_config, overrides=overrides) as zs:
+    with open_client_session(connect, config_file=zenoh_config, overrides=overrides, security=security) as zs:
         res = publish_messages(zs, msgs, robot_id=robot, rate=rate, wait_timeout=wait_timeout)
     st = res.status
     print(
@@ -61,4 +65,5 @@ def run(args: argparse.Namespace) -> int:
         overrides=args.cfg,
         include_truth=not args.no_truth,
         wait_timeout=args.wait_timeout,
+        security=security_from_args(args),
     )

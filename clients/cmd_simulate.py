@@ -89,10 +89,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("-o/--output or --publish is required: expected a path for the MCAP log or a service to stream to")
     run_config, seq = simulate(cfg)
     if args.publish:
-        from clients.publish import open_client_session, publish_messages
+        from clients.publish import open_client_session, publish_messages, security_from_args
         from service.mcaplog import messages_from_sequence
 
-        with open_client_session(args.zenoh_connect, config_file=args.zenoh_config, overrides=args.cfg) as zs:
+        with open_client_session(
+            args.zenoh_connect, config_file=args.zenoh_config, overrides=args.cfg, security=security_from_args(args)
+        ) as zs:
             res = publish_messages(
                 zs, messages_from_sequence(run_config, seq), robot_id=args.robot, rate=args.rate,
                 wait_timeout=args.wait_timeout,
