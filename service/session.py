@@ -15,7 +15,8 @@ config's limits and stamps beyond the horizon are rejected; an exception in the 
 logged and counted, and the worker goes on; after every update the mean pose, and at every map
 publication the whole estimate, is checked finite. A non-finite state is replaced by the last
 checkpoint (a ``copy.deepcopy`` of the estimator, taken at the first map publication at least
-``checkpoint_period_s`` after the previous one, always of a state checked finite), or by the
+``checkpoint_period_s`` after the previous one, and at least 50x its own cost after it, so at
+most 2 % of the worker's time; always of a state checked finite), or by the
 initial (reset) pose before the first checkpoint; counted ``diverged``, and an event
 ``diverged`` is published. The input that made it non-finite is counted ``dropped["diverged"]``.
 

@@ -38,6 +38,7 @@ log = logging.getLogger("service.session")
 _INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
 _GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator kind counts as warmed up
 _IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
+_CHECKPOINT_SHARE = 50.0  # checkpoints at most every 50x their cost: <= 2 % of the worker's time
 
 
 def _finite_estimate(est: Any) -> bool:
@@ -381,7 +382,8 @@ class SessionWorker:
                 if now >= self._next_checkpoint and ui > 0:
                     self._checkpoint = copy.deepcopy(self._est)
                     self._ck_epochs = self._update_stamps_start + len(self._update_stamps)
-                    self._next_checkpoint = now + self.options.checkpoint_period_s
+                    cost = time.monotonic() - now  # ~1 ms at M=100; ~0.1 s at M=5000 with a full path history
+                    self._next_checkpoint = now + max(self.options.checkpoint_period_s, _CHECKPOINT_SHARE * cost)
             self._map_index = ui
             if publish:
                 self._pub_map_index = ui
