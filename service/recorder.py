@@ -237,8 +237,9 @@ class Recorder:
             with self._ack_lock:
                 replay = [it for _end, batch in self._unacked for it in batch]
                 acked = self._acked_offset if self._opened else None
-            if old is not None and self._config_item is not None and not (replay and replay[0] is self._config_item):
-                replay.insert(0, self._config_item)
+            first = replay[0] if replay else (self._buf[0] if self._buf else None)
+            if old is not None and self._config_item is not None and first is not self._config_item:
+                replay.insert(0, self._config_item)  # on disk in the old file only: written first again
             try:
                 g.call(("open", self._rid, str(new), self.flush_period_s, self.chunk_size), 30.0)
             except RecorderError as exc:

@@ -119,6 +119,8 @@ class WriterHost:
         self._up.set()
         self._sender = threading.Thread(target=self._supervise, name="recorder-supervisor", daemon=True)
         self._sender.start()
+        self._watchdog = threading.Thread(target=self._watch, name="recorder-watchdog", daemon=True)
+        self._watchdog.start()
 
     # ---------------------------------------------------------------------- writer processes
     def _start_writer(self, restarted: bool) -> WriterProcess:
@@ -194,15 +196,20 @@ class WriterHost:
                 rec._ship()
             if pairs:
                 self._notify(pairs)
-            self._heartbeat(g)
 
-    def _heartbeat(self, g: WriterProcess) -> None:
-        quiet = time.monotonic() - g.last_seen
-        if quiet > self.hang_timeout_s:
-            log.error("recorder: the writer process %d did not answer for %.0f s; killing it", g.pid, quiet)
-            g.kill(f"did not answer for {quiet:.0f} s")
-        elif quiet > min(2.0, self.hang_timeout_s / 4):
-            g.ping_async()  # any message back counts as an answer
+    def _watch(self) -> None:
+        """Kill a writer that stays silent for ``hang_timeout_s`` (its death is then handled as
+        any other). Its own thread: the supervisor may be blocked sending to that writer."""
+        while not self._stop.wait(min(0.5, self.hang_timeout_s / 4)):
+            g = self._live()
+            if g is None:
+                continue
+            quiet = time.monotonic() - g.last_seen
+            if quiet > self.hang_timeout_s:
+                log.error("recorder: the writer process %d did not answer for %.0f s; killing it", g.pid, quiet)
+                g.kill(f"did not answer for {quiet:.0f} s")
+            elif quiet > min(2.0, self.hang_timeout_s / 4):
+                g.ping_async()  # any message back counts as an answer
 
     def _restart(self) -> None:
         self._last_attempt = time.monotonic()
@@ -352,6 +359,7 @@ class WriterHost:
                 log.error("recorder %s: %s", rec.path, exc)
         self._stop.set()
         self._sender.join(timeout)
+        self._watchdog.join(timeout)
         g = self._gen
         with self._lock:
             self._closed = True

@@ -173,11 +173,16 @@ class WriterProcess:
         return p.value
 
     def ping_async(self) -> None:
-        """A ping whose answer only refreshes ``last_seen`` (the supervisor's heartbeat)."""
+        """A ping whose answer only refreshes ``last_seen`` (the watchdog's heartbeat). Never
+        waits: skipped while another thread is sending (the writer's flush notes answer then)."""
+        if self.dead or not self._send_lock.acquire(blocking=False):
+            return
         try:
-            self.send(("ping", 0))
-        except RecorderError:
-            pass
+            self.conn.send(("ping", 0))
+        except (OSError, EOFError, ValueError):
+            pass  # the reader thread sees the end
+        finally:
+            self._send_lock.release()
 
     def wait(self, timeout: float) -> None:
         """Wait for the process to exit; SIGKILL it after ``timeout``."""

@@ -148,14 +148,15 @@ def test_a_hung_writer_is_killed_and_replaced(tmp_path):
         rec.flush()
         pid = host.pid
         os.kill(pid, signal.SIGSTOP)
-        rec.write_input(Control(stamp_ns=2000, seq=1, u=[1.0, 0.0]))
+        for i in range(1, 60_001):  # more than the socket holds: the supervisor blocks sending to it
+            rec.write_input(Control(stamp_ns=1000 * (i + 1), seq=i, u=[1.0, 0.0]))
         _until(lambda: host.health().restarts == 1 and host.health().alive, what="the hung writer's replacement")
         assert host.pid != pid
         rec.close()
     finally:
         host.close()
     assert rec.paths[0].name == "h.mcap" and rec.path.name.startswith("h-") and rec.path.name.endswith("Z.mcap")
-    assert [c.seq for p in rec.paths for c in _controls(p)] == [0, 1]
+    assert [c.seq for p in rec.paths for c in _controls(p)] == list(range(60_001))
 
 
 def test_close_while_the_writer_stays_down_finishes_the_file_here(tmp_path):
@@ -229,3 +230,25 @@ def test_concurrent_producers_lose_nothing_across_two_kills(tmp_path):
         got = [(c.seq, c.u[0]) for p in r.paths for c in _controls(p)]
         assert got == [(i, float(k)) for i in range(n)], r.paths
         assert all(read_log(p, recover=False).config.seed == k for p in r.paths)
+
+
+def test_a_writer_killed_before_anything_was_shipped_loses_nothing_and_writes_the_config_once(tmp_path):
+    """Nothing shipped yet (a slow send period): the new file gets the config once and every
+    item; whatever the timing, each item is in exactly one file and each file starts with the config."""
+    host = RecorderHost(send_period_s=5.0, restart_backoff_s=0.2)
+    try:
+        rec = host.open(tmp_path / "e-20260101T000000.000000Z.mcap", flush_period_s=0.1)
+        rec.write_input(RunConfig(robot_id="e", seed=5))
+        for i in range(10):
+            rec.write_input(Control(stamp_ns=1000 * (i + 1), seq=i, u=[1.0, 0.0]))
+        os.kill(host.pid, signal.SIGKILL)
+        _until(lambda: host.health().restarts == 1 and host.health().alive, what="the restart")
+        rec.close()
+    finally:
+        host.close()
+    assert rec.path != tmp_path / "e-20260101T000000.000000Z.mcap"
+    assert [c.seq for p in rec.paths for c in _controls(p)] == list(range(10))
+    for p in rec.paths:
+        lg = read_log(p, recover=False)
+        assert lg.topic_counts["/config"] == 1 and lg.config.seed == 5
+    assert sorted(tmp_path.glob("*.mcap")) == sorted(rec.paths)
