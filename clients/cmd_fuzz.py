@@ -212,11 +212,25 @@ def _wait_handled(http: Any, proc: subprocess.Popen, sent: int, timeout: float) 
     while time.monotonic() < deadline and proc.poll() is None:
         code, ingest = _get(http, "/v1/ingest")
         code2, st = _get(http, f"/v1/robots/{VALID_ROBOT}/status")
-        if (code == 200 and ingest.get("received", -1) >= sent and ingest.get("counters", {}).get("admin_pending", 0) == 0
+        flat = _flat_ingest(ingest) if code == 200 and isinstance(ingest, dict) else {}
+        if (flat.get("received", -1) >= sent and flat.get("admin_pending", 0) == 0
                 and code2 == 200 and st.get("pending", 1) == 0):
             return ingest
         time.sleep(0.2)
     return ingest if isinstance(ingest, dict) else None
+
+
+def _flat_ingest(ingest: dict[str, Any]) -> dict[str, int]:
+    """``GET /v1/ingest`` as flat counters (``rejected:<reason>``, ...): grouped or flat answers alike."""
+    out: dict[str, int] = {}
+    for key, value in ingest.items():
+        if isinstance(value, dict):
+            for reason, n in value.items():
+                if isinstance(n, int):
+                    out[f"{key}:{reason}" if key != "counters" else reason] = n
+        elif isinstance(value, int) and not isinstance(value, bool):
+            out[key] = value
+    return out
 
 
 def _handled_now(http: Any) -> int:
@@ -256,10 +270,12 @@ def _figures(http: Any, res: Any, ingest: dict[str, Any] | None, handled_before:
     out["writer_alive"] = None if not isinstance(rec, dict) else rec.get("alive")
     out["writer_skipped_items"] = None if not isinstance(rec, dict) else rec.get("skipped_items")
     if ingest is not None:
-        counters = dict(ingest.get("counters", {}))
-        routed = int(counters.pop("routed", 0))
-        out["handled"] = int(ingest.get("received", -1)) - handled_before  # the warm-up's messages excluded
-        out["handled_total"] = int(ingest.get("received", -1))
+        counters = {k: v for k, v in _flat_ingest(ingest).items() if not k.startswith("accounting:")}
+        total = counters.pop("received", -1)
+        routed = counters.pop("routed", 0)
+        counters.pop("admin_pending", None)  # not part of the identity (0 once idle)
+        out["handled"] = total - handled_before  # the warm-up's messages excluded
+        out["handled_total"] = total
         out["ingest_counters"] = counters
         out["routed"] = routed
         out["ingest_sum"] = routed + sum(int(v) for v in counters.values())
