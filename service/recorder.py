@@ -304,7 +304,7 @@ class Recorder:
         :class:`RecorderError` when the writer is down, :class:`RecorderTimeout` when it does not
         answer in ``timeout``); the bytes are read as the stream is consumed: the flushed prefix
         verbatim, then DataEnd, summary and footer."""
-        if self._finished:
+        if self._finished or (self._closed and self._done):  # finished by the writer, or here
             return finished_file_stream(self._path)
         path, offset = self._flush(timeout)
         return prefix_stream(path, offset)

@@ -128,8 +128,9 @@ class WriterProcess:
             try:
                 rc = self.proc.wait(2.0)
                 how = f"was killed by signal {-rc} ({signal.Signals(-rc).name})" if rc < 0 else f"exited with status {rc}"
-            except (subprocess.TimeoutExpired, ValueError):
+            except (subprocess.TimeoutExpired, ValueError):  # its socket closed, but it runs on: end it
                 how = why
+                self.kill(why)
             self.why = f"the writer process {self.pid} {how}" + (f" ({self._kill_reason})" if self._kill_reason else "")
             self.dead = True
             for p in list(self._pending.values()):

@@ -182,6 +182,7 @@ def test_close_while_the_writer_stays_down_finishes_the_file_here(tmp_path):
     assert rec.paths == [tmp_path / "d.mcap"]
     assert [c.seq for c in _controls(rec.path)] == list(range(20))  # finished here, up to its last flush
     assert rec.dropped == 5
+    assert b"".join(rec.snapshot_stream()) == rec.path.read_bytes()  # a download still works
 
 
 def test_next_recording_path_keeps_the_stem_and_the_pattern(tmp_path):
