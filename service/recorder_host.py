@@ -180,22 +180,28 @@ class WriterHost:
     # ---------------------------------------------------------------------- supervision
     def _supervise(self) -> None:
         while not self._stop.wait(self.send_period_s):
-            g = self._live()
-            if g is None:
-                for rec in list(self._recorders.values()):
-                    rec._cap_buffer()
-                if not self._closing and time.monotonic() >= self._next_attempt:
-                    self._restart()
-                continue
-            pairs = []
+            try:
+                self._tick()
+            except Exception:  # noqa: BLE001 - the supervisor itself must not die
+                log.exception("recorder: supervisor error (carrying on)")
+
+    def _tick(self) -> None:
+        """Ship every buffer, or (writer down) bound the buffers and restart when due."""
+        g = self._live()
+        if g is None:
             for rec in list(self._recorders.values()):
-                if rec._gen is not g and not rec._done and not rec._closed:
-                    moved = self._reopen(rec, g)  # registered while down, or a restart could not reach it
-                    if moved is not None:
-                        pairs.append(moved)
-                rec._ship()
-            if pairs:
-                self._notify(pairs)
+                rec._cap_buffer()
+            if not self._closing and time.monotonic() >= self._next_attempt:
+                self._restart()
+            return
+        pairs = []
+        for rec in list(self._recorders.values()):
+            if rec._gen is not g and not rec._done and not rec._closed:
+                moved = self._reopen(rec, g)  # registered while down, or a restart could not reach it
+                if moved is not None:
+                    pairs.append(moved)
+            rec._ship()
+        self._notify(pairs)
 
     def _watch(self) -> None:
         """Kill a writer that stays silent for ``hang_timeout_s`` (its death is then handled as
