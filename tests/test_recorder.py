@@ -488,3 +488,42 @@ def test_finish_unfinished_finishes_only_what_is_unfinished(tmp_path):
     assert finish_unfinished(tmp_path) == [tmp_path / "b.mcap"]
     assert (tmp_path / "a.mcap").read_bytes() == full and (tmp_path / "c.mcap").read_bytes() == b"not an mcap file"
     assert sum(read_log(tmp_path / "b.mcap", recover=False).topic_counts.values()) == sum(n for *_x, n in groups[:3])
+
+
+def test_random_items_never_stop_the_writer(tmp_path_factory):
+    """Property: whatever tuples a recorder is handed (hypothesis: every item kind with
+    arbitrary values, odd arities, non-tuples), the writer stays up, counts every item, and
+    the file still finishes and reads back."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from service.recorder import RecorderHost
+
+    value = st.one_of(
+        st.none(), st.booleans(), st.integers(min_value=-(2**70), max_value=2**70),
+        st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=20), st.binary(max_size=40),
+        st.sampled_from([b'{"x":1}', b"{not json", _map_json(5), "/control", "/slam/map", "/config"]),
+    )
+    kind = st.sampled_from(["upd", "in", "config", "pose", "map", "zap", ""])
+    item = st.one_of(st.tuples(kind).flatmap(lambda k: st.lists(value, max_size=9).map(lambda v: k + tuple(v))),
+                     value, st.lists(value, max_size=3))
+    d = tmp_path_factory.mktemp("fuzz")
+    host = RecorderHost()
+    n = [0]
+    try:
+        @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+        @given(st.lists(item, max_size=30))
+        def run(items):
+            n[0] += 1
+            rec = host.open(d / f"f{n[0]}.mcap", flush_period_s=0.05)
+            for it in items:
+                rec._put(it)
+            st_ = host.stats()
+            assert st_["files"][rec._rid]["items"] == len(items)
+            rec.close()
+            assert host.health().alive and host.health().restarts == 0
+            read_log(d / f"f{n[0]}.mcap", recover=False, strict=False)
+
+        run()
+    finally:
+        host.close()
