@@ -29,6 +29,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -57,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reorder-every", type=int, default=0, metavar="K",
                    help="send about one observation epoch in K after the control that follows it (the session's "
                         "20 ms reorder window must put them back: timing-dependent under load; default 0: in order)")
+    p.add_argument("--kill-writer-at", type=float, default=None, metavar="S",
+                   help="SIGKILL the service's own MCAP writer process S seconds into the stream (checks that its "
+                        "restart is seen and counted; the writer-restarts target is then missed by design)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of text")
     p.add_argument("--keep", type=Path, default=None, metavar="DIR",
                    help="use DIR as the service's data dir and keep it (default: a temporary dir, deleted)")
@@ -131,6 +135,25 @@ def _warm_up(zs: Any, seed: int) -> None:
         publish_messages(zs, msgs, rate=0, wait_timeout=300, config_timeout=300)
 
 
+def _writer_killer(rss: Any, at_s: float | None, out: dict[str, Any]) -> threading.Thread | None:
+    """A thread that SIGKILLs the writer child of the service this command started, ``at_s`` seconds
+    after it is started (only that process: found among the service's own children in /proc)."""
+    if at_s is None:
+        return None
+
+    def kill() -> None:
+        time.sleep(at_s)
+        pid = rss.writer_now()
+        if pid is None:
+            out["writer_killed"] = None
+            return
+        os.kill(pid, signal.SIGKILL)
+        out["writer_killed"] = pid
+        log.warning("killed the service's writer process %d (--kill-writer-at %.1f)", pid, at_s)
+
+    return threading.Thread(target=kill, name="fuzz-kill-writer", daemon=True)
+
+
 def _percentile(values: list[float], q: float) -> float | None:
     import numpy as np
 
@@ -174,7 +197,10 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 ctx = Context(valid_robot=VALID_ROBOT, others=tuple(f"h{i}" for i in range(args.robots)),
                               max_payload_bytes=opts.max_payload_bytes, max_map_payload_bytes=opts.max_map_payload_bytes)
                 sender = Sender(zs, VALID_ROBOT)
+                killer = _writer_killer(rss, args.kill_writer_at, out)
                 with Reader(url, VALID_ROBOT) as reader:
+                    if killer is not None:
+                        killer.start()
                     try:
                         res = stream_with_hostile(sender, msgs, ctx, RngDraw(np.random.default_rng(args.seed)),
                                                   args.messages, lambda: query_status(zs, VALID_ROBOT, timeout=5.0),
@@ -345,6 +371,8 @@ def _print(res: dict[str, Any]) -> None:
           f"{res['service_exit_code']}")
     print(f"  dead sessions (closed or not answering): {len(res['dead_sessions'])} of {res['sessions']}"
           + (f" {res['dead_sessions']}" if res["dead_sessions"] else ""))
+    if "writer_killed" in res:
+        print(f"  (--kill-writer-at: this command SIGKILLed the service's writer, pid {res['writer_killed']})")
     if res["writer_restarts"] is None:
         print(f"  writer restarts: {len(res['writer_pids']) - 1} (writer pids seen in /proc: {res['writer_pids']}; "
               "/healthz reports no recorder state)")
@@ -384,6 +412,8 @@ def _print(res: dict[str, Any]) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.messages < 0 or args.robots < 1 or args.particles < 1 or args.loops < 1 or args.reorder_every < 0:
         raise ValueError("--messages and --reorder-every must be >= 0, --robots, --particles and --loops >= 1")
+    if args.kill_writer_at is not None and not args.kill_writer_at >= 0:
+        raise ValueError(f"--kill-writer-at: expected seconds >= 0, got {args.kill_writer_at}")
     res = main(args)
     res["targets"] = _targets(res)
     if args.json:

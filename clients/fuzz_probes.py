@@ -53,6 +53,13 @@ class RssSampler:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fuzz-rss", daemon=True)
 
+    def writer_now(self) -> int | None:
+        """The pid of the service's writer process now (a child of the service running the recorder)."""
+        for cpid, cmd in _children(self.pid).items():
+            if "recorder" in cmd:
+                return cpid
+        return None
+
     def sample(self) -> dict[str, int]:
         """RSS in kB now: service, writer (the live one), total."""
         svc = _status_kb(self.pid) or 0
