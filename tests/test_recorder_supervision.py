@@ -123,10 +123,16 @@ def test_repeated_start_failures_stay_down_with_a_reason_then_recover(tmp_path):
         assert not h.alive and h.restarts == 0 and "exited with status 3" in h.reason and "next attempt" in h.reason
         for i in range(100, 150):  # buffered while down
             rec.write_input(Control(stamp_ns=1000 * (i + 1), seq=i, u=[1.0, 0.0]))
+        late = host.open(tmp_path / "late.mcap")  # opened while down: no error, opened once a writer is up
+        late.write_input(RunConfig(robot_id="late", seed=3))
+        late.write_input(Control(stamp_ns=1000, seq=0, u=[1.0, 0.0]))
+        assert not (tmp_path / "late.mcap").exists()
         flag.unlink()
         _until(lambda: host.health().alive, what="the retry after the pause")
         assert host.health().restarts == 1
         rec.close()
+        late.close()
+        assert late.paths == [tmp_path / "late.mcap"] and [c.seq for c in _controls(late.path)] == [0]
     finally:
         host.close()
     times = [float(t) for t in starts.read_text().split()]  # as each child logged its start
