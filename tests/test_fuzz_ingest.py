@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from collections import Counter
 
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
@@ -136,13 +137,13 @@ def test_hostile_messages_beside_a_valid_robot(env, data):
 
     # Nothing raises while drawing (hypothesis replays a failing example and needs the same draws):
     # problems are collected and asserted once the stream is done.
-    checked: list[str] = []
+    checked: list[tuple[str, str]] = []  # (channel, reason) of each own-target message
     violations: list[object] = []
 
     def check(h) -> None:
         if h.target == OWN:
             try:
-                checked.append(_own_changes_nothing(h, ctx, cfg))
+                checked.append((h.key[len(f"sofastslam/robots/{rid}/"):], _own_changes_nothing(h, ctx, cfg)))
             except AssertionError:
                 violations.append(h)
 
@@ -172,6 +173,21 @@ def test_hostile_messages_beside_a_valid_robot(env, data):
     assert (st_.controls_processed, st_.observations_processed, st_.truth_received) == (
         seq.n_controls, seq.n_epochs, seq.n_controls), st_
     assert not st_.closed and st_.diverged == 0 and not st_.time_jump_back
+    # ... and each message aimed at it is counted where its reason says: the same reason
+    # service.messages.parse gives (the session validates with it), too_large, unknown_channel,
+    # shape, duplicate, late; configs refused on its key as config errors
+    rejected, dropped, late, configs = Counter(), Counter(), Counter(), 0
+    for channel, reason in checked:
+        if channel == "config" and reason != "too_large":
+            configs += 1
+        elif reason == "duplicate":
+            dropped[reason] += 1
+        elif reason == "late":
+            late[channel] += 1
+        else:
+            rejected[reason] += 1
+    assert (st_.rejected, st_.dropped, st_.late) == (dict(rejected), dict(dropped), dict(late))
+    assert st_.config_errors == configs, (st_.config_errors, configs, st_.last_config_error)
     assert_same_estimate(s.estimate(), offline(cfg, seq))
 
     # the writer is alive and was never restarted; every session answers
