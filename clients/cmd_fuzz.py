@@ -13,7 +13,9 @@ valid robot's simulated run (``clients/fuzz_stream.py``), and prints:
 - counts: messages put vs handled by ingest (``GET /v1/ingest``), and its breakdown;
 - RSS (VmRSS from /proc) of the service and of its writer process: before, peak, after;
 - REST reads during the run: a reader thread on ``GET /v1/robots`` and the valid robot's status;
-- whether the valid robot's final pose equals an offline run of its messages, bit for bit.
+- whether the valid robot's final map (pose and landmarks) equals an offline run of its
+  messages, bit for bit, and whether each of its counters (rejected by reason, dropped, late,
+  config errors) equals what was aimed at it (``clients/hostile_expect.py``).
 
 Targets at N = 30,000 (issue 11): 0 / 0 / 0 / equal / peak growth < 200 MB / p99 < 50 ms; the
 exit status is 1 when one is missed. The service stack is imported only when the command runs.
@@ -165,7 +167,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 
     from clients.fuzz_probes import Reader, RssSampler
     from clients.fuzz_stream import Sender, stream_with_hostile
-    from clients.hostile import Context, RngDraw
+    from clients.hostile import OWN, Context, RngDraw
+    from clients.hostile_expect import Harmful, Tally, expected_outcome
     from clients.publish import open_client_session, query_status
     from clients.simulator import SimConfig, simulate
     from service.mcaplog import messages_from_sequence
@@ -197,6 +200,15 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 ctx = Context(valid_robot=VALID_ROBOT, others=tuple(f"h{i}" for i in range(args.robots)),
                               max_payload_bytes=opts.max_payload_bytes, max_map_payload_bytes=opts.max_map_payload_bytes)
                 sender = Sender(zs, VALID_ROBOT)
+                tally, harmful = Tally(), []
+
+                def expect(h: Any) -> None:  # what the valid session must count for each message aimed at it
+                    if h.target == OWN:
+                        try:
+                            tally.add(*expected_outcome(h, ctx, cfg, opts.max_particles))
+                        except Harmful as exc:
+                            harmful.append(str(exc)[:300])
+
                 killer = _writer_killer(rss, args.kill_writer_at, out)
                 with Reader(url, VALID_ROBOT) as reader:
                     if killer is not None:
@@ -204,7 +216,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                     try:
                         res = stream_with_hostile(sender, msgs, ctx, RngDraw(np.random.default_rng(args.seed)),
                                                   args.messages, lambda: query_status(zs, VALID_ROBOT, timeout=5.0),
-                                                  reorder_every=args.reorder_every)
+                                                  reorder_every=args.reorder_every, on_hostile=expect)
                     finally:
                         sender.close()
                     handled = _wait_handled(http, proc, handled_before + res.sent, timeout=600.0)
@@ -215,6 +227,9 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 writer_pids = sorted(rss.writer_pids)
             out["crashed"] = proc.poll() is not None
             out.update(_figures(http, res, handled, handled_before, cfg, seq))
+            st = out.pop("valid_status", None)
+            out["valid_counters_differ"] = None if st is None else {k: list(v) for k, v in tally.differences(st).items()}
+            out["harmful_generated"] = harmful
             out["rss_mb"] = {k: {"before": before[k] / 1024, "peak": max(peak[k], before[k]) / 1024,
                                  "after": after[k] / 1024} for k in before}
             out["writer_pids"] = writer_pids
@@ -312,6 +327,7 @@ def _figures(http: Any, res: Any, ingest: dict[str, Any] | None, handled_before:
     else:
         out["handled"] = None
     st = statuses.get(VALID_ROBOT)
+    out["valid_status"] = st
     out["valid"] = None if st is None else {
         "controls": [st.get("controls_processed"), seq.n_controls],
         "epochs": [st.get("observations_processed"), seq.n_epochs],
@@ -358,7 +374,8 @@ def _targets(res: dict[str, Any]) -> dict[str, bool]:
         and res.get("accounting_identity", True),
         f"peak RSS growth < {TARGET_RSS_GROWTH_MB:.0f} MB": rss["peak"] - rss["before"] < TARGET_RSS_GROWTH_MB,
         f"REST read p99 < {TARGET_P99_MS:.0f} ms": p99 is not None and p99 < TARGET_P99_MS and not res["rest"]["errors"],
-        "valid robot == offline": bool(res["valid_pose_equal_offline"].get("equal")),
+        "valid robot == offline": bool(res["valid_pose_equal_offline"].get("equal")) and not res["harmful_generated"],
+        "valid robot's counters == what was aimed at it": res["valid_counters_differ"] == {},
     }
 
 
@@ -404,6 +421,9 @@ def _print(res: dict[str, Any]) -> None:
               f"offline run: {'yes' if cmp_.get('equal') else 'NO'} (pose max |diff| {cmp_.get('max_abs_diff')}, "
               f"landmarks live/offline {cmp_.get('landmarks')})")
         print(f"    its rejected {v['rejected']}, dropped {v['dropped']}, late {v['late']}")
+        diff = res["valid_counters_differ"]
+        print("    each of its counters equals what was aimed at it (clients/hostile_expect.py): "
+              + ("yes" if diff == {} else f"NO: expected/got {diff}"))
     print("  sent by class: " + ", ".join(f"{k} {n}" for k, n in sorted(res["by_class"].items())))
     for name, ok in res["targets"].items():
         print(f"  target {name}: {'met' if ok else 'MISSED'}")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import itertools
 import json
-from collections import Counter
 
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
@@ -23,9 +22,10 @@ from hypothesis import strategies as st
 from _live import assert_same_estimate, offline, scenario, stream
 from clients.fuzz_stream import Sender, stream_with_hostile
 from clients.hostile import CLASSES, OWN, Context, StrategyDraw, count_by_class, draw_hostile, hostile_messages
+from clients.hostile_expect import Harmful, Tally, expected_outcome
 from clients.publish import open_client_session
-from service.ingest import CHANNELS, LiveService
-from service.messages import MessageError, RunConfig, control_dim, parse
+from service.ingest import LiveService
+from service.messages import RunConfig
 from service.options import SessionOptions
 from service.zenoh_config import free_endpoint, make_config
 
@@ -70,32 +70,6 @@ def _ctx(robot: str) -> Context:
                    max_map_payload_bytes=OPTIONS.max_map_payload_bytes)
 
 
-def _own_changes_nothing(h, ctx: Context, cfg: RunConfig) -> str:
-    """Why this own-target message cannot change the valid robot's estimate (raises if it could)."""
-    rid, _, channel = h.key[len("sofastslam/robots/"):].partition("/")
-    assert rid == ctx.valid_robot, h
-    limit = ctx.max_map_payload_bytes if channel == "truth/map" else ctx.max_payload_bytes
-    if len(h.payload) > limit:
-        return "too_large"
-    if channel not in CHANNELS:
-        return "unknown_channel"
-    model = CHANNELS[channel][1]
-    try:
-        msg = parse(model, h.payload)
-    except MessageError as exc:
-        return exc.reason
-    if channel == "config":
-        assert msg.robot_id != ctx.valid_robot or msg.particles > OPTIONS.max_particles, h
-        return "config_refused"
-    if channel == "control" and len(msg.u) != control_dim(cfg.motion_model.name):
-        return "shape"
-    sent = {s for s, _t, _p in ctx.sent[channel]} if channel in ctx.sent else set()
-    if msg.seq in sent:
-        return "duplicate"
-    assert ctx.processed_ns is not None and msg.stamp_ns < ctx.processed_ns, h
-    return "late"
-
-
 @settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_messages_aimed_at_the_valid_robot_change_nothing_by_construction(data):
@@ -112,7 +86,7 @@ def test_messages_aimed_at_the_valid_robot_change_nothing_by_construction(data):
     batch = data.draw(hostile_messages(ctx, own, max_size=30))
     assert all(h.target == OWN for h in batch)
     for h in batch:
-        _own_changes_nothing(h, ctx, cfg)
+        expected_outcome(h, ctx, cfg, OPTIONS.max_particles)  # raises Harmful otherwise
 
 
 @settings(
@@ -137,15 +111,15 @@ def test_hostile_messages_beside_a_valid_robot(env, data):
 
     # Nothing raises while drawing (hypothesis replays a failing example and needs the same draws):
     # problems are collected and asserted once the stream is done.
-    checked: list[tuple[str, str]] = []  # (channel, reason) of each own-target message
+    tally = Tally()  # what the valid robot's session must count, message by message
     violations: list[object] = []
 
     def check(h) -> None:
         if h.target == OWN:
             try:
-                checked.append((h.key[len(f"sofastslam/robots/{rid}/"):], _own_changes_nothing(h, ctx, cfg)))
-            except AssertionError:
-                violations.append(h)
+                tally.add(*expected_outcome(h, ctx, cfg, OPTIONS.max_particles))
+            except Harmful as exc:
+                violations.append(exc)
 
     sender = Sender(env.zs, rid)
     try:
@@ -173,21 +147,8 @@ def test_hostile_messages_beside_a_valid_robot(env, data):
     assert (st_.controls_processed, st_.observations_processed, st_.truth_received) == (
         seq.n_controls, seq.n_epochs, seq.n_controls), st_
     assert not st_.closed and st_.diverged == 0 and not st_.time_jump_back
-    # ... and each message aimed at it is counted where its reason says: the same reason
-    # service.messages.parse gives (the session validates with it), too_large, unknown_channel,
-    # shape, duplicate, late; configs refused on its key as config errors
-    rejected, dropped, late, configs = Counter(), Counter(), Counter(), 0
-    for channel, reason in checked:
-        if channel == "config" and reason != "too_large":
-            configs += 1
-        elif reason == "duplicate":
-            dropped[reason] += 1
-        elif reason == "late":
-            late[channel] += 1
-        else:
-            rejected[reason] += 1
-    assert (st_.rejected, st_.dropped, st_.late) == (dict(rejected), dict(dropped), dict(late))
-    assert st_.config_errors == configs, (st_.config_errors, configs, st_.last_config_error)
+    # ... and each message aimed at it is counted where its reason says (clients/hostile_expect.py)
+    assert tally.differences(st_) == {}, st_.last_config_error
     assert_same_estimate(s.estimate(), offline(cfg, seq))
 
     # the writer is alive and was never restarted; every session answers
@@ -248,5 +209,6 @@ def test_fuzz_command_end_to_end(tmp_path):
     assert res["handled"] == res["sent"] and res["ingest_sum"] == res["handled_total"]
     assert res["sent_hostile"] + res["refused_by_zenoh"] >= 1500
     assert res["valid_pose_equal_offline"]["equal"], res["valid_pose_equal_offline"]
+    assert res["valid_counters_differ"] == {} and res["harmful_generated"] == []
     assert res["targets"]["writer restarts 0"] and res["targets"]["crashes 0"]
     assert (tmp_path / "data" / "recordings").is_dir()
