@@ -12,6 +12,7 @@ example drives a live service), every wait sized for a cold numba compile on a b
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 
@@ -70,14 +71,20 @@ def _ctx(robot: str) -> Context:
                    max_map_payload_bytes=OPTIONS.max_map_payload_bytes)
 
 
+@functools.lru_cache(maxsize=1)
+def _short_stream() -> tuple[RunConfig, list]:
+    cfg, seq = scenario("valid", n_controls=80)
+    return cfg, stream(cfg, seq)
+
+
 @settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_messages_aimed_at_the_valid_robot_change_nothing_by_construction(data):
     """No Zenoh: every own-target message is invalid, oversize, on an unknown channel, a refused
     config, a duplicate seq or a late stamp (the claim the live test relies on)."""
-    cfg, seq = scenario("valid", n_controls=80)
+    cfg, msgs = _short_stream()
     ctx = _ctx("valid")
-    for m in stream(cfg, seq)[1:60]:
+    for m in msgs[1:60]:
         if type(m).__name__ != "TrueMap":
             ctx.note_valid({"Control": "control", "Observations": "observations", "GroundTruth": "truth"}[type(m).__name__],
                            m.to_json())
