@@ -77,7 +77,7 @@ def _short_stream() -> tuple[RunConfig, list]:
     return cfg, stream(cfg, seq)
 
 
-@settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_messages_aimed_at_the_valid_robot_change_nothing_by_construction(data):
     """No Zenoh: every own-target message is invalid, oversize, on an unknown channel, a refused
