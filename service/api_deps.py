@@ -119,6 +119,7 @@ def require_token(token: str | None) -> Callable[..., None]:
 
 
 _DEFAULT_TEXT = {
+    400: "the body cannot be parsed (not JSON, or not UTF-8)",
     401: "missing or wrong bearer token (only when the service has a token)",
     404: "not found (the reason is in 'detail')",
     409: "conflict with the resource's state (the reason is in 'detail')",

@@ -156,7 +156,7 @@ def robot_routes(auth: Any) -> APIRouter:
         dependencies=[auth],
         summary="Reset the estimate (optionally to an initial pose)",
         responses=errors(
-            401, 404, 422, 503,
+            400, 401, 404, 422, 503,
             e422="the robot id or the pose is invalid (not finite, beyond the coordinate bounds)",
             e503="the session did not apply the reset in time",
         ),

@@ -29,7 +29,7 @@ from service_helpers import COLD_START_S, write_small_log
 
 TOKEN = "fuzz-token"
 ROBOT = "fuzzbot"
-EXAMPLES_PER_OPERATION = 8
+EXAMPLES_PER_OPERATION = 12
 
 _known: dict[str, str] = {}
 _state: dict[str, Any] = {}
