@@ -63,7 +63,7 @@ def ingest_stats(services: Services) -> IngestStats:
 
 def health(services: Services) -> Health:
     """The service's health: ``unavailable``, with the reason, while the recorder's writer process is
-    down (recordings and new sessions wait for its restart); never blocks on the writer or a session."""
+    down (it is restarted and recording resumes); never waits for the writer or a session."""
     rh = services.live.manager.recorder_health()
     recorder = None if rh is None else RecorderState(
         alive=rh.alive,

@@ -322,3 +322,16 @@ def test_without_paths() -> None:
     assert without_paths("key sofastslam/robots/x at 1/2 m/s") == "key sofastslam/robots/x at 1/2 m/s"
 
 
+
+
+def test_uniform_tuples_in_the_openapi() -> None:
+    """Tuples of one item schema are documented as items + min/maxItems (same constraint); others stay."""
+    from service.api import uniform_tuples
+
+    pose = {"type": "array", "prefixItems": [{"type": "number"}] * 3, "minItems": 3, "maxItems": 3}
+    mixed = {"type": "array", "prefixItems": [{"type": "number"}, {"type": "string"}], "minItems": 2, "maxItems": 2}
+    out = uniform_tuples({"a": {"items": dict(pose)}, "b": [dict(mixed)]})
+    assert out["a"]["items"] == {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+    assert out["b"][0] == mixed
+    spec = create_app(_config(Path("unused"))).openapi()
+    assert "prefixItems" not in str(spec["components"]["schemas"]["Trajectory"])
