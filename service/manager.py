@@ -28,6 +28,7 @@ from typing import Any
 
 from .events import EventPublisher
 from .manager_limits import ConfigRejected, StartLimiter, check_particles, flag_text
+from .mcap_snapshot import finish_unfinished
 from .messages import RunConfig
 from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .recorder import RecorderHealth, RecorderHost
@@ -86,6 +87,10 @@ class SessionManager:
         self._host: RecorderHost | None = None
         if self.data_dir is not None and options.record:
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
+            # files left unfinished by an earlier kill -9 of service and writer together (no writer has them open yet)
+            finished = finish_unfinished(self.recordings_dir)
+            if finished:
+                log.info("finished %d recording(s) left unfinished by an earlier run", len(finished))
             # the writer process of every recording (~0.5 s to start)
             self._host = RecorderHost(on_restart=self._on_recorder_restart)
 
