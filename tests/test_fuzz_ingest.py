@@ -4,7 +4,9 @@ The generators are ``clients/hostile.py`` (hypothesis draws here, a seeded numpy
 ``sofastslam fuzz``); ``clients/fuzz_stream.py`` interleaves them with the valid robot's stream.
 What must hold afterwards (issue 11): the service and its recorder's writer are alive, every
 session answers, the valid robot's estimate is bit-identical to an offline run of its messages,
-and every message put is accounted for by exactly one counter (``LiveService.accounting()``).
+each of its counters (rejected by reason, dropped, late, config errors) equals what was aimed at
+it (``clients/hostile_expect.py``), and every message put is accounted for by exactly one counter
+(``LiveService.accounting()``).
 
 Bounded: a fixed number of derandomized examples of a large batch each, no shrinking (each
 example drives a live service), every wait sized for a cold numba compile on a busy machine.
