@@ -104,6 +104,7 @@ class Recorder:
         self._sent = 0  # items shipped to the current file
         self._acked_offset: int | None = None  # the current file's last flushed prefix
         self._config_item: tuple[Any, ...] | None = None
+        self._truth_map_item: tuple[Any, ...] | None = None  # the latest /truth/map, written again like the config
         self._gen: WriterProcess | None = None  # the writer process that has the current file open
         self._opened = False
         self._done = False  # finished, given up, or failed: the host no longer reopens it
@@ -129,7 +130,10 @@ class Recorder:
             self._config_item = item  # written first again if the recording moves to a new file
             self._put(item)
             return
-        self._put(("in", topic, msg.stamp_ns, raw if raw is not None else msg.to_json()))  # type: ignore[union-attr]
+        item = ("in", topic, msg.stamp_ns, raw if raw is not None else msg.to_json())  # type: ignore[union-attr]
+        if topic == "/truth/map":
+            self._truth_map_item = item  # a new file after a writer restart gets it too (scoring needs it)
+        self._put(item)
 
     def write_estimate(
         self, stamp_ns: int, data: bytes, x: float, y: float, theta: float, *, foxglove_pose: bool = True
@@ -239,7 +243,12 @@ class Recorder:
                 acked = self._acked_offset if self._opened else None
             first = replay[0] if replay else (self._buf[0] if self._buf else None)
             if old is not None and self._config_item is not None and first is not self._config_item:
-                replay.insert(0, self._config_item)  # on disk in the old file only: written first again
+                # on disk in the old file only: written first again (the true map too, once it was sent)
+                pending = set(map(id, replay)) | set(map(id, tuple(self._buf)))
+                head = [self._config_item]
+                if self._truth_map_item is not None and id(self._truth_map_item) not in pending:
+                    head.append(self._truth_map_item)
+                replay[:0] = head
             try:
                 g.call(("open", self._rid, str(new), self.flush_period_s, self.chunk_size), 30.0)
             except RecorderError as exc:

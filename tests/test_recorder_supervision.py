@@ -259,3 +259,34 @@ def test_a_writer_killed_before_anything_was_shipped_loses_nothing_and_writes_th
         lg = read_log(p, recover=False)
         assert lg.topic_counts["/config"] == 1 and lg.config.seed == 5
     assert sorted(tmp_path.glob("*.mcap")) == sorted(rec.paths)
+
+
+def test_the_true_map_is_written_again_in_the_new_file(tmp_path):
+    """A recording that moves to a new file after a writer death carries its config and the
+    robot's true map again, so the new file scores against the truth like the old one."""
+    from service.messages import TrueLandmark, TrueMap
+
+    cfg, seq = scenario("tm", n_controls=60)
+    msgs = stream(cfg, seq, include_truth=False)[1:]
+    true_map = TrueMap(stamp_ns=0, landmarks=[TrueLandmark(id=i, x=float(i), y=-float(i)) for i in range(5)])
+    with SessionManager(None, tmp_path, SessionOptions(flush_period_s=0.2)) as m:
+        host = m._host
+        assert host is not None
+        s = m.configure(cfg)
+        first = s.recording_path
+        assert s.submit("truth_map", true_map)
+        half = len(msgs) // 2
+        for msg in msgs[:half]:
+            assert s.submit(KIND[type(msg)], msg)
+        assert s.wait_idle(WAIT)
+        s.recording_snapshot(tmp_path / "snap.mcap")  # flushed: the true map is on disk in the first file only
+        os.kill(host.pid, signal.SIGKILL)
+        _until(lambda: host.health().restarts == 1 and host.health().alive, what="the writer restart")
+        for msg in msgs[half:]:
+            assert s.submit(KIND[type(msg)], msg)
+        assert s.wait_idle(WAIT)
+        second = s.recording_path
+        assert second != first
+    for p in (first, second):
+        lg = read_log(p, recover=False)
+        assert lg.true_map == true_map, p.name
