@@ -188,6 +188,6 @@ def run_job(job_dir: str, options: dict[str, Any], score_fn: str) -> dict[str, A
     except Exception as exc:  # noqa: BLE001 - every failure of a job is reported, not raised
         log.warning("job in %s failed", d, exc_info=True)
         return {"outcome": "failed", "error": without_paths(f"{type(exc).__name__}: {exc}", d)}
-    plots = sorted(p.name for p in plots_dir.iterdir() if p.is_file() and PLOT_NAME.match(p.name))
+    plots = sorted(p.name for p in plots_dir.iterdir() if p.is_file() and PLOT_NAME.fullmatch(p.name))
     write_state(1.0, "done", force=True)
     return {"outcome": "succeeded", "report": "report.json", "plots": plots}

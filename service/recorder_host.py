@@ -49,7 +49,7 @@ def next_recording_path(path: Path) -> Path:
     """The file a recording continues in after a writer restart: ``<stem>-<UTC now>.mcap`` in
     the same directory, ``<stem>`` taken from ``<stem>-YYYYmmddTHHMMSS.ffffffZ.mcap`` (or the
     whole name's stem when it has no time); never an existing file."""
-    m = _STAMPED_NAME.match(path.name)
+    m = _STAMPED_NAME.fullmatch(path.name)
     stem = m.group("stem") if m else path.stem
     while True:
         new = path.with_name(f"{stem}-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%S.%fZ')}.mcap")
