@@ -85,10 +85,17 @@ def api_schema(tmp_path_factory: pytest.TempPathFactory) -> Iterator[schemathesi
         yield schemathesis.openapi.from_asgi("/openapi.json", _HttpOnly(app))
 
 
-def _labels() -> list[str]:
-    """Every operation of the app (create_app only builds routes: its resources open in the lifespan)."""
+def _cases() -> list[tuple[str, GenerationMode]]:
+    """Every operation of the app with valid requests, and with invalid ones where there is something
+    to make invalid (parameters or a body) (create_app only builds routes: resources open in the lifespan)."""
     spec = create_app(ServiceConfig(token=TOKEN, zenoh_listen=())).openapi()
-    return [op.ok().label for op in schemathesis.openapi.from_dict(spec).get_all_operations()]
+    out = []
+    for op in schemathesis.openapi.from_dict(spec).get_all_operations():
+        operation = op.ok()
+        out.append((operation.label, GenerationMode.POSITIVE))
+        if list(operation.iter_parameters()) or operation.body:
+            out.append((operation.label, GenerationMode.NEGATIVE))
+    return out
 
 
 def _aim(case: schemathesis.Case) -> None:
@@ -104,14 +111,11 @@ def _aim(case: schemathesis.Case) -> None:
 _EXCLUDED = {"POST /v1/evaluations": [positive_data_acceptance]}
 
 
-@pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE], ids=lambda m: m.value)
-@pytest.mark.parametrize("label", _labels())
+@pytest.mark.parametrize(("label", "mode"), _cases(), ids=lambda v: v.value if isinstance(v, GenerationMode) else v)
 def test_openapi_conformance(api_schema: schemathesis.BaseSchema, label: str, mode: GenerationMode) -> None:
     operation = api_schema.find_operation_by_label(label)
     assert operation is not None, label
     positive = mode is GenerationMode.POSITIVE
-    if not positive and not list(operation.iter_parameters()) and not operation.body:
-        pytest.skip("nothing to make invalid: the operation takes no parameters and no body")
 
     @given(operation.as_strategy(generation_mode=mode))
     @settings(
