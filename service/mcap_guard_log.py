@@ -59,17 +59,8 @@ def read_verified_log(path: str | Path, limits: GuardLimits | None = None, *, la
     for channel, message in items:
         counts[channel.topic] += 1
         msg = decode(channel, message, name)
-        if isinstance(msg, RunConfig):
-            if out.config is None:
-                out.config = msg
-        elif isinstance(msg, Control):
-            out.controls.append(msg)
-        elif isinstance(msg, Observations):
-            out.observations.append(msg)
-        elif isinstance(msg, GroundTruth):
-            out.truth.append(msg)
-        elif isinstance(msg, TrueMap):
-            out.true_map = msg
+        if msg is not None:
+            out.add(msg)
     if out.config is None:
         out.config = _config_from_metadata(vm.facts.metadata)
     out.topic_counts = dict(counts)

@@ -202,6 +202,20 @@ class Log:
     recovered: bool = False
     rejected: dict[str, int] = field(default_factory=dict)
 
+    def add(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap) -> None:
+        """Append one decoded message to its list (the first config and the last true map are kept)."""
+        if isinstance(msg, RunConfig):
+            if self.config is None:
+                self.config = msg
+        elif isinstance(msg, Control):
+            self.controls.append(msg)
+        elif isinstance(msg, Observations):
+            self.observations.append(msg)
+        elif isinstance(msg, GroundTruth):
+            self.truth.append(msg)
+        elif isinstance(msg, TrueMap):
+            self.true_map = msg
+
 
 def _iter_raw(
     path: Path, *, validate_crcs: bool, max_record_bytes: int, recover: bool
@@ -288,17 +302,7 @@ def read_log(
                 raise LogError(f"{p}: message {message.sequence} on {channel.topic}: {exc}") from None
             rejected[exc.reason] += 1
             continue
-        if isinstance(msg, RunConfig):
-            if out.config is None:
-                out.config = msg
-        elif isinstance(msg, Control):
-            out.controls.append(msg)
-        elif isinstance(msg, Observations):
-            out.observations.append(msg)
-        elif isinstance(msg, GroundTruth):
-            out.truth.append(msg)
-        elif isinstance(msg, TrueMap):
-            out.true_map = msg
+        out.add(msg)
     if out.config is None and "sofastslam" in metadata and "run_config" in metadata["sofastslam"]:
         out.config = RunConfig.from_json(metadata["sofastslam"]["run_config"])
     out.topic_counts = dict(counts)
