@@ -1,5 +1,5 @@
 """The evaluation routes of the REST API (``/v1/evaluations``): upload a log or evaluate a robot's
-recording, follow the job (JSON or Server-Sent Events), fetch its report and plots, cancel it.
+recording, follow the job (JSON or Server-Sent Events), fetch its report and plots, cancel it, delete it once finished.
 
 Jobs run in spawned worker processes (:mod:`service.jobs`); uploads are checked by
 :func:`service.uploads.check_log` before a job is queued. See docs/design.md, "Service: REST API
@@ -225,15 +225,21 @@ def evaluation_routes(auth: Any) -> APIRouter:
         "/{job_id}",
         response_model=Evaluation,
         dependencies=[auth],
-        summary="Cancel a queued or running evaluation",
+        summary="Delete a finished evaluation with its files, or cancel a queued or running one",
         responses={
-            202: {"model": Evaluation, "description": "cancellation requested; the job stops shortly"},
-            **errors(401, 404, 409, 422, e404="no evaluation with this id", e409="the evaluation already finished"),
+            202: {"model": Evaluation, "description": "cancellation requested; the job stops shortly (DELETE it again then)"},
+            **errors(401, 404, 409, 422, e404="no evaluation with this id", e409="the evaluation changed meanwhile; retry"),
         },
     )
-    def cancel(job: JobDep, response: Response, services: ServicesDep) -> Evaluation:
+    def delete(job: JobDep, response: Response, services: ServicesDep) -> Evaluation:
+        """A finished job (succeeded, failed, cancelled) is removed with its input, report and plots: 200 with
+        its last state, and it is 404 from then on. A queued job is cancelled at once (200, ``cancelled``; a
+        second DELETE removes it); a running one is asked to stop (202)."""
         if job.terminal:
-            raise HTTPException(409, f"evaluation {job.id} already {job.status}; only queued or running ones can be cancelled")
+            gone = services.runner.delete(job.id)
+            if gone is None:
+                raise HTTPException(409, f"evaluation {job.id} changed while being deleted; retry")
+            return evaluation_view(gone)
         after = services.runner.cancel(job.id) or job
         if not after.terminal:
             response.status_code = 202

@@ -20,6 +20,8 @@ thread polls. Cancellation is cooperative: the worker's progress callback raises
 killed; that breaks the pool, so the other jobs running in it are re-queued (each job at
 most ``max_attempts`` times) and a fresh pool is built.
 
+:meth:`JobRunner.delete` removes a finished job's row and folder.
+
 Workers die with the service, however it died (``kill -9`` included): each worker sets
 ``PR_SET_PDEATHSIG`` (SIGKILL) and runs a watchdog thread that exits once its parent pid
 changes (``service/jobs_worker.py`` holds the worker side). The parent-death signal follows
@@ -190,6 +192,22 @@ class JobRunner:
             self._wake.set()
             return job
         return self.store.get(job_id)
+
+    def delete(self, job_id: str) -> Job | None:
+        """Remove a finished job: its row, then its folder (input, report, plots). The job as it was;
+        None if it is unknown or still queued or running (cancel it first)."""
+        job = self.store.delete_if_terminal(job_id)
+        if job is None:
+            return None
+        d = self.job_dir(job_id)
+        try:
+            shutil.rmtree(d)
+        except FileNotFoundError:
+            pass
+        except OSError as exc:  # the row is gone: a leftover folder is only disk space, logged
+            log.warning("job %s deleted, but its folder could not be removed: %s", job_id, exc)
+        log.info("job %s (%s) deleted with its files", job_id, job.status)
+        return job
 
     @property
     def running_ids(self) -> list[str]:

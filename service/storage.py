@@ -7,7 +7,8 @@ timestamps, and the report and plot paths of a finished one.
 
 Status changes are single conditional ``UPDATE`` statements, so a cancel racing a
 finishing worker resolves to exactly one outcome. :meth:`JobStore.requeue_interrupted`
-puts jobs that were running when the previous process stopped back in the queue.
+puts jobs that were running when the previous process stopped back in the queue;
+:meth:`JobStore.delete_if_terminal` removes a finished job.
 
 The store is safe to share between threads (one connection behind a lock).
 """
@@ -270,6 +271,18 @@ class JobStore:
         if requeued:
             log.info("re-queued %d job(s) interrupted by the previous shutdown: %s", len(requeued), ", ".join(requeued))
         return requeued
+
+    def delete_if_terminal(self, job_id: str) -> Job | None:
+        """Remove a finished (succeeded, failed or cancelled) job's row; the job as it was, or None if it
+        is unknown or not finished (a conditional ``DELETE``: a job that is queued or running stays)."""
+        with self._lock:
+            job = self._one(job_id)
+            if job is None or not job.terminal:
+                return None
+            cur = self._db.execute(
+                "DELETE FROM jobs WHERE id = ? AND status IN ('succeeded', 'failed', 'cancelled')", (job_id,)
+            )
+            return job if cur.rowcount else None
 
     def close(self) -> None:
         """Close the database connection."""

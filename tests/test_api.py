@@ -5,6 +5,7 @@ The robot routes on live sessions are in tests/test_api_robots.py."""
 from __future__ import annotations
 
 import io
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -137,9 +138,16 @@ def test_job_lifecycle_report_plots_and_events(client: TestClient, small_log: by
     assert svg.status_code == 200 and b"<svg" in svg.content
     assert client.get(f"/v1/evaluations/{job['id']}/plots/nope.svg").status_code == 404
     assert client.get(f"/v1/evaluations/{job['id']}/plots/..%2Finput.mcap").status_code == 404
-    assert client.delete(f"/v1/evaluations/{job['id']}").status_code == 409
     listed = client.get("/v1/evaluations?status=succeeded").json()["evaluations"]
     assert [e["id"] for e in listed] == [job["id"]]
+    # a finished job is deleted with its files: 200 with its last state, then it is gone
+    r = client.delete(f"/v1/evaluations/{job['id']}")
+    assert r.status_code == 200 and r.json()["status"] == "succeeded" and r.json()["id"] == job["id"]
+    assert not (data / "evaluations" / job["id"]).exists()
+    assert client.get(f"/v1/evaluations/{job['id']}").status_code == 404
+    assert client.get(f"/v1/evaluations/{job['id']}/report.json").status_code == 404
+    assert client.delete(f"/v1/evaluations/{job['id']}").status_code == 404
+    assert client.get("/v1/evaluations").json()["evaluations"] == []
     assert client.get("/v1/evaluations/" + "0" * 32).status_code == 404
     assert client.get("/v1/evaluations/not-an-id").status_code == 422
 
@@ -155,6 +163,12 @@ def test_cancel_running_and_queued(client: TestClient, small_log: bytes, tmp_pat
     body = _wait_status(client, first["id"], "cancelled", timeout_s=COLD_START_S)
     assert body["links"]["report"] is None
     assert client.get(f"/v1/evaluations/{first['id']}/report.json").status_code == 404
+    # cancelled jobs are finished: DELETE now removes them and their folders
+    for jid in (first["id"], second["id"]):
+        r = client.delete(f"/v1/evaluations/{jid}")
+        assert r.status_code == 200 and r.json()["status"] == "cancelled"
+        assert client.get(f"/v1/evaluations/{jid}").status_code == 404
+        assert not (tmp_path / "data" / "evaluations" / jid).exists()
 
 
 def test_jobs_survive_an_app_restart(tmp_path: Path, small_log: bytes) -> None:
@@ -208,7 +222,16 @@ def test_bind_policy() -> None:
 
 
 def test_openapi_and_health(client: TestClient) -> None:
-    assert client.get("/docs").status_code == 200
+    # Swagger UI and ReDoc load every asset from the service itself (no CDN: they work offline)
+    for page in ("/docs", "/redoc"):
+        r = client.get(page)
+        assert r.status_code == 200 and "openapi.json" in r.text, page
+        assert "cdn." not in r.text and "unpkg" not in r.text, page
+        assets = re.findall(r'(?:src|href)="(/[^"]+)"', r.text)
+        assert assets, page
+        for a in assets:
+            got = client.get(a)
+            assert got.status_code == 200 and len(got.content) > 1000, (page, a)
     spec = client.get("/openapi.json").json()
     paths = spec["paths"]
     for p in (
