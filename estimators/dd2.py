@@ -2,7 +2,7 @@
 
 Plain numpy REFERENCE implementation, vectorised over any leading (batch) axes; the
 SOFastSLAM compiled kernels are tested against it. Notation and equation numbers follow
-``shared/docs/sofastslam.md`` (the paper's eqs. 9-26): Stirling interpolation with step
+docs/equivariant.md (the paper's eqs. 9-26): Stirling interpolation with step
 ``h`` (``h^2 = 3``, optimal for Gaussian priors), square-root factors throughout,
 re-triangularised by Householder QR.
 

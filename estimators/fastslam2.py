@@ -1,7 +1,7 @@
 """FastSLAM 2.0 as Tim Bailey's FastSLAM simulator codes it (``fastslam2_sim.m``).
 
 Source: the ACFR SLAM simulator of Tim Bailey and Juan Nieto (OpenSLAM); the facts are restated
-in ``shared/docs/simulator.md`` ("Baseline algorithms as that simulator codes them"):
+in docs/design.md ("Estimators"):
 
 1. **Prediction** (every control, ``predict.m``): each particle's pose covariance accumulates by
    EKF prediction, ``P = F_x P F_x^T + F_u Q F_u^T`` with the Jacobians w.r.t. pose and control
@@ -26,7 +26,9 @@ differ in which observations are known; the rules above are then applied per par
 resampling happens when any particle saw a known landmark.
 
 Options (``FilterConfig.options``): ``backend`` (``"numba"`` | ``"numpy"``), ``pose_jitter``,
-``predict_noise``; see :class:`estimators.fastslam1.FastSLAMOptions`. Both backends draw the
+``predict_noise``; see :class:`estimators.fastslam1.FastSLAMOptions`; ``time_update``
+(``"equivariant"``, the default: the accumulation of one canonical particle mapped to every
+particle, ``estimators.equivariant`` and docs/equivariant.md; or ``"per-particle"``). Both backends draw the
 same random numbers in the same order.
 """
 
@@ -42,6 +44,8 @@ from . import association as da
 from . import ekf
 from . import particles as pc
 from .angles import wrap
+from .base import FilterConfig
+from .equivariant import EquivariantTimeUpdate, time_update_option
 from .fastslam1 import FastSLAMBase
 from .models import motion
 
@@ -127,28 +131,52 @@ def fs2_proposal_numpy(
     return has
 
 
-class FastSLAM2(FastSLAMBase):
+class FastSLAM2(EquivariantTimeUpdate, FastSLAMBase):
     """FastSLAM 2.0 (Montemerlo et al. 2003) as coded by Bailey's simulator; see the module docstring."""
 
     name = "fastslam2"
+    _spread_key = "cov"
+    _spread_is_cov = True
+
+    def __init__(self, config: FilterConfig, rng: np.random.Generator) -> None:
+        time_update_option(config.options)
+        super().__init__(config, rng)
+        self._no_noise = np.zeros((1, self._k))
 
     def _extra_arrays(self, m: int) -> dict[str, np.ndarray]:
         return {"cov": np.zeros((m, 3, 3))}
 
-    def predict(self, control: Array, dt: float) -> None:
-        """Accumulate the EKF pose covariance and move (Bailey fastslam2 ``predict.m``)."""
-        u = self._control(control)
-        ps = self.ps
-        use_noise = self.opts.predict_noise
-        noise = self.rng.standard_normal((ps.m, self._k)) if use_noise else np.zeros((1, self._k))
-        dt = float(dt)
+    def _equivariance_blocker(self) -> str | None:
+        if self.opts.predict_noise:
+            return "predict_noise perturbs each particle's control (not shared between particles)"
+        return super()._equivariance_blocker()
+
+    def _step(self, poses: Array, cov: Array, u: Array, dt: float) -> tuple[Array, Array]:
+        """EKF accumulation and motion with the shared control ``u`` of ``poses`` (n, 3), ``cov`` (n, 3, 3)."""
         if self._numba:
-            fk.fs2_predict(ps.poses, ps.extra["cov"], u, self._q, noise, use_noise, self._code, self._prm, dt)
+            fk.fs2_predict(poses, cov, u, self._q, self._no_noise, False, self._code, self._prm, dt)
+            return poses, cov
+        fx, fu = ekf.motion_jacobians(self._model, poses, u, dt, self._params)
+        return motion(self._model, poses, u, dt, self._params), ekf.predict_pose_covariance(cov, fx, fu, self._q)
+
+    def predict(self, control: Array, dt: float) -> None:
+        """Accumulate the EKF pose covariance and move (Bailey fastslam2 ``predict.m``): of the canonical
+        particle (equivariant, default) or of every particle (``predict_noise`` always per particle)."""
+        u = self._control(control)
+        dt = float(dt)
+        if not self.opts.predict_noise:
+            self._time_update(u, dt)
+            return
+        if self.__dict__["_pending"]:
+            self._begin()  # counts the interval as per particle, with the reason (time_update_info)
+        ps = self.ps
+        noise = self.rng.standard_normal((ps.m, self._k))
+        if self._numba:
+            fk.fs2_predict(ps.poses, ps.extra["cov"], u, self._q, noise, True, self._code, self._prm, dt)
             return
         fx, fu = ekf.motion_jacobians(self._model, ps.poses, u, dt, self._params)
         ps.extra["cov"] = ekf.predict_pose_covariance(ps.extra["cov"], fx, fu, self._q)
-        uu = u + self._sig * noise if use_noise else u
-        ps.poses = motion(self._model, ps.poses, uu, dt, self._params)
+        ps.poses = motion(self._model, ps.poses, u + self._sig * noise, dt, self._params)
 
     def _pose_sqrt(self) -> Array:
         """Lower factors of the accumulated pose covariances (with the jitter), for gating."""
@@ -162,6 +190,7 @@ class FastSLAM2(FastSLAMBase):
         m = ps.m
         if zz.shape[0] == 0:
             self._finish(np.zeros((m, 0), np.int8), np.zeros((m, 0), np.int64), np.zeros(0))
+            self._end_epoch(False)
             return
         pose_sqrt = None if self.use_known(ii) else self._pose_sqrt()
         kind, slot, new_ids = self._associate(zz, ii, pose_sqrt)
@@ -204,3 +233,4 @@ class FastSLAM2(FastSLAMBase):
                 cov[rows] = 0.0
         slot = self._add_new(kind, slot, zz, new_ids)
         self._finish(kind, slot, nis_best)
+        self._end_epoch(True)
