@@ -3,7 +3,8 @@
 It owns the recorder's writer process (one :class:`~service.recorder.RecorderHost` for every
 session's recording), the :class:`~service.events.EventPublisher` of session events, the byte
 budget shared by every session's input queue, and prunes old recordings (:func:`recording_files`
-lists a robot's files, named ``<robot_id>-<UTC time>.mcap``).
+lists a robot's files, named ``<robot_id>-<UTC time>.mcap``) to the newest ``keep_recordings`` per
+robot: at start (files of earlier runs of the service), when a session starts or finishes, and at close.
 
 Admission: a config or a robot's first message starts a session only within the limits of
 :class:`~service.options.SessionOptions` (``max_particles``, ``max_sessions``,
@@ -34,9 +35,20 @@ from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .recorder import RecorderHealth, RecorderHost
 from .session import RobotSession, config_digest, default_config_for
 
-__all__ = ["SessionManager", "ConfigRejected", "recording_files"]
+__all__ = ["SessionManager", "ConfigRejected", "recording_files", "recorded_robots"]
 
 log = logging.getLogger(__name__)
+
+
+_RECORDING_NAME = re.compile(r"^([A-Za-z0-9_-]{1,64})-\d{8}T\d{6}(\.\d+)?Z\.mcap$")
+
+
+def recorded_robots(recordings_dir: str | Path) -> list[str]:
+    """The robot ids that have recordings (``<robot_id>-<UTC time>.mcap``) in ``recordings_dir``, sorted."""
+    d = Path(recordings_dir)
+    if not d.is_dir():
+        return []
+    return sorted({m.group(1) for p in d.glob("*.mcap") if (m := _RECORDING_NAME.fullmatch(p.name))})
 
 
 def recording_files(recordings_dir: str | Path, robot_id: str) -> list[Path]:
@@ -91,6 +103,8 @@ class SessionManager:
             finished = finish_unfinished(self.recordings_dir)
             if finished:
                 log.info("finished %d recording(s) left unfinished by an earlier run", len(finished))
+            for rid in recorded_robots(self.recordings_dir):  # keep_recordings holds across restarts
+                self.prune_recordings(rid)
             # the writer process of every recording (~0.5 s to start)
             self._host = RecorderHost(on_restart=self._on_recorder_restart)
 
@@ -165,6 +179,7 @@ class SessionManager:
                 with self._lock:
                     self._closers = [c for c in self._closers if c.is_alive()] + [t]
                 t.start()
+        self.prune_recordings(rid)  # the new file is among the newest kept; the live and finishing files stay
         kind = "session_restarted" if old is not None else "session_started"
         what = "restarted" if old is not None else "started"
         if default:
@@ -285,11 +300,13 @@ class SessionManager:
     # ------------------------------------------------------------------ recordings
     def set_keep_recordings(self, robot_id: str, keep: int) -> None:
         """Keep only the newest ``keep`` recordings of ``robot_id`` (0: all), overriding
-        ``options.keep_recordings`` for this robot; applied whenever one of its sessions finishes."""
+        ``options.keep_recordings`` for this robot; applied at once (files left by earlier runs of the
+        service included), whenever one of its sessions starts or finishes, and at close."""
         if keep < 0:
             raise ValueError(f"keep: expected a count >= 0 (0 keeps all), got {keep}")
         with self._lock:
             self._keep[robot_id] = int(keep)
+        self.prune_recordings(robot_id)
 
     def _close_old(self, old: RobotSession) -> None:
         try:
@@ -312,15 +329,19 @@ class SessionManager:
         Never deletes the live session's file, nor one a restarted session is still finishing.
         Evaluations started from a recording work on a copy, so they are not affected.
         """
+        return self._prune(robot_id, spare_live=True)
+
+    def _prune(self, robot_id: str, *, spare_live: bool) -> list[Path]:
         if self.data_dir is None or not self.options.record:
             return []
         with self._lock:
             keep = self._keep.get(robot_id, self.options.keep_recordings)
             if keep <= 0:
                 return []
-            live = self._sessions.get(robot_id)
+            live = self._sessions.get(robot_id) if spare_live else None
             busy = {live.recording_path} if live is not None else set()
-            busy |= {c.recording_path for c in self._finishing if c.recording_path is not None}
+            if spare_live:
+                busy |= {c.recording_path for c in self._finishing if c.recording_path is not None}
         files = recording_files(self.recordings_dir, robot_id)  # directory listing: outside the lock
         doomed = [p for p in files[: max(0, len(files) - keep)] if p not in busy]
         removed = []
@@ -351,6 +372,9 @@ class SessionManager:
             t.join(timeout + 5.0)
         if self._host is not None:
             self._host.close(timeout)
+        if self._records:  # every session has finished its file: none is live any more
+            for rid in recorded_robots(self.recordings_dir):
+                self._prune(rid, spare_live=False)
 
     def __enter__(self) -> "SessionManager":
         return self

@@ -358,3 +358,51 @@ def test_uniform_tuples_in_the_openapi() -> None:
     assert out["b"][0] == mixed
     spec = create_app(_config(Path("unused"))).openapi()
     assert "prefixItems" not in str(spec["components"]["schemas"]["Trajectory"])
+
+
+def _finished_recordings(d: Path, robot: str, n: int) -> list[Path]:
+    """``n`` finished (empty) MCAP files named as sessions name them, oldest first."""
+    from mcap.writer import Writer
+
+    d.mkdir(parents=True, exist_ok=True)
+    out = []
+    for k in range(n):
+        p = d / f"{robot}-20260101T0000{k:02d}.000000Z.mcap"
+        with open(p, "wb") as f:
+            w = Writer(f)
+            w.start()
+            w.finish()
+        out.append(p)
+    return out
+
+
+def test_keep_recordings_holds_across_restarts_demo_included(tmp_path: Path) -> None:
+    from contextlib import contextmanager
+
+    from service.manager import recorded_robots, recording_files
+    from service.options import SessionOptions
+
+    data = tmp_path / "data"
+    rec = data / "recordings"
+    a = _finished_recordings(rec, "a", 4)
+    ab = _finished_recordings(rec, "a-b", 2)  # an id that starts with "a-": never a's files
+    sim = _finished_recordings(rec, "sim", 5)
+    (rec / "notes.mcap.txt").write_text("not a recording")
+    assert recorded_robots(rec) == ["a", "a-b", "sim"]
+
+    @contextmanager
+    def demo_keep(services):  # what `serve --demo --demo-keep 1` does before its robot streams
+        services.live.manager.set_keep_recordings("sim", 1)
+        yield
+
+    cfg = _config(data, session_options=SessionOptions(publish=False, keep_recordings=3))
+    with TestClient(create_app(cfg, extras=[demo_keep])) as c:
+        assert c.get("/healthz").status_code == 200
+        assert recording_files(rec, "a") == a[-3:]  # pruned at start, before any session of this run
+        assert recording_files(rec, "a-b") == ab
+        assert recording_files(rec, "sim") == sim[-1:]
+    assert (rec / "notes.mcap.txt").exists()
+    # keep-all (0, the default) deletes nothing
+    with TestClient(create_app(_config(data))) as c:
+        assert c.get("/healthz").status_code == 200
+    assert recording_files(rec, "a") == a[-3:] and recording_files(rec, "sim") == sim[-1:]
