@@ -1,0 +1,401 @@
+"""Foxglove live (service/foxglove_live.py): a real WebSocket client (the ``websockets`` library,
+Foxglove WebSocket protocol) connects to the foxglove-sdk server, reads what it advertises and
+decodes what it sends (docs/foxglove-live.md)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("foxglove", reason="foxglove-sdk not installed: pip install -e '.[dev]'")
+websockets = pytest.importorskip("websockets", reason="websockets not installed: pip install -e '.[dev]'")
+import jsonschema  # noqa: E402
+from mcap.reader import make_reader  # noqa: E402
+
+from service import foxglove as fx  # noqa: E402
+from service import foxglove_live as fl  # noqa: E402
+from service.foxglove_live import CHANNEL_SUFFIXES, FoxgloveExposureError, FoxgloveLive, robot_topic  # noqa: E402
+from service.messages import (  # noqa: E402
+    Bicycle, Control, GroundTruth, LandmarkEstimate, MapEstimate, PoseEstimate, RunConfig, SensorModel, TrueLandmark, TrueMap,
+)
+from service.recorder_writer import _map_views  # noqa: E402
+from service_helpers import wait_for  # noqa: E402
+
+# foxglove-sdk 0.30 accepts only the renamed subprotocol; the Foxglove app offers both, so does this client
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+WAIT_S = 60.0  # generous: the machine is shared
+
+
+class FoxgloveClient:
+    """The client side of the Foxglove WebSocket protocol (serverInfo, advertise/unadvertise,
+    subscribe, binary MessageData frames: opcode 1, uint32 subscription id, uint64 log time)."""
+
+    def __init__(self, ws: Any) -> None:
+        self.ws = ws
+        self.server_info: dict[str, Any] | None = None
+        self.channels: dict[str, dict[str, Any]] = {}  # topic -> advertised channel
+        self.unadvertised: list[int] = []
+        self.subs: dict[int, str] = {}  # subscription id -> topic
+        self.messages: list[tuple[str, int, bytes]] = []  # (topic, log_time, payload)
+
+    async def _one(self, timeout: float) -> None:
+        frame = await asyncio.wait_for(self.ws.recv(), timeout)
+        if isinstance(frame, bytes):
+            op, sub_id, log_time = struct.unpack_from("<BIQ", frame)
+            assert op == 1, f"unexpected binary opcode {op}"
+            self.messages.append((self.subs[sub_id], log_time, frame[13:]))
+            return
+        msg = json.loads(frame)
+        if msg["op"] == "serverInfo":
+            self.server_info = msg
+        elif msg["op"] == "advertise":
+            for ch in msg["channels"]:
+                self.channels[ch["topic"]] = ch
+        elif msg["op"] == "unadvertise":
+            self.unadvertised.extend(msg["channelIds"])
+            self.channels = {t: c for t, c in self.channels.items() if c["id"] not in msg["channelIds"]}
+
+    async def until(self, predicate: Any, what: str, timeout: float = WAIT_S) -> None:
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout
+        while not predicate():
+            left = end - loop.time()
+            if left <= 0:
+                raise AssertionError(f"timed out waiting for {what}")
+            try:
+                await self._one(left)
+            except asyncio.TimeoutError:
+                raise AssertionError(f"timed out waiting for {what}") from None
+
+    async def drain(self, seconds: float) -> None:
+        """Read whatever arrives within ``seconds`` (to see that nothing more, e.g. a duplicate, comes)."""
+        loop = asyncio.get_running_loop()
+        end = loop.time() + seconds
+        while (left := end - loop.time()) > 0:
+            try:
+                await self._one(left)
+            except asyncio.TimeoutError:
+                return
+
+    async def subscribe(self, *topics: str) -> None:
+        await self.until(lambda: all(t in self.channels for t in topics), f"advertise of {topics}")
+        subs = []
+        for t in topics:
+            sid = len(self.subs) + 1
+            self.subs[sid] = t
+            subs.append({"id": sid, "channelId": self.channels[t]["id"]})
+        await self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    def of(self, topic: str) -> list[tuple[int, bytes]]:
+        return [(t, p) for top, t, p in self.messages if top == topic]
+
+
+def connect(live: FoxgloveLive) -> Any:
+    return websockets.connect(live.url, subprotocols=SUBPROTOCOLS, proxy=None, open_timeout=WAIT_S)
+
+
+async def wait_subscribers(live: FoxgloveLive, topic: str, n: int) -> None:
+    robot = topic.split("/")[1]
+    loop = asyncio.get_running_loop()
+    end = loop.time() + WAIT_S
+    while live.stats().get(robot, {}).get("topics", {}).get(topic, {}).get("subscribers") != n:
+        assert loop.time() < end, f"the server never counted {n} subscriber(s) of {topic}"
+        await asyncio.sleep(0.01)
+
+
+@pytest.fixture
+def live():
+    with FoxgloveLive("127.0.0.1", 0) as lv:
+        yield lv
+
+
+def _config(robot: str = "r1") -> RunConfig:
+    return RunConfig(robot_id=robot, motion_model=Bicycle(wheelbase_m=4.0), control_noise=[0.3, 0.03],
+                     sensor=SensorModel(sigma_range_m=0.5, sigma_bearing_rad=0.02, max_range_m=30.0, fov_rad=3.0),
+                     observations_have_ids=True, start_stamp_ns=10**9, initial_pose=(0.0, 0.0, 0.0),
+                     estimator="sofastslam", particles=10, seed=1)
+
+
+def _map(stamp: int, n: int = 3, robot: str = "r1") -> MapEstimate:
+    rng = np.random.default_rng(5)
+    lms = []
+    for i in range(n):
+        a = rng.normal(size=(2, 2))
+        cov = (a @ a.T + 0.1 * np.eye(2)).reshape(4)
+        lms.append(LandmarkEstimate(id=10 + i, x=float(rng.uniform(-50, 50)), y=float(rng.uniform(-50, 50)),
+                                    covariance=[float(v) for v in cov]))
+    return MapEstimate(robot_id=robot, stamp_ns=stamp, update_index=7, x=1.0, y=2.0, theta=0.3,
+                       covariance=[0.1, 0, 0, 0, 0.1, 0, 0, 0, 0.01], n_eff=5.0, particles=10, landmarks=lms)
+
+
+def _theta(q: dict[str, float]) -> float:
+    return 2.0 * math.atan2(q["z"], q["w"])
+
+
+def test_subprotocol_and_channels_match_a_recording(live: FoxgloveLive, tmp_path: Path) -> None:
+    """Every advertised channel of a robot has the recording's topic (prefixed by the robot), schema
+    name, schema bytes and encoding, read from a real recording made by service.recorder."""
+    from service.recorder import Recorder
+
+    path = tmp_path / "r1.mcap"
+    with Recorder(path) as rec:
+        rec.write_input(_config())
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    recorded = {ch.topic: (summary.schemas[ch.schema_id], ch.message_encoding) for ch in summary.channels.values()}
+    assert set(recorded) == set(CHANNEL_SUFFIXES)
+
+    sinks = [live.robot("r1"), live.robot("r2")]
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+            c = FoxgloveClient(ws)
+            want = {robot_topic(r, s) for r in ("r1", "r2") for s in CHANNEL_SUFFIXES}
+            await c.until(lambda: want <= set(c.channels), "every channel advertised")
+            return c
+
+    c = asyncio.run(run())
+    assert c.server_info is not None and c.server_info["capabilities"] == []  # read-only: no publish, no services
+    assert set(c.channels) == {robot_topic(r, s) for r in ("r1", "r2") for s in CHANNEL_SUFFIXES}
+    for robot in ("r1", "r2"):
+        for suffix, (schema, encoding) in recorded.items():
+            ch = c.channels[robot_topic(robot, suffix)]
+            assert ch["encoding"] == encoding == "json"
+            assert ch["schemaName"] == schema.name
+            assert ch["schemaEncoding"] == schema.encoding == "jsonschema"
+            assert ch["schema"].encode() == schema.data
+    assert sorted(live.topics()) == sorted(c.channels)
+    for s in sinks:
+        s.close()
+
+
+def test_pose_subscription_decodes_valid_pose_in_frame(live: FoxgloveLive) -> None:
+    """Subscribed to /r1/slam/pose: exactly the fed poses with foxglove_pose set, as valid
+    foxglove.PoseInFrame messages with the fed stamp, position and heading; the same bytes the
+    recording holds; nothing of the other robot."""
+    sink, other = live.robot("r1"), live.robot("r2")
+    validator = jsonschema.Draft202012Validator(fx.schema("foxglove.PoseInFrame"))
+    rng = np.random.default_rng(11)
+    fed = []
+    for i in range(200):
+        stamp = 10**9 + i * 25_000_000 + int(rng.integers(0, 1000))
+        x, y = (float(v) for v in rng.uniform(-100, 100, size=2))
+        th = float(rng.uniform(-math.pi, math.pi))
+        fed.append((stamp, x, y, th, bool(i % 3)))  # every third without its Foxglove pose
+    topic = robot_topic("r1", "/slam/pose")
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(topic)
+            await wait_subscribers(live, topic, 1)
+            for stamp, x, y, th, fox in fed:
+                data = b'{"robot_id":"r1"}'
+                if stamp % 2:
+                    sink.write_update("/control", stamp, b'{"c":1}', data, x, y, th, fox)
+                else:
+                    sink.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
+                other.write_estimate(stamp, data, -x, -y, th)
+            n = sum(f[4] for f in fed)
+            await c.until(lambda: len(c.of(topic)) >= n, f"{n} poses")
+            await c.drain(0.3)
+            return c
+
+    c = asyncio.run(run())
+    got = c.of(topic)
+    want = [f for f in fed if f[4]]
+    assert len(got) == len(want) and {m[0] for m in c.messages} == {topic}
+    for (log_time, payload), (stamp, x, y, th, _fox) in zip(got, want):
+        msg = json.loads(payload)
+        validator.validate(msg)
+        assert log_time == stamp
+        assert msg["timestamp"] == {"sec": stamp // 10**9, "nsec": stamp % 10**9}
+        assert msg["frame_id"] == "map"
+        assert msg["pose"]["position"] == {"x": x, "y": y, "z": 0.0}
+        assert math.isclose(math.remainder(_theta(msg["pose"]["orientation"]) - th, 2 * math.pi), 0.0, abs_tol=1e-12)
+        assert payload == fx.pose_in_frame_json(stamp, x, y, th)  # what the recorder's writer writes
+    st = live.stats()
+    assert st["r1"]["topics"][topic] == {"subscribers": 0, "sent": len(want)}  # the client disconnected
+    assert st["r2"]["topics"][robot_topic("r2", "/slam/pose")]["sent"] == 0
+
+
+def test_nothing_is_encoded_without_a_subscriber(live: FoxgloveLive, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With no client, or a client on another topic, the encoders are never called and nothing is sent."""
+    calls: dict[str, int] = {"pose": 0, "scene": 0, "path": 0}
+
+    def counting(name: str, fn: Any) -> Any:
+        def wrapped(*a: Any, **k: Any) -> Any:
+            calls[name] += 1
+            return fn(*a, **k)
+        return wrapped
+
+    monkeypatch.setattr(fx, "pose_in_frame_json", counting("pose", fx.pose_in_frame_json))
+    monkeypatch.setattr(fx, "scene_update", counting("scene", fx.scene_update))
+    monkeypatch.setattr(fx, "poses_in_frame", counting("path", fx.poses_in_frame))
+    sink = live.robot("r1")
+    path = np.zeros((5, 3))
+
+    def feed(k: int) -> None:
+        for i in range(k):
+            sink.write_update("/observations", 10**9 + i, b"{}", b"{}", 1.0, 2.0, 0.5, True)
+        sink.write_map(_map(10**9 + k), path)
+
+    feed(100)
+    assert calls == {"pose": 0, "scene": 0, "path": 0}
+    assert all(t["sent"] == 0 for t in live.stats()["r1"]["topics"].values())
+    assert not sink.subscribed
+    est = robot_topic("r1", "/slam/estimate")
+
+    async def run() -> None:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(est)
+            await wait_subscribers(live, est, 1)
+            await c.until(lambda: len(c.of(est)) == 1, "the latched estimate")
+            feed(50)
+            await c.until(lambda: len(c.of(est)) == 51, "50 estimates")
+
+    asyncio.run(run())
+    assert calls == {"pose": 0, "scene": 0, "path": 0}  # only the estimate was wanted: passed through as is
+    sent = {t: v["sent"] for t, v in live.stats()["r1"]["topics"].items()}
+    assert sent.pop(est) == 51 and set(sent.values()) == {0}
+
+
+def test_new_subscriber_gets_the_newest_state_in_recording_bytes(live: FoxgloveLive) -> None:
+    """Subscribing after the data was fed: config, true map, map, landmarks, path and pose arrive at
+    once (latched), each valid against its schema and byte-equal to what the recording writes."""
+    sink = live.robot("r1")
+    cfg = _config()
+    sink.write_input(cfg)
+    tm = TrueMap(stamp_ns=10**9, landmarks=[TrueLandmark(id=1, x=3.0, y=4.0)])
+    sink.write_input(tm, tm.to_json())
+    sink.write_input(Control(stamp_ns=2 * 10**9, seq=0, u=[1.0, 0.0]), b"{}")  # inputs are not latched
+    sink.write_input(GroundTruth(stamp_ns=2 * 10**9, seq=0, x=0.0, y=0.0, theta=0.0), None)
+    m = _map(3 * 10**9, n=4)
+    path = np.column_stack([np.linspace(0, 9, 10), np.linspace(0, 4, 10), np.linspace(0, 1, 10)])
+    sink.write_map(_map(2 * 10**9, n=2), path[:3])
+    sink.write_map(m, path)
+    est = PoseEstimate(robot_id="r1", stamp_ns=3 * 10**9 + 5, update_index=3, trigger="observations",
+                       x=1.5, y=-2.5, theta=0.25).to_json()
+    sink.write_estimate(3 * 10**9 + 5, est, 1.5, -2.5, 0.25)
+    want = {
+        "/config": cfg.to_json(),
+        "/truth/map": tm.to_json(),
+        "/slam/map": m.to_json(),
+        **dict(_map_views(int(m.stamp_ns), m.to_json(), path.tobytes())),  # the writer's landmarks and path
+        "/slam/estimate": est,
+        "/slam/pose": fx.pose_in_frame_json(3 * 10**9 + 5, 1.5, -2.5, 0.25),
+    }
+    topics = [robot_topic("r1", s) for s in [*want, "/control", "/truth"]]
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(*topics)
+            await c.until(lambda: all(c.of(robot_topic("r1", s)) for s in want), "every latched message")
+            await c.drain(0.5)
+            return c
+
+    c = asyncio.run(run())
+    for suffix, payload in want.items():
+        got = c.of(robot_topic("r1", suffix))
+        assert [p for _t, p in got] == [payload], suffix
+        jsonschema.Draft202012Validator(json.loads(CHANNEL_SUFFIXES[suffix][1])).validate(json.loads(payload))
+    assert {s: CHANNEL_SUFFIXES[s][0] for s in ("/slam/landmarks", "/slam/path", "/slam/pose")} == {
+        "/slam/landmarks": "foxglove.SceneUpdate", "/slam/path": "foxglove.PosesInFrame",
+        "/slam/pose": "foxglove.PoseInFrame"}
+    assert not c.of(robot_topic("r1", "/control")) and not c.of(robot_topic("r1", "/truth"))
+    scene = json.loads(want["/slam/landmarks"])
+    assert len(scene["entities"][0]["spheres"]) == 4 and len(scene["entities"][0]["lines"]) == 4
+
+
+def test_channels_follow_the_sinks(live: FoxgloveLive) -> None:
+    """A robot's channels stay while one of its sinks is open (a restarted session overlaps the old
+    one) and are unadvertised to connected clients when the last closes; writes after close are ignored."""
+    a, b = live.robot("r1"), live.robot("r1")
+    r2 = live.robot("r2")
+    r1_topics = {robot_topic("r1", s) for s in CHANNEL_SUFFIXES}
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.until(lambda: r1_topics <= set(c.channels), "r1 advertised")
+            ids = {c.channels[t]["id"] for t in r1_topics}
+            a.close()
+            a.close()  # idempotent
+            assert r1_topics <= set(live.topics())
+            b.close()
+            await c.until(lambda: ids <= set(c.unadvertised), "r1 unadvertised")
+            a.write_update("/control", 1, b"{}", b"{}", 0.0, 0.0, 0.0, True)  # ignored
+            c2 = live.robot("r1")  # a later session of the same robot: advertised again
+            await c.until(lambda: r1_topics <= set(c.channels), "r1 advertised again")
+            c2.close()
+            return c
+
+    c = asyncio.run(run())
+    assert set(live.topics()) == {robot_topic("r2", s) for s in CHANNEL_SUFFIXES}
+    assert {t for t in c.channels if t.startswith("/r2/")} == set(live.topics())
+    r2.close()
+    assert live.topics() == []
+
+
+def test_failures_are_counted_never_raised(live: FoxgloveLive) -> None:
+    """A bad call from a session (unknown topic, non-finite pose) neither raises nor sends anything bad."""
+    sink = live.robot("r1")
+    pose = robot_topic("r1", "/slam/pose")
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(pose)
+            await wait_subscribers(live, pose, 1)
+            sink.write_update("/nope", 1, b"{}", b"{}", 0.0, 0.0, 0.0, True)
+            sink.write_estimate(2, b"{}", float("nan"), 0.0, 0.0)
+            sink.write_estimate(3, b"{}", 1.0, 0.0, 0.0)
+            await c.until(lambda: len(c.of(pose)) == 1, "the finite pose")
+            return c
+
+    c = asyncio.run(run())
+    assert [t for t, _p in c.of(pose)] == [3]
+    assert live.stats()["r1"]["errors"] == 1
+
+
+def test_loopback_only_and_clear_errors() -> None:
+    """Beyond loopback is refused with or without a token; bad addresses and taken ports name the flag."""
+    for host in ("0.0.0.0", "::", "192.168.1.5", "example.com"):
+        with pytest.raises(FoxgloveExposureError, match="beyond loopback"):
+            FoxgloveLive(host, 0)
+        with pytest.raises(FoxgloveExposureError, match="token protects REST and Zenoh only"):
+            fl.check_address(host, token="t")
+    for host in ("127.0.0.1", "127.1.2.3", "::1", "localhost"):
+        fl.check_address(host, token="t")
+    assert fl.parse_address("[::1]:8765") == ("::1", 8765)
+    assert fl.parse_address("127.0.0.1:0") == ("127.0.0.1", 0)
+    for bad in ("8765", "127.0.0.1:", ":8765", "127.0.0.1:99999", "host:port"):
+        with pytest.raises(ValueError, match="--foxglove .*expected HOST:PORT"):
+            fl.parse_address(bad)
+    with FoxgloveLive("127.0.0.1", 0) as first:
+        with pytest.raises(ValueError, match=f"--foxglove 127.0.0.1:{first.port}: cannot listen"):
+            FoxgloveLive("127.0.0.1", first.port)
+
+
+def test_installed_server_hands_out_sinks() -> None:
+    """``install=True`` makes it the process's server for :func:`robot_sink` until closed; one at a time."""
+    assert fl.active() is None and fl.robot_sink("r1") is None
+    with FoxgloveLive("127.0.0.1", 0, install=True) as lv:
+        assert fl.active() is lv
+        with pytest.raises(RuntimeError, match="already installed"):
+            FoxgloveLive("127.0.0.1", 0, install=True)
+        s = fl.robot_sink("r1")
+        assert s is not None and s.robot_id == "r1" and robot_topic("r1", "/slam/pose") in lv.topics()
+        s.close()
+    assert fl.active() is None and fl.robot_sink("r1") is None
+    s.write_estimate(1, b"{}", 0.0, 0.0, 0.0)  # a sink outliving its server is a no-op
