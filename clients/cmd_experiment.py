@@ -1,8 +1,10 @@
 """``sofastslam experiment noise|particles|timing``: the paper's experiments as paired Monte Carlo runs.
 
 See :mod:`clients.experiments`. Writes ``runs.csv``, ``results.md``, ``summary.json``,
-``meta.json`` and PNG plots into ``--out``; while running, each finished run is appended to
-``runs.partial.jsonl`` there (removed once the outputs are written).
+``meta.json`` and PNG plots into ``--out``; while running, each finished task is appended to
+``runs.partial.jsonl`` there and flushed (removed once the outputs are written). Ctrl-C stops the
+sweep at once (the workers are terminated) with the finished tasks in that file, and ``--resume``
+runs only what is missing, ending with the rows of a sweep never stopped (wall times aside).
 """
 
 from __future__ import annotations
@@ -16,8 +18,12 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from clients import experiments as ex
+from clients.experiments import plan as ex
+
+if TYPE_CHECKING:
+    from clients.experiments.partial import PartialResults
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +45,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Paired Monte Carlo runs of FastSLAM 1.0/2.0, UFastSLAM and SOFastSLAM on the simulated "
             "test bed, with the GTSAM smoother and causal iSAM2 references per seed; writes a CSV of "
-            "every run, a markdown report with 95 %% confidence intervals and paired differences, "
-            "and PNG plots."
+            "every run, a markdown report with 95 % confidence intervals and paired differences, "
+            "and PNG plots. Each finished run is written at once to OUT/runs.partial.jsonl; Ctrl-C stops "
+            "the sweep keeping them, and --resume continues it."
         ),
     )
     p.add_argument("name", choices=sorted(ex.EXPERIMENTS), help="which experiment")
@@ -60,6 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "paper's five), one pair for particles/timing (default 0.2,2)")  # fmt: skip
     p.add_argument("--estimators", nargs="+", choices=list(ex.ESTIMATORS), default=None,
                    help="estimators (default all four)")  # fmt: skip
+    p.add_argument("--resume", action="store_true",
+                   help="continue the stopped sweep whose finished runs are in OUT/runs.partial.jsonl "
+                        "(give the same flags; --jobs may differ)")  # fmt: skip
     p.add_argument("--from-csv", default=None, metavar="CSV",
                    help="do not run: rebuild the report and plots from an existing runs.csv (and its meta.json)")  # fmt: skip
     p.set_defaults(func=run)
@@ -104,25 +114,41 @@ def canonical_command(exp: ex.Experiment, jobs: int, out: Path) -> str:
 
 
 def _from_csv(args: argparse.Namespace) -> int:
+    from clients.experiments import provenance, report, rows_io
+
     csv_path = Path(args.from_csv)
-    rows = ex.read_rows(csv_path)
+    rows = rows_io.read_rows(csv_path)
     if not rows:
         raise ValueError(f"{csv_path}: no rows")
     meta_path = csv_path.with_name("meta.json")
     if meta_path.exists():
         meta = json.loads(meta_path.read_text())
     else:
-        meta = {"experiment": args.name, "command": f"(rebuilt from {csv_path})", "software_version": ex.software_version(),
-                "git": ex.git_revision(), "machine": ex.machine_info(), "jobs": 0,
-                "seeds": sorted({int(r["seed"]) for r in rows})}  # fmt: skip
+        meta = {"experiment": args.name, "command": f"(rebuilt from {csv_path})",
+                "software_version": provenance.software_version(), "git": provenance.git_revision(),
+                "machine": provenance.machine_info(), "jobs": 0, "seeds": sorted({int(r["seed"]) for r in rows})}  # fmt: skip
     out = Path(args.out) if args.out else csv_path.parent
-    ex.write_outputs(out, rows, meta)
+    report.write_outputs(out, rows, meta)
     print(f"rebuilt {out} from {csv_path}", file=sys.stderr)
     return 0
 
 
+def _open_partial(path: Path, exp: ex.Experiment, command: str, resume: bool) -> PartialResults:
+    from clients.experiments.partial import PartialResults
+
+    if resume:
+        return PartialResults.resume(path, exp)
+    n = PartialResults.finished_tasks(path)
+    if n:
+        raise ValueError(f"{path} holds {n} finished tasks of a stopped sweep: continue it with --resume "
+                         "(same flags), or delete the file to start over")  # fmt: skip
+    return PartialResults.start(path, exp, command)
+
+
 def run(args: argparse.Namespace) -> int:
     if args.from_csv:
+        if args.resume:
+            raise ValueError("--resume and --from-csv: expected one of them")
         return _from_csv(args)
     exp = _build(args)
     if not exp.seeds:
@@ -134,25 +160,35 @@ def run(args: argparse.Namespace) -> int:
     jobs = args.jobs if args.jobs is not None else (1 if exp.name == "timing" else (os.cpu_count() or 1))
     if jobs < 1:
         raise ValueError("--jobs must be >= 1")
+    from clients.experiments import provenance, report
+    from clients.experiments.partial import PARTIAL_NAME
+    from clients.experiments.runner import run_experiment
+
     out = Path(args.out) if args.out else Path("results") / exp.name
     out.mkdir(parents=True, exist_ok=True)
-    meta = ex.experiment_meta(exp, canonical_command(exp, jobs, out), jobs)
+    command = canonical_command(exp, jobs, out)
+    partial = _open_partial(out / PARTIAL_NAME, exp, command, args.resume)
+    meta = provenance.experiment_meta(exp, command, jobs)
+    n_tasks = len(ex.build_tasks(exp))
     n_runs = len(exp.settings) * len(exp.estimators) * len(exp.seeds)
     print(f"{exp.name}: {n_runs} runs ({len(exp.settings)} settings x {len(exp.estimators)} estimators x "
           f"{len(exp.seeds)} seeds) on {jobs} job(s) -> {out}", file=sys.stderr)  # fmt: skip
-    partial = out / "runs.partial.jsonl"
+    if args.resume:
+        meta["resumed"] = {"tasks_finished_before": len(partial.done), "first_started": partial.header.get("started")}
+        print(f"{exp.name}: resuming: {len(partial.done)} of {n_tasks} tasks finished before", file=sys.stderr)
     t0 = time.perf_counter()
-    with open(partial, "w") as f:
-
-        def on_row(row: dict) -> None:
-            f.write(json.dumps(ex._jsonable(row)) + "\n")
-            f.flush()
-
-        rows = ex.run_experiment(exp, jobs=jobs, on_row=on_row)
+    try:
+        rows = run_experiment(exp, jobs=jobs, on_result=partial.record, done=partial.done)
+    except KeyboardInterrupt:
+        partial.close()
+        have = len(partial.done) + partial.written
+        print(f"\n{exp.name}: stopped after {time.perf_counter() - t0:.1f} s; {have} of {n_tasks} tasks finished, "
+              f"kept in {partial.path}; continue with:\n  {command} --resume", file=sys.stderr)  # fmt: skip
+        return 130
     meta["wall_time_s"] = time.perf_counter() - t0
     meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    paths = ex.write_outputs(out, rows, meta)
-    partial.unlink(missing_ok=True)
+    paths = report.write_outputs(out, rows, meta)
+    partial.remove()
     bad = sum(r["status"] != "ok" for r in rows)
     print(f"{exp.name}: {len(rows)} runs in {meta['wall_time_s']:.0f} s ({bad} failed or diverged); wrote "
           + ", ".join(p.name for p in paths), file=sys.stderr)  # fmt: skip
