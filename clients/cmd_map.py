@@ -1,11 +1,21 @@
-"""``sofastslam map --robot ID``: the current landmark map of a live session (REST)."""
+"""``sofastslam map --robot ID``: the current landmark map of a live session (REST).
+
+Human output (docs/cli.md): a table of landmarks in metres with their 1-sigma; ``--json`` prints
+the service's ``MapEstimate`` as it is.
+"""
 
 from __future__ import annotations
 
 import argparse
-import math
+from typing import TYPE_CHECKING
 
+from clients.format import degrees, metres, num, sigma, stamp_s, table
 from clients.http_client import ServiceClient, add_http_arguments, run_http_command
+
+if TYPE_CHECKING:
+    from service.messages import MapEstimate
+
+__all__ = ["register", "run", "map_lines"]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -14,20 +24,33 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def map_lines(m: MapEstimate) -> list[str]:
+    """The human summary of a map estimate: pose, N_eff, then one row per landmark."""
+    sx, sy, st = (sigma(m.covariance[4 * i]) for i in range(3))
+    lines = [
+        f"{m.robot_id}: {len(m.landmarks)} landmark{'' if len(m.landmarks) == 1 else 's'} at stamp {stamp_s(m.stamp_ns)} s, "
+        f"N_eff {num(m.n_eff, 3)} of {m.particles} particles",
+        *table(
+            ["", "x [m]", "y [m]", "heading [deg]"],
+            [["pose", metres(m.x), metres(m.y), degrees(m.theta)], ["1-sigma", metres(sx), metres(sy), degrees(st)]],
+        ),
+    ]
+    if m.landmarks:
+        rows = []
+        for lm in m.landmarks:
+            lx, ly = (sigma(lm.covariance[3 * i]) for i in range(2))  # row-major 2x2 diagonal: [0], [3]
+            rows.append([lm.id, metres(lm.x), metres(lm.y), metres(lx), metres(ly)])
+        lines += ["", *table(["id", "x [m]", "y [m]", "1-sigma x [m]", "1-sigma y [m]"], rows)]
+    return lines
+
+
 def run(args: argparse.Namespace) -> int:
     def body(c: ServiceClient) -> int:
         m = c.map(args.robot)
         if args.json:
             print(m.model_dump_json(indent=2))
             return 0
-        print(
-            f"{m.robot_id}: {len(m.landmarks)} landmarks, pose x={m.x:.3f} y={m.y:.3f} "
-            f"theta={math.degrees(m.theta):.2f} deg, N_eff {m.n_eff:.1f}/{m.particles}"
-        )
-        print(f"{'id':>6} {'x [m]':>10} {'y [m]':>10} {'sx [m]':>8} {'sy [m]':>8}")
-        for lm in m.landmarks:
-            sx, sy = (math.sqrt(max(lm.covariance[3 * i], 0.0)) for i in range(2))  # row-major 2x2: [0], [3]
-            print(f"{lm.id:>6} {lm.x:>10.3f} {lm.y:>10.3f} {sx:>8.3f} {sy:>8.3f}")
+        print("\n".join(map_lines(m)))
         return 0
 
     return run_http_command(args, body)
