@@ -6,6 +6,13 @@ warms the kernels up on a short prefix (compile time, reported separately; numba
 disk), then times ``run_sequence`` alone. Real-time factor = simulated duration / wall time.
 Memory: the worker's peak resident set size (``resource.getrusage``) and the growth of that peak
 during the timed run (the run's own working set beyond interpreter + libraries + kernels).
+
+``--time-update equivariant|per-particle|both`` selects the time update of the estimators that
+have one shared between particles (SOFastSLAM, FastSLAM 2.0; docs/equivariant.md); with ``both``
+each such (estimator, M) runs with both and the ratios equivariant / per-particle and SOFastSLAM /
+FastSLAM 2.0 are printed after the table. ``--paired-seeds N`` instead runs SOFastSLAM with both
+updates on N paired seeds (scenario and estimator seed s = 0..N-1) and prints the mean RMSE
+difference with its 95 % t confidence interval (issue 17 test (d)).
 """
 
 from __future__ import annotations
@@ -32,8 +39,21 @@ def _maxrss_mib() -> float:
     return r / 1024.0 if sys.platform != "darwin" else r / (1024.0 * 1024.0)
 
 
-def bench_one(estimator: str, particles: int, seed: int = 0, loops: int = 2, log_path: str | None = None) -> dict[str, Any]:
-    """Time one run in this process (the subprocess worker calls this)."""
+TIME_UPDATE_CHOICES = ("equivariant", "per-particle", "both")
+
+
+def has_time_update(estimator: str) -> bool:
+    """Whether ``estimator`` takes ``options["time_update"]`` (its time update is shared between particles)."""
+    from estimators.base import estimator_class
+
+    return hasattr(estimator_class(estimator), "time_update_info")
+
+
+def bench_one(
+    estimator: str, particles: int, seed: int = 0, loops: int = 2, log_path: str | None = None,
+    time_update: str | None = None,
+) -> dict[str, Any]:
+    """Time one run in this process (the subprocess worker calls this); ``time_update`` None: the default."""
     import numpy as np
 
     from estimators.base import FilterConfig, make_estimator
@@ -47,7 +67,9 @@ def bench_one(estimator: str, particles: int, seed: int = 0, loops: int = 2, log
         from clients.simulator import SimConfig, simulate
 
         seq = simulate(SimConfig(loops=loops, seed=seed))[1]
-    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), np.random.default_rng(seed))
+    options = {} if time_update is None else {"time_update": time_update}
+    cfg = FilterConfig.from_sequence(seq, particles=particles, options=options)
+    est = make_estimator(estimator, cfg, np.random.default_rng(seed))
     compile_s = warm_up(est, seq)
     rss0 = _maxrss_mib()
     res = run_sequence(est, seq, warmup=False)
@@ -72,6 +94,7 @@ def bench_one(estimator: str, particles: int, seed: int = 0, loops: int = 2, log
         "run_peak_growth_mib": max(rss1 - rss0, 0.0),
         "position_rmse_m": rmse,
         "final_position_error_m": final,
+        "time_update": est.time_update_info() if hasattr(est, "time_update_info") else None,
     }
 
 
@@ -85,6 +108,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log", default=None, help="bench over this MCAP log instead of the simulated scenario")
     p.add_argument("--repeat", type=int, default=1, help="runs per setting; the fastest is reported (default 1)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per run before it is abandoned")
+    p.add_argument("--time-update", choices=TIME_UPDATE_CHOICES, default="equivariant",
+                   help="time update of SOFastSLAM and FastSLAM 2.0 (docs/equivariant.md); 'both' runs each and "
+                        "prints the ratios (default %(default)s)")
+    p.add_argument("--paired-seeds", type=int, default=0, metavar="N",
+                   help="instead of timing: SOFastSLAM RMSE of both time updates on N paired seeds at the first M, "
+                        "mean difference and its 95%% CI")
     p.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
     p.set_defaults(func=run)
 
@@ -120,37 +149,97 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--particles needs positive integers")
     if args.repeat < 1:
         raise ValueError("--repeat must be >= 1")
+    if args.paired_seeds:
+        return paired_rmse(args.paired_seeds, ms[0], args.loops, args.json)
     rows: list[dict[str, Any]] = []
     if not args.json:
-        print(f"{'estimator':<11} {'M':>5} {'wall s':>8} {'us/ctl':>8} {'RTF':>7} {'compile s':>9} "
+        print(f"{'estimator':<11} {'M':>5} {'update':<12} {'wall s':>8} {'us/ctl':>8} {'RTF':>7} {'compile s':>9} "
               f"{'peak MiB':>9} {'run MiB':>8} {'RMSE m':>7}", flush=True)
-    for n in names:
-        for m in ms:
-            spec = {"estimator": n, "particles": m, "seed": args.seed, "loops": args.loops, "log_path": args.log}
-            best: dict[str, Any] | None = None
-            for _ in range(args.repeat):
-                r = _worker(spec, args.timeout)
-                if "error" in r:
-                    best = r
-                    break
-                if best is None or r["wall_time_s"] < best["wall_time_s"]:
-                    best = r
-            assert best is not None
-            rows.append(best)
-            if args.json:
-                continue
-            if "error" in best:
-                print(f"{n:<11} {m:>5} {best['error']}", flush=True)
-            else:
-                print(f"{n:<11} {m:>5} {best['wall_time_s']:>8.3f} {best['us_per_control']:>8.1f} "
-                      f"{best['real_time_factor']:>7.0f} {best['compile_time_s']:>9.2f} {best['peak_rss_mib']:>9.0f} "
-                      f"{best['run_peak_growth_mib']:>8.1f} {best['position_rmse_m']:>7.2f}", flush=True)
+    updates = ["equivariant", "per-particle"] if args.time_update == "both" else [args.time_update]
+    for n, m, tu in ((n, m, tu) for n in names for m in ms for tu in (updates if has_time_update(n) else [None])):
+        spec = {"estimator": n, "particles": m, "seed": args.seed, "loops": args.loops, "log_path": args.log,
+                "time_update": tu}
+        label = tu or "-"
+        best: dict[str, Any] | None = None
+        for _ in range(args.repeat):
+            r = _worker(spec, args.timeout)
+            if "error" in r:
+                best = r
+                break
+            if best is None or r["wall_time_s"] < best["wall_time_s"]:
+                best = r
+        assert best is not None
+        rows.append(best)
+        if args.json:
+            continue
+        if "error" in best:
+            print(f"{n:<11} {m:>5} {label:<12} {best['error']}", flush=True)
+        else:
+            print(f"{n:<11} {m:>5} {label:<12} {best['wall_time_s']:>8.3f} {best['us_per_control']:>8.1f} "
+                  f"{best['real_time_factor']:>7.0f} {best['compile_time_s']:>9.2f} {best['peak_rss_mib']:>9.0f} "
+                  f"{best['run_peak_growth_mib']:>8.1f} {best['position_rmse_m']:>7.2f}", flush=True)
     if args.json:
         print(json.dumps(rows))
+    else:
+        for line in ratio_lines(rows):
+            print(line)
     return 0 if all("error" not in r for r in rows) else 1
+
+
+def ratio_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """Wall-time ratios of a bench: equivariant / per-particle per (estimator, M), SOFastSLAM / FastSLAM 2.0 per M."""
+    t = {(r["estimator"], r["particles"], r.get("time_update_requested")): r["wall_time_s"] for r in rows if "error" not in r}
+    out = []
+    for (n, m, tu), w in sorted(t.items(), key=lambda kv: (kv[0][0], kv[0][1], str(kv[0][2]))):
+        if tu == "equivariant" and (n, m, "per-particle") in t:
+            out.append(f"ratio {n} M={m}: equivariant / per-particle = {w / t[(n, m, 'per-particle')]:.2f}")
+    for (n, m, tu), w in sorted(t.items(), key=lambda kv: (kv[0][1], str(kv[0][2]))):
+        if n == "sofastslam" and ("fastslam2", m, tu) in t:
+            out.append(f"ratio M={m} ({tu}): sofastslam / fastslam2 = {w / t[('fastslam2', m, tu)]:.2f}")
+    return out
+
+
+def paired_rmse(n_seeds: int, particles: int, loops: int, as_json: bool) -> int:
+    """SOFastSLAM position RMSE (eq. 39) with both time updates on paired seeds; mean difference and 95 % CI."""
+    import numpy as np
+    from scipy import stats
+
+    from clients.simulator import SimConfig, simulate
+    from estimators.base import FilterConfig, make_estimator
+    from estimators.runner import position_rmse, run_sequence
+
+    if n_seeds < 2:
+        raise ValueError(f"--paired-seeds needs at least 2 seeds, got {n_seeds}")
+    rmse = np.zeros((n_seeds, 2))
+    for s in range(n_seeds):
+        seq = simulate(SimConfig(loops=loops, seed=s))[1]
+        for j, tu in enumerate(("equivariant", "per-particle")):
+            cfg = FilterConfig.from_sequence(seq, particles=particles, options={"time_update": tu})
+            res = run_sequence(make_estimator("sofastslam", cfg, np.random.default_rng(s)), seq, warmup=s == 0)
+            rmse[s, j] = position_rmse(res.mean_poses, seq)[0]
+        if not as_json:
+            print(f"seed {s:>3}: RMSE equivariant {rmse[s, 0]:.4f} m, per-particle {rmse[s, 1]:.4f} m", flush=True)
+    d = rmse[:, 0] - rmse[:, 1]
+    mean, sd = float(d.mean()), float(d.std(ddof=1))
+    half = float(stats.t.ppf(0.975, n_seeds - 1)) * sd / np.sqrt(n_seeds)
+    p = float(stats.ttest_rel(rmse[:, 0], rmse[:, 1]).pvalue) if sd > 0 else 1.0
+    out = {
+        "seeds": n_seeds, "particles": particles, "loops": loops,
+        "rmse_equivariant_mean_m": float(rmse[:, 0].mean()), "rmse_per_particle_mean_m": float(rmse[:, 1].mean()),
+        "difference_mean_m": mean, "difference_sd_m": sd, "ci95_m": [mean - half, mean + half], "paired_t_p": p,
+    }  # fmt: skip
+    if as_json:
+        print(json.dumps(out))
+    else:
+        print(f"mean RMSE: equivariant {out['rmse_equivariant_mean_m']:.4f} m, per-particle "
+              f"{out['rmse_per_particle_mean_m']:.4f} m; difference {mean:+.4f} m, 95% CI "
+              f"[{mean - half:+.4f}, {mean + half:+.4f}] m, paired t p = {p:.3f}")
+    return 0
 
 
 if __name__ == "__main__":  # the subprocess worker: one JSON spec in, one JSON result line out
     logging.basicConfig(level=logging.WARNING)
     s = json.loads(sys.argv[1])
-    print(json.dumps(bench_one(s["estimator"], int(s["particles"]), int(s["seed"]), int(s["loops"]), s.get("log_path"))))
+    r = bench_one(s["estimator"], int(s["particles"]), int(s["seed"]), int(s["loops"]), s.get("log_path"), s.get("time_update"))
+    r["time_update_requested"] = s.get("time_update")
+    print(json.dumps(r))
