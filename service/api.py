@@ -1,4 +1,5 @@
-"""The REST API (FastAPI), versioned under ``/v1``; OpenAPI docs at ``/docs``.
+"""The REST API (FastAPI), versioned under ``/v1``; the live dashboard at ``/``; OpenAPI docs at
+``/docs`` (Swagger UI) and ``/redoc``, both served from the package (no CDN).
 
 :func:`create_app` builds the application from a :class:`ServiceConfig`. Its lifespan owns
 every resource: the job store and runner (scoring in ``spawn`` worker processes), the live
@@ -7,12 +8,14 @@ recorders), and any ``extras`` (e.g. the ``--demo`` robot) entered last and clos
 Shutdown (uvicorn re-raises SIGTERM after it, so nothing after ``server.run()`` runs)
 closes them in reverse order: extras, Zenoh and recordings, the worker pool, the store.
 
-Routes: service (here): ``GET /healthz``, ``GET /v1/ingest``; robots (:mod:`service.api_robots`):
+Routes: service (here): ``GET /healthz``, ``GET /v1/ingest``; dashboard (:mod:`service.dashboard`):
+``GET /`` with ``/static/...``, ``GET /v1/stream`` (Server-Sent Events of every robot); robots (:mod:`service.api_robots`):
 ``GET /v1/robots``, ``/v1/robots/{id}/pose|map|trajectory|status``, ``POST /v1/robots/{id}/reset``,
 ``GET /v1/robots/{id}/recording``; evaluations (:mod:`service.api_evaluations`):
 ``POST /v1/evaluations`` (raw MCAP body), ``POST /v1/evaluations/from-recording/{robot}``,
 ``GET /v1/evaluations``, ``GET /v1/evaluations/{job}``, ``.../report.json``, ``.../plots/{name}``,
-``.../events`` (Server-Sent Events), ``DELETE /v1/evaluations/{job}``. Every error answer is
+``.../events`` (Server-Sent Events), ``DELETE /v1/evaluations/{job}`` (cancels a queued or running job,
+deletes a finished one with its files). Every error answer is
 ``{"detail": ...}`` and documented in the OpenAPI (docs/design.md, "Service: REST API and evaluation jobs").
 
 With a token every mutating route (POST, DELETE) needs ``Authorization: Bearer <token>``.
@@ -30,11 +33,13 @@ from typing import Any
 
 from fastapi import Depends, FastAPI
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 
 from .api_deps import ServiceConfig, Services, ServicesDep, require_token, without_paths
 from .api_evaluations import evaluation_routes
 from .api_models import Evaluation, EvaluationOptions, Health, IngestStats, RecorderState, RobotSummary
 from .api_robots import latest_recording, robot_routes
+from .dashboard import DashboardFeed, mount_dashboard
 from .ingest import LiveService
 from .jobs import JobRunner, JobsConfig
 from .messages import software_version
@@ -136,6 +141,7 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
                 insecure=config.insecure_zenoh,
             )
             live = stack.enter_context(LiveService(zcfg, data_dir, options=config.session_options))
+            app.state.dashboard = stack.enter_context(DashboardFeed(live.manager, live.zenoh))
             services = Services(
                 config=config,
                 store=store,
@@ -158,7 +164,9 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
             log.info("sofastslam service shutting down")
         log.info("sofastslam service stopped")
 
-    app = FastAPI(
+    # FastAPIOffline: Swagger UI at /docs and ReDoc at /redoc load their scripts from the package
+    # (fastapi-offline's copies under /static-offline-docs), never from a CDN
+    app = FastAPIOffline(
         title="sofastslam",
         version=software_version(),
         summary="SOFastSLAM online over Zenoh, MCAP recordings, and GTSAM-cross-checked evaluations",
@@ -175,6 +183,7 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
     auth = Depends(require_token(config.token))
     app.include_router(robot_routes(auth))
     app.include_router(evaluation_routes(auth))
+    mount_dashboard(app)
 
     @app.get(
         "/healthz",

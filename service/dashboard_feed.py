@@ -1,0 +1,353 @@
+"""What the live dashboard shows, computed once for every browser: :class:`DashboardFeed`.
+
+A thread samples every robot session's published snapshot (``RobotSession.pose()``, ``.status()``,
+``.map()``: reads that never wait for the filter) every ``period_s``, and its causal mean trajectory
+(``.trajectory()``) every ``trajectory_period_s``, and builds one JSON-ready frame per robot: counters,
+the pose with its 2-sigma ellipse, the landmarks with theirs, the estimated track (the mean poses), the
+true track and landmarks when the robot streams truth, and the position RMSE against truth over every
+mean pose whose stamp has a truth pose. Truth is not kept by the sessions, so the feed subscribes to the robots' truth keys
+itself (``sofastslam/robots/<id>/truth`` and ``.../truth/map``, validated as the session does).
+
+Tracks are kept as points at least ``min_step_m`` apart (at most ``max_track_points``; past that every
+other point is dropped and the track's ``generation`` changes), so a browser receives only the points
+appended since its last frame (:meth:`DashboardFeed.frames_since`). See docs/dashboard.md.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .messages import GroundTruth, MessageError, TrueMap, is_robot_id, parse
+
+__all__ = ["DashboardFeed", "Track", "ellipse_2sigma"]
+
+log = logging.getLogger(__name__)
+
+KEY_PREFIX = "sofastslam"
+MAX_TRUTH_STAMPS = 20_000  # truth poses held per robot for the RMSE until the estimate reaches their stamp
+
+
+def ellipse_2sigma(cov2: list[float] | np.ndarray) -> tuple[float, float, float]:
+    """The 2-sigma ellipse of a row-major 2x2 covariance: semi-axes (major, minor) in metres and the
+    major axis' angle in radians (counter-clockwise from +x)."""
+    c = np.asarray(cov2, dtype=float).reshape(2, 2)
+    c = 0.5 * (c + c.T)
+    vals, vecs = np.linalg.eigh(c)  # ascending
+    vals = np.clip(vals, 0.0, None)
+    major = vecs[:, 1]
+    return 2.0 * math.sqrt(vals[1]), 2.0 * math.sqrt(vals[0]), math.atan2(major[1], major[0])
+
+
+@dataclass
+class Track:
+    """Points at least ``min_step`` apart, at most ``max_points`` (then halved: ``generation`` + 1)."""
+
+    min_step: float
+    max_points: int
+    points: list[tuple[float, float]] = field(default_factory=list)
+    generation: int = 0
+
+    def add(self, x: float, y: float) -> None:
+        if self.points:
+            px, py = self.points[-1]
+            if math.hypot(x - px, y - py) < self.min_step:
+                return
+        self.points.append((round(x, 3), round(y, 3)))
+        if len(self.points) > self.max_points:
+            self.points = self.points[::2]
+            self.generation += 1
+
+    def clear(self) -> None:
+        self.points = []
+        self.generation += 1
+
+
+@dataclass
+class _Truth:
+    stamps: list[int] = field(default_factory=list)  # ascending, not yet compared with the estimate
+    xy: dict[int, tuple[float, float]] = field(default_factory=dict)
+    last_stamp: int | None = None
+    true_map: list[tuple[int, float, float]] = field(default_factory=list)
+
+
+@dataclass
+class _Robot:
+    session: Any
+    track: Track
+    truth_track: Track
+    truth: _Truth = field(default_factory=_Truth)
+    sq_sum: float = 0.0
+    n_matched: int = 0
+    mean_done_stamp: int = -1
+    last_update: int = -1
+    last_map_update: int = -1
+    landmarks: list[dict[str, float]] = field(default_factory=list)
+    version: int = 0
+    frame: dict[str, Any] = field(default_factory=dict)
+    next_traj: float = 0.0
+
+
+class DashboardFeed:
+    """Frames of every robot for the dashboard's stream (``GET /v1/stream``). Thread-safe."""
+
+    def __init__(
+        self,
+        manager: Any,
+        zenoh_session: Any | None,
+        *,
+        period_s: float = 0.2,
+        trajectory_period_s: float = 1.0,
+        min_step_m: float = 0.25,
+        max_track_points: int = 4000,
+    ) -> None:
+        self._manager = manager
+        self.period_s = period_s
+        self.trajectory_period_s = trajectory_period_s
+        self._min_step = min_step_m
+        self._max_points = max_track_points
+        self._robots: dict[str, _Robot] = {}
+        self._pending_truth: OrderedDict[str, _Truth] = OrderedDict()  # truth of robots without a session yet
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self.tick = 0
+        self._stop = threading.Event()
+        self._subs: list[Any] = []
+        if zenoh_session is not None:
+            self._subs.append(zenoh_session.declare_subscriber(f"{KEY_PREFIX}/robots/*/truth", self._on_truth))
+            self._subs.append(zenoh_session.declare_subscriber(f"{KEY_PREFIX}/robots/*/truth/map", self._on_truth))
+        self._thread = threading.Thread(target=self._loop, name="dashboard-feed", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ truth (zenoh callback)
+    def _on_truth(self, sample: Any) -> None:
+        try:
+            self.take_truth(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - never raise into zenoh's thread
+            log.exception("dashboard: truth message on %s not taken", sample.key_expr)
+
+    def take_truth(self, key: str, payload: bytes) -> bool:
+        """Keep a truth pose or true map published on ``key``; False (logged at debug) when invalid."""
+        parts = key.split("/")
+        if len(parts) < 4 or parts[0] != KEY_PREFIX or parts[1] != "robots" or not is_robot_id(parts[2]):
+            return False
+        rid, channel = parts[2], "/".join(parts[3:])
+        try:
+            msg: GroundTruth | TrueMap = parse(GroundTruth if channel == "truth" else TrueMap, payload)
+        except MessageError as exc:
+            log.debug("dashboard: invalid truth of %s: %s", rid, exc)
+            return False
+        with self._lock:
+            r = self._robots.get(rid)
+            truth = r.truth if r is not None else self._pending_truth.setdefault(rid, _Truth())
+            if r is None:
+                self._pending_truth.move_to_end(rid)
+                while len(self._pending_truth) > 64:
+                    self._pending_truth.popitem(last=False)
+            if isinstance(msg, TrueMap):
+                truth.true_map = [(lm.id, lm.x, lm.y) for lm in msg.landmarks]
+                return True
+            if truth.last_stamp is not None and msg.stamp_ns < truth.last_stamp:  # a new run of the robot
+                truth.stamps.clear()
+                truth.xy.clear()
+                if r is not None:
+                    r.truth_track.clear()
+            truth.last_stamp = msg.stamp_ns
+            if msg.stamp_ns not in truth.xy:
+                truth.stamps.append(msg.stamp_ns)
+            truth.xy[msg.stamp_ns] = (msg.x, msg.y)
+            while len(truth.stamps) > MAX_TRUTH_STAMPS:
+                truth.xy.pop(truth.stamps.pop(0), None)
+            if r is not None:
+                r.truth_track.add(msg.x, msg.y)
+        return True
+
+    # ------------------------------------------------------------------ sampling thread
+    def _loop(self) -> None:
+        import time
+
+        while not self._stop.wait(self.period_s):
+            try:
+                self.sample(time.monotonic())
+            except Exception:  # noqa: BLE001 - the feed must outlive one bad sample
+                log.exception("dashboard: sampling the sessions failed")
+
+    def sample(self, now: float) -> None:
+        """Read every session once and update the frames of those that changed."""
+        sessions = {s.robot_id: s for s in self._manager.sessions()}
+        with self._lock:
+            for rid in list(self._robots):
+                if rid not in sessions:
+                    del self._robots[rid]
+            for rid, s in sessions.items():
+                r = self._robots.get(rid)
+                if r is None or r.session is not s:
+                    truth = self._pending_truth.pop(rid, None) or (r.truth if r is not None else _Truth())
+                    r = _Robot(
+                        session=s,
+                        track=Track(self._min_step, self._max_points, generation=0 if r is None else r.track.generation + 1),
+                        truth_track=Track(self._min_step, self._max_points,
+                                          generation=0 if r is None else r.truth_track.generation + 1),
+                        truth=truth,
+                    )
+                    for st in truth.stamps:
+                        r.truth_track.add(*truth.xy[st])
+                    self._robots[rid] = r
+        for rid, r in list(self._robots.items()):
+            self._sample_robot(rid, r, now)
+        with self._changed:
+            self.tick += 1
+            self._changed.notify_all()
+
+    def _sample_robot(self, rid: str, r: _Robot, now: float) -> None:
+        s = r.session
+        st = s.status()
+        pose = s.pose()
+        update = -1 if pose is None else pose.update_index
+        m = s.map()
+        traj = None
+        if now >= r.next_traj and update != r.last_update:
+            traj = s.trajectory()
+            r.next_traj = now + self.trajectory_period_s
+        with self._lock:
+            if m.update_index != r.last_map_update:
+                r.last_map_update = m.update_index
+                r.landmarks = []
+                for lm in m.landmarks:
+                    a, b, ang = ellipse_2sigma(lm.covariance)
+                    r.landmarks.append({"id": lm.id, "x": round(lm.x, 3), "y": round(lm.y, 3),
+                                        "a": round(a, 3), "b": round(b, 3), "angle": round(ang, 4)})
+            if traj is not None:
+                self._consume_mean(r, traj.mean_stamps_ns, traj.mean)
+            changed = update != r.last_update or traj is not None or not r.frame
+            r.last_update = update
+            if not changed and r.frame and r.frame["status"] == _counters(st):
+                return
+            r.version += 1
+            r.frame = {
+                "id": rid,
+                "version": r.version,
+                "status": _counters(st),
+                "pose": None if pose is None else _pose(pose),
+                "landmarks": r.landmarks,
+                "n_eff": m.n_eff,
+                "particles": m.particles,
+                "rmse_m": math.sqrt(r.sq_sum / r.n_matched) if r.n_matched else None,
+                "rmse_epochs": r.n_matched,
+                "has_truth": bool(r.truth.xy) or bool(r.truth_track.points),
+                "true_landmarks": [{"id": i, "x": x, "y": y} for i, x, y in r.truth.true_map],
+                "crosscheck": None,  # the GTSAM cross-check of a live session (issue 16)
+            }
+
+    def _consume_mean(self, r: _Robot, stamps: list[int], mean: list[tuple[float, float, float]]) -> None:
+        """Add the mean poses newer than the last consumed one to the track, and to the RMSE where truth
+        has the same stamp (the paper's eq. 39 error: the weighted-mean position at every control)."""
+        start = bisect.bisect_right(stamps, r.mean_done_stamp)
+        if start >= len(stamps):
+            if stamps and stamps[-1] < r.mean_done_stamp:  # the session was reset to an earlier time
+                r.mean_done_stamp = -1
+            return
+        t = r.truth
+        for i in range(start, len(stamps)):
+            x, y, _th = mean[i]
+            r.track.add(x, y)
+            xy = t.xy.get(stamps[i])
+            if xy is not None:
+                r.sq_sum += (x - xy[0]) ** 2 + (y - xy[1]) ** 2
+                r.n_matched += 1
+        r.mean_done_stamp = stamps[-1]
+        k = bisect.bisect_right(t.stamps, r.mean_done_stamp)  # truth the estimate has passed: not needed again
+        for st in t.stamps[:k]:
+            t.xy.pop(st, None)
+        del t.stamps[:k]
+
+    # ------------------------------------------------------------------ readers
+    def wait(self, tick: int, timeout: float) -> int:
+        """Block until a sample newer than ``tick`` (or ``timeout``); the current tick."""
+        with self._changed:
+            self._changed.wait_for(lambda: self.tick > tick or self._stop.is_set(), timeout)
+            return self.tick
+
+    def frames_since(self, seen: dict[str, tuple[int, int, int, int, int]]) -> tuple[list[dict[str, Any]], list[str]]:
+        """Frames a client has not seen, and the robots it knows that are gone. ``seen`` maps a robot to
+        (frame version, track generation, track points sent, truth points sent, truth generation) and is
+        updated in place. Each frame carries only the track points after those sent (``track.reset``
+        True when the client must drop its points first)."""
+        out = []
+        with self._lock:
+            gone = [rid for rid in seen if rid not in self._robots]
+            for rid in gone:
+                del seen[rid]
+            for rid, r in self._robots.items():
+                if not r.frame:
+                    continue
+                ver, gen, sent, tgen, tsent = seen.get(rid, (-1, -1, 0, -1, 0))
+                if ver == r.version and tsent == len(r.truth_track.points) and tgen == r.truth_track.generation:
+                    continue
+                frame = dict(r.frame)
+                frame["track"] = _delta(r.track, gen, sent)
+                frame["truth_track"] = _delta(r.truth_track, tgen, tsent)
+                seen[rid] = (r.version, r.track.generation, len(r.track.points),
+                             r.truth_track.generation, len(r.truth_track.points))
+                out.append(frame)
+        return out, gone
+
+    def close(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001
+                log.debug("dashboard: undeclare failed", exc_info=True)
+        self._stop.set()
+        with self._changed:
+            self._changed.notify_all()
+        self._thread.join(timeout=5.0)
+
+    def __enter__(self) -> "DashboardFeed":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _delta(track: Track, gen: int, sent: int) -> dict[str, Any]:
+    reset = gen != track.generation
+    start = 0 if reset else min(sent, len(track.points))
+    return {"reset": reset, "points": track.points[start:]}
+
+
+def _pose(p: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {"x": p.x, "y": p.y, "theta": p.theta, "stamp_ns": p.stamp_ns, "update_index": p.update_index}
+    if p.covariance is not None:
+        c = p.covariance
+        a, b, ang = ellipse_2sigma([c[0], c[1], c[3], c[4]])
+        out["ellipse"] = {"a": a, "b": b, "angle": ang}
+    return out
+
+
+def _counters(st: Any) -> dict[str, Any]:
+    return {
+        "state": st.state,
+        "state_reason": st.state_reason,
+        "estimator": st.estimator,
+        "particles": st.particles,
+        "controls": st.controls_processed,
+        "observations": st.observations_processed,
+        "truth": st.truth_received,
+        "received": st.received,
+        "pending": st.pending,
+        "rejected": sum(st.rejected.values()),
+        "dropped": sum(st.dropped.values()),
+        "late": sum(st.late.values()),
+        "diverged": st.diverged,
+        "default_config": st.default_config,
+        "recording": st.recording,
+        "closed": st.closed,
+    }

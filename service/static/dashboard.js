@@ -1,0 +1,328 @@
+// sofastslam live dashboard: plain SVG, no library. One Server-Sent Events stream (/v1/stream) pushes a
+// frame per changed robot; evaluation jobs use the REST routes and /v1/evaluations/{id}/events.
+// See docs/dashboard.md.
+"use strict";
+
+const SVGNS = "http://www.w3.org/2000/svg";
+const robots = new Map(); // id -> {row, card, svg, g: {...}, track: [], truth: [], bounds}
+const jobRows = new Map(); // job id -> tr
+const jobStreams = new Map(); // job id -> EventSource
+window.dashboardStats = {frames: 0, firstFrameAt: null, lastFrameAt: null, perRobot: {}};
+
+function el(tag, attrs = {}, text) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  if (text !== undefined) e.textContent = text;
+  return e;
+}
+function svg(tag, attrs = {}) {
+  const e = document.createElementNS(SVGNS, tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  return e;
+}
+function fmt(v, digits = 4) {
+  if (v === null || v === undefined) return "–";
+  if (typeof v !== "number") return String(v);
+  if (Number.isInteger(v)) return String(v);
+  return Number(v.toPrecision(digits)).toString();
+}
+const deg = (rad) => rad * 180 / Math.PI;
+
+// ------------------------------------------------------------------ robots
+const COLUMNS = ["state", "estimator", "particles", "controls", "observations", "received", "pending",
+                 "rejected", "dropped", "late", "n_eff", "rmse", "crosscheck"];
+
+function robotEntry(id) {
+  let r = robots.get(id);
+  if (r) return r;
+  const row = el("tr", {"data-robot": id});
+  row.appendChild(el("td", {}, id));
+  const cells = {};
+  for (const c of COLUMNS) { cells[c] = el("td", {"data-col": c}); row.appendChild(cells[c]); }
+  document.querySelector("#robots tbody").appendChild(row);
+
+  const card = el("div", {"class": "robot-card", "id": `card-${id}`});
+  card.appendChild(el("h3", {}, `robot ${id}`));
+  const s = svg("svg", {"class": "map", "id": `map-${id}`, "data-robot": id, "viewBox": "-10 -10 20 20",
+                        "preserveAspectRatio": "xMidYMid meet"});
+  const world = svg("g", {"transform": "scale(1,-1)"}); // world y up
+  const g = {};
+  for (const name of ["truthTrack", "trueLandmarks", "track", "landmarks", "poseEllipse", "pose"]) {
+    g[name] = svg("g", {"class": `layer-${name}`});
+    world.appendChild(g[name]);
+  }
+  s.appendChild(world);
+  g.trackLine = svg("polyline", {"class": "track", "vector-effect": "non-scaling-stroke", "points": ""});
+  g.track.appendChild(g.trackLine);
+  g.truthLine = svg("polyline", {"class": "truth-track", "vector-effect": "non-scaling-stroke", "points": ""});
+  g.truthTrack.appendChild(g.truthLine);
+  card.appendChild(s);
+  const legend = el("div", {"class": "legend"});
+  legend.textContent = "blue: estimated track, pose and its 2σ ellipse · red: landmarks with 2σ ellipses · " +
+                       "dashed black: true track · black circles: true landmarks";
+  card.appendChild(legend);
+  const poseText = el("div", {"class": "legend pose-text", "id": `pose-${id}`});
+  card.appendChild(poseText);
+  document.getElementById("maps").appendChild(card);
+  r = {row, cells, card, svg: s, g, poseText, track: [], truth: [], bounds: null};
+  robots.set(id, r);
+  document.getElementById("no-robots").hidden = true;
+  return r;
+}
+
+function grow(r, x, y) {
+  const b = r.bounds;
+  if (!b) r.bounds = {x0: x, x1: x, y0: y, y1: y};
+  else { b.x0 = Math.min(b.x0, x); b.x1 = Math.max(b.x1, x); b.y0 = Math.min(b.y0, y); b.y1 = Math.max(b.y1, y); }
+}
+
+function fitView(r) {
+  const b = r.bounds;
+  if (!b) return 0;
+  const size = Math.max(b.x1 - b.x0, b.y1 - b.y0, 10) * 1.12;
+  const cx = (b.x0 + b.x1) / 2, cy = (b.y0 + b.y1) / 2;
+  // the world group flips y, so the view spans -cy - size/2 .. -cy + size/2 in SVG coordinates
+  r.svg.setAttribute("viewBox", `${(cx - size / 2).toFixed(2)} ${(-cy - size / 2).toFixed(2)} ${size.toFixed(2)} ${size.toFixed(2)}`);
+  return size;
+}
+
+function applyTrack(points, delta) {
+  if (!delta) return points;
+  if (delta.reset) points.length = 0;
+  for (const p of delta.points) points.push(p);
+  return points;
+}
+
+function ellipse(parent, cls, x, y, a, b, angle) {
+  parent.appendChild(svg("ellipse", {"class": cls, "rx": Math.max(a, 1e-3).toFixed(3), "ry": Math.max(b, 1e-3).toFixed(3),
+    "transform": `translate(${x.toFixed(3)},${y.toFixed(3)}) rotate(${deg(angle).toFixed(2)})`,
+    "vector-effect": "non-scaling-stroke"}));
+}
+
+function onRobot(f) {
+  const r = robotEntry(f.id);
+  const st = f.status;
+  const stats = window.dashboardStats;
+  const now = performance.now();
+  stats.frames += 1;
+  if (stats.firstFrameAt === null) stats.firstFrameAt = now;
+  stats.lastFrameAt = now;
+  stats.perRobot[f.id] = (stats.perRobot[f.id] || 0) + 1;
+
+  const c = r.cells;
+  c.state.textContent = st.state + (st.closed ? " (closed)" : "");
+  c.state.className = `state-${st.state}`;
+  c.state.title = st.state_reason || "";
+  c.estimator.textContent = st.estimator + (st.default_config ? " (default config)" : "");
+  for (const k of ["particles", "controls", "observations", "received", "pending", "rejected", "dropped", "late"]) {
+    c[k].textContent = fmt(st[k]);
+  }
+  c.n_eff.textContent = fmt(f.n_eff, 3);
+  c.rmse.textContent = f.rmse_m === null ? (f.has_truth ? "waiting" : "no truth") : `${fmt(f.rmse_m, 3)} (${f.rmse_epochs} epochs)`;
+  c.crosscheck.textContent = f.crosscheck === null ? "no GTSAM cross-check yet" : fmt(f.crosscheck.position_rmse_m, 3);
+
+  applyTrack(r.track, f.track);
+  applyTrack(r.truth, f.truth_track);
+  for (const [x, y] of r.track) grow(r, x, y);
+  for (const [x, y] of r.truth) grow(r, x, y);
+  for (const lm of f.landmarks) grow(r, lm.x, lm.y);
+  for (const lm of f.true_landmarks) grow(r, lm.x, lm.y);
+  if (f.pose) grow(r, f.pose.x, f.pose.y);
+  const size = fitView(r);
+
+  r.g.trackLine.setAttribute("points", r.track.map((p) => `${p[0]},${p[1]}`).join(" "));
+  r.g.truthLine.setAttribute("points", r.truth.map((p) => `${p[0]},${p[1]}`).join(" "));
+  r.g.landmarks.replaceChildren();
+  for (const lm of f.landmarks) {
+    ellipse(r.g.landmarks, "landmark-ellipse", lm.x, lm.y, lm.a, lm.b, lm.angle);
+    r.g.landmarks.appendChild(svg("circle", {"class": "landmark", "cx": lm.x, "cy": lm.y, "r": (size * 0.004).toFixed(3),
+                                             "data-id": lm.id}));
+  }
+  r.g.trueLandmarks.replaceChildren();
+  for (const lm of f.true_landmarks) {
+    r.g.trueLandmarks.appendChild(svg("circle", {"class": "true-landmark", "cx": lm.x, "cy": lm.y,
+      "r": (size * 0.008).toFixed(3), "vector-effect": "non-scaling-stroke", "data-id": lm.id}));
+  }
+  r.g.pose.replaceChildren();
+  r.g.poseEllipse.replaceChildren();
+  if (f.pose) {
+    const p = f.pose, s = size * 0.025;
+    if (p.ellipse) ellipse(r.g.poseEllipse, "pose-ellipse", p.x, p.y, p.ellipse.a, p.ellipse.b, p.ellipse.angle);
+    const marker = svg("path", {"class": "pose", "id": `pose-marker-${f.id}`,
+      "d": `M ${s} 0 L ${-s * 0.6} ${s * 0.5} L ${-s * 0.6} ${-s * 0.5} Z`, "vector-effect": "non-scaling-stroke",
+      "transform": `translate(${p.x.toFixed(3)},${p.y.toFixed(3)}) rotate(${deg(p.theta).toFixed(2)})`,
+      "data-x": p.x, "data-y": p.y, "data-theta": p.theta, "data-update": p.update_index});
+    r.g.pose.appendChild(marker);
+    r.svg.setAttribute("data-update", String(p.update_index));
+    r.poseText.textContent = `pose x ${fmt(p.x)} m, y ${fmt(p.y)} m, heading ${fmt(deg(p.theta), 4)}°` +
+      (p.ellipse ? `; 2σ ellipse ${fmt(p.ellipse.a, 3)} × ${fmt(p.ellipse.b, 3)} m` : "") + ` (update ${p.update_index})`;
+  }
+}
+
+function onGone(d) {
+  const r = robots.get(d.id);
+  if (!r) return;
+  r.row.remove();
+  r.card.remove();
+  robots.delete(d.id);
+  document.getElementById("no-robots").hidden = robots.size > 0;
+}
+
+function connectStream() {
+  const conn = document.getElementById("conn");
+  const es = new EventSource("/v1/stream");
+  es.onopen = () => { conn.dataset.state = "live"; conn.textContent = "live"; };
+  es.onerror = () => { conn.dataset.state = "error"; conn.textContent = "reconnecting"; };
+  es.addEventListener("robot", (ev) => onRobot(JSON.parse(ev.data)));
+  es.addEventListener("gone", (ev) => onGone(JSON.parse(ev.data)));
+}
+
+// ------------------------------------------------------------------ evaluations
+function jobRow(job) {
+  let tr = jobRows.get(job.id);
+  if (!tr) {
+    tr = el("tr", {"data-job": job.id});
+    for (const c of ["id", "source", "created", "status", "progress", "message", "actions"]) tr.appendChild(el("td", {"data-col": c}));
+    const body = document.querySelector("#jobs tbody");
+    body.insertBefore(tr, body.firstChild);
+    jobRows.set(job.id, tr);
+  }
+  const cell = (c) => tr.querySelector(`[data-col="${c}"]`);
+  cell("id").textContent = job.id.slice(0, 8);
+  cell("id").title = job.id;
+  cell("source").textContent = job.source;
+  cell("created").textContent = (job.created_at || "").replace("T", " ").slice(0, 19);
+  cell("status").textContent = job.status;
+  tr.dataset.status = job.status;
+  const prog = el("progress", {"max": "1", "value": String(job.progress)});
+  cell("progress").replaceChildren(prog, document.createTextNode(` ${Math.round(job.progress * 100)} %`));
+  cell("message").textContent = job.error || job.message || "";
+  const actions = cell("actions");
+  actions.replaceChildren();
+  if (job.status === "succeeded") {
+    const show = el("button", {"type": "button", "class": "show-report"}, "report");
+    show.onclick = () => showReport(job);
+    actions.appendChild(show);
+  }
+  const del = el("button", {"type": "button", "class": "delete-job"},
+                 ["queued", "running"].includes(job.status) ? "cancel" : "delete");
+  del.onclick = () => deleteJob(job.id);
+  actions.appendChild(del);
+  return tr;
+}
+
+function authHeaders() {
+  const t = document.getElementById("upload-token").value.trim();
+  return t ? {"Authorization": `Bearer ${t}`} : {};
+}
+
+async function deleteJob(id) {
+  const r = await fetch(`/v1/evaluations/${id}`, {method: "DELETE", headers: authHeaders()});
+  const body = await r.json().catch(() => ({}));
+  if (r.status === 200 && ["succeeded", "failed", "cancelled"].includes(body.status) && !jobStreams.has(id)) {
+    const tr = jobRows.get(id);
+    if (tr && tr.dataset.status === body.status) { tr.remove(); jobRows.delete(id); return; }
+  }
+  if (r.ok) { jobRow(body); follow(id); } else { document.getElementById("upload-error").textContent = body.detail || r.statusText; }
+}
+
+function follow(id) {
+  if (jobStreams.has(id)) return;
+  const es = new EventSource(`/v1/evaluations/${id}/events`);
+  jobStreams.set(id, es);
+  const done = (ev) => {
+    const job = JSON.parse(ev.data);
+    jobRow(job);
+    es.close();
+    jobStreams.delete(id);
+    if (job.status === "succeeded") showReport(job);
+  };
+  es.addEventListener("progress", (ev) => jobRow(JSON.parse(ev.data)));
+  for (const k of ["succeeded", "failed", "cancelled"]) es.addEventListener(k, done);
+  es.onerror = () => { es.close(); jobStreams.delete(id); };
+}
+
+function flatten(report) {
+  const rows = [];
+  for (const [k, v] of Object.entries(report)) {
+    if (typeof v === "number" || typeof v === "string" || typeof v === "boolean") rows.push([k, v]);
+    else if (v && typeof v === "object" && !Array.isArray(v)) {
+      for (const [k2, v2] of Object.entries(v)) {
+        if (typeof v2 === "number" || typeof v2 === "string" || typeof v2 === "boolean") rows.push([`${k}.${k2}`, v2]);
+      }
+    }
+  }
+  return rows.slice(0, 80);
+}
+
+async function showReport(job) {
+  const box = document.getElementById("report");
+  document.getElementById("report-id").textContent = job.id;
+  box.dataset.job = job.id;
+  const tbody = document.querySelector("#report-summary tbody");
+  tbody.replaceChildren();
+  const plots = document.getElementById("report-plots");
+  plots.replaceChildren();
+  box.hidden = false;
+  if (job.links.report) {
+    const r = await fetch(job.links.report);
+    if (r.ok) {
+      for (const [k, v] of flatten(await r.json())) {
+        const tr = el("tr");
+        tr.appendChild(el("td", {}, k));
+        tr.appendChild(el("td", {}, fmt(v)));
+        tbody.appendChild(tr);
+      }
+    }
+  }
+  for (const [name, url] of Object.entries(job.links.plots || {})) {
+    const fig = el("figure");
+    fig.appendChild(el("img", {"src": url, "alt": name, "class": "plot", "data-name": name}));
+    fig.appendChild(el("figcaption", {}, name));
+    plots.appendChild(fig);
+  }
+}
+
+async function upload(ev) {
+  ev.preventDefault();
+  const err = document.getElementById("upload-error");
+  err.textContent = "";
+  const file = document.getElementById("upload-file").files[0];
+  if (!file) { err.textContent = "choose an MCAP log first"; return; }
+  const q = new URLSearchParams();
+  const est = document.getElementById("upload-estimator").value;
+  const n = document.getElementById("upload-particles").value;
+  if (est) q.set("estimator", est);
+  if (n) q.set("particles", n);
+  const btn = document.getElementById("upload-submit");
+  btn.disabled = true;
+  try {
+    const r = await fetch(`/v1/evaluations${q.toString() ? "?" + q : ""}`, {
+      method: "POST", body: file, headers: {"Content-Type": "application/octet-stream", ...authHeaders()}});
+    const body = await r.json().catch(() => ({}));
+    if (r.status !== 202) {
+      err.textContent = `upload refused (${r.status}): ${typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)}`;
+      return;
+    }
+    jobRow(body);
+    follow(body.id);
+  } catch (e) {
+    err.textContent = `upload failed: ${e}`;
+  } finally {
+    btn.disabled = false;
+  }
+}
+
+async function loadJobs() {
+  const r = await fetch("/v1/evaluations?limit=50");
+  if (!r.ok) return;
+  const jobs = (await r.json()).evaluations;
+  for (const job of jobs.reverse()) {
+    jobRow(job);
+    if (!["succeeded", "failed", "cancelled"].includes(job.status)) follow(job.id);
+  }
+}
+
+document.getElementById("upload").addEventListener("submit", upload);
+connectStream();
+loadJobs();

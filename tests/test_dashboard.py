@@ -1,0 +1,196 @@
+"""The live dashboard: its feed against a real session (RMSE, tracks, ellipses, deltas), the page and its
+assets with no external reference, and the page in a real headless Chromium against ``sofastslam serve
+--demo``: the robot listed, the map updating, an upload through the form reaching ``succeeded`` with its
+plots shown. The browser test is skipped, with the reason, when no Chromium or Playwright is installed."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from _dashboard_browser import COLD_START_S, chromium_page, chromium_path, running_service
+from _live import KIND, scenario, stream
+from service.api import create_app
+from service.dashboard import STATIC_DIR
+from service.dashboard_feed import DashboardFeed, ellipse_2sigma
+from service.manager import SessionManager
+from service.messages import GroundTruth, TrueMap
+from service.options import SessionOptions
+from service_helpers import api_config, write_small_log
+
+WAIT = 120.0
+
+
+def test_ellipse_2sigma_is_the_scaled_eigen_decomposition() -> None:
+    assert ellipse_2sigma([4.0, 0.0, 0.0, 1.0]) == (4.0, 2.0, 0.0)
+    a, b, ang = ellipse_2sigma([1.0, 0.0, 0.0, 9.0])
+    assert (a, b) == (6.0, 2.0) and abs(abs(ang) - math.pi / 2) < 1e-12
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        m = rng.normal(size=(2, 2))
+        cov = m @ m.T + 1e-3 * np.eye(2)
+        a, b, ang = ellipse_2sigma(cov.ravel())
+        u = np.array([math.cos(ang), math.sin(ang)])
+        v = np.array([-math.sin(ang), math.cos(ang)])
+        # the major axis is an eigenvector with eigenvalue (a/2)^2, the minor one with (b/2)^2
+        np.testing.assert_allclose(cov @ u, (a / 2) ** 2 * u, atol=1e-9)
+        np.testing.assert_allclose(cov @ v, (b / 2) ** 2 * v, atol=1e-9)
+        assert a >= b > 0
+
+
+def test_feed_frames_match_the_session_and_truth(tmp_path: Path) -> None:
+    cfg, seq = scenario("r1", n_controls=240, particles=10)
+    msgs = stream(cfg, seq)
+    truth = [m for m in msgs if isinstance(m, GroundTruth)]
+    true_map = [m for m in msgs if isinstance(m, TrueMap)]
+    data = [m for m in msgs[1:] if not isinstance(m, (GroundTruth, TrueMap))]
+    assert truth and true_map
+    with SessionManager(None, None, SessionOptions(map_period_s=0.05, publish=False)) as m:
+        feed = DashboardFeed(m, None, period_s=3600.0, min_step_m=0.25)  # sampled by hand below
+        try:
+            # truth published before the robot has a session is kept for it; invalid truth is refused
+            for t in truth[: len(truth) // 2]:
+                assert feed.take_truth("sofastslam/robots/r1/truth", t.model_dump_json().encode())
+            assert not feed.take_truth("sofastslam/robots/r1/truth", b'{"stamp_ns": "soon"}')
+            assert not feed.take_truth("sofastslam/robots/bad id/truth", truth[0].model_dump_json().encode())
+            assert not feed.take_truth("other/robots/r1/truth", truth[0].model_dump_json().encode())
+            s = m.configure(cfg)
+            for msg in data:
+                assert s.submit(KIND[type(msg)], msg)
+            for t in truth[len(truth) // 2:]:
+                assert feed.take_truth("sofastslam/robots/r1/truth", t.model_dump_json().encode())
+            assert feed.take_truth("sofastslam/robots/r1/truth/map", true_map[0].model_dump_json().encode())
+            assert s.wait_idle(WAIT)
+            feed.sample(now=1e9)
+            seen: dict = {}
+            frames, gone = feed.frames_since(seen)
+            assert gone == [] and [f["id"] for f in frames] == ["r1"]
+            f = frames[0]
+
+            # RMSE: the mean pose at every stamp that has a truth pose, exactly as computed here
+            traj = s.trajectory()
+            by_stamp = {t.stamp_ns: (t.x, t.y) for t in truth}
+            errs = [(x - by_stamp[st][0]) ** 2 + (y - by_stamp[st][1]) ** 2
+                    for st, (x, y, _th) in zip(traj.mean_stamps_ns, traj.mean) if st in by_stamp]
+            assert len(errs) > 100 and f["rmse_epochs"] == len(errs)
+            assert f["rmse_m"] == pytest.approx(math.sqrt(sum(errs) / len(errs)), rel=1e-12)
+
+            # tracks: every kept point at least min_step from the previous one, starting at the first pose
+            pts = np.array(f["track"]["points"])
+            assert f["track"]["reset"] is True and len(pts) > 10
+            assert np.all(np.hypot(*np.diff(pts, axis=0).T) >= 0.25 - 1e-3)
+            np.testing.assert_allclose(pts[0], traj.mean[0][:2], atol=1e-3)
+            tpts = np.array(f["truth_track"]["points"])
+            np.testing.assert_allclose(tpts[0], [truth[0].x, truth[0].y], atol=1e-3)
+            assert len(f["true_landmarks"]) == len(true_map[0].landmarks)
+
+            # counters, the pose and its ellipse, the landmarks and theirs, as the session publishes them
+            st, pose, mp = s.status(), s.pose(), s.map()
+            assert f["status"]["controls"] == st.controls_processed == seq.n_controls
+            assert f["status"]["observations"] == st.observations_processed
+            assert f["pose"]["x"] == pose.x and f["pose"]["update_index"] == pose.update_index
+            c = pose.covariance
+            assert (f["pose"]["ellipse"]["a"], f["pose"]["ellipse"]["b"]) == ellipse_2sigma([c[0], c[1], c[3], c[4]])[:2]
+            assert [lm["id"] for lm in f["landmarks"]] == [lm.id for lm in mp.landmarks] and mp.landmarks
+            for got, lm in zip(f["landmarks"], mp.landmarks):
+                a, b, _ = ellipse_2sigma(lm.covariance)
+                assert (got["a"], got["b"]) == (round(a, 3), round(b, 3))
+            assert f["crosscheck"] is None
+
+            # nothing new: no frame; a restarted session resets the client's tracks
+            feed.sample(now=2e9)
+            assert feed.frames_since(seen) == ([], [])
+            s2 = m.configure(cfg.model_copy(update={"seed": 7}))
+            assert s2.wait_idle(WAIT)
+            feed.sample(now=3e9)
+            frames, _ = feed.frames_since(seen)
+            assert len(frames) == 1 and frames[0]["track"]["reset"] is True
+        finally:
+            feed.close()
+
+
+def test_page_and_assets_are_served_from_the_package(tmp_path: Path) -> None:
+    with TestClient(create_app(api_config(tmp_path / "data"))) as c:
+        page = c.get("/")
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assets = re.findall(r'(?:src|href)="(/static/[^"]+)"', page.text)
+        assert sorted(assets) == ["/static/dashboard.css", "/static/dashboard.js"]
+        for a in assets:
+            assert c.get(a).status_code == 200
+        assert c.get("/static/nope.js").status_code == 404
+        assert "/v1/stream" in c.get("/openapi.json").json()["paths"]
+    for f in STATIC_DIR.iterdir():  # no CDN, no external URL (the SVG namespace is a name, not a fetch)
+        text = f.read_text()
+        assert not re.search(r"https?://(?!www\.w3\.org/2000/svg)", text), f.name
+
+
+# ---------------------------------------------------------------------------------------------- browser
+BROWSER = chromium_path()
+try:
+    import playwright.sync_api  # noqa: F401
+    PLAYWRIGHT = True
+except ImportError:
+    PLAYWRIGHT = False
+
+
+@pytest.mark.skipif(BROWSER is None, reason="no Chromium installed (Debian: apt-get install -y chromium)")
+@pytest.mark.skipif(not PLAYWRIGHT, reason="Playwright for Python is not installed (pip install playwright)")
+def test_dashboard_in_chromium(tmp_path: Path) -> None:
+    log = write_small_log(tmp_path / "upload.mcap", controls=200)
+    with running_service(tmp_path, "--demo", "--demo-rate", "4") as (url, _endpoint, serve_log), \
+            chromium_page(BROWSER) as page:
+        try:
+            page.goto(url + "/")
+            # the demo robot is listed with its counters, and drawn
+            page.wait_for_selector('#robots tr[data-robot="sim"]', timeout=COLD_START_S * 1000)
+            page.wait_for_selector("#pose-marker-sim", timeout=COLD_START_S * 1000)
+            first = page.get_attribute("#pose-marker-sim", "transform")
+            first_update = int(page.get_attribute("#map-sim", "data-update"))
+            # the map updates as the pose changes: a later reading differs
+            page.wait_for_function(
+                "t => { const m = document.querySelector('#pose-marker-sim'); return m && m.getAttribute('transform') !== t; }",
+                arg=first, timeout=COLD_START_S * 1000,
+            )
+            assert int(page.get_attribute("#map-sim", "data-update")) > first_update
+            page.wait_for_function("() => document.querySelectorAll('#map-sim .landmark').length > 0",
+                                   timeout=COLD_START_S * 1000)
+            page.wait_for_function(
+                "() => document.querySelector('#map-sim .track').getAttribute('points').split(' ').length > 2 && "
+                "document.querySelector('#map-sim .truth-track').getAttribute('points').split(' ').length > 2",
+                timeout=COLD_START_S * 1000,
+            )
+            assert page.locator("#map-sim .landmark-ellipse").count() == page.locator("#map-sim .landmark").count()
+            assert page.locator("#map-sim .pose-ellipse").count() == 1
+            row = page.locator('#robots tr[data-robot="sim"]')
+            assert int(row.locator('[data-col="controls"]').inner_text()) > 0
+            assert row.locator('[data-col="crosscheck"]').inner_text() == "no GTSAM cross-check yet"
+            page.wait_for_function(
+                "() => /^[0-9.]+ \\(\\d+ epochs\\)$/.test("
+                "document.querySelector('#robots tr[data-robot=\"sim\"] [data-col=\"rmse\"]').textContent)",
+                timeout=COLD_START_S * 1000,
+            )
+
+            # an upload through the form, followed live, reaching succeeded with its plots shown
+            page.set_input_files("#upload-file", str(log))
+            page.fill("#upload-particles", "20")
+            page.click("#upload-submit")
+            page.wait_for_selector('#jobs tr[data-status="running"], #jobs tr[data-status="succeeded"]',
+                                   timeout=COLD_START_S * 1000)
+            page.wait_for_selector('#jobs tr[data-status="succeeded"]', timeout=COLD_START_S * 1000)
+            page.wait_for_function(
+                "() => { const imgs = [...document.querySelectorAll('#report-plots img.plot')];"
+                " return imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0); }",
+                timeout=COLD_START_S * 1000,
+            )
+            assert page.locator("#report-summary tbody tr").count() > 5
+            assert page.inner_text("#upload-error") == ""
+            page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
+        except BaseException:
+            page.screenshot(path=str(tmp_path / "dashboard-failure.png"), full_page=True)
+            print(f"screenshot: {tmp_path / 'dashboard-failure.png'}; service log: {serve_log}")
+            raise
