@@ -22,6 +22,8 @@ import argparse
 import contextlib
 import logging
 import os
+import signal
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -159,7 +161,14 @@ def demo_connect_endpoint(listen: tuple[str, ...]) -> str:
 
 
 def _demo_process(endpoint: str, robot_id: str, rate: float, stop: Any, security: ZenohSecurity | None = None) -> None:
-    """Entry point of the demo process: simulated rounds of the paper's world, new seed each round."""
+    """Entry point of the demo process: simulated rounds of the paper's world, new seed each round.
+
+    Ctrl-C in a terminal reaches the whole process group: the demo ignores SIGINT (it is started
+    with SIGINT ignored, see :meth:`DemoRobot.__enter__`) and stops when the service sets ``stop``,
+    or when the service is gone (its parent changed), so it never prints a KeyboardInterrupt.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s demo: %(message)s")
     from clients.publish import open_client_session, publish_messages
     from clients.simulator import SimConfig, simulate
@@ -168,13 +177,13 @@ def _demo_process(endpoint: str, robot_id: str, rate: float, stop: Any, security
     def messages(seed: int) -> Iterator[Any]:
         run_config, seq = simulate(SimConfig(robot_id=robot_id, seed=seed))
         for msg in messages_from_sequence(run_config, seq):
-            if stop.is_set():
+            if stop.is_set() or os.getppid() != parent:
                 return
             yield msg
 
     with open_client_session([endpoint], security=security) as zs:
         seed = 0
-        while not stop.is_set():
+        while not stop.is_set() and os.getppid() == parent:
             log.info("robot %r: round with seed %d at %.3g x real time", robot_id, seed, rate)
             try:
                 publish_messages(zs, messages(seed), robot_id=robot_id, rate=rate, wait=False)
@@ -209,7 +218,14 @@ class DemoRobot:
         log.info("demo: robot %r connects to %s, %.3g x real time", robot_id, endpoint, rate)
 
     def __enter__(self) -> "DemoRobot":
-        self._proc.start()
+        # started with SIGINT ignored (the disposition survives exec): a Ctrl-C cannot reach it while it imports
+        in_main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+        try:
+            self._proc.start()
+        finally:
+            if in_main:
+                signal.signal(signal.SIGINT, old if old is not None else signal.default_int_handler)
         return self
 
     def __exit__(self, *exc: object) -> None:
