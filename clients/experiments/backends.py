@@ -67,7 +67,7 @@ def _children_ignore_sigint() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        signal.signal(signal.SIGINT, old if old is not None else signal.default_int_handler)
 
 
 class ProcessPoolBackend:
