@@ -11,6 +11,7 @@ Library entry points (used by ``clients/experiments.py`` so a direct run is repr
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import logging
 from typing import Any
@@ -25,15 +26,34 @@ __all__ = ["register", "run", "estimator_rng", "run_and_score"]
 log = logging.getLogger(__name__)
 
 
-def run_and_score(seq: Sequence, estimator: str, particles: int, seed: int) -> dict[str, Any]:
+TIME_UPDATES = ("equivariant", "per-particle")
+
+
+def run_and_score(
+    seq: Sequence, estimator: str, particles: int, seed: int, time_update: str | None = None
+) -> dict[str, Any]:
     """What ``sofastslam run`` reports for ``seq``: ``position_rmse_m``, ``final_position_error_m``,
-    ``heading_rmse_rad``, ``nees_pose_mean``, ``wall_time_s``, ``n_controls``, ``n_epochs``."""
+    ``heading_rmse_rad``, ``nees_pose_mean``, ``wall_time_s``, ``n_controls``, ``n_epochs``.
+
+    ``time_update`` (SOFastSLAM, FastSLAM 2.0; docs/equivariant.md): None or ``"equivariant"`` is
+    the estimators' default; ``"per-particle"`` is passed as ``options={"time_update": ...}``.
+    """
     if particles < 1:
         raise ValueError(f"--particles must be >= 1, got {particles}")
     if estimator not in estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; expected one of {estimator_names()}")
-    out = _score(seq, estimator, particles, seed)
-    out.update(estimator=estimator, particles=int(particles), seed=int(seed))
+    if time_update is not None and time_update not in TIME_UPDATES:
+        raise ValueError(f"--time-update must be one of {list(TIME_UPDATES)}, got {time_update!r}")
+    if time_update in (None, TIME_UPDATES[0]):
+        out = _score(seq, estimator, particles, seed)
+    elif "options" in inspect.signature(_score).parameters:
+        out = _score(seq, estimator, particles, seed, options={"time_update": time_update})
+    else:
+        raise ValueError(
+            "--time-update per-particle needs service.scoring.run_and_score(..., options=...) (not in this build); "
+            "use 'sofastslam bench --time-update per-particle'"
+        )
+    out.update(estimator=estimator, particles=int(particles), seed=int(seed), time_update=time_update or TIME_UPDATES[0])
     return out
 
 
@@ -43,6 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator", default="sofastslam", choices=estimator_names(), help="(default %(default)s)")
     p.add_argument("--particles", "-M", type=int, default=100, help="number of particles (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="estimator random seed (default %(default)s)")
+    p.add_argument("--time-update", choices=TIME_UPDATES, default=TIME_UPDATES[0],
+                   help="time update of sofastslam and fastslam2 (docs/equivariant.md; default %(default)s)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -51,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from service.mcaplog import read_sequence
 
     seq = read_sequence(args.log)
-    res = run_and_score(seq, args.estimator, args.particles, args.seed)
+    res = run_and_score(seq, args.estimator, args.particles, args.seed, args.time_update)
     if args.json:
         print(json.dumps(res, sort_keys=True))
         return 0
