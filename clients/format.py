@@ -9,13 +9,20 @@ One rule for every command, so the same quantity reads the same everywhere:
   degrees at most to the hundredth; ``-`` for a missing value;
 - every table header names its unit in brackets: ``pos RMSE [m]``.
 
-Standard library only (``math``), so the thin REST commands start at once.
+Progress of long commands (:class:`ProgressLines`): a rewritten line on a terminal, whole lines
+(no ``\r``) in a pipe or a log file.
+
+Standard library only, so the thin REST commands start at once.
 """
 
 from __future__ import annotations
 
 import math
+import shutil
+import sys
+import time
 from collections.abc import Iterable, Mapping, Sequence
+from typing import TextIO
 
 __all__ = [
     "MISSING",
@@ -28,6 +35,7 @@ __all__ = [
     "fields",
     "counts",
     "sigma",
+    "ProgressLines",
 ]
 
 MISSING = "-"
@@ -126,3 +134,38 @@ def fields(pairs: Iterable[tuple[str, object]], *, indent: str = "") -> list[str
 def counts(d: Mapping[str, int]) -> str:
     """``reason n, reason n`` sorted by reason, or ``none``."""
     return ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"
+
+
+class ProgressLines:
+    """Progress of a long command on ``stream`` (default stderr): one rewritten line on a terminal;
+    otherwise (a pipe, a log file) whole lines, one per 10 % step or new stage, never ``\\r``."""
+
+    def __init__(self, stream: TextIO | None = None, *, tty: bool | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.t0 = time.perf_counter()
+        self._decile = -1
+        self._stage = ""
+        self._open = False  # a rewritten line is on the terminal
+
+    def __call__(self, fraction: float, message: str, stage: str = "") -> None:
+        pct = 100.0 * min(max(fraction, 0.0), 1.0)
+        elapsed = time.perf_counter() - self.t0
+        text = f"[{pct:5.1f} %] {elapsed:6.1f} s  {message}"
+        if self.tty:
+            width = max(shutil.get_terminal_size((100, 24)).columns - 1, 20)
+            self.stream.write("\r" + text[:width].ljust(width))
+            self._open = True
+            if fraction >= 1.0:
+                self.end()
+        elif int(pct // 10) > self._decile or stage != self._stage:
+            self._decile, self._stage = int(pct // 10), stage
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def end(self) -> None:
+        """Finish a rewritten terminal line (so what follows starts on a new line)."""
+        if self._open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._open = False
