@@ -21,7 +21,7 @@ from estimators.sequence import Sequence
 from service.scoring import estimator_rng
 from service.scoring import run_and_score as _score
 
-__all__ = ["register", "run", "estimator_rng", "run_and_score"]
+__all__ = ["register", "run", "run_lines", "estimator_rng", "run_and_score"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,24 @@ def run_and_score(
     return out
 
 
+def run_lines(res: dict[str, Any], duration_s: float) -> list[str]:
+    """The human summary of :func:`run_and_score`'s result (units as in every command: docs/cli.md)."""
+    from clients.format import degrees, fields, metres, num, seconds
+
+    wall = res["wall_time_s"]
+    rtf = duration_s / wall if wall > 0 else None
+    return fields([
+        ("estimator", f"{res['estimator']} (M = {res['particles']} particles, seed {res['seed']}"
+                      + (f", {res['time_update']} time update)" if res.get("time_update") else ")")),
+        ("controls / epochs", f"{res['n_controls']} / {res['n_epochs']}"),
+        ("position RMSE", f"{metres(res['position_rmse_m'])} m"),
+        ("final position error", f"{metres(res['final_position_error_m'])} m"),
+        ("heading RMSE", f"{degrees(res['heading_rmse_rad'])} deg"),
+        ("mean pose NEES", f"{num(res['nees_pose_mean'], 3)} (3 if consistent)"),
+        ("wall time", f"{seconds(wall)} s (real-time factor {num(rtf, 3)} over {seconds(duration_s)} s of log)"),
+    ])
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run an estimator over an MCAP log; print RMSE vs truth and wall time")
     p.add_argument("log", help="MCAP log (e.g. from 'sofastslam simulate')")
@@ -78,16 +96,5 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(res, sort_keys=True))
         return 0
 
-    def fmt(v: Any, spec: str) -> str:
-        return "n/a" if v is None else format(v, spec)
-
-    print(f"estimator            {res['estimator']} (M = {res['particles']}, seed {res['seed']})")
-    print(f"controls / epochs    {res['n_controls']} / {res['n_epochs']}")
-    print(f"position RMSE        {fmt(res['position_rmse_m'], '.3f')} m")
-    print(f"final position error {fmt(res['final_position_error_m'], '.3f')} m")
-    print(f"heading RMSE         {fmt(res['heading_rmse_rad'], '.4f')} rad")
-    print(f"mean pose NEES       {fmt(res['nees_pose_mean'], '.2f')} (3 if consistent)")
-    dur = seq.duration_s()
-    rtf = dur / res["wall_time_s"] if res["wall_time_s"] > 0 else float("inf")
-    print(f"wall time            {res['wall_time_s']:.3f} s (real-time factor {rtf:.0f} over {dur:.2f} s)")
+    print("\n".join(run_lines(res, seq.duration_s())))
     return 0
