@@ -193,11 +193,9 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
     i2h = 1.0 / (2.0 * h)
     i2h2 = 1.0 / (2.0 * h * h)
     b = np.empty((2, 12))  # [S_yx1 (3), S_ym1 (2), S_R (2), S_yx2 (3), S_ym2 (2)]
-    w = np.empty((2, 12))
-    a3 = np.empty((3, 12))
+    a3 = np.empty((3, 5))  # [S_x - K S_yx1 (3), K L_G (2)]
     b2 = np.empty((2, 6))  # [S_yx1 (2), S_R (2), S_yx2 (2)]
-    w2 = np.empty((2, 6))
-    a2 = np.empty((2, 6))
+    a2 = np.empty((2, 4))
     ai = np.empty((2, 4))
     pv = np.empty(3)
     for i in range(m):
@@ -259,13 +257,24 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
             b[1, 6] = sb
             yr = g0r + sumr * i2h2
             yb = kn.wrap(g0b + sumb * i2h2)
-            for r in range(2):
-                for c in range(12):
-                    w[r, c] = b[r, c]
-            kn.tria_inplace(w, 2)
-            q00 = w[0, 0]
-            q10 = w[1, 0]
-            q11 = w[1, 1]
+            # S_y = tria(b) is the Cholesky factor of b b^T (unique: b b^T >= R > 0); G = the Gram of the
+            # columns after S_yx1, whose factor L_G stands in for them in the pose update below.
+            g00 = 0.0
+            g01 = 0.0
+            g11 = 0.0
+            for c in range(3, 12):
+                g00 += b[0, c] * b[0, c]
+                g01 += b[0, c] * b[1, c]
+                g11 += b[1, c] * b[1, c]
+            f00 = g00
+            f01 = g01
+            f11 = g11
+            for c in range(3):
+                f00 += b[0, c] * b[0, c]
+                f01 += b[0, c] * b[1, c]
+                f11 += b[1, c] * b[1, c]
+            q00, q10, q11 = kn.chol2(f00, f01, f11)
+            lg00, lg10, lg11 = kn.chol2(g00, g01, g11)
             e0 = z[j, 0] - yr
             e1 = kn.wrap(z[j, 1] - yb)
             y0 = e0 / q00
@@ -281,12 +290,11 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
                     p1 += sx[i, r, c] * b[1, c]
                 k0, k1 = gain2(q00, q10, q11, p0, p1)
                 pv[r] = k0 * e0 + k1 * e1
-                for c in range(12):
-                    kb = k0 * b[0, c] + k1 * b[1, c]
-                    if c < 3:
-                        a3[r, c] = sx[i, r, c] - kb
-                    else:
-                        a3[r, c] = kb
+                for c in range(3):
+                    a3[r, c] = sx[i, r, c] - (k0 * b[0, c] + k1 * b[1, c])
+                # [K b_3, ..., K b_11] has the Gram K G K^T = (K L_G)(K L_G)^T: two columns instead of nine
+                a3[r, 3] = k0 * lg00 + k1 * lg10
+                a3[r, 4] = k1 * lg11
             px += pv[0]
             py += pv[1]
             pt = kn.wrap(pt + pv[2])
@@ -341,13 +349,18 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
                 b2[1, 3] = sb
                 yr = g0r + sumr * i2h2
                 yb = kn.wrap(g0b + sumb * i2h2)
-                for r in range(2):
-                    for c in range(6):
-                        w2[r, c] = b2[r, c]
-                kn.tria_inplace(w2, 2)
-                q00 = w2[0, 0]
-                q10 = w2[1, 0]
-                q11 = w2[1, 1]
+                g00 = 0.0
+                g01 = 0.0
+                g11 = 0.0
+                for c in range(2, 6):
+                    g00 += b2[0, c] * b2[0, c]
+                    g01 += b2[0, c] * b2[1, c]
+                    g11 += b2[1, c] * b2[1, c]
+                f00 = g00 + b2[0, 0] * b2[0, 0] + b2[0, 1] * b2[0, 1]
+                f01 = g01 + b2[0, 0] * b2[1, 0] + b2[0, 1] * b2[1, 1]
+                f11 = g11 + b2[1, 0] * b2[1, 0] + b2[1, 1] * b2[1, 1]
+                q00, q10, q11 = kn.chol2(f00, f01, f11)
+                lg00, lg10, lg11 = kn.chol2(g00, g01, g11)
                 e0 = z[j, 0] - yr
                 e1 = kn.wrap(z[j, 1] - yb)
                 for r in range(2):
@@ -359,12 +372,10 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
                         p1 += lc * b2[1, c]
                     k0, k1 = gain2(q00, q10, q11, p0, p1)
                     pv[r] = k0 * e0 + k1 * e1
-                    for c in range(6):
-                        kb = k0 * b2[0, c] + k1 * b2[1, c]
-                        if c < 2:
-                            a2[r, c] = lm_sqrt[i, s, r, c] - kb
-                        else:
-                            a2[r, c] = kb
+                    for c in range(2):
+                        a2[r, c] = lm_sqrt[i, s, r, c] - (k0 * b2[0, c] + k1 * b2[1, c])
+                    a2[r, 2] = k0 * lg00 + k1 * lg10
+                    a2[r, 3] = k1 * lg11
                 lm_mean[i, s, 0] = mx + pv[0]
                 lm_mean[i, s, 1] = my + pv[1]
                 kn.tria_inplace(a2, 2)
@@ -396,8 +407,13 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
                     sumy += dpy + dmy
                 lm_mean[i, s, 0] = f0x + sumx * i2h2
                 lm_mean[i, s, 1] = f0y + sumy * i2h2
-                kn.tria_inplace(ai, 2)
-                lm_sqrt[i, s, 0, 0] = ai[0, 0]
+                # tria(ai) = Cholesky factor of ai ai^T (positive definite for r > 0)
+                l00, l10, l11 = kn.chol2(
+                    ai[0, 0] * ai[0, 0] + ai[0, 1] * ai[0, 1] + ai[0, 2] * ai[0, 2] + ai[0, 3] * ai[0, 3],
+                    ai[0, 0] * ai[1, 0] + ai[0, 1] * ai[1, 1] + ai[0, 2] * ai[1, 2] + ai[0, 3] * ai[1, 3],
+                    ai[1, 0] * ai[1, 0] + ai[1, 1] * ai[1, 1] + ai[1, 2] * ai[1, 2] + ai[1, 3] * ai[1, 3],
+                )
+                lm_sqrt[i, s, 0, 0] = l00
                 lm_sqrt[i, s, 0, 1] = 0.0
-                lm_sqrt[i, s, 1, 0] = ai[1, 0]
-                lm_sqrt[i, s, 1, 1] = ai[1, 1]
+                lm_sqrt[i, s, 1, 0] = l10
+                lm_sqrt[i, s, 1, 1] = l11
