@@ -62,19 +62,23 @@ def dashboard_routes() -> APIRouter:
         feed = _feed(request)
         seen: dict[str, tuple[int, int, int, int, int]] = {}
         idle = 0.0
-        while not (await request.is_disconnected() or _shutting_down(request)):
-            frames, gone = feed.frames_since(seen)
-            for rid in gone:
-                yield ServerSentEvent(data={"id": rid}, event="gone")
-            for f in frames:
-                yield ServerSentEvent(data=f, event="robot", id=f"{f['id']}:{f['version']}")
-            if frames or gone:
-                idle = 0.0
-            elif idle >= KEEPALIVE_S:
-                idle = 0.0
-                yield ServerSentEvent(comment="keep-alive")
-            await asyncio.sleep(feed.period_s)  # no thread per client: the feed samples once for all of them
-            idle += feed.period_s
+        feed.attach()
+        try:
+            while not (await request.is_disconnected() or _shutting_down(request)):
+                frames, gone = feed.frames_since(seen)
+                for rid in gone:
+                    yield ServerSentEvent(data={"id": rid}, event="gone")
+                for f in frames:
+                    yield ServerSentEvent(data=f, event="robot", id=f"{f['id']}:{f['version']}")
+                if frames or gone:
+                    idle = 0.0
+                elif idle >= KEEPALIVE_S:
+                    idle = 0.0
+                    yield ServerSentEvent(comment="keep-alive")
+                await asyncio.sleep(feed.period_s)  # no thread per client: the feed samples once for all of them
+                idle += feed.period_s
+        finally:
+            feed.detach()
 
     return r
 

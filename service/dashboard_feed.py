@@ -8,7 +8,9 @@ true track and landmarks when the robot streams truth, and the position RMSE aga
 mean pose whose stamp has a truth pose. Truth is not kept by the sessions, so the feed subscribes to the robots' truth keys
 itself (``sofastslam/robots/<id>/truth`` and ``.../truth/map``, validated as the session does).
 
-Tracks are kept as points at least ``min_step_m`` apart (at most ``max_track_points``; past that every
+The sessions are sampled only while at least one stream is open (:meth:`DashboardFeed.attach`); the
+RMSE then catches up from the session's mean trajectory, against the truth kept meanwhile (the newest
+``MAX_TRUTH_STAMPS`` poses per robot). Tracks are kept as points at least ``min_step_m`` apart (at most ``max_track_points``; past that every
 other point is dropped and the track's ``generation`` changes), so a browser receives only the points
 appended since its last frame (:meth:`DashboardFeed.frames_since`). See docs/dashboard.md.
 """
@@ -118,6 +120,7 @@ class DashboardFeed:
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self.tick = 0
+        self._viewers = 0  # open streams; the sessions are sampled only while someone watches
         self._stop = threading.Event()
         self._subs: list[Any] = []
         if zenoh_session is not None:
@@ -174,6 +177,8 @@ class DashboardFeed:
         import time
 
         while not self._stop.wait(self.period_s):
+            if self._viewers <= 0:
+                continue
             try:
                 self.sample(time.monotonic())
             except Exception:  # noqa: BLE001 - the feed must outlive one bad sample
@@ -269,6 +274,16 @@ class DashboardFeed:
         del t.stamps[:k]
 
     # ------------------------------------------------------------------ readers
+    def attach(self) -> None:
+        """A stream opened: sample the sessions from now on (at once for the first viewer)."""
+        with self._lock:
+            self._viewers += 1
+
+    def detach(self) -> None:
+        """A stream closed; sampling stops with the last one (truth is still kept meanwhile)."""
+        with self._lock:
+            self._viewers = max(0, self._viewers - 1)
+
     def wait(self, tick: int, timeout: float) -> int:
         """Block until a sample newer than ``tick`` (or ``timeout``); the current tick."""
         with self._changed:

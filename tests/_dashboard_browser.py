@@ -43,8 +43,8 @@ def _tail(path: Path, n: int = 4000) -> str:
 
 
 @contextlib.contextmanager
-def running_service(tmp: Path, *extra: str) -> Iterator[tuple[str, str, Path]]:
-    """``sofastslam serve`` on free loopback ports: (base URL, zenoh endpoint, log file)."""
+def running_service(tmp: Path, *extra: str) -> Iterator[tuple[str, str, Path, subprocess.Popen]]:
+    """``sofastslam serve`` on free loopback ports: (base URL, zenoh endpoint, log file, process)."""
     endpoint, port = free_endpoint(), free_port()
     log_path = tmp / "serve.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith("SOFASTSLAM_")}
@@ -67,7 +67,7 @@ def running_service(tmp: Path, *extra: str) -> Iterator[tuple[str, str, Path]]:
             if time.monotonic() > deadline:
                 raise AssertionError(f"serve did not answer /healthz within {COLD_START_S:g} s:\n{_tail(log_path)}")
             time.sleep(0.2)
-        yield url, endpoint, log_path
+        yield url, endpoint, log_path, proc
     finally:
         if proc.poll() is None:
             proc.terminate()
@@ -121,6 +121,12 @@ def chromium_page(executable: str) -> Iterator[Any]:
             yield page
         finally:
             browser.close()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process and its reaped children (``/proc/<pid>/stat``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def paint_and_rate(page: Any, url: str, robots: list[str], seconds: float) -> dict[str, float]:

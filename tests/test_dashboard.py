@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +115,18 @@ def test_feed_frames_match_the_session_and_truth(tmp_path: Path) -> None:
             feed.close()
 
 
+def test_feed_samples_only_while_a_stream_is_open() -> None:
+    with SessionManager(None, None, SessionOptions(publish=False)) as m:
+        with DashboardFeed(m, None, period_s=0.02) as feed:
+            assert feed.wait(0, timeout=0.3) == 0  # nobody watching: the sessions are not read
+            feed.attach()
+            assert feed.wait(0, timeout=WAIT) > 0
+            feed.detach()
+            time.sleep(0.1)  # a sample under way when the viewer left may still finish
+            t = feed.tick
+            assert feed.wait(t, timeout=0.3) == t
+
+
 def test_page_and_assets_are_served_from_the_package(tmp_path: Path) -> None:
     with TestClient(create_app(api_config(tmp_path / "data"))) as c:
         page = c.get("/")
@@ -142,7 +155,7 @@ except ImportError:
 @pytest.mark.skipif(not PLAYWRIGHT, reason="Playwright for Python is not installed (pip install playwright)")
 def test_dashboard_in_chromium(tmp_path: Path) -> None:
     log = write_small_log(tmp_path / "upload.mcap", controls=200)
-    with running_service(tmp_path, "--demo", "--demo-rate", "4") as (url, _endpoint, serve_log), \
+    with running_service(tmp_path, "--demo", "--demo-rate", "4") as (url, _endpoint, serve_log, _proc), \
             chromium_page(BROWSER) as page:
         try:
             page.goto(url + "/")
