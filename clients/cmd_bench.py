@@ -4,8 +4,9 @@ Each (estimator, M) runs in a fresh subprocess over the default two-loop scenari
 simulator, 17,382 controls = 434.55 s of simulated time): the worker simulates the scenario,
 warms the kernels up on a short prefix (compile time, reported separately; numba caches it on
 disk), then times ``run_sequence`` alone. Real-time factor = simulated duration / wall time.
-Memory: the worker's peak resident set size (``resource.getrusage``) and the growth of that peak
-during the timed run (the run's own working set beyond interpreter + libraries + kernels).
+CPU time (``time.process_time`` of the worker over the timed run) is printed next to wall time and
+used for the ratios: it is robust to other load on the machine. Memory: the worker's peak resident
+set size (``resource.getrusage``) and the growth of that peak during the timed run (the run's own working set beyond interpreter + libraries + kernels).
 
 ``--time-update equivariant|per-particle|both`` selects the time update of the estimators that
 have one shared between particles (SOFastSLAM, FastSLAM 2.0; docs/equivariant.md); with ``both``
@@ -72,7 +73,9 @@ def bench_one(
     est = make_estimator(estimator, cfg, np.random.default_rng(seed))
     compile_s = warm_up(est, seq)
     rss0 = _maxrss_mib()
+    cpu0 = time.process_time()
     res = run_sequence(est, seq, warmup=False)
+    cpu = time.process_time() - cpu0
     rss1 = _maxrss_mib()
     try:
         rmse, final = position_rmse(res.mean_poses, seq)
@@ -87,6 +90,7 @@ def bench_one(
         "n_epochs": seq.n_epochs,
         "simulated_s": dur,
         "wall_time_s": res.wall_time_s,
+        "cpu_time_s": cpu,
         "compile_time_s": compile_s,
         "real_time_factor": dur / res.wall_time_s if res.wall_time_s > 0 else float("inf"),
         "us_per_control": 1e6 * res.wall_time_s / max(seq.n_controls, 1),
@@ -106,7 +110,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="scenario and estimator seed (default %(default)s)")
     p.add_argument("--loops", type=int, default=2, help="loops of the simulated scenario (default %(default)s)")
     p.add_argument("--log", default=None, help="bench over this MCAP log instead of the simulated scenario")
-    p.add_argument("--repeat", type=int, default=1, help="runs per setting; the fastest is reported (default 1)")
+    p.add_argument("--repeat", type=int, default=1, help="runs per setting; the one with the least CPU time is reported (default 1)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per run before it is abandoned")
     p.add_argument("--time-update", choices=TIME_UPDATE_CHOICES, default="equivariant",
                    help="time update of SOFastSLAM and FastSLAM 2.0 (docs/equivariant.md); 'both' runs each and "
@@ -153,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         return paired_rmse(args.paired_seeds, ms[0], args.loops, args.json)
     rows: list[dict[str, Any]] = []
     if not args.json:
-        print(f"{'estimator':<11} {'M':>5} {'update':<12} {'wall s':>8} {'us/ctl':>8} {'RTF':>7} {'compile s':>9} "
+        print(f"{'estimator':<11} {'M':>5} {'update':<12} {'wall s':>8} {'cpu s':>8} {'us/ctl':>8} {'RTF':>7} {'compile s':>9} "
               f"{'peak MiB':>9} {'run MiB':>8} {'RMSE m':>7}", flush=True)
     updates = ["equivariant", "per-particle"] if args.time_update == "both" else [args.time_update]
     for n, m, tu in ((n, m, tu) for n in names for m in ms for tu in (updates if has_time_update(n) else [None])):
@@ -175,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
         if "error" in best:
             print(f"{n:<11} {m:>5} {label:<12} {best['error']}", flush=True)
         else:
-            print(f"{n:<11} {m:>5} {label:<12} {best['wall_time_s']:>8.3f} {best['us_per_control']:>8.1f} "
+            print(f"{n:<11} {m:>5} {label:<12} {best['wall_time_s']:>8.3f} {best['cpu_time_s']:>8.3f} {best['us_per_control']:>8.1f} "
                   f"{best['real_time_factor']:>7.0f} {best['compile_time_s']:>9.2f} {best['peak_rss_mib']:>9.0f} "
                   f"{best['run_peak_growth_mib']:>8.1f} {best['position_rmse_m']:>7.2f}", flush=True)
     if args.json:
@@ -187,8 +191,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def ratio_lines(rows: list[dict[str, Any]]) -> list[str]:
-    """Wall-time ratios of a bench: equivariant / per-particle per (estimator, M), SOFastSLAM / FastSLAM 2.0 per M."""
-    t = {(r["estimator"], r["particles"], r.get("time_update_requested")): r["wall_time_s"] for r in rows if "error" not in r}
+    """CPU-time ratios of a bench (robust to other load on the machine, unlike wall time): equivariant /
+    per-particle per (estimator, M), SOFastSLAM / FastSLAM 2.0 per M and time update."""
+    t = {(r["estimator"], r["particles"], r.get("time_update_requested")): r["cpu_time_s"] for r in rows if "error" not in r}
     out = []
     for (n, m, tu), w in sorted(t.items(), key=lambda kv: (kv[0][0], kv[0][1], str(kv[0][2]))):
         if tu == "equivariant" and (n, m, "per-particle") in t:
