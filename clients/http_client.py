@@ -152,7 +152,11 @@ class ServiceClient:
         return Evaluation.model_validate_json(self._check(self._http.delete(f"/v1/evaluations/{job}")).content)
 
     def report(self, job: str) -> dict[str, Any]:
-        return self._get(f"/v1/evaluations/{job}/report.json").json()
+        return json.loads(self.report_bytes(job))
+
+    def report_bytes(self, job: str) -> bytes:
+        """The report exactly as the service stores it (``report.json``)."""
+        return self._get(f"/v1/evaluations/{job}/report.json").content
 
     def download_plot(self, job: str, name: str, dest: str | Path) -> Path:
         dest = Path(dest)
@@ -202,8 +206,8 @@ def default_url() -> str:
     return os.environ.get("SOFASTSLAM_URL", DEFAULT_URL)
 
 
-def add_http_arguments(p: Any, *, robot: bool = True) -> None:
-    """``--url``, ``--token`` (and ``--robot``) for the commands that talk to the REST API."""
+def add_http_arguments(p: Any, *, robot: bool = True, json_help: str = "print the service's JSON answer as it is") -> None:
+    """``--url``, ``--token``, ``--timeout``, ``--json`` (and ``--robot``) for the commands that talk to the REST API."""
     p.add_argument("--url", default=default_url(), help="service URL (default $SOFASTSLAM_URL or %(default)s)")
     p.add_argument(
         "--token",
@@ -213,7 +217,7 @@ def add_http_arguments(p: Any, *, robot: bool = True) -> None:
     p.add_argument("--timeout", type=float, default=30.0, help="HTTP timeout in seconds (default %(default)s)")
     if robot:
         p.add_argument("--robot", default="sim", help="robot id (default %(default)s)")
-    p.add_argument("--json", action="store_true", help="print the raw JSON answer")
+    p.add_argument("--json", action="store_true", help=json_help)
 
 
 def client_from_args(args: Any) -> ServiceClient:
