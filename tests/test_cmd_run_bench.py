@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,9 @@ def test_run_text_and_bad_args(short_log, capsys: pytest.CaptureFixture[str]) ->
     assert main(["run", str(path), "--particles", "5"]) == 0
     text = capsys.readouterr().out
     assert "position RMSE" in text and "wall time" in text
+    # the same units as every command (docs/cli.md): heading RMSE in degrees, 3-4 significant figures
+    assert re.search(r"^heading RMSE\s+\d+(\.\d{1,2})? deg$", text, re.M), text
+    assert " rad" not in text and not re.search(r"\d\.\d{6,}", text)
     assert main(["run", str(path), "--particles", "0"]) == 2
 
 
