@@ -26,8 +26,10 @@ def one_loop() -> Sequence:
     return simulate(SimConfig(loops=1, seed=1))[1]
 
 
-def _prefix_run(seq: Sequence, backend: str, n_controls: int, m: int, seed: int = 0, **kw) -> tuple[np.ndarray, SOFastSLAM]:
-    cfg = FilterConfig.from_sequence(seq, particles=m, options={"backend": backend}, **kw)
+def _prefix_run(
+    seq: Sequence, backend: str, n_controls: int, m: int, seed: int = 0, time_update: str = "equivariant", **kw
+) -> tuple[np.ndarray, SOFastSLAM]:
+    cfg = FilterConfig.from_sequence(seq, particles=m, options={"backend": backend, "time_update": time_update}, **kw)
     est = SOFastSLAM(cfg, np.random.default_rng(seed))
     ne = int(np.searchsorted(seq.epoch_control_index(), n_controls, side="right"))
     mp, _ = _loop(est, seq, n_controls, ne, None)
@@ -49,11 +51,12 @@ def _assert_same_state(a: tuple[np.ndarray, SOFastSLAM], b: tuple[np.ndarray, SO
     np.testing.assert_allclose(pa.lm_sqrt[:, :n], pb.lm_sqrt[:, :n], rtol=0, atol=tol)
 
 
+@pytest.mark.parametrize("time_update", ["equivariant", "per-particle"])
 @pytest.mark.parametrize("ids", [True, False])
-def test_compiled_equals_numpy_reference(one_loop: Sequence, ids: bool) -> None:
+def test_compiled_equals_numpy_reference(one_loop: Sequence, ids: bool, time_update: str) -> None:
     seq = one_loop if ids else dataclasses.replace(one_loop, has_ids=False, obs_ids=np.full_like(one_loop.obs_ids, -1))
-    a = _prefix_run(seq, "numba", 1200, 16)
-    b = _prefix_run(seq, "numpy", 1200, 16)
+    a = _prefix_run(seq, "numba", 1200, 16, time_update=time_update)
+    b = _prefix_run(seq, "numpy", 1200, 16, time_update=time_update)
     assert a[1].ps.n_hist == b[1].ps.n_hist > 100
     _assert_same_state(a, b)
 
