@@ -47,12 +47,9 @@ def dashboard_routes() -> APIRouter:
     def page() -> FileResponse:
         return FileResponse(STATIC_DIR / "dashboard.html", media_type="text/html")
 
-    @r.get(
-        "/v1/stream",
-        response_class=EventSourceResponse,
-        tags=["service"],
-        summary="Live frames of every robot as Server-Sent Events (what the dashboard at / draws)",
-    )
+    # not in the OpenAPI: an endless stream, which generic OpenAPI clients and fuzzers (schemathesis over
+    # ASGI) would wait on for ever; documented in docs/dashboard.md
+    @r.get("/v1/stream", response_class=EventSourceResponse, include_in_schema=False)
     async def stream(request: Request) -> AsyncIterator[ServerSentEvent]:
         """A ``robot`` event (JSON frame: ``id``, ``status`` counters, ``pose`` with its 2-sigma ``ellipse``,
         ``landmarks`` with theirs (``a``, ``b`` semi-axes in m, ``angle`` in rad), ``track`` and

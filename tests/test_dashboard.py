@@ -136,7 +136,8 @@ def test_page_and_assets_are_served_from_the_package(tmp_path: Path) -> None:
         for a in assets:
             assert c.get(a).status_code == 200
         assert c.get("/static/nope.js").status_code == 404
-        assert "/v1/stream" in c.get("/openapi.json").json()["paths"]
+        # the endless stream is left out of the OpenAPI (generic clients and fuzzers would wait on it for ever)
+        assert "/v1/stream" not in c.get("/openapi.json").json()["paths"]
     for f in STATIC_DIR.iterdir():  # no CDN, no external URL (the SVG namespace is a name, not a fetch)
         text = f.read_text()
         assert not re.search(r"https?://(?!www\.w3\.org/2000/svg)", text), f.name
