@@ -224,12 +224,20 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
                 ax = h * sx[i, 0, c]
                 ay = h * sx[i, 1, c]
                 at = h * sx[i, 2, c]
-                gpr, gpb = kn.observe(px + ax, py + ay, pt + at, mx, my)
-                gmr, gmb = kn.observe(px - ax, py - ay, pt - at, mx, my)
-                dpr = gpr - g0r
-                dpb = kn.wrap(gpb - g0b)
-                dmr = gmr - g0r
-                dmb = kn.wrap(gmb - g0b)
+                if ax == 0.0 and ay == 0.0:
+                    # a heading-only column (the last of a lower-triangular root): the range does not
+                    # change and the bearing moves by -at, no evaluation needed
+                    dpr = 0.0
+                    dmr = 0.0
+                    dpb = kn.wrap(-at)
+                    dmb = kn.wrap(at)
+                else:
+                    gpr, gpb = kn.observe(px + ax, py + ay, pt + at, mx, my)
+                    gmr, gmb = kn.observe(px - ax, py - ay, pt - at, mx, my)
+                    dpr = gpr - g0r
+                    dpb = kn.wrap(gpb - g0b)
+                    dmr = gmr - g0r
+                    dmb = kn.wrap(gmb - g0b)
                 b[0, c] = (dpr - dmr) * i2h
                 b[1, c] = (dpb - dmb) * i2h
                 b[0, 7 + c] = c2 * (dpr + dmr)
