@@ -1,13 +1,16 @@
-"""Experiments: statistics (pure functions), progress bar, and each experiment end to end on a short scenario."""
+"""Experiments: statistics (pure functions), progress bar, each experiment end to end on a short scenario,
+and Ctrl-C then --resume of a sweep (the partial file and the backends: tests/test_experiments_partial.py)."""
 
 from __future__ import annotations
 
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from _experiment_data import write_short_map
 from clients import experiments as ex
 
 # ---------------------------------------------------------------------------------------------
@@ -146,20 +149,9 @@ def test_progress_eta_and_lines():
 # ---------------------------------------------------------------------------------------------
 # end to end on a short scenario: structure of the outputs, and every number equals a direct run
 
-SHORT_MAP = {
-    "landmarks": [[10, -8], [20, 8], [32, 5], [30, 22], [15, 30], [0, 28], [-10, 18], [-8, 2], [5, 12], [22, -5],
-                  [38, 14], [-2, 36]],
-    "waypoints": [[25, 0], [35, 15], [25, 30], [5, 30], [-5, 15]],
-}  # fmt: skip
-
-
 @pytest.fixture(scope="module")
 def short_map(tmp_path_factory):
-    import json
-
-    p = tmp_path_factory.mktemp("map") / "short_map.json"
-    p.write_text(json.dumps(SHORT_MAP))
-    return str(p)
+    return write_short_map(tmp_path_factory.mktemp("map"))
 
 
 def _experiment(tmp_path_factory, short_map, name, extra):
@@ -311,3 +303,70 @@ def test_failed_run_is_recorded_not_dropped():
     row = ex.execute(ex.RunTask("noise", st, "sofastslam", 1))
     assert row["status"] == "failed" and row["diverged"] and "particles" in row["error"]
     assert math.isnan(row["position_rmse_m"]) and row["seed"] == 1 and row["estimator"] == "sofastslam"
+
+
+# ---------------------------------------------------------------------------------------------
+# the partial-results file, the backends, Ctrl-C and --resume (issue 12 item 4)
+
+SWEEP_ARGS = ["--runs", "2", "--loops", "1", "--jobs", "2", "--noise", "0.1,1", "0.4,5"]  # the noise_out sweep
+
+
+def _csv_rows(path):
+    import csv
+
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k not in ("wall_time_s", "time_per_step_ms")} for r in csv.DictReader(f)]
+
+
+def test_ctrl_c_stops_the_sweep_keeping_finished_runs_and_resume_gives_the_same_rows(tmp_path, short_map, noise_out):
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from clients.cli import main
+
+    out = tmp_path / "stopped"
+    argv = ["experiment", "noise", *SWEEP_ARGS, "--map", short_map, "--out", str(out)]
+    err_path = tmp_path / "stderr.txt"
+    partial = out / "runs.partial.jsonl"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv], stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            deadline = time.monotonic() + 300.0  # spawned workers and a cold numba compile on a busy machine
+            while time.monotonic() < deadline and proc.poll() is None:
+                if partial.exists() and len(partial.read_text().splitlines()) >= 2:  # the plan + a finished task
+                    break
+                time.sleep(0.02)
+            assert proc.poll() is None, "the sweep ended before it could be interrupted"
+            workers = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+            t0 = time.monotonic()
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(timeout=60)
+            stopped_s = time.monotonic() - t0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    text = err_path.read_text()
+    assert stopped_s < 2.0, (stopped_s, text)
+    assert rc == 130 and "Traceback" not in text and "KeyboardInterrupt" not in text, text
+    assert "--resume" in text
+    assert workers and not any(_alive(int(w)) for w in workers)  # no worker left running
+    lines = partial.read_text().splitlines()
+    finished = [json.loads(x) for x in lines[1:]]
+    assert 1 <= len(finished) < 20 and all(r["kind"] in ("reference", "run") for r in finished)
+    assert not (out / "runs.csv").exists()
+    assert main([*argv, "--resume"]) == 0
+    assert _csv_rows(out / "runs.csv") == _csv_rows(noise_out / "runs.csv")
+    assert len(_csv_rows(out / "runs.csv")) == 16 and not partial.exists()
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["resumed"]["tasks_finished_before"] >= len([r for r in finished if not r.get("lost")])
+
+
+def _alive(pid):
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

@@ -18,10 +18,10 @@ __all__ = ["write_csv", "read_rows", "jsonable"]
 
 
 def _cell(v: Any) -> str:
-    if isinstance(v, bool):
+    if isinstance(v, (bool, np.bool_)):
         return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else "nan"
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v)) if math.isfinite(v) else "nan"  # numpy 2's repr of np.float64 names the type
     return "" if v is None else str(v)
 
 
