@@ -47,7 +47,7 @@ function robotEntry(id) {
                         "preserveAspectRatio": "xMidYMid meet"});
   const world = svg("g", {"transform": "scale(1,-1)"}); // world y up
   const g = {};
-  for (const name of ["truthTrack", "trueLandmarks", "track", "landmarks", "poseEllipse", "pose"]) {
+  for (const name of ["truthTrack", "trueLandmarks", "track", "landmarks", "pose", "poseEllipse"]) {
     g[name] = svg("g", {"class": `layer-${name}`});
     world.appendChild(g[name]);
   }
@@ -146,7 +146,7 @@ function onRobot(f) {
   r.g.pose.replaceChildren();
   r.g.poseEllipse.replaceChildren();
   if (f.pose) {
-    const p = f.pose, s = size * 0.025;
+    const p = f.pose, s = size * 0.015;
     if (p.ellipse) ellipse(r.g.poseEllipse, "pose-ellipse", p.x, p.y, p.ellipse.a, p.ellipse.b, p.ellipse.angle);
     const marker = svg("path", {"class": "pose", "id": `pose-marker-${f.id}`,
       "d": `M ${s} 0 L ${-s * 0.6} ${s * 0.5} L ${-s * 0.6} ${-s * 0.5} Z`, "vector-effect": "non-scaling-stroke",
