@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from clients.format import degrees, metres, num, sigma, stamp_s, table
+from clients.format import degrees, metres, num, plural, sigma, stamp_s, table
 from clients.http_client import ServiceClient, add_http_arguments, run_http_command
 
 if TYPE_CHECKING:
@@ -28,7 +28,7 @@ def map_lines(m: MapEstimate) -> list[str]:
     """The human summary of a map estimate: pose, N_eff, then one row per landmark."""
     sx, sy, st = (sigma(m.covariance[4 * i]) for i in range(3))
     lines = [
-        f"{m.robot_id}: {len(m.landmarks)} landmark{'' if len(m.landmarks) == 1 else 's'} at stamp {stamp_s(m.stamp_ns)} s, "
+        f"{m.robot_id}: {plural(len(m.landmarks), 'landmark')} at stamp {stamp_s(m.stamp_ns)} s, "
         f"N_eff {num(m.n_eff, 3)} of {m.particles} particles",
         *table(
             ["", "x [m]", "y [m]", "heading [deg]"],

@@ -4,7 +4,8 @@ One rule for every command, so the same quantity reads the same everywhere:
 
 - lengths, positions and position errors in metres (``m``); headings, heading errors and their
   standard deviations in degrees (``deg``), converted here from the radians of the data;
-  durations and stamps in seconds (``s``); consistency statistics (NEES, NIS) without unit;
+  durations and stamps in seconds (``s``; stamps to the millisecond); consistency statistics
+  (NEES, NIS) and N_eff without unit (``[-]`` in a header), to 3 significant figures;
 - 4 significant figures by default (:func:`num`), coordinates at most to the millimetre,
   degrees at most to the hundredth; ``-`` for a missing value;
 - every table header names its unit in brackets: ``pos RMSE [m]``.
@@ -35,6 +36,7 @@ __all__ = [
     "fields",
     "counts",
     "sigma",
+    "plural",
     "ProgressLines",
 ]
 
@@ -85,8 +87,13 @@ def degrees(radians: float | None, sig: int = 4, *, trim: bool = False) -> str:
 
 
 def seconds(value: float | None, sig: int = 4) -> str:
-    """A duration in seconds, at most to the millisecond (no unit appended)."""
-    return num(value, sig, max_decimals=3)
+    """A duration in seconds (no unit appended)."""
+    return num(value, sig)
+
+
+def plural(n: int, word: str) -> str:
+    """``1 landmark``, ``2 landmarks``."""
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 def stamp_s(stamp_ns: int | None) -> str:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from clients.format import MISSING, degrees, metres, num, seconds, table
+from clients.format import MISSING, degrees, metres, num, plural, seconds, table
 
 __all__ = ["report_lines", "START_NAMES"]
 
@@ -31,6 +31,11 @@ def _get(d: Mapping[str, Any] | None, *keys: str) -> Any:
             return None
         d = d.get(k)
     return d
+
+
+def _count(d: Mapping[str, Any], key: str, word: str) -> str:
+    v = d.get(key)
+    return plural(v, word) if isinstance(v, int) else f"{MISSING} {word}s"
 
 
 def _truth_table(report: Mapping[str, Any]) -> list[str]:
@@ -92,8 +97,8 @@ def _smoother_lines(report: Mapping[str, Any]) -> list[str]:
     if sm:
         huber = sm.get("huber_k")
         lines.append(
-            f"  {sm.get('keyframes')} keyframes, {sm.get('landmarks')} landmarks, {sm.get('factors')} factors, "
-            f"{sm.get('iterations')} iterations; robust loss: {'Huber k = ' + num(huber, trim=True) if huber else 'none'}"
+            f"  {_count(sm, 'keyframes', 'keyframe')}, {_count(sm, 'landmarks', 'landmark')}, "
+            f"{_count(sm, 'factors', 'factor')}, {_count(sm, 'iterations', 'iteration')}; robust loss: {'Huber k = ' + num(huber, trim=True) if huber else 'none'}"
         )
     return lines
 
