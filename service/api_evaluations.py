@@ -238,6 +238,8 @@ def evaluation_routes(auth: Any) -> APIRouter:
         if job.terminal:
             gone = services.runner.delete(job.id)
             if gone is None:
+                if services.store.get(job.id) is None:  # another DELETE removed it meanwhile
+                    raise HTTPException(404, f"evaluation {job.id} does not exist")
                 raise HTTPException(409, f"evaluation {job.id} changed while being deleted; retry")
             return evaluation_view(gone)
         after = services.runner.cancel(job.id) or job

@@ -206,7 +206,10 @@ class DashboardFeed:
                         r.truth_track.add(*truth.xy[st])
                     self._robots[rid] = r
         for rid, r in list(self._robots.items()):
-            self._sample_robot(rid, r, now)
+            try:
+                self._sample_robot(rid, r, now)
+            except Exception:  # noqa: BLE001 - one robot's failure never stops the others' frames
+                log.exception("dashboard: sampling robot %s failed", rid)
         with self._changed:
             self.tick += 1
             self._changed.notify_all()
