@@ -4,7 +4,8 @@ See :mod:`clients.experiments`. Writes ``runs.csv``, ``results.md``, ``summary.j
 ``meta.json`` and PNG plots into ``--out``; while running, each finished task is appended to
 ``runs.partial.jsonl`` there and flushed (removed once the outputs are written). Ctrl-C stops the
 sweep at once (the workers are terminated) with the finished tasks in that file, and ``--resume``
-runs only what is missing, ending with the rows of a sweep never stopped (wall times aside).
+runs only what is missing, ending with the rows of a sweep never stopped (wall times aside);
+docs/experiments.md.
 """
 
 from __future__ import annotations

@@ -22,7 +22,8 @@ One module per job: :mod:`.plan` (settings, experiments, tasks), :mod:`.tasks` (
 computes), :mod:`.backends` (where tasks run: this process or a process pool, behind one
 interface), :mod:`.runner` (a sweep through a backend), :mod:`.partial` (finished tasks on disk,
 for ``--resume``), :mod:`.stats` (pure statistics), :mod:`.progress`, :mod:`.provenance`,
-:mod:`.rows_io` (the CSV), :mod:`.report` (markdown and every output file), :mod:`.plots`.
+:mod:`.rows_io` (the CSV), :mod:`.report` (markdown and every output file), :mod:`.plots`
+(docs/experiments.md).
 The names below are loaded from their module on first use, so importing this package (or
 :mod:`.plan`, which the command's parser reads) imports neither numpy nor scipy.
 """

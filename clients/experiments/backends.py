@@ -4,7 +4,7 @@ A backend is anything with ``run(tasks) -> generator of (task, row)``: it yields
 soon as it is finished, in any order, pulls tasks from ``tasks`` only as it has room for them
 (bounded in flight, never all submitted up front), and when the caller stops iterating (a
 ``KeyboardInterrupt`` raised in the caller or inside ``run``, or the iterator closed) it stops at
-once, without waiting for the tasks in flight. docs/design.md, section "Experiments", lists them:
+once, without waiting for the tasks in flight (docs/experiments.md, "The backend interface"):
 
 - :class:`InProcessBackend`: one task after another in this process (``--jobs 1``, timing);
 - :class:`ProcessPoolBackend`: a pool of ``spawn`` worker processes (``concurrent.futures``).

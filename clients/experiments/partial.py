@@ -1,4 +1,5 @@
-"""``runs.partial.jsonl``: every finished task of a sweep, written at once, so a stopped sweep resumes.
+"""``runs.partial.jsonl``: every finished task of a sweep, written at once, so a stopped sweep resumes
+(docs/experiments.md, "runs.partial.jsonl").
 
 JSON lines: first ``{"kind": "plan", ...}`` (what determines the rows: :func:`plan.plan_of`, and the
 command), then one line per finished task, flushed as it finishes: ``{"kind": "reference",

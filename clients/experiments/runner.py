@@ -1,6 +1,6 @@
 """Run a sweep: its tasks through a backend, the finished ones reported at once, the rows joined.
 
-docs/design.md, section "Experiments". Rows pass through their JSON form (the form the partial-results
+docs/experiments.md. Rows pass through their JSON form (the form the partial-results
 file keeps), so a sweep resumed from that file ends with the same rows as one never stopped.
 """
 

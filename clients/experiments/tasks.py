@@ -1,6 +1,6 @@
 """What one task computes: a reference row (smoother, causal iSAM2) or one estimator's row.
 
-Runs inside a backend's worker (docs/design.md, "Experiments"); never raises for a failing
+Runs inside a backend's worker (docs/experiments.md); never raises for a failing
 estimator or solver: the row records the failure (``status = failed`` and its error).
 """
 
