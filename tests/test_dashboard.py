@@ -1,15 +1,17 @@
 """The live dashboard: its feed against a real session (RMSE, tracks, ellipses, deltas), the page and its
-assets with no external reference, and the page in a real headless Chromium against ``sofastslam serve
---demo``: the robot listed, the map updating, an upload through the form reaching ``succeeded`` with its
+assets with no external reference, the ``/v1/stream`` events of ``sofastslam serve --demo`` read with
+httpx, and the page in a real headless Chromium against the same service: the robot listed, the map updating, an upload through the form reaching ``succeeded`` with its
 plots shown. The browser test is skipped, with the reason, when no Chromium or Playwright is installed."""
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -143,6 +145,57 @@ def test_page_and_assets_are_served_from_the_package(tmp_path: Path) -> None:
         assert not re.search(r"https?://(?!www\.w3\.org/2000/svg)", text), f.name
 
 
+# ---------------------------------------------------------------------------------------------- live service
+@pytest.fixture(scope="module")
+def demo_service(tmp_path_factory: pytest.TempPathFactory):
+    """``sofastslam serve --demo`` (robot ``sim``, the paper's world with truth, 4 x real time)."""
+    tmp = tmp_path_factory.mktemp("dashboard")
+    with running_service(tmp, "--demo", "--demo-rate", "4") as (url, endpoint, log, proc):
+        yield url, log
+
+
+def _sse_events(url: str, n: int, kind: str = "robot") -> list[dict]:
+    """The first ``n`` events named ``kind`` of an SSE stream, decoded."""
+    out: list[dict] = []
+    event = None
+    with httpx.stream("GET", url, timeout=httpx.Timeout(COLD_START_S)) as r:
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            if line.startswith("event: "):
+                event = line[7:]
+            elif line.startswith("data: ") and event == kind:
+                out.append(json.loads(line[6:]))
+                if len(out) == n:
+                    return out
+    return out
+
+
+def test_stream_pushes_consistent_deltas(demo_service) -> None:
+    url, _log = demo_service
+    events = [e for e in _sse_events(url + "/v1/stream", 12) if e["id"] == "sim"]
+    assert len(events) >= 4
+    first = events[0]
+    assert first["track"]["reset"] is True  # a new client gets the whole track first
+    track = list(map(tuple, first["track"]["points"]))
+    for prev, e in zip(events, events[1:]):
+        assert e["version"] > prev["version"]
+        assert e["status"]["controls"] >= prev["status"]["controls"]
+        pts = list(map(tuple, e["track"]["points"]))
+        if e["track"]["reset"]:  # a new demo round, or the track was thinned: start again
+            track = pts
+        elif pts and track:  # appended points continue the track, min_step apart
+            assert math.dist(track[-1], pts[0]) >= 0.25 - 1e-3
+            track += pts
+        p = e["pose"]
+        assert p is not None and p["ellipse"]["a"] >= p["ellipse"]["b"] >= 0
+        for lm in e["landmarks"]:
+            assert lm["a"] >= lm["b"] >= 0
+    last = events[-1]
+    assert last["has_truth"] and last["true_landmarks"] and last["crosscheck"] is None
+    st = httpx.get(f"{url}/v1/robots/sim/status", timeout=30).json()
+    assert st["controls_processed"] >= last["status"]["controls"]
+
+
 # ---------------------------------------------------------------------------------------------- browser
 BROWSER = chromium_path()
 try:
@@ -154,10 +207,10 @@ except ImportError:
 
 @pytest.mark.skipif(BROWSER is None, reason="no Chromium installed (Debian: apt-get install -y chromium)")
 @pytest.mark.skipif(not PLAYWRIGHT, reason="Playwright for Python is not installed (pip install playwright)")
-def test_dashboard_in_chromium(tmp_path: Path) -> None:
+def test_dashboard_in_chromium(demo_service, tmp_path: Path) -> None:
+    url, serve_log = demo_service
     log = write_small_log(tmp_path / "upload.mcap", controls=200)
-    with running_service(tmp_path, "--demo", "--demo-rate", "4") as (url, _endpoint, serve_log, _proc), \
-            chromium_page(BROWSER) as page:
+    with chromium_page(BROWSER) as page:
         try:
             page.goto(url + "/")
             # the demo robot is listed with its counters, and drawn
