@@ -144,7 +144,12 @@ def test_after_the_fuzzing_the_service_answers(api_schema: schemathesis.BaseSche
     st = client.get(f"/v1/robots/{ROBOT}/status")
     assert st.status_code == 200 and st.json()["closed"] is False, st.text
     assert st.json()["diverged"] == 0 and st.json()["received"] == 45, st.text
-    assert client.get(f"/v1/evaluations/{_known['job_id']}").status_code == 200
+    job = client.get(f"/v1/evaluations/{_known['job_id']}")
+    # a fuzzed DELETE cancels the running job and a later one deletes it with its files (a finished job)
+    if job.status_code == 404:
+        assert not client.app.state.services.runner.job_dir(_known["job_id"]).exists()
+    else:
+        assert job.status_code == 200, job.text
 
 
 def test_every_route_documents_its_error_answers(tmp_path: Path) -> None:
