@@ -11,13 +11,17 @@ docs/experiments.md.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import shlex
+import signal
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -134,6 +138,24 @@ def _from_csv(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt(got: list[int]) -> Iterator[None]:
+    """SIGTERM stops the sweep as Ctrl-C does (finished tasks kept, workers ended); appends it to ``got``."""
+
+    def handler(signum: int, frame: object) -> None:
+        got.append(signum)
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
+
+
 def _open_partial(path: Path, exp: ex.Experiment, command: str, resume: bool) -> PartialResults:
     from clients.experiments.partial import PartialResults
 
@@ -178,14 +200,16 @@ def run(args: argparse.Namespace) -> int:
         meta["resumed"] = {"tasks_finished_before": len(partial.done), "first_started": partial.header.get("started")}
         print(f"{exp.name}: resuming: {len(partial.done)} of {n_tasks} tasks finished before", file=sys.stderr)
     t0 = time.perf_counter()
+    got: list[int] = []  # the signal that stopped the sweep, if SIGTERM
     try:
-        rows = run_experiment(exp, jobs=jobs, on_result=partial.record, done=partial.done)
+        with _sigterm_as_interrupt(got):
+            rows = run_experiment(exp, jobs=jobs, on_result=partial.record, done=partial.done)
     except KeyboardInterrupt:
         partial.close()
         have = len(partial.done) + partial.written
         print(f"\n{exp.name}: stopped after {time.perf_counter() - t0:.1f} s; {have} of {n_tasks} tasks finished, "
               f"kept in {partial.path}; continue with:\n  {command} --resume", file=sys.stderr)  # fmt: skip
-        return 130
+        return 128 + (got[0] if got else signal.SIGINT)
     meta["wall_time_s"] = time.perf_counter() - t0
     meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     paths = report.write_outputs(out, rows, meta)

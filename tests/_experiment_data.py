@@ -17,3 +17,44 @@ def write_short_map(directory: Path) -> str:
     p = Path(directory) / "short_map.json"
     p.write_text(json.dumps(SHORT_MAP))
     return str(p)
+
+
+def stop_sweep(argv: list[str], partial: Path, sig: int, err_path: Path, timeout_s: float = 300.0) -> tuple[int, float, str, list[int]]:
+    """Run ``sofastslam ARGV`` in a subprocess, send ``sig`` once ``partial`` holds a finished task.
+
+    Returns the exit status, the seconds from the signal to the exit, the stderr text and the pids of
+    the command's children (its workers) just before the signal. ``timeout_s`` allows spawned workers
+    and a cold numba compile on a busy machine.
+    """
+    import subprocess
+    import sys
+    import time
+
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv], stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and proc.poll() is None:
+                if partial.exists() and len(partial.read_text().splitlines()) >= 2:  # the plan + a finished task
+                    break
+                time.sleep(0.02)
+            assert proc.poll() is None, "the sweep ended before it could be stopped: " + err_path.read_text()[-2000:]
+            children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+            t0 = time.monotonic()
+            proc.send_signal(sig)
+            rc = proc.wait(timeout=60)
+            stopped_s = time.monotonic() - t0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return rc, stopped_s, err_path.read_text(), [int(c) for c in children]
+
+
+def alive(pid: int) -> bool:
+    """``pid`` runs (exists and is not a zombie)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

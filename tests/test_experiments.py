@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import io
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from _experiment_data import write_short_map
+from _experiment_data import alive, stop_sweep, write_short_map
 from clients import experiments as ex
 
 # ---------------------------------------------------------------------------------------------
@@ -321,40 +320,18 @@ def _csv_rows(path):
 def test_ctrl_c_stops_the_sweep_keeping_finished_runs_and_resume_gives_the_same_rows(tmp_path, short_map, noise_out):
     import json
     import signal
-    import subprocess
-    import sys
-    import time
 
     from clients.cli import main
 
     out = tmp_path / "stopped"
     argv = ["experiment", "noise", *SWEEP_ARGS, "--map", short_map, "--out", str(out)]
-    err_path = tmp_path / "stderr.txt"
     partial = out / "runs.partial.jsonl"
-    with open(err_path, "w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv], stdout=subprocess.DEVNULL, stderr=err)
-        try:
-            deadline = time.monotonic() + 300.0  # spawned workers and a cold numba compile on a busy machine
-            while time.monotonic() < deadline and proc.poll() is None:
-                if partial.exists() and len(partial.read_text().splitlines()) >= 2:  # the plan + a finished task
-                    break
-                time.sleep(0.02)
-            assert proc.poll() is None, "the sweep ended before it could be interrupted"
-            workers = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
-            t0 = time.monotonic()
-            proc.send_signal(signal.SIGINT)
-            rc = proc.wait(timeout=60)
-            stopped_s = time.monotonic() - t0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-    text = err_path.read_text()
+    rc, stopped_s, text, workers = stop_sweep(argv, partial, signal.SIGINT, tmp_path / "stderr.txt")
     assert stopped_s < 2.0, (stopped_s, text)
     assert rc == 130 and "Traceback" not in text and "KeyboardInterrupt" not in text, text
     assert "--resume" in text
-    assert workers and not any(_alive(int(w)) for w in workers)  # no worker left running
-    lines = partial.read_text().splitlines()
-    finished = [json.loads(x) for x in lines[1:]]
+    assert workers and not any(alive(w) for w in workers)  # no worker left running
+    finished = [json.loads(x) for x in partial.read_text().splitlines()[1:]]
     assert 1 <= len(finished) < 20 and all(r["kind"] in ("reference", "run") for r in finished)
     assert not (out / "runs.csv").exists()
     assert main([*argv, "--resume"]) == 0
@@ -362,11 +339,3 @@ def test_ctrl_c_stops_the_sweep_keeping_finished_runs_and_resume_gives_the_same_
     assert len(_csv_rows(out / "runs.csv")) == 16 and not partial.exists()
     meta = json.loads((out / "meta.json").read_text())
     assert meta["resumed"]["tasks_finished_before"] >= len([r for r in finished if not r.get("lost")])
-
-
-def _alive(pid):
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from _experiment_data import write_short_map
+from _experiment_data import alive, stop_sweep, write_short_map
 from clients import experiments as ex
 
 
@@ -125,3 +125,15 @@ def test_experiment_command_is_light_and_its_help_reads_well():
     help_text = subprocess.run([sys.executable, "-m", "clients.cli", "experiment", "--help"], capture_output=True,
                                text=True, timeout=120, check=True).stdout  # fmt: skip
     assert "95 % confidence" in " ".join(help_text.split()) and "%%" not in help_text and "--resume" in help_text
+
+
+def test_sigterm_stops_the_sweep_like_ctrl_c(tmp_path, short_map):
+    import signal
+
+    out = tmp_path / "out"
+    argv = ["experiment", "particles", "--runs", "2", "--loops", "1", "--jobs", "2", "--particles", "5", "20",
+            "--map", short_map, "--out", str(out)]  # fmt: skip
+    rc, _, text, workers = stop_sweep(argv, out / "runs.partial.jsonl", signal.SIGTERM, tmp_path / "stderr.txt")
+    assert rc == 128 + signal.SIGTERM and "Traceback" not in text and "--resume" in text, text
+    assert workers and not any(alive(w) for w in workers)
+    assert len((out / "runs.partial.jsonl").read_text().splitlines()) >= 2

@@ -57,9 +57,10 @@ def _ignore_sigint() -> None:
 
 
 @contextlib.contextmanager
-def _children_ignore_sigint() -> Iterator[None]:
-    """Start worker processes with SIGINT ignored from birth (a disposition of SIG_IGN survives exec, and
-    Python keeps it), so a terminal's Ctrl-C cannot hit a worker that is still importing."""
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored here for a moment (main thread only): workers started now inherit SIG_IGN from birth
+    (the disposition survives exec, and Python keeps it), so a terminal's Ctrl-C cannot hit one that is
+    still importing; and a second Ctrl-C cannot cut the stopping of the workers short."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -104,7 +105,7 @@ class ProcessPoolBackend:
                     t = next(it, None)
                     if t is None:
                         break
-                    with _children_ignore_sigint():
+                    with _sigint_ignored():
                         try:
                             pending[pool.submit(execute, t)] = t
                         except BrokenProcessPool:
@@ -141,6 +142,11 @@ class ProcessPoolBackend:
 
 def _stop_now(pool: ProcessPoolExecutor, join_s: float = 1.0) -> None:
     """Cancel what is queued and end the workers now (SIGTERM, then SIGKILL for one that lingers)."""
+    with _sigint_ignored():
+        _terminate(pool, join_s)
+
+
+def _terminate(pool: ProcessPoolExecutor, join_s: float) -> None:
     procs = list((getattr(pool, "_processes", None) or {}).values())
     terminate = getattr(pool, "terminate_workers", None)
     if terminate is not None:  # Python >= 3.14: cancels, shuts down and terminates
