@@ -8,40 +8,29 @@ recording's channels (docs/recording.md) with the robot id in front: ``/<robot>/
 ``/<robot>/truth``, ``/<robot>/truth/map``; same schemas (name and bytes), same ``json``
 payloads, ``log_time`` = the stamp. docs/foxglove-live.md has the details.
 
-A session feeds it through a :class:`RobotSink`, which has the producer calls of
-:class:`service.recorder.Recorder` (``write_input``, ``write_update``, ``write_estimate``,
-``write_map``, ``closed``, ``close``). A sink is cheap when nobody is subscribed: every call
-returns after one attribute test (plus keeping a reference to the newest estimate and map), and
-nothing is encoded. Subscriptions are counted from the server's own callbacks
-(``ServerListener.on_subscribe`` / ``on_unsubscribe``). A client that subscribes to a topic that
-holds state (config, true map, estimate, pose, map, path, landmarks) gets its newest message at
-once, sent by a helper thread, so Foxglove draws an idle robot too.
+A session feeds it through a :class:`~service.foxglove_live_sink.RobotSink` (from
+:meth:`FoxgloveLive.robot`, or :func:`robot_sink` for the process's installed server), which has
+the producer calls of :class:`service.recorder.Recorder`. Subscriptions are counted from the
+server's own callbacks (``ServerListener.on_subscribe`` / ``on_unsubscribe``), so a sink encodes
+nothing while nobody is subscribed. A client that subscribes to a channel holding state (config,
+true map, estimate, pose, map, path, landmarks) gets its newest message at once, sent by a helper
+thread (never from the SDK's callback), so Foxglove draws an idle robot too.
 
 Security: the SDK's WebSocket server (0.30) authenticates no client, so :class:`FoxgloveLive`
 listens on loopback only (``127.0.0.0/8``, ``::1``, ``localhost``) and refuses any other host,
 whether or not the service has a token (docs/foxglove-live.md: reach it over an SSH tunnel).
-The server advertises no capability: clients cannot publish, call services or set parameters.
+It advertises no capability: clients cannot publish, call services or set parameters.
 """
 
 from __future__ import annotations
 
 import ipaddress
-import json
 import logging
-import math
 import queue
 import threading
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-import numpy as np
-
-from . import foxglove as fx
-from .mcaplog import TOPICS
-from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, schema_bytes
-from .recorder_writer import OUTPUT_TOPICS
-
-if TYPE_CHECKING:
-    from .messages import Control, GroundTruth, Observations, RunConfig, TrueMap
+from .foxglove_live_sink import CHANNEL_SUFFIXES, LATCHED, LiveTopic, RobotFeed, RobotSink, robot_topic
 
 __all__ = [
     "FoxgloveLive",
@@ -59,31 +48,12 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: per-robot channel suffix -> (schema name, schema bytes): the recording's channels, in its order
-CHANNEL_SUFFIXES: dict[str, tuple[str, bytes]] = {
-    **{t: (SCHEMA_NAMES[m], schema_bytes(m)) for t, m in TOPICS.items()},
-    **{
-        t: (name, fx.schema_bytes(name) if name.startswith("foxglove.")
-            else schema_bytes(PoseEstimate if t == "/slam/estimate" else MapEstimate))
-        for t, name in OUTPUT_TOPICS.items()
-    },
-}
-#: suffixes whose newest message a new subscriber gets at once
-LATCHED = frozenset({"/config", "/truth/map", "/slam/estimate", "/slam/pose", "/slam/map", "/slam/path",
-                     "/slam/landmarks"})
-_INPUT_SUFFIX: dict[type, str] = {m: t for t, m in TOPICS.items()}
-
 _ACTIVE: "FoxgloveLive | None" = None
 _ACTIVE_LOCK = threading.Lock()
 
 
 class FoxgloveExposureError(ValueError):
     """``--foxglove`` names a host beyond loopback (nothing would authenticate its clients)."""
-
-
-def robot_topic(robot_id: str, suffix: str) -> str:
-    """The live topic of a robot's channel: ``robot_topic("r1", "/slam/pose") == "/r1/slam/pose"``."""
-    return f"/{robot_id}{suffix}"
 
 
 def is_loopback_host(host: str) -> bool:
@@ -133,196 +103,6 @@ def robot_sink(robot_id: str) -> "RobotSink | None":
         return None
 
 
-def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()  # as the recorder's writer
-
-
-class _Topic:
-    __slots__ = ("suffix", "channel", "subs", "sent")
-
-    def __init__(self, suffix: str, channel: Any) -> None:
-        self.suffix, self.channel, self.subs, self.sent = suffix, channel, 0, 0
-
-    def log(self, data: bytes, stamp: int) -> None:
-        self.channel.log(data, log_time=stamp)
-        self.sent += 1
-
-
-class _Feed:
-    """One robot's channels and newest state; shared by the sinks of its sessions (counted in ``refs``)."""
-
-    def __init__(self, live: "FoxgloveLive", robot_id: str, topics: dict[str, _Topic]) -> None:
-        self.live, self.robot_id, self.t = live, robot_id, topics
-        self.refs = 0
-        self.active = 0  # subscriptions over all of this robot's channels (0: every write returns at once)
-        self.lock = threading.Lock()  # orders a latched resend with the worker's sends
-        self.closed = False
-        self.last: dict[str, Any] = {}  # suffix -> newest /config, /truth/map payload
-        self.last_est: tuple[int, bytes, float, float, float] | None = None
-        self.last_map: tuple[MapEstimate, np.ndarray | None] | None = None
-        self.errors = 0
-
-    # -------------------------------------------------------------- sends (caller checked self.active)
-    def send_est(self, stamp: int, data: bytes, x: float, y: float, th: float, pose: bool) -> None:
-        t = self.t["/slam/estimate"]
-        if t.subs:
-            t.log(data, stamp)
-        p = self.t["/slam/pose"]
-        if pose and p.subs and math.isfinite(x) and math.isfinite(y) and math.isfinite(th):
-            p.log(fx.pose_in_frame_json(stamp, x, y, th), stamp)
-
-    def send_map(self, m: MapEstimate, path: np.ndarray | None) -> None:
-        stamp = int(m.stamp_ns)
-        t = self.t["/slam/map"]
-        if t.subs:
-            t.log(m.to_json(), stamp)
-        t = self.t["/slam/landmarks"]
-        if t.subs:
-            lms = m.landmarks
-            ids = np.asarray([lm.id for lm in lms], dtype=np.int64)
-            means = np.asarray([(lm.x, lm.y) for lm in lms], dtype=np.float64).reshape(-1, 2)
-            covs = np.asarray([lm.covariance for lm in lms], dtype=np.float64).reshape(-1, 2, 2)
-            t.log(_dumps(fx.scene_update(stamp, ids, means, covs)), stamp)
-        t = self.t["/slam/path"]
-        if path is not None and t.subs:
-            t.log(_dumps(fx.poses_in_frame(stamp, path)), stamp)
-
-    def resend(self, suffix: str) -> None:
-        """Send the newest message of ``suffix`` again (a client just subscribed to it)."""
-        with self.lock:
-            if self.closed:
-                return
-            t = self.t[suffix]
-            if suffix in ("/config", "/truth/map"):
-                item = self.last.get(suffix)
-                if item is not None:
-                    t.log(item[1], item[0])
-            elif suffix in ("/slam/estimate", "/slam/pose"):
-                e = self.last_est
-                if e is not None:
-                    stamp, data, x, y, th = e
-                    if suffix == "/slam/estimate":
-                        t.log(data, stamp)
-                    elif math.isfinite(x) and math.isfinite(y) and math.isfinite(th):
-                        t.log(fx.pose_in_frame_json(stamp, x, y, th), stamp)
-            elif self.last_map is not None:
-                m, path = self.last_map
-                stamp = int(m.stamp_ns)
-                if suffix == "/slam/map":
-                    t.log(m.to_json(), stamp)
-                elif suffix == "/slam/landmarks":
-                    lms = m.landmarks
-                    t.log(_dumps(fx.scene_update(
-                        stamp, np.asarray([lm.id for lm in lms], dtype=np.int64),
-                        np.asarray([(lm.x, lm.y) for lm in lms], dtype=np.float64).reshape(-1, 2),
-                        np.asarray([lm.covariance for lm in lms], dtype=np.float64).reshape(-1, 2, 2))), stamp)
-                elif path is not None:
-                    t.log(_dumps(fx.poses_in_frame(stamp, path)), stamp)
-
-    def failed(self, what: str) -> None:
-        self.errors += 1
-        if self.errors == 1:
-            log.warning("foxglove live: robot %s: %s failed (later failures counted only)", self.robot_id, what,
-                        exc_info=True)
-
-
-class RobotSink:
-    """One session's handle on a robot's live channels, with :class:`~service.recorder.Recorder`'s
-    producer calls. Never raises into the session: a failure is counted (``FoxgloveLive.stats``) and
-    logged once; writes after :meth:`close` are ignored."""
-
-    __slots__ = ("_f", "_closed")
-
-    def __init__(self, feed: _Feed) -> None:
-        self._f = feed
-        self._closed = False
-
-    @property
-    def robot_id(self) -> str:
-        return self._f.robot_id
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    @property
-    def subscribed(self) -> bool:
-        """True while some client is subscribed to one of this robot's channels."""
-        return self._f.active > 0 and not self._closed
-
-    def write_input(self, msg: "RunConfig | Control | Observations | GroundTruth | TrueMap",
-                    raw: bytes | None = None) -> None:
-        """An accepted input on its channel (``raw``: its JSON as received; else ``msg.to_json()``)."""
-        f = self._f
-        if self._closed:
-            return
-        try:
-            suffix = _INPUT_SUFFIX[type(msg)]
-            t = f.t[suffix]
-            if suffix == "/config":
-                item = (int(msg.start_stamp_ns), msg.to_json())  # type: ignore[union-attr]
-            elif suffix == "/truth/map" or (f.active and t.subs):
-                item = (int(msg.stamp_ns), msg.to_json() if raw is None else raw)  # type: ignore[union-attr]
-            else:
-                return
-            if suffix in LATCHED:
-                f.last[suffix] = item
-            if f.active and t.subs:
-                with f.lock:
-                    t.log(item[1], item[0])
-        except Exception:  # noqa: BLE001 - the live view never breaks a session
-            f.failed("an input")
-
-    def write_estimate(self, stamp_ns: int, data: bytes, x: float, y: float, theta: float, *,
-                       foxglove_pose: bool = True) -> None:
-        """``/slam/estimate`` (``data``: a PoseEstimate's JSON) and, with ``foxglove_pose``, ``/slam/pose``."""
-        f = self._f
-        f.last_est = (stamp_ns, data, x, y, theta)
-        if not f.active or self._closed:
-            return
-        try:
-            with f.lock:
-                f.send_est(stamp_ns, data, x, y, theta, foxglove_pose)
-        except Exception:  # noqa: BLE001
-            f.failed("an estimate")
-
-    def write_update(self, topic: str, stamp_ns: int, raw: bytes, data: bytes, x: float, y: float, theta: float,
-                     foxglove_pose: bool) -> None:
-        """One processed input (``raw`` on its log ``topic``, e.g. ``/control``) and the estimate after it."""
-        f = self._f
-        f.last_est = (stamp_ns, data, x, y, theta)
-        if not f.active or self._closed:
-            return
-        try:
-            with f.lock:
-                t = f.t[topic]
-                if t.subs:
-                    t.log(raw, stamp_ns)
-                f.send_est(stamp_ns, data, x, y, theta, foxglove_pose)
-        except Exception:  # noqa: BLE001
-            f.failed("an update")
-
-    def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
-        """``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``."""
-        f = self._f
-        if self._closed:
-            return
-        try:
-            path = None if path_poses is None else np.asarray(path_poses, dtype=np.float64).reshape(-1, 3)
-            f.last_map = (m, path)
-            if f.active:
-                with f.lock:
-                    f.send_map(m, path)
-        except Exception:  # noqa: BLE001
-            f.failed("a map")
-
-    def close(self) -> None:
-        """Idempotent; the robot's channels are unadvertised once its last sink closes."""
-        if not self._closed:
-            self._closed = True
-            self._f.live._release(self._f)
-
-
 class FoxgloveLive:
     """A Foxglove WebSocket server (foxglove-sdk, own ``Context``) for every robot of the service.
 
@@ -345,10 +125,10 @@ class FoxgloveLive:
             ) from exc
         self._foxglove = foxglove
         self._lock = threading.Lock()  # robots, refs, channel ids, subscription counts
-        self._robots: dict[str, _Feed] = {}
-        self._by_channel: dict[int, tuple[_Feed, _Topic]] = {}
+        self._robots: dict[str, RobotFeed] = {}
+        self._by_channel: dict[int, tuple[RobotFeed, LiveTopic]] = {}
         self._closed = False
-        self._latch_q: queue.SimpleQueue[tuple[_Feed, str] | None] = queue.SimpleQueue()
+        self._latch_q: queue.SimpleQueue[tuple[RobotFeed, str, int] | None] = queue.SimpleQueue()
         self._ctx = foxglove.Context()
         owner = self
 
@@ -404,21 +184,21 @@ class FoxgloveLive:
                         schema=self._foxglove.Schema(name=sname, encoding="jsonschema", data=sdata),
                         metadata={"robot": robot_id},
                     )
-                    topics[suffix] = t = _Topic(suffix, ch)
-                f = self._robots[robot_id] = _Feed(self, robot_id, topics)
+                    topics[suffix] = t = LiveTopic(suffix, ch)
+                f = self._robots[robot_id] = RobotFeed(robot_id, topics, self._release)
                 for t in topics.values():
                     self._by_channel[t.channel.id()] = (f, t)
             f.refs += 1
             return RobotSink(f)
 
-    def _release(self, f: _Feed) -> None:
+    def _release(self, f: RobotFeed) -> None:
         with self._lock:
             f.refs -= 1
             if f.refs > 0 or f.closed:
                 return
             self._drop(f)
 
-    def _drop(self, f: _Feed) -> None:  # under self._lock
+    def _drop(self, f: RobotFeed) -> None:  # under self._lock
         with f.lock:
             f.closed, f.active = True, 0
         if self._robots.get(f.robot_id) is f:
@@ -440,8 +220,9 @@ class FoxgloveLive:
             f, t = hit
             t.subs += 1
             f.active += 1
+            seen = t.sent
         if t.suffix in LATCHED:
-            self._latch_q.put((f, t.suffix))
+            self._latch_q.put((f, t.suffix, seen))
 
     def _on_unsubscribe(self, channel_id: int) -> None:
         with self._lock:
@@ -456,9 +237,9 @@ class FoxgloveLive:
             job = self._latch_q.get()
             if job is None:
                 return
-            f, suffix = job
+            f, suffix, seen = job
             try:
-                f.resend(suffix)
+                f.resend(suffix, seen)
             except Exception:  # noqa: BLE001
                 f.failed(f"the latched {suffix}")
 

@@ -212,7 +212,8 @@ def test_pose_subscription_decodes_valid_pose_in_frame(live: FoxgloveLive) -> No
     c = asyncio.run(run())
     got = c.of(topic)
     want = [f for f in fed if f[4]]
-    assert len(got) == len(want) and {m[0] for m in c.messages} == {topic}
+    assert len(got) == len(want), (len(got), len(want), got[:2])
+    assert {m[0] for m in c.messages} == {topic}
     for (log_time, payload), (stamp, x, y, th, _fox) in zip(got, want):
         msg = json.loads(payload)
         validator.validate(msg)
@@ -355,16 +356,18 @@ def test_failures_are_counted_never_raised(live: FoxgloveLive) -> None:
     async def run() -> FoxgloveClient:
         async with connect(live) as ws:
             c = FoxgloveClient(ws)
+            sink.write_estimate(1, b"{}", 0.0, 0.0, 0.0)
             await c.subscribe(pose)
-            await wait_subscribers(live, pose, 1)
+            await c.until(lambda: len(c.of(pose)) == 1, "the latched pose")
             sink.write_update("/nope", 1, b"{}", b"{}", 0.0, 0.0, 0.0, True)
             sink.write_estimate(2, b"{}", float("nan"), 0.0, 0.0)
             sink.write_estimate(3, b"{}", 1.0, 0.0, 0.0)
-            await c.until(lambda: len(c.of(pose)) == 1, "the finite pose")
+            await c.until(lambda: len(c.of(pose)) == 2, "the finite pose")
+            await c.drain(0.3)
             return c
 
     c = asyncio.run(run())
-    assert [t for t, _p in c.of(pose)] == [3]
+    assert [t for t, _p in c.of(pose)] == [1, 3]
     assert live.stats()["r1"]["errors"] == 1
 
 
