@@ -270,7 +270,11 @@ def _evaluation_routes(report: bytes) -> Callable[[httpx.Request], httpx.Respons
         if req.method == "POST" and p == "/v1/evaluations":
             return httpx.Response(202, content=events[0].model_dump_json())
         if p == "/v1/evaluations/j1/events":
-            body = "".join(f"event: progress\ndata: {e.model_dump_json()}\n\n" for e in events)
+            # as service.api_evaluations sends them: "progress" per change, the last named after the final status
+            body = "".join(
+                f"event: {'progress' if e is not final else e.status}\nid: {n}\ndata: {e.model_dump_json()}\n\n"
+                for n, e in enumerate(events)
+            )
             return httpx.Response(200, content=body.encode(), headers={"content-type": "text/event-stream"})
         if p == "/v1/evaluations/j1":
             return httpx.Response(200, content=final.model_dump_json())
@@ -353,3 +357,21 @@ def test_score_summary_units(scored) -> None:
     assert filter_row.split()[2] == fmt.degrees(head)  # degrees, as in run, status and pose
     assert "heading RMSE [deg]" in text and " d " not in text and not LONG_FLOAT.search(text)
     assert "kept the one with the lowest final graph error" in text
+
+
+def test_evaluate_ctrl_c_cancels_the_job(monkeypatch, capsys, scored) -> None:
+    log, report = scored
+    routes = _evaluation_routes(report)
+
+    def handler(req: httpx.Request) -> httpx.Response:
+        if req.url.path.endswith("/events"):
+            raise KeyboardInterrupt  # Ctrl-C while following
+        if req.method == "DELETE" and req.url.path == "/v1/evaluations/j1":
+            return httpx.Response(200, content=_job("cancelled", 0.1, "cancelled").model_dump_json())
+        return routes(req)
+
+    seen = _serve(monkeypatch, handler)
+    assert main(["evaluate", str(log), "--url", URL]) == 130
+    assert [(r.method, r.url.path) for r in seen][-1] == ("DELETE", "/v1/evaluations/j1")
+    cap = capsys.readouterr()
+    assert "evaluation j1: cancelled" in cap.err and cap.out == ""
