@@ -8,12 +8,16 @@ its own stalls):
 1. **one robot as fast as possible**: the simulated scenario published with ``--rate 0``;
    messages/s ingested, wall time until the last message is processed, and the ratio to the
    offline run of the same sequence (``estimators.runner.run_sequence``, compile excluded);
-2. **N robots at real time** (``--robots 1,10``: 1, then 10 at once): each streams its own seeded scenario for
-   ``--duration`` seconds at 1x; latency from each observation's ``put`` to the arrival of the
-   ``sofastslam/slam/<id>/pose`` message of that observation epoch (median, p99, max).
+   The CPU of the service's processes (service and MCAP writer) over the offline run's CPU is
+   printed as a ratio (target, issue 17: <= 1.5x);
+2. **N robots at real time** (``--robots 1,10``: 1, then 10 at once): ``--duration`` seconds of
+   seeded scenarios at ``--rate``, published by one thread of this process with pre-encoded
+   payloads (``clients/bench_fleet.py``); drops, latency from each observation's ``put`` to the
+   arrival of the ``sofastslam/slam/<id>/pose`` message of that epoch (p50, p99, max), the
+   publisher's own lateness, the service's CPU, and the largest N that held (0 drops, p99 < 50 ms).
 
-Targets (issue 5): 10 robots at real time with p99 < 50 ms; one robot as fast as possible at
->= 80 % of the offline speed.
+Targets (issue 17): 100 robots at real time with p99 < 50 ms; the service's processes at most
+1.5x the offline run's CPU. Figures and how to read them: docs/live-performance.md.
 """
 
 from __future__ import annotations
@@ -33,6 +37,10 @@ from typing import Any
 
 import numpy as np
 
+from clients.bench_procs import child_pids as _child_pids
+from clients.bench_procs import cores as _cores
+from clients.bench_procs import proc_cpu_s as _proc_cpu_s
+
 log = logging.getLogger(__name__)
 
 
@@ -40,6 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-service", help="benchmark the live service over Zenoh (throughput, latency)")
     p.add_argument("--robots", type=_counts, default=[1, 10],
                    help="comma-separated numbers of robots streaming at once at real time (default 1,10)")
+    p.add_argument("--rate", type=float, default=1.0, help="real-time test speed, x real time (default %(default)s)")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of data per robot in the real-time test (default %(default)s)")
     p.add_argument("--particles", type=int, default=100, help="particles (default %(default)s)")
     p.add_argument("--estimator", default="sofastslam", help="estimator (default %(default)s)")
@@ -53,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="benchmark a running service at ENDPOINT instead of starting one")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
+
+
+_SCENARIOS = 10  # distinct simulated worlds in the real-time test (robot i streams world i mod 10)
 
 
 def _counts(text: str) -> list[int]:
@@ -180,11 +192,14 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                                                       make_estimator, run_sequence, filter_config_for,
                                                       None if proc is None else proc.pid)
                     if not args.skip_realtime:
-                        results["realtime"] = [
-                            _bench_realtime(endpoint, probe, args, n, simulate, SimConfig, publish_messages,
-                                            open_client_session)
-                            for n in args.robots
-                        ]
+                        results["realtime"] = []
+                        for n in args.robots:
+                            r = _bench_realtime(endpoint, probe, args, n, simulate, SimConfig, zs,
+                                                None if proc is None else proc.pid)
+                            results["realtime"].append(r)
+                            log.info("real time, %d robots: %s", n, r)
+                        held_n = [r["robots"] for r in results["realtime"] if r["held"]]
+                        results["largest_held"] = max(held_n) if held_n else 0
                 finally:
                     sub.undeclare()
         finally:
@@ -192,42 +207,6 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                 _stop_service(proc)
                 results["service_exit_code"] = proc.returncode
     return results
-
-
-def _stat_fields(pid: int | str) -> list[str] | None:
-    """The fields of ``/proc/<pid>/stat`` after the command name (state first), None when unavailable."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-
-
-def _proc_cpu_s(pid: int | None) -> float | None:
-    """User + system CPU seconds of process ``pid`` (Linux /proc), None when unavailable."""
-    fields = None if pid is None else _stat_fields(pid)
-    try:
-        return None if fields is None else (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (IndexError, ValueError):
-        return None
-
-
-def _child_pids(pid: int | None) -> list[int]:
-    """Direct children of ``pid`` (Linux /proc; empty when unavailable): the service's MCAP writer."""
-    if pid is None:
-        return []
-    out = []
-    for p in Path("/proc").iterdir():
-        fields = _stat_fields(p.name) if p.name.isdigit() else None
-        if fields is not None and len(fields) > 1 and fields[1] == str(pid):
-            out.append(int(p.name))
-    return out
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
 
 
 def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argparse.Namespace,
@@ -314,48 +293,64 @@ def _summary(lat: list[float]) -> dict[str, float]:
 
 
 def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespace, n: int, simulate: Any,
-                    SimConfig: Any, publish_messages: Any, open_client_session: Any) -> dict[str, Any]:
-    streams = []
+                    SimConfig: Any, zs: Any, service_pid: int | None) -> dict[str, Any]:
+    """``n`` robots at ``--rate`` from this one process (clients/bench_fleet.py): drops, latency, service CPU."""
+    from clients.bench_fleet import held, run_fleet
+
     prefix = f"rt{n}x"
-    for i in range(n):
+    scen: list[Any] = []
+    for i in range(min(n, _SCENARIOS)):  # a few distinct worlds; every robot has its own filter seed
         cfg, seq = simulate(SimConfig(seed=10 + i, loops=1))
+        scen.append((cfg, seq))
+    streams = []
+    for i in range(n):
+        cfg, seq = scen[i % len(scen)]
         cfg = cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 100 + i})
-        streams.append(_messages(cfg, seq, f"{prefix}{i:02d}", not args.no_truth, args.duration))
-    errors: list[BaseException] = []
-    sent = [0] * n
-    results: list[Any] = [None] * n
+        rid = f"{prefix}{i:03d}"
+        streams.append((rid, _messages(cfg, seq, rid, not args.no_truth, args.duration)))
+    period = float(np.median(np.diff(scen[0][1].control_stamps_ns[:100]))) * 1e-9
+    hooks = {rid: probe.hook(rid) for rid, _ in streams}
 
-    def go(i: int) -> None:
-        rid = f"{prefix}{i:02d}"
-        try:
-            with open_client_session([endpoint]) as zs:
-                r = publish_messages(zs, streams[i], rate=1.0, wait_timeout=120, on_put=probe.hook(rid))
-                sent[i] = r.sent_data
-                results[i] = r.status
-        except BaseException as exc:  # noqa: BLE001 - reported below
-            errors.append(exc)
+    def cpu() -> float | None:
+        if service_pid is None:
+            return None
+        vals = [_proc_cpu_s(p) for p in [service_pid, *_child_pids(service_pid)]]
+        return None if vals[0] is None else float(sum(v for v in vals if v is not None))
 
-    threads = [threading.Thread(target=go, args=(i,), name=f"bench-rt{i}") for i in range(n)]
-    t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(args.duration * 3 + 180)
-    wall = time.perf_counter() - t0
+    try:
+        fr = run_fleet(zs, streams, rate=args.rate, control_period_s=period,
+                       on_put=lambda rid, ch, msg, t: hooks[rid](ch, msg, t), cpu_of_service=cpu,
+                       wait_timeout=args.duration * 3 + 120)
+    except Exception as exc:  # noqa: BLE001 - reported as this N's error
+        return {"robots": n, "duration_s": args.duration, "messages": 0, "wall_s": 0.0, "messages_per_s": 0.0,
+                "errors": [repr(exc)], "latency_ms": {"n": 0}, "poses_missing": 0, "all_processed": False,
+                "dropped": {}, "rejected": {}, "put_lag_ms": {}, "service_cpu_s": None, "held": False}
     time.sleep(0.2)
     lat, missing = probe.latencies_ms(prefix)
-    return {
+    dropped: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    for st in fr.statuses:
+        for src, dst in ((getattr(st, "dropped", None) or {}, dropped), (getattr(st, "rejected", None) or {}, rejected)):
+            for k, v in src.items():
+                dst[k] = dst.get(k, 0) + int(v)
+    out = {
         "robots": n,
+        "rate": args.rate,
         "duration_s": args.duration,
-        "messages": sum(sent),
-        "wall_s": wall,
-        "messages_per_s": sum(sent) / wall,
-        "errors": [repr(e) for e in errors],
+        "messages": fr.messages,
+        "wall_s": fr.wall_s,
+        "messages_per_s": fr.messages / fr.wall_s if fr.wall_s > 0 else 0.0,
+        "errors": fr.errors,
         "latency_ms": _summary(lat),
         "poses_missing": missing,
-        "all_processed": all(st is not None and st.pending == 0 for st in results),
-        "dropped": [st.dropped for st in results if st is not None and st.dropped],
+        "all_processed": all(st is not None and st.pending == 0 for st in fr.statuses),
+        "dropped": dropped,
+        "rejected": rejected,
+        "put_lag_ms": fr.put_lag_ms,
+        "service_cpu_s": fr.service_cpu_s,
     }
+    out["held"] = held(out)
+    return out
 
 
 def _print(res: dict[str, Any]) -> None:
@@ -375,20 +370,33 @@ def _print(res: dict[str, Any]) -> None:
             print(f"    CPU of the live run: service {f['service_cpu_s']:.2f} s + MCAP writer {f['writer_cpu_s']:.2f} s + "
                   f"this client {f['client_cpu_s']:.2f} s = {f['total_cpu_s']:.2f} s on {f['cores']} cores: "
                   f"at best {100 * f['cpu_bound_speed_ratio']:.0f} % of offline speed on this machine with this work")
+        if f.get("service_cpu_s") and f.get("writer_cpu_s") is not None and f.get("offline_cpu_s"):
+            svc = f["service_cpu_s"] + f["writer_cpu_s"]
+            print(f"    service processes' CPU / offline CPU: ({f['service_cpu_s']:.2f} + {f['writer_cpu_s']:.2f}) s / "
+                  f"{f['offline_cpu_s']:.2f} s = {svc / f['offline_cpu_s']:.2f}x (target <= 1.5x)")
         if not f.get("lossless", True):
             print("    WARNING: some messages were dropped or rejected; the speed figures are not comparable")
         if lat.get("n"):
             print(f"    observation put -> pose (queueing under saturation): median {lat['median']:.1f} ms, "
                   f"p99 {lat['p99']:.1f} ms")
     for r in res.get("realtime") or []:
-        lat = r["latency_ms"]
-        print(f"  {r['robots']} robots at real time for {r['duration_s']:.0f} s: {r['messages']} messages, "
-              f"{r['messages_per_s']:.0f} msg/s ingested")
+        lat, lag = r["latency_ms"], r["put_lag_ms"]
+        print(f"  {r['robots']} robots at {r.get('rate', 1.0):g}x real time for {r['duration_s']:.0f} s: {r['messages']} messages, "
+              f"{r['messages_per_s']:.0f} msg/s from one publishing thread: {'HELD' if r['held'] else 'not held'}")
         if lat.get("n"):
-            print(f"    observation put -> pose on zenoh: median {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms, "
+            print(f"    observation put -> pose on zenoh: p50 {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms, "
                   f"max {lat['max']:.1f} ms over {lat['n']} epochs (target p99 < 50 ms); poses missing {r['poses_missing']}")
+        if lag:
+            print(f"    publisher lateness: p50 {lag['median']:.2f} ms, p99 {lag['p99']:.2f} ms, max {lag['max']:.1f} ms")
+        cpu = r.get("service_cpu_s")
+        print(f"    drops {sum(r['dropped'].values())} {r['dropped'] or ''}, rejects {sum(r['rejected'].values())}, "
+              f"all processed {r['all_processed']}; service CPU (with its writer) "
+              + ("n/a" if cpu is None else f"{cpu:.2f} s = {cpu / r['wall_s']:.2f} cores over {r['wall_s']:.1f} s"))
         if r["errors"]:
-            print(f"    errors: {r['errors']}")
+            print(f"    errors: {r['errors'][:5]}")
+    if "largest_held" in res:
+        print(f"  largest fleet that held at real time (0 drops, p99 < 50 ms): {res['largest_held']} robots "
+              f"of {[r['robots'] for r in res['realtime']]} tried")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -10,12 +10,14 @@ with N_eff below 10 % of the particles, or without input for ``stale_after_s``.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from functools import lru_cache
 from typing import Any, NamedTuple
 
 import numpy as np
+from scipy.special import chdtri  # imported with the module: a first epoch must not pay for the import
 
 from .options import SessionOptions
 
@@ -24,10 +26,10 @@ __all__ = ["TrackingMonitor", "NisSummary", "tracking_state", "chi2_mean_bound"]
 
 @lru_cache(maxsize=4096)
 def chi2_mean_bound(q: int, p: float) -> float:
-    """Bound on the mean of q independent chi2(2) values at probability p."""
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(p, 2 * q) / q)
+    """Bound on the mean of q independent chi2(2) values at probability p: the chi2(2q)
+    quantile over q (``scipy.special.chdtri(k, 1 - p)`` is ``scipy.stats.chi2.ppf(p, k)`` to
+    rounding, without importing ``scipy.stats``, which took ~0.6 s on the worker's first epoch)."""
+    return float(chdtri(2 * q, 1.0 - p) / q)
 
 
 class TrackingMonitor:
@@ -49,11 +51,11 @@ class TrackingMonitor:
         values = nis() if callable(nis) else (nis if nis is not None else getattr(est, "_last_nis", None))
         if values is None:
             return
-        v = np.asarray(values, dtype=np.float64).reshape(-1)
-        v = v[np.isfinite(v)]
-        if v.size:
-            self._nis_sum.append(float(v.sum()))
-            self._nis_n.append(int(v.size))
+        # a few values per epoch: Python floats are cheaper than numpy reductions here
+        vals = [v for v in np.asarray(values, dtype=np.float64).reshape(-1).tolist() if math.isfinite(v)]
+        if vals:
+            self._nis_sum.append(sum(vals))  # numpy sums fewer than 8 values in order too
+            self._nis_n.append(len(vals))
             self._epochs_unassociated = 0
         elif n_obs:
             self._epochs_unassociated += 1

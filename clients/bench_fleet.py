@@ -1,0 +1,128 @@
+"""The real-time fleet load of ``sofastslam bench-service --robots N`` (docs/live-performance.md).
+
+One process, one Zenoh session, one publishing thread: the N robots' streams are encoded before
+the clock starts and merged into one schedule by due time (robot ``i`` starts ``i / N`` of a
+control period after robot 0, so the fleet's messages are spread like independent robots').
+The thread sleeps until each message is due and puts it (``BLOCK`` congestion control, as
+robots publish). The generator's own lateness is measured too: a run where the generator fell
+behind its schedule did not test real time, and says so.
+
+A run *held* real time when every message was processed (none dropped or rejected, none
+pending after the stream), p99 of observation put -> pose arrival < ``p99_target_ms``, and the
+generator's p99 lateness < ``p99_target_ms``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FleetResult", "run_fleet", "held"]
+
+#: p99 latency (ms) below which a fleet counts as held at real time (issue 17)
+P99_TARGET_MS = 50.0
+
+
+@dataclass
+class FleetResult:
+    robots: int
+    duration_s: float
+    messages: int
+    wall_s: float
+    put_lag_ms: dict[str, float]  # the generator's lateness against its schedule
+    service_cpu_s: float | None  # service process and its children (the MCAP writer) over the stream
+    statuses: list[Any]  # SessionStatus per robot after the stream (None: no answer)
+    errors: list[str]
+
+
+def held(r: dict[str, Any], p99_target_ms: float = P99_TARGET_MS) -> bool:
+    """True when the fleet run ``r`` (:func:`summary` of a :class:`FleetResult`) held real time."""
+    lat = r["latency_ms"]
+    return (
+        not r["errors"] and r["all_processed"] and not r["dropped"] and not r["rejected"]
+        and r["poses_missing"] == 0 and lat.get("n", 0) > 0 and lat["p99"] < p99_target_ms
+        and r["put_lag_ms"].get("p99", float("inf")) < p99_target_ms
+    )
+
+
+def run_fleet(
+    zs: Any,
+    streams: list[tuple[str, list[Any]]],
+    *,
+    rate: float,
+    control_period_s: float,
+    on_put: Callable[[str, str, Any, float], None],
+    cpu_of_service: Callable[[], float | None],
+    wait_timeout: float = 120.0,
+) -> FleetResult:
+    """Publish every robot's stream (``(robot_id, [RunConfig, data...])``) at ``rate`` x real time
+    from this thread; ``on_put(robot_id, channel, msg, perf_counter_time)`` after each put."""
+    import zenoh
+
+    from clients.publish import KEY_PREFIX, _send_config, _wait_connected, _wait_handled, channel_of, query_status
+
+    n = len(streams)
+    pubs: dict[tuple[str, str], Any] = {}
+    errors: list[str] = []
+    try:
+        for rid, _msgs in streams:
+            for ch in ("config", "control", "observations", "truth", "truth/map"):
+                pubs[(rid, ch)] = zs.declare_publisher(
+                    f"{KEY_PREFIX}/robots/{rid}/{ch}",
+                    congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
+                )
+        _wait_connected(zs, 10.0)
+        # the schedule: (due offset s, robot index, order, publisher, payload, msg, channel), encoded now
+        schedule: list[list[tuple[float, int, int, Any, bytes, Any, str]]] = []
+        for i, (rid, msgs) in enumerate(streams):
+            _send_config(zs, pubs[(rid, "config")], msgs[0], rid, 30.0)
+            t0 = msgs[1].stamp_ns
+            shift = i * control_period_s / max(1, n)
+            rows = []
+            for k, m in enumerate(msgs[1:]):
+                ch = channel_of(m)
+                rows.append(((getattr(m, "stamp_ns", t0) - t0) * 1e-9 / rate + shift, i, k, pubs[(rid, ch)], m.to_json(), m, ch))
+            schedule.append(rows)
+        lags: list[float] = []
+        sent = [0] * n
+        cpu0 = cpu_of_service()
+        start = time.perf_counter() + 0.2
+        for due, i, _k, pub, payload, msg, ch in heapq.merge(*schedule, key=lambda r: (r[0], r[1], r[2])):
+            t = start + due
+            now = time.perf_counter()
+            if t > now:
+                time.sleep(t - now)
+                now = time.perf_counter()
+            pub.put(payload)
+            done = time.perf_counter()
+            lags.append((now - t) * 1e3)
+            on_put(streams[i][0], ch, msg, done)
+            sent[i] += 1
+        wall = time.perf_counter() - start
+        statuses = []
+        for i, (rid, _msgs) in enumerate(streams):
+            try:
+                statuses.append(_wait_handled(zs, rid, sent[i], wait_timeout))
+            except Exception as exc:  # noqa: BLE001 - reported, the other robots still count
+                errors.append(f"{rid}: {exc}")
+                statuses.append(query_status(zs, rid, timeout=2.0))
+        cpu1 = cpu_of_service()
+    finally:
+        for p in pubs.values():
+            try:
+                p.undeclare()
+            except Exception:  # noqa: BLE001
+                log.debug("undeclare publisher failed", exc_info=True)
+    la = np.asarray(lags) if lags else np.zeros(1)
+    return FleetResult(
+        robots=n, duration_s=0.0, messages=sum(sent), wall_s=wall,
+        put_lag_ms={"median": float(np.median(la)), "p99": float(np.percentile(la, 99)), "max": float(la.max())},
+        service_cpu_s=None if cpu0 is None or cpu1 is None else cpu1 - cpu0, statuses=statuses, errors=errors,
+    )
