@@ -7,7 +7,6 @@ session reports a covariance; ``--json`` prints the service's ``PoseEstimate`` a
 from __future__ import annotations
 
 import argparse
-import math
 from typing import TYPE_CHECKING
 
 from clients.format import degrees, metres, sigma, stamp_s, table
