@@ -375,3 +375,14 @@ def test_evaluate_ctrl_c_cancels_the_job(monkeypatch, capsys, scored) -> None:
     assert [(r.method, r.url.path) for r in seen][-1] == ("DELETE", "/v1/evaluations/j1")
     cap = capsys.readouterr()
     assert "evaluation j1: cancelled" in cap.err and cap.out == ""
+
+
+def test_bench_startup_reports_each_command(capsys) -> None:
+    assert main(["bench-startup", "--commands", "--help, info --help", "--repeat", "2", "--top", "3", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["argv"] for r in rows] == [["--help"], ["info", "--help"]]
+    for r in rows:
+        assert r["exit_code"] == 0 and r["runs"] == 2 and 0 < r["min_s"] <= r["median_s"]
+        assert 1 <= len(r["slowest_imports_us"]) <= 3 and all(v > 0 for v in r["slowest_imports_us"].values())
+    assert not set(rows[0]["slowest_imports_us"]) & set(HEAVY)
+    assert main(["bench-startup", "--repeat", "0"]) == 2
