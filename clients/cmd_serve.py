@@ -14,6 +14,9 @@ docs/security.md) are flags too, each with its ``SOFASTSLAM_*`` variable. ``--to
 on Zenoh user/password authentication (user ``sofastslam``, password = the token) unless
 ``--zenoh-auth`` names the users, and listening on Zenoh beyond loopback without authentication
 is refused unless ``--insecure-zenoh``.
+
+``--foxglove HOST:PORT`` (``SOFASTSLAM_FOXGLOVE``; default off; loopback only) also serves every
+robot live to the Foxglove app (docs/foxglove-live.md).
 """
 
 from __future__ import annotations
@@ -97,6 +100,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-recordings", type=int, default=int(_env("SOFASTSLAM_KEEP_RECORDINGS", "0")),
                    help="recordings kept per robot, newest first, the live one included; older ones are deleted "
                         "when a session restarts ($SOFASTSLAM_KEEP_RECORDINGS, default %(default)s: keep all)")
+    p.add_argument("--foxglove", default=_env("SOFASTSLAM_FOXGLOVE", None), metavar="HOST:PORT",
+                   help="also serve every robot live to the Foxglove app over a Foxglove WebSocket, e.g. "
+                        "127.0.0.1:8765; loopback only; needs pip install -e '.[foxglove]' "
+                        "($SOFASTSLAM_FOXGLOVE, default off; docs/foxglove-live.md)")
     add_limit_arguments(p)
     add_security_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
@@ -122,6 +129,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
     if args.keep_recordings < 0 or args.demo_keep < 0:
         raise ValueError(f"--keep-recordings and --demo-keep: expected counts >= 0 (0 keeps all), got "
                          f"{args.keep_recordings} and {args.demo_keep}")
+    check_foxglove(getattr(args, "foxglove", None), args.token)
     options = session_options_from_args(args, keep_recordings=args.keep_recordings)
     security, insecure = zenoh_security_from_args(args)
     if args.demo:
@@ -146,6 +154,31 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         zenoh_security=security,
         insecure_zenoh=insecure,
     )
+
+
+def check_foxglove(address: str | None, token: str | None) -> None:
+    """Refuse a bad ``--foxglove`` before anything starts: not HOST:PORT, beyond loopback (the
+    foxglove-sdk server authenticates no client, token or not), or foxglove-sdk not installed."""
+    if not address:
+        return
+    import importlib.util
+
+    from service.foxglove_live import check_address, parse_address
+
+    check_address(parse_address(address)[0], token)
+    if importlib.util.find_spec("foxglove") is None:
+        raise ValueError("--foxglove needs the foxglove-sdk package: pip install -e '.[foxglove]'")
+
+
+def start_foxglove(address: str | None, token: str | None) -> Any:
+    """The ``--foxglove`` server (a :class:`service.foxglove_live.FoxgloveLive`, installed as the
+    process's server the sessions feed), or None when the flag is off."""
+    if not address:
+        return None
+    from service.foxglove_live import FoxgloveLive, parse_address
+
+    host, port = parse_address(address)
+    return FoxgloveLive(host, port, token=token, install=True)
 
 
 def demo_connect_endpoint(listen: tuple[str, ...]) -> str:
@@ -261,7 +294,14 @@ def run(args: argparse.Namespace) -> int:
     if args.demo:
         rate, keep = args.demo_rate, args.demo_keep
         extras.append(lambda services: DemoRobot(services, rate, keep=keep))
-    return main(config, extras=extras, log_level=args.log_level)
+    fox = start_foxglove(getattr(args, "foxglove", None), config.token)  # before any session: they all feed it
+    if fox is not None:
+        extras.append(lambda services: contextlib.closing(fox))  # stopped before the sessions close
+    try:
+        return main(config, extras=extras, log_level=args.log_level)
+    finally:
+        if fox is not None:
+            fox.close()
 
 
 def main(config: ServiceConfig, *, extras: list[Any] | None = None, log_level: str = "info") -> int:
