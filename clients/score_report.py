@@ -82,7 +82,13 @@ def _smoother_lines(report: Mapping[str, Any]) -> list[str]:
     sm = report.get("smoother") or {}
     lines = []
     starts = sm.get("starts") or {}
-    if starts:
+    if len(starts) == 1:
+        ((name, err),) = starts.items()
+        lines.append(
+            f"batch smoother: one initial guess, {START_NAMES.get(name, name)}; final graph error "
+            f"(1/2 sum of squared whitened residuals) {'failed' if err is None else num(err)}"
+        )
+    elif starts:
         used = sm.get("start_used")
         tried = ", ".join(
             f"{START_NAMES.get(k, k)} {'failed' if v is None else num(v)}" for k, v in starts.items()

@@ -386,3 +386,17 @@ def test_bench_startup_reports_each_command(capsys) -> None:
         assert 1 <= len(r["slowest_imports_us"]) <= 3 and all(v > 0 for v in r["slowest_imports_us"].values())
     assert not set(rows[0]["slowest_imports_us"]) & set(HEAVY)
     assert main(["bench-startup", "--repeat", "0"]) == 2
+
+
+def test_score_summary_smoother_starts(scored) -> None:
+    from clients.score_report import START_NAMES, report_lines
+
+    rep = json.loads(scored[1])
+    starts = rep["smoother"]["starts"]
+    text = "\n".join(report_lines(rep))
+    assert f"solved from {len(starts)} initial guesses" in text
+    for name, err in starts.items():
+        assert f"{START_NAMES[name]} {fmt.num(err)}" in text
+    rep["smoother"]["starts"] = {"dead_reckoning": rep["smoother"]["final_error"]}  # score --single-start
+    text = "\n".join(report_lines(rep))
+    assert f"one initial guess, dead reckoning; final graph error (1/2 sum of squared whitened residuals) {fmt.num(rep['smoother']['final_error'])}" in text
