@@ -47,12 +47,13 @@ def _modules_after(argv: list[str]) -> tuple[set[str], str]:
         "        main()\n"
         "    except SystemExit:\n"
         "        pass\n"
-        "print(repr(sorted({m.split('.')[0] for m in sys.modules})))\n"
+        "import json\n"
+        "print(json.dumps(sorted({m.split('.')[0] for m in sys.modules})))\n"
         "print(out.getvalue())\n"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     first, _, rest = r.stdout.partition("\n")
-    return set(eval(first)), rest  # noqa: S307 - our own repr of a list of str
+    return set(json.loads(first)), rest
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["pose", "--help"], ["map", "--help"], ["status", "--help"], ["evaluate", "--help"]])
