@@ -110,7 +110,8 @@ def weighted_sums(poses: np.ndarray, log_weights: np.ndarray, out: np.ndarray) -
 
 @njit(cache=True, nogil=True)
 def map_sqrt(anchors: np.ndarray, mc: np.ndarray, sc: np.ndarray, poses: np.ndarray, sx: np.ndarray) -> None:
-    """``poses[i] = anchors[i] (+) mc``, ``sx[i] = tria(blkdiag(R(th_i), 1) sc)`` (lower, diagonal >= 0)."""
+    """``poses[i] = anchors[i] (+) mc``, ``sx[i] = tria(blkdiag(R(th_i), 1) sc)`` (lower, diagonal >= 0;
+    ``sc`` lower triangular with a non-negative diagonal, as the DD2 time update leaves it)."""
     a = np.empty((3, 3))
     m0 = mc[0]
     m1 = mc[1]
@@ -122,14 +123,41 @@ def map_sqrt(anchors: np.ndarray, mc: np.ndarray, sc: np.ndarray, poses: np.ndar
         poses[i, 0] = anchors[i, 0] + c * m0 - s * m1
         poses[i, 1] = anchors[i, 1] + s * m0 + c * m1
         poses[i, 2] = kn.wrap(t + m2)
-        for k in range(3):
-            a[0, k] = c * sc[0, k] - s * sc[1, k]
-            a[1, k] = s * sc[0, k] + c * sc[1, k]
-            a[2, k] = sc[2, k]
-        kn.tria_inplace(a, 3)
-        for r in range(3):
+        # A S_c keeps a zero third column (S_c lower): one Givens rotation of columns 0, 1 makes it
+        # lower triangular again (the same factor as tria, which is unique when A S_c is regular)
+        r00 = c * sc[0, 0] - s * sc[1, 0]
+        r01 = -s * sc[1, 1]
+        nrm = math.sqrt(r00 * r00 + r01 * r01)
+        if nrm == 0.0:
             for k in range(3):
-                sx[i, r, k] = a[r, k]
+                a[0, k] = c * sc[0, k] - s * sc[1, k]
+                a[1, k] = s * sc[0, k] + c * sc[1, k]
+                a[2, k] = sc[2, k]
+            kn.tria_inplace(a, 3)
+            for r in range(3):
+                for k in range(3):
+                    sx[i, r, k] = a[r, k]
+            continue
+        gc = r00 / nrm
+        gs = r01 / nrm
+        x1 = s * sc[0, 0] + c * sc[1, 0]
+        y1 = c * sc[1, 1]
+        l10 = gc * x1 + gs * y1
+        l11 = -gs * x1 + gc * y1
+        l20 = gc * sc[2, 0] + gs * sc[2, 1]
+        l21 = -gs * sc[2, 0] + gc * sc[2, 1]
+        if l11 < 0.0:
+            l11 = -l11
+            l21 = -l21
+        sx[i, 0, 0] = nrm
+        sx[i, 0, 1] = 0.0
+        sx[i, 0, 2] = 0.0
+        sx[i, 1, 0] = l10
+        sx[i, 1, 1] = l11
+        sx[i, 1, 2] = 0.0
+        sx[i, 2, 0] = l20
+        sx[i, 2, 1] = l21
+        sx[i, 2, 2] = sc[2, 2]
 
 
 @njit(cache=True, nogil=True)

@@ -284,3 +284,33 @@ def test_mean_pose_in_o1_equals_mean_of_mapped_particles(one_loop) -> None:
             i += 1
         est.update(*seq.epoch(e))
     assert checked > 300
+
+
+def test_map_kernels_equal_their_numpy_references() -> None:
+    """``map_sqrt`` (one Givens rotation, tria when degenerate) and ``map_cov`` against the numpy maps,
+    for regular and rank-deficient canonical roots; the mapped root is lower with a non-negative diagonal."""
+    rng = np.random.default_rng(0)
+    for trial in range(80):
+        n = 20
+        anchors = rng.normal(size=(n, 3)) * [5.0, 5.0, 3.0]
+        mc = rng.normal(size=3)
+        sc = np.tril(rng.normal(size=(3, 3)))
+        if trial % 4 == 1:
+            sc[1, 1] = 0.0
+        elif trial % 4 == 2:
+            sc[:2, :2] = 0.0
+        elif trial % 4 == 3:
+            sc[2, :] = 0.0
+        sc = dd2.triangularise(sc)
+        poses, sx = np.empty((n, 3)), np.empty((n, 3, 3))
+        eqv.map_sqrt(anchors, mc, sc, poses, sx)
+        ref_p, ref_s = eqv.map_sqrt_numpy(anchors, mc, sc)
+        np.testing.assert_allclose(poses, ref_p, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sx @ np.swapaxes(sx, -1, -2), ref_s @ np.swapaxes(ref_s, -1, -2), rtol=0, atol=1e-12)
+        assert np.all(np.triu(sx, 1) == 0.0) and np.all(np.diagonal(sx, axis1=1, axis2=2) >= 0.0)
+        if trial % 4 == 0:  # regular: the unique lower factor
+            np.testing.assert_allclose(sx, ref_s, rtol=0, atol=1e-12)
+        pcov = sc @ sc.T
+        cov = np.empty((n, 3, 3))
+        eqv.map_cov(anchors, mc, pcov, poses, cov)
+        np.testing.assert_allclose(cov, eqv.map_cov_numpy(anchors, mc, pcov)[1], rtol=0, atol=1e-12)
