@@ -136,22 +136,24 @@ def test_serve_end_to_end(service, tmp_path: Path) -> None:
         assert out.returncode == 0, out.stderr
         assert PoseEstimate.model_validate_json(out.stdout) == c.pose(ROBOT)
         out = subprocess.run([*cli, "pose", "--robot", ROBOT, "--url", url], **CLI_RUN)
-        assert out.returncode == 0 and out.stdout.startswith(f"{ROBOT}: x=") and "1-sigma" in out.stdout, out.stderr
+        assert out.returncode == 0 and out.stdout.startswith(f"{ROBOT}: ") and "heading [deg]" in out.stdout, out.stderr
+        assert "1-sigma" in out.stdout
         out = subprocess.run([*cli, "map", "--robot", ROBOT, "--url", url], **CLI_RUN)
         assert out.returncode == 0 and f"{ROBOT}: {len(c.map(ROBOT).landmarks)} landmarks" in out.stdout, out.stderr
         out = subprocess.run([*cli, "status", "--url", url], **CLI_RUN)
-        assert out.returncode == 0 and out.stdout.startswith(ROBOT), out.stderr
+        assert out.returncode == 0 and out.stdout.splitlines()[1].startswith(ROBOT), out.stderr
         out = subprocess.run([*cli, "status", "--robot", "nobody", "--url", url], **CLI_RUN)
         assert out.returncode == 1 and "unknown" in out.stderr and "HTTP 404" in out.stderr
 
         # evaluate the recording with `sofastslam evaluate`: a succeeded job whose report carries the GTSAM comparison
         out = subprocess.run(
-            [*cli, "evaluate", str(rec), "--url", url, "--out", str(tmp_path / "eval")],
+            [*cli, "evaluate", str(rec), "--url", url, "--out", str(tmp_path / "eval"), "--json"],
             capture_output=True, text=True, timeout=EVALUATION_TIMEOUT_S,
         )  # fmt: skip
         assert out.returncode == 0, f"{out.stderr[-3000:]}\n{_tail(log_path)}"
         assert "running" in out.stderr and "succeeded" in out.stderr  # the followed progress
         report = json.loads(out.stdout)
+        urls = report.pop("urls")  # the evaluation, its report and plots by URL
         assert json.loads((tmp_path / "eval" / "report.json").read_text()) == report
         (job,) = c._get("/v1/evaluations").json()["evaluations"]
         assert job["status"] == "succeeded" and job["options"] == {
@@ -167,6 +169,8 @@ def test_serve_end_to_end(service, tmp_path: Path) -> None:
         assert report["seed"] == SEED and report["particles"] == run_config.particles
         for name in job["links"]["plots"]:
             assert (tmp_path / "eval" / name).stat().st_size > 0, name
+        assert urls["report"] == f"{url}/v1/evaluations/{job['id']}/report.json"
+        assert urls["plots"] == {n: f"{url}{p}" for n, p in job["links"]["plots"].items()} and urls["plots"]
 
     # SIGTERM: a clean shutdown (uvicorn re-raises the signal after the lifespan cleanup)
     t0 = time.monotonic()
