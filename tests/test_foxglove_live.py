@@ -318,6 +318,33 @@ def test_new_subscriber_gets_the_newest_state_in_recording_bytes(live: FoxgloveL
     assert len(scene["entities"][0]["spheres"]) == 4 and len(scene["entities"][0]["lines"]) == 4
 
 
+def test_latched_resend_only_without_a_newer_message(live: FoxgloveLive) -> None:
+    """The latch sends the newest state only if nothing went out on the channel since the client
+    subscribed (it got that message then): never a duplicate, never an older message after a newer one."""
+    sink = live.robot("r1")
+    pose = robot_topic("r1", "/slam/pose")
+    feed = sink._f  # the robot's shared state: its resend is what the latch thread runs
+    sink.write_estimate(5, b"{}", 1.0, 2.0, 0.5)
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(pose)
+            await c.until(lambda: len(c.of(pose)) == 1, "the latched pose")
+            sent = feed.t["/slam/pose"].sent
+            assert sent == 1
+            sink.write_estimate(6, b"{}", 1.5, 2.5, 0.5)  # a newer message to every subscriber
+            feed.resend("/slam/pose", sent)  # a latch queued before it: skipped
+            sink.write_estimate(7, b"{}", 1.7, 2.7, 0.5, foxglove_pose=False)  # newest state, no pose sent
+            feed.resend("/slam/pose", feed.t["/slam/pose"].sent)  # nothing newer went out: sent
+            await c.until(lambda: len(c.of(pose)) == 3, "two more poses")
+            await c.drain(0.3)
+            return c
+
+    c = asyncio.run(run())
+    assert [t for t, _p in c.of(pose)] == [5, 6, 7]
+
+
 def test_channels_follow_the_sinks(live: FoxgloveLive) -> None:
     """A robot's channels stay while one of its sinks is open (a restarted session overlaps the old
     one) and are unadvertised to connected clients when the last closes; writes after close are ignored."""
