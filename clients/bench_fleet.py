@@ -107,13 +107,17 @@ def run_fleet(
             sent[i] += 1
         wall = time.perf_counter() - start
         statuses = []
+        deadline = time.monotonic() + wait_timeout  # one deadline for the fleet, not one per robot
         for i, (rid, _msgs) in enumerate(streams):
             try:
-                statuses.append(_wait_handled(zs, rid, sent[i], wait_timeout))
+                statuses.append(_wait_handled(zs, rid, sent[i], max(2.0, deadline - time.monotonic())))
             except Exception as exc:  # noqa: BLE001 - reported, the other robots still count
                 errors.append(f"{rid}: {exc}")
                 statuses.append(query_status(zs, rid, timeout=2.0))
         cpu1 = cpu_of_service()
+        lost = sum(max(0, sent[i] - st.received) for i, st in enumerate(statuses) if st is not None)
+        if lost:
+            errors.insert(0, f"{lost} messages put but never received by the service (not counted as drops by it)")
     finally:
         for p in pubs.values():
             try:
