@@ -66,11 +66,12 @@ def _finite(x: float, y: float, th: float) -> bool:
     return math.isfinite(x) and math.isfinite(y) and math.isfinite(th)
 
 
-def map_payload(suffix: str, m: MapEstimate, path: np.ndarray | None) -> bytes | None:
-    """The payload of map channel ``suffix`` for map ``m`` and best path ``path`` (P, 3), or None
-    (``/slam/path`` without a path): byte for byte what the recorder's writer writes."""
+def map_payload(suffix: str, m: MapEstimate, path: np.ndarray | None, data: bytes | None = None) -> bytes | None:
+    """The payload of map channel ``suffix`` for map ``m`` (``data``: its JSON if encoded already) and
+    best path ``path`` (P, 3), or None (``/slam/path`` without a path): byte for byte what the
+    recorder's writer writes."""
     if suffix == "/slam/map":
-        return m.to_json()
+        return m.to_json() if data is None else data
     stamp = int(m.stamp_ns)
     if suffix == "/slam/landmarks":
         lms = m.landmarks
@@ -109,7 +110,7 @@ class RobotFeed:
         self.closed = False
         self.last: dict[str, tuple[int, bytes]] = {}  # newest /config and /truth/map: (stamp, payload)
         self.last_est: tuple[int, bytes, float, float, float] | None = None
-        self.last_map: tuple[MapEstimate, np.ndarray | None] | None = None
+        self.last_map: tuple[MapEstimate, np.ndarray | None, bytes | None] | None = None
         self.errors = 0
 
     def send_est(self, stamp: int, data: bytes, x: float, y: float, th: float, pose: bool) -> None:
@@ -121,13 +122,13 @@ class RobotFeed:
         if pose and p.subs and _finite(x, y, th):
             p.log(fx.pose_in_frame_json(stamp, x, y, th), stamp)
 
-    def send_map(self, m: MapEstimate, path: np.ndarray | None, only: str | None = None) -> None:
+    def send_map(self, m: MapEstimate, path: np.ndarray | None, data: bytes | None, only: str | None = None) -> None:
         """Under ``lock``: the map's channels that have subscribers (or just ``only``)."""
         stamp = int(m.stamp_ns)
         for suffix in _MAP if only is None else (only,):
             t = self.t[suffix]
             if t.subs:
-                payload = map_payload(suffix, m, path)
+                payload = map_payload(suffix, m, path, data)
                 if payload is not None:
                     t.log(payload, stamp)
 
@@ -237,19 +238,20 @@ class RobotSink:
         except Exception:  # noqa: BLE001
             f.failed("an update")
 
-    def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
-        """``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``. The
-        arrays are kept by reference for a later subscriber: hand over ones that are not changed later
-        (an :class:`~estimators.base.Estimate`'s are not)."""
+    def write_map(self, m: MapEstimate, path_poses: Any | None = None, *, data: bytes | None = None) -> None:
+        """``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``; ``data``:
+        ``m.to_json()`` when the caller has it already. The arrays are kept by reference for a later
+        subscriber: hand over ones that are not changed later (an :class:`~estimators.base.Estimate`'s
+        are not)."""
         f = self._f
         if self._closed:
             return
         try:
             path = None if path_poses is None else np.asarray(path_poses, dtype=np.float64).reshape(-1, 3)
-            f.last_map = (m, path)
+            f.last_map = (m, path, data)
             if f.active:
                 with f.lock:
-                    f.send_map(m, path)
+                    f.send_map(m, path, data)
         except Exception:  # noqa: BLE001
             f.failed("a map")
 

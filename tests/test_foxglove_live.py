@@ -275,6 +275,27 @@ def test_latched_resend_only_without_a_newer_message(live: FoxgloveLive) -> None
     assert [t for t, _p in c.of(pose)] == [5, 6, 7]
 
 
+def test_map_json_given_is_sent_as_is(live: FoxgloveLive) -> None:
+    """``write_map(..., data=)`` (the session encodes a map once for Zenoh and the recording) sends
+    those bytes on /slam/map without encoding again; no path, no /slam/path message."""
+    sink = live.robot("r1")
+    topics = [robot_topic("r1", s) for s in ("/slam/map", "/slam/path")]
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(*topics)
+            for t in topics:
+                await wait_subscribers(live, t, 1)
+            sink.write_map(_map(9), None, data=b'{"given":1}')
+            await c.until(lambda: len(c.of(topics[0])) == 1, "the map")
+            await c.drain(0.3)
+            return c
+
+    c = asyncio.run(run())
+    assert c.of(topics[0]) == [(9, b'{"given":1}')] and c.of(topics[1]) == []
+
+
 def test_channels_follow_the_sinks(live: FoxgloveLive) -> None:
     """A robot's channels stay while one of its sinks is open (a restarted session overlaps the old
     one) and are unadvertised to connected clients when the last closes; writes after close are ignored."""
