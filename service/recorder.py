@@ -155,10 +155,11 @@ class Recorder:
         if len(buf) >= _BACKPRESSURE:
             self._ship()
 
-    def write_map(self, m: MapEstimate, path_poses: Any | None = None) -> None:
-        """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``."""
+    def write_map(self, m: MapEstimate, path_poses: Any | None = None, *, data: bytes | None = None) -> None:
+        """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``;
+        ``data``: ``m.to_json()`` when the caller has it already (encoded once for Zenoh and the recording)."""
         path = None if path_poses is None else np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
-        self._put(("map", int(m.stamp_ns), m.to_json(), path))
+        self._put(("map", int(m.stamp_ns), m.to_json() if data is None else data, path))
 
     def _put(self, item: tuple[Any, ...]) -> None:
         if self._closed:

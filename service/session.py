@@ -46,6 +46,7 @@ import numpy as np
 from estimators.base import Estimate, make_estimator
 
 from .events import EventPublisher
+from .foxglove_live import robot_sink
 from .messages import MAX_ABS_COORD_M, MapEstimate, PoseEstimate, RunConfig, SessionState, SessionStatus, Trajectory
 from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .recorder import Recorder, RecorderError, RecorderHost
@@ -122,6 +123,11 @@ class RobotSession(SessionWorker):
 
         self._refresh_map(publish=False)  # readers have a map from the start
         self._publish_counters()
+        # the live Foxglove channels (docs/foxglove-live.md), fed like a second recorder; made
+        # last, so that a construction failure above never leaves one open
+        self._live = robot_sink(self.robot_id)
+        if self._live is not None:
+            self._live.write_input(config)
         self._thread = threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True)
         self._thread.start()
 
@@ -363,6 +369,8 @@ class RobotSession(SessionWorker):
                 self._recorder.close(timeout)
             except RecorderError as exc:
                 log.error("robot %s: recording %s not finished: %s", self.robot_id, self.recording_path, exc)
+        if self._live is not None:
+            self._live.close()
 
     @property
     def closed(self) -> bool:

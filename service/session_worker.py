@@ -91,6 +91,7 @@ class SessionWorker:
         self._next_checkpoint = now
         self._restores = 0  # restores since the last finite map check
         self._reset_pose: tuple[float, float, float] | None = None
+        self._live: Any = None  # the live Foxglove sink (RobotSession sets it; docs/foxglove-live.md)
 
     # ------------------------------------------------------------------ loop
     def _idle(self) -> bool:
@@ -237,11 +238,12 @@ class SessionWorker:
         kind, msg, raw, data = item
         if kind == "truth_map":
             self._truth_maps += 1
-            if self._recorder is not None:
-                self._recorder.write_input(msg, raw)
+        elif not (self._order.accept(kind, msg, raw, data, now) and kind == "truth"):
             return
-        if self._order.accept(kind, msg, raw, data, now) and kind == "truth" and self._recorder is not None:
+        if self._recorder is not None:
             self._recorder.write_input(msg, raw)
+        if self._live is not None:
+            self._live.write_input(msg, raw)
 
     def _process(self, kind: str, msg: Any, raw: bytes | None, data: Any) -> bool:
         """Apply one control or observation epoch; True when it changed the estimate."""
@@ -279,6 +281,8 @@ class SessionWorker:
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
             if self._recorder is not None:
                 self._recorder.write_input(msg, raw)
+            if self._live is not None:
+                self._live.write_input(msg, raw)
             self._wdropped["diverged"] += 1
             self._diverge(f"the mean pose after {kind} seq {msg.seq} (stamp {stamp} ns)")
             return False
@@ -331,16 +335,20 @@ class SessionWorker:
         view.pose_json = data
         self._last_pose_stamp = stamp
         view.append_mean(stamp, x, y, th)
-        if rec is not None:
+        live = self._live
+        if rec is not None or live is not None:
             fox = trigger != "control" or stamp - self._fox_stamp >= self._fox_period_ns
             if fox:
                 self._fox_stamp = stamp
-            if msg is None:
-                rec.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
-            else:
-                rec.write_update(
-                    _INPUT_TOPICS[trigger], stamp, raw if raw is not None else msg.to_json(), data, x, y, th, fox
-                )
+            for sink in (rec, live):
+                if sink is None:
+                    continue
+                if msg is None:
+                    sink.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
+                else:
+                    if raw is None:
+                        raw = msg.to_json()
+                    sink.write_update(_INPUT_TOPICS[trigger], stamp, raw, data, x, y, th, fox)
         pub = self._pub_pose
         if pub is not None:
             try:
@@ -388,12 +396,16 @@ class SessionWorker:
             if publish:
                 self._pub_map_index = ui
                 _, m, est = cache
+                data = m.to_json()  # once, for the recording and Zenoh
+                path = np.asarray(est.path, dtype=np.float64)
                 if self._recorder is not None and not self._recorder.closed:
-                    self._recorder.write_map(m, np.asarray(est.path, dtype=np.float64))
+                    self._recorder.write_map(m, path, data=data)
+                if self._live is not None:
+                    self._live.write_map(m, path)
                 pub = self._pub_map
                 if pub is not None:
                     try:
-                        pub.put(m.to_json())
+                        pub.put(data)
                     except Exception:  # noqa: BLE001
                         self._rlog.warning(f"publish:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
         except Exception:  # noqa: BLE001 - readers keep the previous map; not retried before the next update
