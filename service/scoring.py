@@ -130,13 +130,22 @@ class FilterRun:
     epoch_pose_means: Array  # (E, 3)
     epoch_pose_covs: Array  # (E, 3, 3)
     wall_time_s: float  # the run's wall time less the time spent collecting the moments and reporting progress
+    time_update: dict[str, Any] | None = None  # the estimator's time_update_info(), where it has one
 
 
 def run_filter_with_moments(
-    seq: Sequence, estimator: str, particles: int, seed: int, progress: Progress | None = None
+    seq: Sequence,
+    estimator: str,
+    particles: int,
+    seed: int,
+    progress: Progress | None = None,
+    options: dict[str, Any] | None = None,
 ) -> FilterRun:
-    """Run ``estimator`` (``FilterConfig.from_sequence``, :func:`estimator_rng`) and record the pose moments per epoch."""
-    est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), estimator_rng(seed))
+    """Run ``estimator`` (``FilterConfig.from_sequence``, :func:`estimator_rng`) and record the pose moments per epoch.
+
+    ``options``: the estimator's options (e.g. ``{"time_update": "per-particle"}``, docs/equivariant.md)."""
+    cfg = FilterConfig.from_sequence(seq, particles=particles, **({"options": dict(options)} if options else {}))
+    est = make_estimator(estimator, cfg, estimator_rng(seed))
     n_e = seq.n_epochs
     covs = np.full((n_e, 3, 3), np.nan)
     means = np.full((n_e, 3), np.nan)
@@ -155,16 +164,19 @@ def run_filter_with_moments(
         spent[0] += time.perf_counter() - t0
 
     run = run_sequence(est, seq, on_epoch=on_epoch)
-    return FilterRun(run, means, covs, max(run.wall_time_s - spent[0], 0.0))
+    info = getattr(est, "time_update_info", None)
+    return FilterRun(run, means, covs, max(run.wall_time_s - spent[0], 0.0), info() if callable(info) else None)
 
 
-def run_and_score(seq: Sequence, estimator: str, particles: int, seed: int) -> dict[str, Any]:
+def run_and_score(
+    seq: Sequence, estimator: str, particles: int, seed: int, options: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """The filter's numbers of a score without the references (issue 6): ``position_rmse_m``,
     ``final_position_error_m``, ``heading_rmse_rad``, ``nees_pose_mean``, ``wall_time_s``, ``n_controls``, ``n_epochs``.
 
     Raises ``ValueError`` when the sequence has no truth poses.
     """
-    fr = run_filter_with_moments(seq, estimator, particles, seed)
+    fr = run_filter_with_moments(seq, estimator, particles, seed, options=options)
     v = _vs_truth(
         seq, fr.run.mean_poses, truth_at(seq, seq.control_stamps_ns),
         _mean_nees(fr.epoch_pose_means, truth_at(seq, seq.epoch_stamps_ns), fr.epoch_pose_covs), None,
@@ -179,6 +191,7 @@ def run_and_score(seq: Sequence, estimator: str, particles: int, seed: int) -> d
         "wall_time_s": fr.wall_time_s,
         "n_controls": seq.n_controls,
         "n_epochs": seq.n_epochs,
+        **({"time_update": fr.time_update} if fr.time_update is not None else {}),
     }
 
 
