@@ -109,8 +109,16 @@ def run_fleet(
         statuses = []
         deadline = time.monotonic() + wait_timeout  # one deadline for the fleet, not one per robot
         for i, (rid, _msgs) in enumerate(streams):
+            left = deadline - time.monotonic()
             try:
-                statuses.append(_wait_handled(zs, rid, sent[i], max(2.0, deadline - time.monotonic())))
+                if left <= 0:  # past the fleet's deadline: one look at each remaining robot
+                    st = query_status(zs, rid, timeout=2.0)
+                    if st is None or st.pending or st.received < sent[i]:
+                        got = "no answer" if st is None else f"received {st.received}, pending {st.pending}"
+                        raise RuntimeError(f"not all {sent[i]} messages handled by the fleet's deadline ({got})")
+                    statuses.append(st)
+                else:
+                    statuses.append(_wait_handled(zs, rid, sent[i], left))
             except Exception as exc:  # noqa: BLE001 - reported, the other robots still count
                 errors.append(f"{rid}: {exc}")
                 statuses.append(query_status(zs, rid, timeout=2.0))
