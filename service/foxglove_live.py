@@ -31,6 +31,7 @@ import threading
 from typing import Any
 
 from .foxglove_live_sink import CHANNEL_SUFFIXES, LATCHED, LiveTopic, RobotFeed, RobotSink, robot_topic
+from .messages import ROBOT_ID_PATTERN, is_robot_id
 
 __all__ = [
     "FoxgloveLive",
@@ -172,6 +173,8 @@ class FoxgloveLive:
     # ------------------------------------------------------------------ robots
     def robot(self, robot_id: str) -> RobotSink:
         """A new sink for ``robot_id``; its channels are advertised with the robot's first sink."""
+        if not is_robot_id(robot_id):
+            raise ValueError(f"robot id {robot_id!r}: expected {ROBOT_ID_PATTERN} (it becomes the topic prefix)")
         with self._lock:
             if self._closed:
                 raise RuntimeError("FoxgloveLive is closed")
@@ -197,8 +200,10 @@ class FoxgloveLive:
             if f.refs > 0 or f.closed:
                 return
             self._drop(f)
+        self._close_channels(f)
 
-    def _drop(self, f: RobotFeed) -> None:  # under self._lock
+    def _drop(self, f: RobotFeed) -> None:
+        """Forget ``f`` (under ``self._lock``); its channels are closed after the lock is released."""
         with f.lock:
             f.closed, f.active = True, 0
         if self._robots.get(f.robot_id) is f:
@@ -206,6 +211,12 @@ class FoxgloveLive:
         for t in f.t.values():
             self._by_channel.pop(t.channel.id(), None)
             t.subs = 0
+
+    @staticmethod
+    def _close_channels(f: RobotFeed) -> None:
+        # Channel.close() calls on_unsubscribe for each subscriber in this very thread (foxglove-sdk
+        # 0.30), and that takes self._lock: never close while holding it.
+        for t in f.t.values():
             try:
                 t.channel.close()  # unadvertised to every client
             except Exception:  # noqa: BLE001
@@ -269,8 +280,11 @@ class FoxgloveLive:
             if self._closed:
                 return
             self._closed = True
-            for f in list(self._robots.values()):
+            feeds = list(self._robots.values())
+            for f in feeds:
                 self._drop(f)
+        for f in feeds:
+            self._close_channels(f)
         if self.installed:
             with _ACTIVE_LOCK:
                 if _ACTIVE is self:

@@ -326,6 +326,36 @@ def test_channels_follow_the_sinks(live: FoxgloveLive) -> None:
     assert live.topics() == []
 
 
+def test_closing_while_subscribed(live: FoxgloveLive) -> None:
+    """The last sink of a robot, and then the server, close while a client is subscribed (the SDK calls
+    on_unsubscribe in the closing thread): both return, and the client sees the channels go."""
+    import threading
+
+    a, b = live.robot("r1"), live.robot("r2")
+    topics = [robot_topic("r1", "/slam/pose"), robot_topic("r2", "/slam/pose")]
+
+    def closes(fn: Any) -> None:
+        t = threading.Thread(target=fn, daemon=True)
+        t.start()
+        t.join(WAIT_S)
+        assert not t.is_alive(), f"{fn} did not return (deadlock)"
+
+    async def run() -> FoxgloveClient:
+        async with connect(live) as ws:
+            c = FoxgloveClient(ws)
+            await c.subscribe(*topics)
+            for t in topics:
+                await wait_subscribers(live, t, 1)
+            ids = {c.channels[t]["id"] for t in topics}
+            closes(a.close)
+            closes(live.close)
+            await c.until(lambda: ids <= set(c.unadvertised), "both channels unadvertised")
+            return c
+
+    asyncio.run(run())
+    assert live.closed and live.topics() == [] and not b.subscribed
+
+
 def test_failures_are_counted_never_raised(live: FoxgloveLive) -> None:
     """A bad call from a session (unknown topic, non-finite pose) neither raises nor sends anything bad."""
     sink = live.robot("r1")
@@ -356,6 +386,10 @@ def test_loopback_only_and_clear_errors() -> None:
             FoxgloveLive(host, 0)
         with pytest.raises(FoxgloveExposureError, match="token protects REST and Zenoh only"):
             fl.check_address(host, token="t")
+    with FoxgloveLive("127.0.0.1", 0) as lv:
+        for bad in ("", "a/b", "r 1", "x" * 65):
+            with pytest.raises(ValueError, match="robot id .*expected"):
+                lv.robot(bad)
     for host in ("127.0.0.1", "127.1.2.3", "::1", "localhost"):
         fl.check_address(host, token="t")
     assert fl.parse_address("[::1]:8765") == ("::1", 8765)
