@@ -1,6 +1,7 @@
-"""``sofastslam serve --foxglove`` (clients/cmd_serve.py, service/foxglove_live.py): the flag and its
-variable, the server of a running service subprocess, a live session's channels against its REST
-pose, and a clean stop (docs/foxglove-live.md)."""
+"""``sofastslam serve --foxglove`` (clients/cmd_serve.py, service/foxglove_live.py): the loopback rule,
+the process's installed server, the flag and its variable, the server of a running service
+subprocess, a live session's channels against its REST pose, and a clean stop
+(docs/foxglove-live.md)."""
 
 from __future__ import annotations
 
@@ -20,9 +21,46 @@ from _foxglove_client import WAIT_S, FoxgloveClient, connect, theta  # noqa: E40
 
 from service import foxglove as fx  # noqa: E402
 from service import foxglove_live as fl  # noqa: E402
-from service.foxglove_live import CHANNEL_SUFFIXES, FoxgloveExposureError, robot_topic  # noqa: E402
+from service.foxglove_live import CHANNEL_SUFFIXES, FoxgloveExposureError, FoxgloveLive, robot_topic  # noqa: E402
 from service.messages import PoseEstimate, RunConfig  # noqa: E402
 from service_helpers import wait_for  # noqa: E402
+
+
+def test_loopback_only_and_clear_errors() -> None:
+    """Beyond loopback is refused with or without a token; bad addresses and taken ports name the flag."""
+    for host in ("0.0.0.0", "::", "192.168.1.5", "example.com"):
+        with pytest.raises(FoxgloveExposureError, match="beyond loopback"):
+            FoxgloveLive(host, 0)
+        with pytest.raises(FoxgloveExposureError, match="token protects REST and Zenoh only"):
+            fl.check_address(host, token="t")
+    with FoxgloveLive("127.0.0.1", 0) as lv:
+        for bad in ("", "a/b", "r 1", "x" * 65):
+            with pytest.raises(ValueError, match="robot id .*expected"):
+                lv.robot(bad)
+    for host in ("127.0.0.1", "127.1.2.3", "::1", "localhost"):
+        fl.check_address(host, token="t")
+    assert fl.parse_address("[::1]:8765") == ("::1", 8765)
+    assert fl.parse_address("127.0.0.1:0") == ("127.0.0.1", 0)
+    for bad in ("8765", "127.0.0.1:", ":8765", "127.0.0.1:99999", "host:port"):
+        with pytest.raises(ValueError, match="--foxglove .*expected HOST:PORT"):
+            fl.parse_address(bad)
+    with FoxgloveLive("127.0.0.1", 0) as first:
+        with pytest.raises(ValueError, match=f"--foxglove 127.0.0.1:{first.port}: cannot listen"):
+            FoxgloveLive("127.0.0.1", first.port)
+
+
+def test_installed_server_hands_out_sinks() -> None:
+    """``install=True`` makes it the process's server for :func:`robot_sink` until closed; one at a time."""
+    assert fl.active() is None and fl.robot_sink("r1") is None
+    with FoxgloveLive("127.0.0.1", 0, install=True) as lv:
+        assert fl.active() is lv
+        with pytest.raises(RuntimeError, match="already installed"):
+            FoxgloveLive("127.0.0.1", 0, install=True)
+        s = fl.robot_sink("r1")
+        assert s is not None and s.robot_id == "r1" and robot_topic("r1", "/slam/pose") in lv.topics()
+        s.close()
+    assert fl.active() is None and fl.robot_sink("r1") is None
+    s.write_estimate(1, b"{}", 0.0, 0.0, 0.0)  # a sink outliving its server is a no-op
 
 
 def _serve_args(*argv: str) -> Any:
