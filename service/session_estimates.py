@@ -1,0 +1,127 @@
+"""The estimate side of a session's worker: the fresh estimate, the readers' map, checkpoints and restore.
+
+:class:`SessionEstimates` is a base of :class:`~service.session_worker.SessionWorker` (split from
+it by job): :meth:`~SessionEstimates._refresh_map` brings the readers' map and path up to date
+(checked finite; a checkpoint of the estimator when due) and, when publishing, records the map
+and puts it on Zenoh and on the live Foxglove sink; :meth:`~SessionEstimates._diverge` restores
+the checkpoint (or the initial or reset pose) when the state went non-finite
+(docs/design.md, "Service internals"). Worker thread only, under the session lock.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from array import array
+from typing import Any
+
+import numpy as np
+
+from .session_view import build_map, path_stamps
+
+__all__ = ["SessionEstimates"]
+
+log = logging.getLogger("service.session")
+
+_CHECKPOINT_SHARE = 50.0  # checkpoints at most every 50x their cost: <= 2 % of the worker's time
+
+
+def _finite_estimate(est: Any) -> bool:
+    return all(
+        bool(np.all(np.isfinite(np.asarray(a, dtype=np.float64))))
+        for a in (est.pose, est.pose_cov, est.landmarks, est.landmark_covs, est.path)
+    ) and math.isfinite(float(est.n_eff))
+
+
+class SessionEstimates:
+    """Estimate, map and restore of :class:`~service.session.RobotSession` (see the module docstring)."""
+
+    robot_id: str
+    _est: Any
+
+    # ------------------------------------------------------------------ estimate, map, restore
+    def _fresh_estimate(self) -> Any:
+        cache = self._est_cache
+        if cache is not None and cache[0] == self._update_index:
+            return cache[1]
+        est = self._est.estimate()
+        self._est_cache = (self._update_index, est)
+        cov = np.asarray(est.pose_cov, dtype=np.float64).reshape(9)
+        if np.all(np.isfinite(cov)):
+            stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
+            self._cov_json = "[" + ",".join(repr(v) for v in cov.tolist()) + "]"
+            self._cov_stamp_json = str(stamp)
+        return est
+
+    def _refresh_map(self, publish: bool) -> None:
+        """Bring the readers' map and path up to date (checked finite; a checkpoint when due);
+        with ``publish`` also put the map on Zenoh and record it. Worker only, under the lock."""
+        ui = self._update_index
+        try:
+            cache = self._map_cache
+            if cache is None or cache[0] != ui:
+                est = self._fresh_estimate()
+                if not _finite_estimate(est):
+                    self._diverge("the estimate at map publication")
+                    return
+                self._restores = 0
+                stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
+                m = build_map(self.robot_id, est, stamp, ui)
+                self._view.publish_map(m, est, path_stamps(est, self._update_stamps, self._update_stamps_start))
+                cache = self._map_cache = (ui, m, est)
+                now = time.monotonic()
+                if now >= self._next_checkpoint and ui > 0:
+                    self._checkpoint = copy.deepcopy(self._est)
+                    self._ck_epochs = self._update_stamps_start + len(self._update_stamps)
+                    cost = time.monotonic() - now  # ~1 ms at M=100; ~0.1 s at M=5000 with a full path history
+                    self._next_checkpoint = now + max(self.options.checkpoint_period_s, _CHECKPOINT_SHARE * cost)
+            self._map_index = ui
+            if publish:
+                self._pub_map_index = ui
+                _, m, est = cache
+                data = m.to_json()  # once, for the recording and Zenoh
+                path = np.asarray(est.path, dtype=np.float64)
+                if self._recorder is not None and not self._recorder.closed:
+                    self._recorder.write_map(m, path, data=data)
+                if self._live is not None:
+                    self._live.write_map(m, path)
+                pub = self._pub_map
+                if pub is not None:
+                    try:
+                        pub.put(data)
+                    except Exception:  # noqa: BLE001
+                        self._rlog.warning(f"publish:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
+        except Exception:  # noqa: BLE001 - readers keep the previous map; not retried before the next update
+            self._internal_errors += 1
+            self._map_index = self._pub_map_index = ui
+            self._rlog.warning(f"map:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
+            log.debug("map publication failed", exc_info=True)
+
+    def _diverge(self, where: str) -> None:
+        """The state went non-finite: restore the checkpoint (or the initial/reset pose), count, tell."""
+        self._diverged += 1
+        if self._checkpoint is not None and self._restores < 2:
+            self._est = copy.deepcopy(self._checkpoint)
+            source = "checkpoint"
+            keep = self._ck_epochs - self._update_stamps_start
+            if keep >= 0:
+                del self._update_stamps[keep:]
+            else:
+                self._update_stamps, self._update_stamps_start = array("q"), self._ck_epochs
+        else:  # no checkpoint yet, or restoring it did not help: the initial (or reset) pose
+            self._checkpoint = None
+            pose = self._reset_pose
+            self._est.reset(None if pose is None else np.asarray(pose, dtype=np.float64))
+            self._update_stamps, self._update_stamps_start = array("q"), 0
+            source = "initial pose" if pose is None else "reset pose"
+        self._restores += 1
+        self._update_index += 1
+        self._est_cache = self._map_cache = None
+        text = f"robot {self.robot_id}: {where} is not finite; restored the {source}"
+        log.warning("%s (diverged %d times)", text, self._diverged)
+        if self._events is not None:
+            self._events.emit(
+                self.robot_id, "diverged", text, reason="non_finite", restored_from=source, diverged=self._diverged
+            )
