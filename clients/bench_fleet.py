@@ -33,11 +33,11 @@ P99_TARGET_MS = 50.0
 @dataclass
 class FleetResult:
     robots: int
-    duration_s: float
     messages: int
     wall_s: float
     put_lag_ms: dict[str, float]  # the generator's lateness against its schedule
-    service_cpu_s: float | None  # service process and its children (the MCAP writer) over the stream
+    service_cpu_s: float | None  # service process and its children (the MCAP writer) over cpu_wall_s
+    cpu_wall_s: float  # from the first put until every robot's status was read (the backlog included)
     statuses: list[Any]  # SessionStatus per robot after the stream (None: no answer)
     errors: list[str]
 
@@ -92,8 +92,8 @@ def run_fleet(
             schedule.append(rows)
         lags: list[float] = []
         sent = [0] * n
-        cpu0 = cpu_of_service()
-        start = time.perf_counter() + 0.2
+        cpu0, cpu_t0 = cpu_of_service(), time.perf_counter()
+        start = cpu_t0 + 0.2
         for due, i, _k, pub, payload, msg, ch in heapq.merge(*schedule, key=lambda r: (r[0], r[1], r[2])):
             t = start + due
             now = time.perf_counter()
@@ -122,7 +122,7 @@ def run_fleet(
             except Exception as exc:  # noqa: BLE001 - reported, the other robots still count
                 errors.append(f"{rid}: {exc}")
                 statuses.append(query_status(zs, rid, timeout=2.0))
-        cpu1 = cpu_of_service()
+        cpu1, cpu_wall = cpu_of_service(), time.perf_counter() - cpu_t0
         lost = sum(max(0, sent[i] - st.received) for i, st in enumerate(statuses) if st is not None)
         if lost:
             errors.insert(0, f"{lost} messages put but never received by the service (not counted as drops by it)")
@@ -134,7 +134,8 @@ def run_fleet(
                 log.debug("undeclare publisher failed", exc_info=True)
     la = np.asarray(lags) if lags else np.zeros(1)
     return FleetResult(
-        robots=n, duration_s=0.0, messages=sum(sent), wall_s=wall,
+        robots=n, messages=sum(sent), wall_s=wall,
         put_lag_ms={"median": float(np.median(la)), "p99": float(np.percentile(la, 99)), "max": float(la.max())},
-        service_cpu_s=None if cpu0 is None or cpu1 is None else cpu1 - cpu0, statuses=statuses, errors=errors,
+        service_cpu_s=None if cpu0 is None or cpu1 is None else cpu1 - cpu0, cpu_wall_s=cpu_wall,
+        statuses=statuses, errors=errors,
     )

@@ -324,7 +324,8 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
     except Exception as exc:  # noqa: BLE001 - reported as this N's error
         return {"robots": n, "duration_s": args.duration, "messages": 0, "wall_s": 0.0, "messages_per_s": 0.0,
                 "errors": [repr(exc)], "latency_ms": {"n": 0}, "poses_missing": 0, "all_processed": False,
-                "dropped": {}, "rejected": {}, "put_lag_ms": {}, "service_cpu_s": None, "held": False}
+                "dropped": {}, "rejected": {}, "put_lag_ms": {}, "service_cpu_s": None, "cpu_wall_s": 0.0,
+                "held": False}
     time.sleep(0.2)
     lat, missing = probe.latencies_ms(prefix)
     dropped: dict[str, int] = {}
@@ -348,6 +349,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
         "rejected": rejected,
         "put_lag_ms": fr.put_lag_ms,
         "service_cpu_s": fr.service_cpu_s,
+        "cpu_wall_s": fr.cpu_wall_s,
     }
     out["held"] = held(out)
     return out
@@ -391,7 +393,8 @@ def _print(res: dict[str, Any]) -> None:
         cpu = r.get("service_cpu_s")
         print(f"    drops {sum(r['dropped'].values())} {r['dropped'] or ''}, rejects {sum(r['rejected'].values())}, "
               f"all processed {r['all_processed']}; service CPU (with its writer) "
-              + ("n/a" if cpu is None else f"{cpu:.2f} s = {cpu / r['wall_s']:.2f} cores over {r['wall_s']:.1f} s"))
+              + ("n/a" if cpu is None else f"{cpu:.2f} s = {cpu / r['cpu_wall_s']:.2f} cores over {r['cpu_wall_s']:.1f} s "
+                 "(the stream and its backlog)"))
         if r["errors"]:
             print(f"    errors: {r['errors'][:5]}")
     if "largest_held" in res:
