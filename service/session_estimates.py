@@ -86,7 +86,7 @@ class SessionEstimates:
                 if self._recorder is not None and not self._recorder.closed:
                     self._recorder.write_map(m, path, data=data)
                 if self._live is not None:
-                    self._live.write_map(m, path)
+                    self._live.write_map(m, path, data=data)
                 pub = self._pub_map
                 if pub is not None:
                     try:
