@@ -369,3 +369,31 @@ def test_path_history_is_bounded_in_bytes_and_status_names_the_file_only(tmp_pat
         assert s.recording_path.parent == tmp_path
     finally:
         s.close()
+
+
+def test_nis_bound_equals_the_chi2_quantile_and_the_window_skips_non_finite_values():
+    """The NIS bound (scipy.special, no scipy.stats import on a first epoch) is chi2.ppf(p, 2q)/q
+    to rounding; the window sums the finite NIS values of each epoch only."""
+    from scipy.stats import chi2
+
+    from service.tracking import TrackingMonitor, chi2_mean_bound
+
+    for q in (1, 2, 3, 7, 20, 60, 1000):
+        for p in (0.95, 0.99):
+            assert chi2_mean_bound(q, p) == pytest.approx(float(chi2.ppf(p, 2 * q) / q), rel=1e-12)
+
+    class Est:
+        last_nis = None
+
+    mon = TrackingMonitor(SessionOptions(nis_window=3))
+    est = Est()
+    for v in ([1.0, 2.0], [float("nan"), 4.0], [float("inf")], [0.5, 0.25, 0.25]):
+        est.last_nis = np.asarray(v)
+        mon.track(est, len(v))
+    # the window keeps the last 3 epochs that had a finite value ([inf] adds none): [1, 2], [4], [0.5, 0.25, 0.25]
+    s = mon.summary()
+    assert s.q == 6 and s.mean == pytest.approx((3.0 + 4.0 + 1.0) / 6) and s.epochs_unassociated == 0
+    assert s.bound == chi2_mean_bound(6, 0.99)
+    est.last_nis = np.asarray([float("nan")])
+    mon.track(est, 1)
+    assert mon.summary().epochs_unassociated == 1
