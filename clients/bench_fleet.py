@@ -15,7 +15,9 @@ generator's p99 lateness < ``p99_target_ms``.
 from __future__ import annotations
 
 import heapq
+import json
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -24,10 +26,48 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FleetResult", "run_fleet", "held"]
+__all__ = ["FleetResult", "LatencyProbe", "run_fleet", "held"]
 
 #: p99 latency (ms) below which a fleet counts as held at real time (issue 17)
 P99_TARGET_MS = 50.0
+
+
+class LatencyProbe:
+    """put time of each observation epoch -> arrival time of its pose (same process, perf_counter)."""
+
+    def __init__(self) -> None:
+        self.put: dict[tuple[str, int], float] = {}
+        self.got: dict[tuple[str, int], float] = {}
+        self._lock = threading.Lock()
+
+    def hook(self, robot_id: str) -> Any:
+        """An ``on_put`` hook for :func:`clients.publish.publish_messages` of ``robot_id``."""
+
+        def on_put(ch: str, msg: Any, t: float) -> None:
+            if ch == "observations":
+                with self._lock:
+                    self.put[(robot_id, int(msg.seq))] = t
+
+        return on_put
+
+    def on_pose(self, sample: Any) -> None:
+        t = time.perf_counter()
+        payload = sample.payload.to_bytes()
+        if b'"trigger":"observations"' not in payload:  # the session's compact JSON; skip control poses unparsed
+            return
+        try:
+            d = json.loads(payload)
+        except ValueError:
+            return
+        if d.get("trigger") == "observations":
+            with self._lock:
+                self.got.setdefault((d["robot_id"], int(d["trigger_seq"])), t)
+
+    def latencies_ms(self, prefix: str) -> tuple[list[float], int]:
+        """Latencies of the robots whose id starts with ``prefix``, and the count without a pose."""
+        with self._lock:
+            keys = [k for k in self.put if k[0].startswith(prefix)]
+            return [(self.got[k] - self.put[k]) * 1e3 for k in keys if k in self.got], sum(k not in self.got for k in keys)
 
 
 @dataclass

@@ -30,13 +30,13 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from clients.bench_fleet import LatencyProbe as _LatencyProbe
 from clients.bench_procs import child_pids as _child_pids
 from clients.bench_procs import cores as _cores
 from clients.bench_procs import proc_cpu_s as _proc_cpu_s
@@ -79,44 +79,6 @@ def _counts(text: str) -> list[int]:
 
 def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
-
-
-class _LatencyProbe:
-    """put time of each observation epoch -> arrival time of its pose (same process, perf_counter)."""
-
-    def __init__(self) -> None:
-        self.put: dict[tuple[str, int], float] = {}
-        self.got: dict[tuple[str, int], float] = {}
-        self._lock = threading.Lock()
-
-    def hook(self, robot_id: str) -> Any:
-        """An ``on_put`` hook for :func:`clients.publish.publish_messages` of ``robot_id``."""
-
-        def on_put(ch: str, msg: Any, t: float) -> None:
-            if ch == "observations":
-                with self._lock:
-                    self.put[(robot_id, int(msg.seq))] = t
-
-        return on_put
-
-    def on_pose(self, sample: Any) -> None:
-        t = time.perf_counter()
-        payload = sample.payload.to_bytes()
-        if b'"trigger":"observations"' not in payload:  # the session's compact JSON; skip control poses unparsed
-            return
-        try:
-            d = json.loads(payload)
-        except ValueError:
-            return
-        if d.get("trigger") == "observations":
-            with self._lock:
-                self.got.setdefault((d["robot_id"], int(d["trigger_seq"])), t)
-
-    def latencies_ms(self, prefix: str) -> tuple[list[float], int]:
-        """Latencies of the robots whose id starts with ``prefix``, and the count without a pose."""
-        with self._lock:
-            keys = [k for k in self.put if k[0].startswith(prefix)]
-            return [(self.got[k] - self.put[k]) * 1e3 for k in keys if k in self.got], sum(k not in self.got for k in keys)
 
 
 def _start_service(data_dir: Path | None, endpoint: str, workdir: Path) -> subprocess.Popen:
