@@ -31,7 +31,7 @@ from service_helpers import write_small_log
 
 HEAVY = ("gtsam", "numba", "scipy", "matplotlib", "zenoh")
 URL = "http://sofastslam.test:8000"
-LONG_FLOAT = re.compile(r"\d\.\d{6,}")  # a number printed with more than 5 decimals
+LONG_FLOAT = re.compile(r"(?<![\d.])(?:[1-9]\d*\.\d{5,}|0\.0*[1-9]\d{4,})")  # more than 4-5 significant digits
 
 
 # -- start-up ---------------------------------------------------------------------------------------
