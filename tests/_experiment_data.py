@@ -58,3 +58,17 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def all_exit(pids: list[int], within_s: float = 2.0) -> bool:
+    """Every one of ``pids`` has exited (or is a zombie) within ``within_s`` seconds: the workers and the
+    resource tracker of a stopped sweep, which end just after the command itself (terminated, or their pipe
+    closed)."""
+    import time
+
+    deadline = time.monotonic() + within_s
+    while any(alive(p) for p in pids):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.02)
+    return True

@@ -170,8 +170,17 @@ def _sse_events(url: str, n: int, kind: str = "robot") -> list[dict]:
     return out
 
 
+def _wait_for_pose(url: str, robot: str = "sim") -> None:
+    """Until the robot has a pose (its first input processed: a cold numba compile comes first)."""
+    deadline = time.monotonic() + COLD_START_S
+    while httpx.get(f"{url}/v1/robots/{robot}/pose", timeout=30).status_code != 200:
+        assert time.monotonic() < deadline, f"robot {robot} has no pose after {COLD_START_S} s"
+        time.sleep(0.2)
+
+
 def test_stream_pushes_consistent_deltas(demo_service) -> None:
     url, _log = demo_service
+    _wait_for_pose(url)
     events = [e for e in _sse_events(url + "/v1/stream", 12) if e["id"] == "sim"]
     assert len(events) >= 4
     first = events[0]
@@ -179,7 +188,8 @@ def test_stream_pushes_consistent_deltas(demo_service) -> None:
     track = list(map(tuple, first["track"]["points"]))
     for prev, e in zip(events, events[1:]):
         assert e["version"] > prev["version"]
-        assert e["status"]["controls"] >= prev["status"]["controls"]
+        new_round = e["status"]["controls"] < prev["status"]["controls"]  # the demo restarted its session
+        assert not new_round or e["track"]["reset"]
         pts = list(map(tuple, e["track"]["points"]))
         if e["track"]["reset"]:  # a new demo round, or the track was thinned: start again
             track = pts
@@ -187,7 +197,10 @@ def test_stream_pushes_consistent_deltas(demo_service) -> None:
             assert math.dist(track[-1], pts[0]) >= 0.25 - 1e-3
             track += pts
         p = e["pose"]
-        assert p is not None and p["ellipse"]["a"] >= p["ellipse"]["b"] >= 0
+        if p is None:  # only a session that has processed nothing yet (a new demo round) has no pose
+            assert e["status"]["controls"] == 0 and e["status"]["observations"] == 0, e["status"]
+            continue
+        assert p["ellipse"]["a"] >= p["ellipse"]["b"] >= 0
         for lm in e["landmarks"]:
             assert lm["a"] >= lm["b"] >= 0
     last = events[-1]

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from _experiment_data import alive, stop_sweep, write_short_map
+from _experiment_data import all_exit, stop_sweep, write_short_map
 from clients import experiments as ex
 
 # ---------------------------------------------------------------------------------------------
@@ -330,7 +330,7 @@ def test_ctrl_c_stops_the_sweep_keeping_finished_runs_and_resume_gives_the_same_
     assert stopped_s < 2.0, (stopped_s, text)
     assert rc == 130 and "Traceback" not in text and "KeyboardInterrupt" not in text, text
     assert "--resume" in text
-    assert workers and not any(alive(w) for w in workers)  # no worker left running
+    assert workers and all_exit(workers)  # no worker left running (within 2 s of the exit)
     finished = [json.loads(x) for x in partial.read_text().splitlines()[1:]]
     assert 1 <= len(finished) < 20 and all(r["kind"] in ("reference", "run") for r in finished)
     assert not (out / "runs.csv").exists()

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from _experiment_data import alive, stop_sweep, write_short_map
+from _experiment_data import all_exit, stop_sweep, write_short_map
 from clients import experiments as ex
 
 
@@ -135,5 +135,5 @@ def test_sigterm_stops_the_sweep_like_ctrl_c(tmp_path, short_map):
             "--map", short_map, "--out", str(out)]  # fmt: skip
     rc, _, text, workers = stop_sweep(argv, out / "runs.partial.jsonl", signal.SIGTERM, tmp_path / "stderr.txt")
     assert rc == 128 + signal.SIGTERM and "Traceback" not in text and "--resume" in text, text
-    assert workers and not any(alive(w) for w in workers)
+    assert workers and all_exit(workers)  # no worker left running (within 2 s of the exit)
     assert len((out / "runs.partial.jsonl").read_text().splitlines()) >= 2
