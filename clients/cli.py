@@ -139,7 +139,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
-    except (ValueError, OSError) as exc:
+    except Exception as exc:  # noqa: BLE001 - user errors get one line; anything else is a bug: re-raised
+        if not (isinstance(exc, (ValueError, OSError)) or getattr(exc, "user_error", False)):
+            raise
         logging.getLogger("sofastslam").debug("command failed", exc_info=True)
         print(f"sofastslam {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -84,6 +84,8 @@ class Encoded:
 class PublishError(RuntimeError):
     """The service did not take the config, stopped making progress, or did not finish in time."""
 
+    user_error = True  # the CLI prints it as one line (clients/cli.py), not a traceback
+
 
 @dataclass
 class PublishResult:
