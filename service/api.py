@@ -63,7 +63,8 @@ Extra = Callable[[Services], AbstractContextManager[Any]]
 
 
 def ingest_stats(services: Services) -> IngestStats:
-    return IngestStats.from_stats(services.live.ingest.stats())
+    out = IngestStats.from_stats(services.live.ingest.stats())
+    return out.model_copy(update={"accounting": services.live.accounting()})
 
 
 def health(services: Services) -> Health:

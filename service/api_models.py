@@ -85,6 +85,11 @@ class IngestStats(BaseModel):
     config_rejected: dict[str, int] = Field(default_factory=dict, description="configs not applied, by reason")
     dropped: dict[str, int] = Field(default_factory=dict, description="valid messages not handled, by reason")
     other: dict[str, int] = Field(default_factory=dict, description="any other counter of Ingest.stats(), as it is")
+    accounting: dict[str, int] = Field(
+        default_factory=dict,
+        description="where every handled message went (service.ingest.LiveService.accounting): `handled` and a "
+        "breakdown over the ingest and every session, live or restarted, that sums to it once idle (docs/limits.md)",
+    )
 
     @classmethod
     def from_stats(cls, stats: dict[str, int]) -> "IngestStats":

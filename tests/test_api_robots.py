@@ -174,6 +174,8 @@ def test_ingest_counters(client: TestClient) -> None:
     body = client.get("/v1/ingest").json()
     assert body["received"] == 3 and body["routed"] == 0 and body["admin_pending"] == 0, body
     assert body["rejected"] == {"unknown_key": 1, "invalid_robot_id": 1, "malformed_json": 1}, body
+    acc = body["accounting"]  # where each message went, over the ingest and every session: sums to handled
+    assert acc["handled"] == 3 == sum(v for k, v in acc.items() if k != "handled"), acc
     assert client.get("/healthz").json()["ingest"] == body
     assert client.get("/v1/robots/newbot/status").status_code == 404  # an invalid first message starts nothing
 
