@@ -106,6 +106,16 @@ class _File:
         self.skipped: Counter[str] = Counter()
         self.error: str | None = None  # an I/O error: the file takes nothing more
 
+    def _estimate(self, stamp: int, data: bytes, x: Any, y: Any, th: Any, fox: Any) -> str | None:
+        """``/slam/estimate`` and, when asked for and finite, the Foxglove ``/slam/pose`` of one update."""
+        pose = bool(fox) and _pose_ok(x, y, th)
+        w = self.w
+        w.write_raw("/slam/estimate", stamp, data)
+        self.dirty = True
+        if pose:
+            w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
+        return "nonfinite_pose" if fox and not pose else None
+
     def write(self, item: Any) -> str | None:
         """Encode one item; returns None, or the reason it was (wholly or partly) skipped."""
         if type(item) is not tuple or not item:
@@ -123,13 +133,8 @@ class _File:
                 return "bad_stamp"
             if not (isinstance(raw, bytes) and isinstance(data, bytes)):
                 return "bad_payload"
-            pose = bool(fox) and _pose_ok(x, y, th)
             w.write_raw(topic, stamp, raw)
-            w.write_raw("/slam/estimate", stamp, data)
-            self.dirty = True
-            if pose:
-                w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
-            return "nonfinite_pose" if fox and not pose else None
+            return self._estimate(stamp, data, x, y, th, fox)
         if kind == "in":
             if len(item) != 4:
                 return "bad_item"
@@ -161,12 +166,7 @@ class _File:
                 return "bad_stamp"
             if not isinstance(data, bytes):
                 return "bad_payload"
-            pose = bool(fox) and _pose_ok(x, y, th)
-            w.write_raw("/slam/estimate", stamp, data)
-            self.dirty = True
-            if pose:
-                w.write_raw("/slam/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
-            return "nonfinite_pose" if fox and not pose else None
+            return self._estimate(stamp, data, x, y, th, fox)
         elif kind == "map":
             if len(item) != 4:
                 return "bad_item"
