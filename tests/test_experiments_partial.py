@@ -103,11 +103,12 @@ def test_pool_backend_pulls_tasks_as_it_has_room_and_stops_its_workers(short_map
             pulled.append(seed)
             yield ex.RunTask("noise", bad, "fastslam1", seed)
 
+    before = {p.pid for p in multiprocessing.active_children()}  # other tests' pools may still be ending
     gen = ProcessPoolBackend(jobs=2, max_in_flight=3).run(tasks())
     task, row = next(gen)
     assert len(pulled) == 3  # never all up front: three in flight when the first finished
     assert row["status"] == "failed" and "particles" in row["error"] and row["seed"] == task.seed
-    workers = [p for p in multiprocessing.active_children() if p.is_alive()]
+    workers = [p for p in multiprocessing.active_children() if p.is_alive() and p.pid not in before]
     assert workers
     gen.close()  # what a Ctrl-C in the caller does (contextlib.closing in run_experiment)
     assert not any(p.is_alive() for p in workers)
