@@ -17,6 +17,7 @@ import pytest
 pytest.importorskip("foxglove", reason="foxglove-sdk not installed: pip install -e '.[dev]'")
 pytest.importorskip("websockets", reason="websockets not installed: pip install -e '.[dev]'")
 import jsonschema  # noqa: E402
+import websockets  # noqa: E402
 from _foxglove_client import WAIT_S, FoxgloveClient, theta  # noqa: E402
 from _foxglove_client import connect as _connect  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
@@ -345,10 +346,15 @@ def test_closing_while_subscribed(live: FoxgloveLive) -> None:
             await c.subscribe(*topics)
             for t in topics:
                 await wait_subscribers(live, t, 1)
-            ids = {c.channels[t]["id"] for t in topics}
+            id_a, id_b = (c.channels[t]["id"] for t in topics)
             closes(a.close)
+            await c.until(lambda: id_a in c.unadvertised, "r1's channel unadvertised")
             closes(live.close)
-            await c.until(lambda: ids <= set(c.unadvertised), "both channels unadvertised")
+            # the server going away ends the connection; the SDK may or may not unadvertise first
+            try:
+                await c.until(lambda: id_b in c.unadvertised, "r2's channel unadvertised")
+            except websockets.exceptions.ConnectionClosed:
+                pass
             return c
 
     asyncio.run(run())
