@@ -141,6 +141,8 @@ class SessionStatus(Msg):
     last_config_error: str | None = Field(default=None, description="reason and text of the last config error")
     queue_bytes: Annotated[int, Field(ge=0)] = Field(default=0, description="payload bytes waiting in the input queue")
     truth_maps_received: Annotated[int, Field(ge=0)] = 0
+    internal_errors: Annotated[int, Field(ge=0)] = Field(
+        default=0, description="output failures (pose, map, a tap) that never undid an update; see the service log")
 
 
 class SessionState(Msg):

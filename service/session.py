@@ -47,6 +47,7 @@ from estimators.base import Estimate, make_estimator
 
 from .events import EventPublisher
 from .foxglove_live import robot_sink
+from .session_taps import taps_for
 from .messages import MAX_ABS_COORD_M, MapEstimate, PoseEstimate, RunConfig, SessionState, SessionStatus, Trajectory
 from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .recorder import Recorder, RecorderError, RecorderHost
@@ -123,11 +124,13 @@ class RobotSession(SessionWorker):
 
         self._refresh_map(publish=False)  # readers have a map from the start
         self._publish_counters()
-        # the live Foxglove channels (docs/foxglove-live.md), fed like a second recorder; made
-        # last, so that a construction failure above never leaves one open
-        self._live = robot_sink(self.robot_id)
-        if self._live is not None:
-            self._live.write_input(config)
+        # the taps (service/session_taps.py): the live Foxglove channels (docs/foxglove-live.md) and
+        # every registered tap, fed like a second recorder; made last, so that a construction
+        # failure above never leaves one open
+        fox = robot_sink(self.robot_id)
+        self._taps = ((fox,) if fox is not None else ()) + taps_for(self.robot_id, config)
+        if self._taps:
+            self._tap("write_input", config)
         self._thread = threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True)
         self._thread.start()
 
@@ -254,6 +257,7 @@ class RobotSession(SessionWorker):
             last_config_error=last_cfg_error,
             queue_bytes=qbytes,
             truth_maps_received=c.truth_maps,
+            internal_errors=c.internal_errors,
         )
 
     def accounting(self) -> dict[str, int]:
@@ -369,8 +373,8 @@ class RobotSession(SessionWorker):
                 self._recorder.close(timeout)
             except RecorderError as exc:
                 log.error("robot %s: recording %s not finished: %s", self.robot_id, self.recording_path, exc)
-        if self._live is not None:
-            self._live.close()
+        if self._taps:
+            self._tap("close")
 
     @property
     def closed(self) -> bool:

@@ -85,8 +85,8 @@ class SessionEstimates:
                 path = np.asarray(est.path, dtype=np.float64)
                 if self._recorder is not None and not self._recorder.closed:
                     self._recorder.write_map(m, path, data=data)
-                if self._live is not None:
-                    self._live.write_map(m, path, data=data)
+                if self._taps:
+                    self._tap("write_map", m, path, data=data)
                 pub = self._pub_map
                 if pub is not None:
                     try:

@@ -59,6 +59,7 @@ class Counters:
     nonfinite: bool = False
     last_cap_wall: float | None = None
     last_processed_wall: float | None = None
+    internal_errors: int = 0  #: failures of outputs (pose, map, taps) that never undid an update
 
 
 def path_stamps(est: Estimate, update_stamps: array, start: int) -> list[int]:

@@ -84,7 +84,8 @@ class SessionWorker(SessionEstimates):
         self._next_checkpoint = now
         self._restores = 0  # restores since the last finite map check
         self._reset_pose: tuple[float, float, float] | None = None
-        self._live: Any = None  # the live Foxglove sink (RobotSession sets it; docs/foxglove-live.md)
+        # the session's taps (service/session_taps.py: live Foxglove, cross-check, ROS 2); RobotSession sets them
+        self._taps: tuple[Any, ...] = ()
 
     # ------------------------------------------------------------------ loop
     def _idle(self) -> bool:
@@ -183,6 +184,7 @@ class SessionWorker(SessionEstimates):
             dict(o.rejected), o.last_control_stamp_seen, o.last_obs_stamp_seen, o.last_truth_stamp,
             o.last_processed_stamp, o.max_seq["control"], o.max_seq["observations"], o.jump_stamp,
             self._nis.summary(), self._nonfinite, self._last_cap_wall, self._last_processed_wall,
+            self._internal_errors,
         )
 
     def _next_timeout(self) -> float | None:
@@ -235,8 +237,19 @@ class SessionWorker(SessionEstimates):
             return
         if self._recorder is not None:
             self._recorder.write_input(msg, raw)
-        if self._live is not None:
-            self._live.write_input(msg, raw)
+        if self._taps:
+            self._tap("write_input", msg, raw)
+
+    def _tap(self, method: str, *args: Any, **kwargs: Any) -> None:
+        """Call ``method`` on every tap; one that raises is counted and skipped (service/session_taps.py)."""
+        for tap in self._taps:
+            try:
+                getattr(tap, method)(*args, **kwargs)
+            except Exception:  # noqa: BLE001 - a tap never stops the estimate or the other taps
+                self._internal_errors += 1
+                self._rlog.warning(f"tap:{self.robot_id}:{type(tap).__name__}",
+                                   "robot %s: tap %s.%s failed", self.robot_id, type(tap).__name__, method)
+                log.debug("tap failed", exc_info=True)
 
     def _process(self, kind: str, msg: Any, raw: bytes | None, data: Any) -> bool:
         """Apply one control or observation epoch; True when it changed the estimate."""
@@ -274,8 +287,8 @@ class SessionWorker(SessionEstimates):
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
             if self._recorder is not None:
                 self._recorder.write_input(msg, raw)
-            if self._live is not None:
-                self._live.write_input(msg, raw)
+            if self._taps:
+                self._tap("write_input", msg, raw)
             self._wdropped["diverged"] += 1
             self._diverge(f"the mean pose after {kind} seq {msg.seq} (stamp {stamp} ns)")
             return False
@@ -328,20 +341,24 @@ class SessionWorker(SessionEstimates):
         view.pose_json = data
         self._last_pose_stamp = stamp
         view.append_mean(stamp, x, y, th)
-        live = self._live
-        if rec is not None or live is not None:
+        taps = self._taps
+        if rec is not None or taps:
             fox = trigger != "control" or stamp - self._fox_stamp >= self._fox_period_ns
             if fox:
                 self._fox_stamp = stamp
-            for sink in (rec, live):
-                if sink is None:
-                    continue
-                if msg is None:
-                    sink.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
-                else:
-                    if raw is None:
-                        raw = msg.to_json()
-                    sink.write_update(_INPUT_TOPICS[trigger], stamp, raw, data, x, y, th, fox)
+            if msg is None:
+                if rec is not None:
+                    rec.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
+                if taps:
+                    self._tap("write_estimate", stamp, data, x, y, th, foxglove_pose=fox)
+            else:
+                if raw is None:
+                    raw = msg.to_json()
+                topic = _INPUT_TOPICS[trigger]
+                if rec is not None:
+                    rec.write_update(topic, stamp, raw, data, x, y, th, fox)
+                if taps:
+                    self._tap("write_update", topic, stamp, raw, data, x, y, th, fox)
         pub = self._pub_pose
         if pub is not None:
             try:

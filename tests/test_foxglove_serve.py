@@ -98,15 +98,6 @@ def test_serve_flag_and_variable(monkeypatch: pytest.MonkeyPatch, tmp_path: Path
     assert fl.active() is None
 
 
-def _session_wired() -> bool:
-    import inspect
-
-    import service.session
-    import service.session_worker
-
-    return "robot_sink" in inspect.getsource(service.session) + inspect.getsource(service.session_worker)
-
-
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory):
     """``sofastslam serve --foxglove`` as a subprocess on free loopback ports:
@@ -159,8 +150,6 @@ def test_serve_runs_the_foxglove_server(served: Any) -> None:
     assert f"foxglove live on {ws_url}" in log_path.read_text()
 
 
-@pytest.mark.skipif(not _session_wired(), reason="service/session*.py does not feed foxglove_live.robot_sink yet "
-                                                  "(the hook is in docs/foxglove-live.md)")
 def test_live_session_pose_matches_rest(served: Any) -> None:
     """A robot streamed over Zenoh to the running service: its Foxglove channels are advertised;
     subscribed once it is idle, /<robot>/slam/estimate is the REST pose and /<robot>/slam/pose is a
