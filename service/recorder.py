@@ -11,7 +11,9 @@ process and do not compete with the estimators, the Zenoh callbacks or the HTTP 
 Each recording holds the accepted inputs in processing order (``/config``, ``/control``,
 ``/observations``, ``/truth``, ``/truth/map``: the log format, so a recording replays and
 scores like any log) and the outputs (``/slam/estimate``, ``/slam/map``, ``/slam/pose``,
-``/slam/path``, ``/slam/landmarks``: :data:`OUTPUT_TOPICS`).
+``/slam/path``, ``/slam/landmarks``: :data:`OUTPUT_TOPICS`), and the live cross-check's
+``/reference/estimate``, ``/reference/pose`` and ``/crosscheck`` (:data:`CROSSCHECK_TOPICS`,
+written from the cross-check's thread: docs/crosscheck-live.md).
 
 Durability and supervision (docs/recording.md): the writer ends the open chunk and flushes each
 file about every ``flush_period_s`` and reports each flush; a recorder keeps what it shipped
@@ -40,7 +42,7 @@ from .mcaplog import TOPICS
 from .messages import Control, GroundTruth, MapEstimate, Observations, RunConfig, TrueMap
 from .recorder_host import RecorderHealth, WriterHost, next_recording_path
 from .recorder_proc import RecorderError, RecorderTimeout, WriterProcess
-from .recorder_writer import OUTPUT_TOPICS
+from .recorder_writer import CROSSCHECK_TOPICS, OUTPUT_TOPICS
 
 __all__ = [
     "Recorder",
@@ -49,6 +51,7 @@ __all__ = [
     "RecorderError",
     "RecorderTimeout",
     "OUTPUT_TOPICS",
+    "CROSSCHECK_TOPICS",
     "copy_finished_prefix",
     "next_recording_path",
 ]
@@ -160,6 +163,15 @@ class Recorder:
         ``data``: ``m.to_json()`` when the caller has it already (encoded once for Zenoh and the recording)."""
         path = None if path_poses is None else np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
         self._put(("map", int(m.stamp_ns), m.to_json() if data is None else data, path))
+
+    def write_reference(self, stamp_ns: int, data: bytes, x: float, y: float, theta: float) -> None:
+        """Record the live cross-check's causal reference pose: ``/reference/estimate`` (``data``: a
+        ReferencePose's JSON) and the Foxglove ``/reference/pose`` (docs/crosscheck-live.md). Thread-safe."""
+        self._put(("ref", int(stamp_ns), data, x, y, theta))
+
+    def write_crosscheck(self, stamp_ns: int, data: bytes) -> None:
+        """Record one cross-check report on ``/crosscheck`` (``data``: a CrosscheckReport's JSON). Thread-safe."""
+        self._put(("crosscheck", int(stamp_ns), data))
 
     def _put(self, item: tuple[Any, ...]) -> None:
         if self._closed:

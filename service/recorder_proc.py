@@ -60,7 +60,9 @@ class WriterProcess:
         command: Sequence[str] = DEFAULT_COMMAND,
         start_timeout: float = 60.0,
         restarted: bool = False,
+        name: str = "writer",
     ) -> None:
+        self.name = name  # in messages: "the <name> process ..." (the cross-check's processes reuse this class)
         self._on_note = on_note
         self._on_exit = on_exit
         self.restarted = restarted  # started by a restart (not the host's first writer)
@@ -81,18 +83,18 @@ class WriterProcess:
             )
         except OSError as exc:
             ours.close()
-            raise RecorderError(f"could not start the writer process: {exc}") from None
+            raise RecorderError(f"could not start the {name} process: {exc}") from None
         finally:
             theirs.close()
         self.pid = self.proc.pid
         self.conn = Connection(ours.detach())
         self.started = self.last_seen = time.monotonic()
-        threading.Thread(target=self._read_loop, name=f"recorder-replies:{self.pid}", daemon=True).start()
+        threading.Thread(target=self._read_loop, name=f"{name}-replies:{self.pid}", daemon=True).start()
         try:
             self.call(("ping",), start_timeout)
         except RecorderError as exc:
             self.kill("did not start")
-            raise RecorderError(f"the writer process did not start: {exc}") from None
+            raise RecorderError(f"the {name} process did not start: {exc}") from None
 
     def _read_loop(self) -> None:
         why = "closed its socket"
@@ -131,7 +133,7 @@ class WriterProcess:
             except (subprocess.TimeoutExpired, ValueError):  # its socket closed, but it runs on: end it
                 how = why
                 self.kill(why)
-            self.why = f"the writer process {self.pid} {how}" + (f" ({self._kill_reason})" if self._kill_reason else "")
+            self.why = f"the {self.name} process {self.pid} {how}" + (f" ({self._kill_reason})" if self._kill_reason else "")
             self.dead = True
             for p in list(self._pending.values()):
                 p.error = self.why
@@ -149,7 +151,7 @@ class WriterProcess:
     def send(self, msg: tuple[Any, ...]) -> None:
         """Send one message (an item batch, a note request); raises :class:`RecorderError` once dead."""
         if self.dead:
-            raise RecorderError(self.why or "the writer process is gone")
+            raise RecorderError(self.why or f"the {self.name} process is gone")
         try:
             with self._send_lock:
                 self.conn.send(msg)
@@ -166,7 +168,7 @@ class WriterProcess:
         try:
             self.send((msg[0], token) + tuple(msg[1:]))
             if not p.done.wait(timeout):
-                raise RecorderTimeout(f"the writer process did not answer {msg[0]!r} within {timeout:.0f} s")
+                raise RecorderTimeout(f"the {self.name} process did not answer {msg[0]!r} within {timeout:.0f} s")
         finally:
             self._pending.pop(token, None)
         if p.error is not None:
@@ -190,6 +192,6 @@ class WriterProcess:
         try:
             self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
-            log.error("recorder process %d did not exit within %.0f s; killing it", self.pid, timeout)
+            log.error("%s process %d did not exit within %.0f s; killing it", self.name, self.pid, timeout)
             self.proc.kill()
             self.proc.wait(5.0)

@@ -20,7 +20,9 @@ Protocol (pickled tuples over the socket):
 
 Items: ``("upd", topic, stamp, raw, pose_json, x, y, theta, foxglove_pose)``, ``("in", topic,
 stamp, raw)``, ``("config", json)``, ``("pose", stamp, pose_json, x, y, theta, foxglove_pose)``,
-``("map", stamp, map_json, path_bytes | None)``. See docs/recording.md.
+``("map", stamp, map_json, path_bytes | None)``, and the live cross-check's ``("ref", stamp,
+reference_pose_json, x, y, theta)`` and ``("crosscheck", stamp, report_json)`` (docs/crosscheck-live.md).
+See docs/recording.md.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ import json
 import logging
 import math
 import signal
-import struct
 import sys
 import time
 from collections import Counter
@@ -37,15 +38,14 @@ from multiprocessing.connection import Connection
 from typing import IO, Any
 
 import numpy as np
-from mcap.data_stream import RecordBuilder
-from mcap.opcode import Opcode
-from mcap.records import Message
 
 from . import foxglove
 from .mcaplog import TOPICS, LogWriter
 from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, RunConfig, schema_bytes
+from .messages_crosscheck import CROSSCHECK_SCHEMA_NAMES, CrosscheckReport, ReferencePose
+from .recorder_fast import _fast_message_write, install_fast_message_write  # noqa: F401 - re-exported
 
-__all__ = ["OUTPUT_TOPICS", "INPUT_TOPICS", "writer_main"]
+__all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "writer_main"]
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,14 @@ OUTPUT_TOPICS: dict[str, str] = {
     "/slam/path": "foxglove.PosesInFrame",
     "/slam/landmarks": "foxglove.SceneUpdate",
 }
+#: the live cross-check's output topics -> schema name (docs/crosscheck-live.md); every recording has
+#: these channels, empty while the cross-check is off
+CROSSCHECK_TOPICS: dict[str, str] = {
+    "/reference/estimate": CROSSCHECK_SCHEMA_NAMES[ReferencePose],
+    "/reference/pose": "foxglove.PoseInFrame",
+    "/crosscheck": CROSSCHECK_SCHEMA_NAMES[CrosscheckReport],
+}
+_CROSSCHECK_MODELS = {"/reference/estimate": ReferencePose, "/crosscheck": CrosscheckReport}
 #: input topic -> model (the log format's channels)
 INPUT_TOPICS: dict[str, type] = dict(TOPICS)
 _DATA_TOPICS = frozenset(t for t in INPUT_TOPICS if t != "/config")
@@ -96,6 +104,9 @@ class _File:
                     PoseEstimate if topic == "/slam/estimate" else MapEstimate
                 )
                 self.w.add_channel(topic, name, data)
+            for topic, name in CROSSCHECK_TOPICS.items():
+                model = _CROSSCHECK_MODELS.get(topic)
+                self.w.add_channel(topic, name, foxglove.schema_bytes(name) if model is None else schema_bytes(model))
         except BaseException:
             self.f.close()
             raise
@@ -183,6 +194,29 @@ class _File:
             w.write_raw("/slam/map", stamp, data)
             for topic, payload in views:
                 w.write_raw(topic, stamp, payload)
+        elif kind == "ref":  # the causal reference's pose: /reference/estimate and its Foxglove /reference/pose
+            if len(item) != 6:
+                return "bad_item"
+            _k, stamp, data, x, y, th = item
+            stamp = _stamp(stamp)
+            if stamp is None:
+                return "bad_stamp"
+            if not isinstance(data, bytes):
+                return "bad_payload"
+            if not _pose_ok(x, y, th):
+                return "nonfinite_pose"
+            w.write_raw("/reference/estimate", stamp, data)
+            w.write_raw("/reference/pose", stamp, foxglove.pose_in_frame_json(stamp, x, y, th))
+        elif kind == "crosscheck":
+            if len(item) != 3:
+                return "bad_item"
+            _k, stamp, data = item
+            stamp = _stamp(stamp)
+            if stamp is None:
+                return "bad_stamp"
+            if not isinstance(data, bytes):
+                return "bad_payload"
+            w.write_raw("/crosscheck", stamp, data)
         else:
             return "unknown_kind"
         self.dirty = True
@@ -217,44 +251,6 @@ def _map_views(stamp: int, data: bytes, path: bytes | None) -> list[tuple[str, b
 
 def _dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
-
-
-# ------------------------------------------------------------------------ fast message records
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel_id, sequence, log_time, publish_time
-
-
-def _fast_message_write(self: Message, stream: RecordBuilder) -> None:
-    """``mcap.records.Message.write`` in two buffer writes (the library packs each field
-    separately and seeks back to patch the record length): the same bytes."""
-    data = self.data
-    buf = stream._buffer
-    buf.write(_MESSAGE_HEAD.pack(
-        Opcode.MESSAGE, 22 + len(data), self.channel_id, self.sequence, self.log_time, self.publish_time
-    ))
-    buf.write(data)
-
-
-def install_fast_message_write() -> bool:
-    """Use :func:`_fast_message_write` for MCAP message records in this (writer) process, if it
-    encodes sample records byte for byte as the installed library does; returns whether it does.
-    The records are most of the writer's work (a message per input, per estimate, per pose)."""
-    if Message.write is _fast_message_write:
-        return True
-    samples = [
-        Message(channel_id=3, log_time=1_234_567_890_123, data=b'{"a":1}', publish_time=1_234_567_890_124, sequence=42),
-        Message(channel_id=65535, log_time=2**64 - 1, data=b"", publish_time=0, sequence=2**32 - 1),
-    ]
-    for m in samples:
-        ref, fast = RecordBuilder(), RecordBuilder()
-        ref.write(b"prefix")
-        fast.write(b"prefix")
-        Message.write(m, ref)
-        _fast_message_write(m, fast)
-        if ref.count != fast.count or ref.end() != fast.end():
-            log.warning("recorder: mcap %s encodes messages differently; using its own writer", Message.__module__)
-            return False
-    Message.write = _fast_message_write  # type: ignore[method-assign]
-    return True
 
 
 # ------------------------------------------------------------------------------------ the loop
