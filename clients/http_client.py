@@ -7,13 +7,14 @@
 ...     report = c.report(job.id)
 
 Every method raises :class:`ApiError` (with the HTTP status and the server's ``detail``)
-on an error response, and ``httpx.HTTPError`` when the service cannot be reached.
+on an error response, and ``httpx.HTTPError`` when the service cannot be reached. The thin
+read-only commands (``pose``, ``map``) use :mod:`clients.http_lite` instead (standard library only,
+for start-up time); ``ApiError``, ``add_http_arguments`` and ``default_url`` live there.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,21 +22,11 @@ from typing import Any
 
 import httpx
 
+from clients.http_lite import DEFAULT_URL, ApiError, add_http_arguments, default_url
 from service.api_models import Evaluation, Health, RobotList, RobotSummary
 from service.messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory
 
-__all__ = ["DEFAULT_URL", "ApiError", "ServiceClient"]
-
-DEFAULT_URL = "http://127.0.0.1:8000"
-
-
-class ApiError(RuntimeError):
-    """An error response of the service."""
-
-    def __init__(self, status: int, detail: str, method: str, url: str) -> None:
-        super().__init__(f"{method} {url}: HTTP {status}: {detail}")
-        self.status = status
-        self.detail = detail
+__all__ = ["DEFAULT_URL", "ApiError", "ServiceClient", "add_http_arguments", "default_url"]
 
 
 class ServiceClient:
@@ -199,25 +190,6 @@ class ServiceClient:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"evaluation {job}: still {final.status} after {timeout_s} s")
             time.sleep(1.0)
-
-
-def default_url() -> str:
-    """``$SOFASTSLAM_URL`` or :data:`DEFAULT_URL`."""
-    return os.environ.get("SOFASTSLAM_URL", DEFAULT_URL)
-
-
-def add_http_arguments(p: Any, *, robot: bool = True, json_help: str = "print the service's JSON answer as it is") -> None:
-    """``--url``, ``--token``, ``--timeout``, ``--json`` (and ``--robot``) for the commands that talk to the REST API."""
-    p.add_argument("--url", default=default_url(), help="service URL (default $SOFASTSLAM_URL or %(default)s)")
-    p.add_argument(
-        "--token",
-        default=os.environ.get("SOFASTSLAM_TOKEN"),
-        help="bearer token for mutating routes (default $SOFASTSLAM_TOKEN)",
-    )
-    p.add_argument("--timeout", type=float, default=30.0, help="HTTP timeout in seconds (default %(default)s)")
-    if robot:
-        p.add_argument("--robot", default="sim", help="robot id (default %(default)s)")
-    p.add_argument("--json", action="store_true", help=json_help)
 
 
 def client_from_args(args: Any) -> ServiceClient:

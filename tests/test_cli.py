@@ -144,7 +144,7 @@ def test_progress_lines_off_a_terminal_are_whole_lines() -> None:
     assert tty.getvalue().count("\r") == 2 and tty.getvalue().endswith("\n")
 
 
-# -- REST commands against a mock service -----------------------------------------------------------
+# -- REST fixtures (the robot commands: tests/test_cli_rest.py; evaluate below, on a mock transport) ---
 COV3 = [0.01, 0.0, 0.0, 0.0, 0.04, 0.0, 0.0, 0.0, 0.0003]
 POSE = PoseEstimate(robot_id="sim", stamp_ns=12_345_678_901, update_index=9, trigger="control",
                     x=1.23456789, y=-7.5, theta=0.5, covariance=COV3, controls_processed=7, observations_processed=2)
@@ -174,66 +174,6 @@ def _serve(monkeypatch: pytest.MonkeyPatch, handler: Callable[[httpx.Request], h
 
     monkeypatch.setattr(http_client, "client_from_args", client)
     return seen
-
-
-def _robot_routes(req: httpx.Request) -> httpx.Response:
-    routes = {"/v1/robots/sim/pose": POSE, "/v1/robots/sim/map": MAP, "/v1/robots/sim/status": STATUS}
-    if req.url.path == "/v1/robots":
-        return httpx.Response(200, json={"robots": [r.model_dump(mode="json") for r in ROBOTS]})
-    if req.url.path in routes:
-        return httpx.Response(200, content=routes[req.url.path].model_dump_json())
-    return httpx.Response(404, json={"detail": f"no robot at {req.url.path}; robots: ['sim']"})
-
-
-def _human(monkeypatch, capsys, argv: list[str]) -> str:
-    _serve(monkeypatch, _robot_routes)
-    assert main([*argv, "--url", URL]) == 0
-    out = capsys.readouterr().out
-    assert not LONG_FLOAT.search(out), out
-    assert "{" not in out and "rad" not in out
-    return out
-
-
-def test_pose_human(monkeypatch, capsys) -> None:
-    out = _human(monkeypatch, capsys, ["pose", "--robot", "sim"])
-    assert "x [m]" in out and "y [m]" in out and "heading [deg]" in out and "12.346 s" in out
-    est = next(line for line in out.splitlines() if line.startswith("estimate")).split()
-    assert est[1:] == ["1.235", "-7.500", f"{math.degrees(0.5):.2f}"]
-    sig = next(line for line in out.splitlines() if line.startswith("1-sigma")).split()
-    assert sig[1:] == ["0.100", "0.200", f"{math.degrees(math.sqrt(0.0003)):.2f}"]  # degrees to the hundredth
-
-
-def test_map_human(monkeypatch, capsys) -> None:
-    out = _human(monkeypatch, capsys, ["map", "--robot", "sim"])
-    assert "2 landmarks" in out and "N_eff 45.7 of 100" in out and "1-sigma x [m]" in out
-    rows = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.strip()[:2].strip().isdigit()}
-    assert rows["3"] == ["10.12", "-4.500", "0.200", "0.300"] and rows["17"] == ["0", "2.000", "0.010", "0.010"]
-
-
-def test_status_human(monkeypatch, capsys) -> None:
-    out = _human(monkeypatch, capsys, ["status", "--robot", "sim"])
-    assert "99 % bound 3.18)" in out and "NIS" in out and "1.23 mean" in out
-    assert "N_eff           12.3 of 100" in out and "idle [s]        0.123" in out
-    assert "malformed_json 2" in out and "99.123" in out
-    listing = _human(monkeypatch, capsys, ["status"])
-    header = listing.splitlines()[0]
-    assert "last stamp [s]" in header and listing.splitlines()[1].split()[:2] == ["sim", "tracking"]
-
-
-@pytest.mark.parametrize(("argv", "model"), [(["pose"], POSE), (["map"], MAP), (["status", "--robot", "sim"], STATUS)])
-def test_json_round_trips(monkeypatch, capsys, argv: list[str], model: Any) -> None:
-    _serve(monkeypatch, _robot_routes)
-    assert main([*argv, "--url", URL, "--json"]) == 0
-    assert type(model).model_validate_json(capsys.readouterr().out) == model
-    assert main(["status", "--url", URL, "--json"]) == 0
-    assert [RobotSummary.model_validate(r) for r in json.loads(capsys.readouterr().out)] == ROBOTS
-
-
-def test_service_errors_are_one_line(monkeypatch, capsys) -> None:
-    _serve(monkeypatch, _robot_routes)
-    assert main(["pose", "--robot", "nobody", "--url", URL]) == 1
-    err = capsys.readouterr().err
-    assert err.strip() == "sofastslam pose: no robot at /v1/robots/nobody/pose; robots: ['sim'] (HTTP 404)"
 
 
 # -- evaluate -------------------------------------------------------------------------------------------
