@@ -18,6 +18,7 @@ and docs/design.md, "Service internals".
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import logging
 import re
@@ -27,13 +28,16 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from .crosscheck_host import CrosscheckHost
 from .events import EventPublisher
 from .manager_limits import ConfigRejected, StartLimiter, check_particles, flag_text
 from .mcap_snapshot import finish_unfinished
 from .messages import RunConfig
 from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .recorder import RecorderHealth, RecorderHost
+from .messages_crosscheck import CrosscheckReport
 from .session import RobotSession, config_digest, default_config_for
+from .session_taps import register_tap_factory
 
 __all__ = ["SessionManager", "ConfigRejected", "recording_files", "recorded_robots"]
 
@@ -107,6 +111,13 @@ class SessionManager:
                 self.prune_recordings(rid)
             # the writer process of every recording (~0.5 s to start)
             self._host = RecorderHost(on_restart=self._on_recorder_restart)
+        #: the live GTSAM cross-check (docs/crosscheck-live.md): on with crosscheck_every_s > 0 and a recording
+        self.crosscheck: CrosscheckHost | None = None
+        self._untap = None
+        if options.crosscheck_every_s > 0 and self._records:
+            self.crosscheck = CrosscheckHost(zenoh_session, self.events, every_s=options.crosscheck_every_s,
+                                             cpu=options.crosscheck_cpu, tmp_dir=self.data_dir / "run" / "crosscheck")
+            self._untap = register_tap_factory(self.crosscheck.tap_for)
 
     @property
     def recordings_dir(self) -> Path:
@@ -200,17 +211,18 @@ class SessionManager:
         rid = config.robot_id
         before = set(recording_files(self.recordings_dir, rid)) if self._records else set()
         try:
-            return RobotSession(
-                config,
-                options=self.options,
-                zenoh_session=self._zs,
-                recordings_dir=self.recordings_dir if self._records else None,
-                is_default_config=default,
-                received_digest=None if default else config_digest(config),
-                recorder_host=self._host,
-                events=self.events,
-                budget=self.budget,
-            )
+            with self.crosscheck.building() if self.crosscheck is not None else contextlib.nullcontext():
+                return RobotSession(
+                    config,
+                    options=self.options,
+                    zenoh_session=self._zs,
+                    recordings_dir=self.recordings_dir if self._records else None,
+                    is_default_config=default,
+                    received_digest=None if default else config_digest(config),
+                    recorder_host=self._host,
+                    events=self.events,
+                    budget=self.budget,
+                )
         except Exception as exc:  # noqa: BLE001 - estimator, RNG or recorder: reported, never fatal
             if self._records:
                 for p in set(recording_files(self.recordings_dir, rid)) - before:
@@ -260,6 +272,10 @@ class SessionManager:
         if s is None:
             raise KeyError(robot_id)
         s.reset(pose)
+
+    def crosscheck_latest(self, robot_id: str) -> CrosscheckReport | None:
+        """The robot's latest live cross-check report (None: cross-check off, unknown robot, or no check yet)."""
+        return None if self.crosscheck is None else self.crosscheck.latest(robot_id)
 
     def recorder_health(self) -> RecorderHealth | None:
         """The writer process's :class:`~service.recorder.RecorderHealth`; None when not recording."""
@@ -359,6 +375,8 @@ class SessionManager:
 
     def close(self, timeout: float = 10.0) -> None:
         """Close every session (each drains its queue and finishes its recording). Idempotent."""
+        if self._untap is not None:
+            self._untap()
         with self._lock:
             self._closed = True
             sessions = list(self._sessions.values()) + list(self._finishing)  # close is idempotent
@@ -370,6 +388,8 @@ class SessionManager:
             t.start()
         for t in threads + closers:
             t.join(timeout + 5.0)
+        if self.crosscheck is not None:  # before the recorder: its last outputs go into the recordings
+            self.crosscheck.close()
         if self._host is not None:
             self._host.close(timeout)
         if self._records:  # every session has finished its file: none is live any more

@@ -143,6 +143,10 @@ class SessionStatus(Msg):
     truth_maps_received: Annotated[int, Field(ge=0)] = 0
     internal_errors: Annotated[int, Field(ge=0)] = Field(
         default=0, description="output failures (pose, map, a tap) that never undid an update; see the service log")
+    crosscheck_verdict: Literal["consistent", "drifting", "diverged"] | None = Field(
+        default=None, description="the live cross-check's latest verdict (None: off, or no check yet)")
+    crosscheck_checks: Annotated[int, Field(ge=0)] = Field(default=0, description="cross-checks run so far")
+    crosscheck_stamp_ns: StampNs | None = Field(default=None, description="stamp of the last input of the latest check")
 
 
 class SessionState(Msg):
@@ -154,7 +158,8 @@ class SessionState(Msg):
 
 
 EventKind = Literal[
-    "session_started", "session_restarted", "config_rejected", "diverged", "recorder_restarted", "limit"
+    "session_started", "session_restarted", "config_rejected", "diverged", "recorder_restarted", "limit",
+    "crosscheck_verdict", "crosscheck_behind",
 ]
 
 

@@ -69,6 +69,11 @@ class SessionOptions:
     admin_queue_bytes: int = 64 * 1024 * 1024
     #: wall seconds between checkpoints of a finite estimator state (restored when the state goes non-finite)
     checkpoint_period_s: float = 1.0
+    #: the live GTSAM cross-check (docs/crosscheck-live.md): stream seconds between periodic batch checks
+    #: of every session; 0 turns the cross-check off (no reference, no checks). ``serve`` defaults to 60.
+    crosscheck_every_s: float = 0.0
+    #: CPU of the check worker, a fraction of one core (its duty cycle; it also runs at low OS priority)
+    crosscheck_cpu: float = 0.5
 
     def __post_init__(self) -> None:
         if self.queue_size < 1 or self.reorder_max < 1:
@@ -87,6 +92,11 @@ class SessionOptions:
             raise ValueError(f"path_history_max: expected 0 (all) or at least 2, got {self.path_history_max}")
         if self.keep_recordings < 0:
             raise ValueError(f"keep_recordings: expected a count >= 0 (0 keeps all), got {self.keep_recordings}")
+        if not (self.crosscheck_every_s >= 0 and self.crosscheck_every_s < float("inf")):
+            raise ValueError(f"crosscheck_every_s: expected seconds >= 0 (0 turns the cross-check off), "
+                             f"got {self.crosscheck_every_s}")
+        if not 0 < self.crosscheck_cpu <= 1:
+            raise ValueError(f"crosscheck_cpu: expected a fraction of one core in (0, 1], got {self.crosscheck_cpu}")
         for name in ("reorder_window_s", "max_dt_s", "time_jump_back_s", "map_period_s", "flush_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

@@ -129,6 +129,12 @@ class RobotSession(SessionWorker):
         # failure above never leaves one open
         fox = robot_sink(self.robot_id)
         self._taps = ((fox,) if fox is not None else ()) + taps_for(self.robot_id, config)
+        #: the live cross-check's tap of this session (service/crosscheck_tap.py), set by its attach_session
+        self.crosscheck: Any = None
+        for tap in self._taps:  # a tap that wants the session (its recording) has attach_session
+            attach = getattr(tap, "attach_session", None)
+            if attach is not None:
+                attach(self)
         if self._taps:
             self._tap("write_input", config)
         self._thread = threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True)
@@ -217,6 +223,8 @@ class RobotSession(SessionWorker):
         )
         lw = c.last_processed_wall
         rec = self._recorder
+        xc = self.crosscheck
+        xr = None if xc is None else xc.latest()
         return SessionStatus(
             robot_id=self.robot_id,
             estimator=self.config.estimator,
@@ -258,6 +266,9 @@ class RobotSession(SessionWorker):
             queue_bytes=qbytes,
             truth_maps_received=c.truth_maps,
             internal_errors=c.internal_errors,
+            crosscheck_verdict=None if xr is None else xr.verdict,
+            crosscheck_checks=0 if xc is None else xc.c["checks_run"],
+            crosscheck_stamp_ns=None if xr is None else xr.stamp_ns,
         )
 
     def accounting(self) -> dict[str, int]:
@@ -304,6 +315,11 @@ class RobotSession(SessionWorker):
             return self._fresh_estimate()
 
     # ------------------------------------------------------------------ recording
+    @property
+    def recorder(self) -> Recorder | None:
+        """The session's recorder (None when not recording); its producers are thread-safe."""
+        return self._recorder
+
     @property
     def recording_path(self) -> Path | None:
         """The current recording file (it changes when the recorder's writer restarts)."""

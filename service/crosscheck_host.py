@@ -1,0 +1,437 @@
+"""The live cross-check of every session of a :class:`~service.manager.SessionManager` (issue 16).
+
+A :class:`CrosscheckHost` (docs/crosscheck-live.md) owns two supervised child processes
+(``service/crosscheck_proc.py``; GTSAM holds the GIL, so neither runs in the service's process):
+
+- the **reference** process: one causal iSAM2 stream per live session, fed the session's inputs by
+  the host's *feeder* thread from each session's :class:`~service.crosscheck_tap.CrosscheckTap`
+  (bounded queues; at most ``max_inflight`` inputs per session unacknowledged). Its poses are put
+  on ``sofastslam/slam/<id>/reference/pose`` (``ReferencePose`` JSON) and recorded
+  (``/reference/estimate``, Foxglove ``/reference/pose``).
+- the **check** process: every ``every_s`` seconds of stream time and on request, the *dispatcher*
+  thread takes a finished snapshot of the session's recording and has the worker run
+  :mod:`service.crosscheck` over it. Requests wait in one slot per session (a newer request
+  replaces a stale one: counted ``requests_dropped``); a periodic check predicted to run longer
+  than its period is skipped (``checks_skipped``); after each check the dispatcher idles
+  ``cpu_s * (1 / cpu - 1)`` so the worker's duty cycle stays under ``cpu`` of one core. Each
+  report goes to ``sofastslam/slam/<id>/crosscheck``, the recording's ``/crosscheck`` and the
+  session's history, and a verdict change is an event (``crosscheck_verdict``).
+
+A child that dies (even SIGKILL) is restarted within about a second: the sessions go on
+estimating and recording meanwhile; a lost check is counted ``checks_failed`` and asked again, a
+lost reference is rebuilt from each session's recording.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import sys
+import threading
+import time
+from collections import deque
+from contextvars import ContextVar
+from pathlib import Path
+from typing import Any, Iterator
+
+from .crosscheck_tap import CrosscheckState, CrosscheckTap
+from .messages_crosscheck import CrosscheckReport, ReferencePose
+from .recorder_proc import RecorderError, WriterProcess
+
+__all__ = ["CrosscheckHost", "PROC_COMMAND"]
+
+log = logging.getLogger(__name__)
+
+PROC_COMMAND = (sys.executable, "-m", "service.crosscheck_proc")
+_building: ContextVar["CrosscheckHost | None"] = ContextVar("crosscheck_building", default=None)
+_BATCH = 512  # inputs per message to the reference process
+
+
+class _Child:
+    """One supervised child process (``role`` reference or check), started on first use."""
+
+    def __init__(self, role: str, on_note: Any, command: tuple[str, ...]) -> None:
+        self.role = role
+        self._on_note = on_note
+        self._command = command
+        self.proc: WriterProcess | None = None
+        self.restarts = 0
+        self._next_start = 0.0
+        self._lock = threading.Lock()
+        self.generation = 0
+
+    def get(self) -> WriterProcess | None:
+        """The live process, (re)started if it is gone (at most once a second); None while it cannot start."""
+        with self._lock:
+            p = self.proc
+            if p is not None and not p.dead:
+                return p
+            now = time.monotonic()
+            if now < self._next_start:
+                return None
+            self._next_start = now + 1.0
+            if p is not None:
+                self.restarts += 1
+                log.warning("cross-check: %s; restarting it", p.why)
+            try:
+                self.proc = WriterProcess(self._on_note, lambda _p: None, command=(*self._command, self.role),
+                                          start_timeout=60.0, name=f"cross-check {self.role}")
+            except RecorderError as exc:
+                log.error("cross-check: %s", exc)
+                self.proc = None
+                return None
+            self.generation += 1
+            return self.proc
+
+    @property
+    def pid(self) -> int | None:
+        p = self.proc
+        return None if p is None or p.dead else p.pid
+
+    def close(self) -> None:
+        with self._lock:
+            p, self.proc = self.proc, None
+        if p is not None and not p.dead:
+            try:
+                p.send(("exit", 0))
+            except RecorderError:
+                pass
+            p.wait(5.0)
+
+
+class CrosscheckHost:
+    """See the module doc. ``every_s`` > 0 (stream seconds between periodic checks), ``cpu`` in (0, 1]."""
+
+    def __init__(
+        self, zenoh_session: Any | None, events: Any, *, every_s: float, cpu: float, tmp_dir: Path,
+        feed_period_s: float = 0.05, max_inflight: int = 4096, behind_retry_s: float = 2.0,
+        command: tuple[str, ...] = PROC_COMMAND,
+    ) -> None:
+        if not every_s >= 0 or not 0 < cpu <= 1:
+            raise ValueError(f"cross-check: expected every_s >= 0 and 0 < cpu <= 1, got {every_s}, {cpu}")
+        self._zs = zenoh_session
+        self._events = events
+        self.every_s = float(every_s)
+        self.cpu = float(cpu)
+        self._tmp = Path(tmp_dir)
+        self._period = feed_period_s
+        self._max_inflight = max_inflight
+        self._retry_s = behind_retry_s
+        self._lock = threading.Lock()
+        self._live: list[CrosscheckTap] = []  # taps fed by the feeder, until closed and drained
+        self._by_robot: dict[str, CrosscheckTap] = {}  # the newest tap of every robot (state for readers)
+        self._by_key: dict[int, CrosscheckTap] = {}
+        self._requests: deque[tuple[CrosscheckTap, bool]] = deque()  # (tap, periodic): one per tap at most
+        self._wake = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self.reference = _Child("reference", self._on_ref_note, command)
+        self.check = _Child("check", lambda *a: None, command)
+        self._ref_generation = 0
+        self._threads: list[threading.Thread] = []
+        self._started = False
+
+    # ------------------------------------------------------------------ sessions
+    @contextlib.contextmanager
+    def building(self) -> Iterator[None]:
+        """Sessions built inside this block (by this host's manager, on this thread) get a tap."""
+        token = _building.set(self)
+        try:
+            yield
+        finally:
+            _building.reset(token)
+
+    def tap_for(self, robot_id: str, config: Any) -> CrosscheckTap | None:
+        """The tap factory registered with service/session_taps.py (None for other managers' sessions)."""
+        if _building.get() is not self or self._stop.is_set():
+            return None
+        tap = CrosscheckTap(robot_id, config)
+        with self._lock:
+            self._live.append(tap)
+            self._by_robot[robot_id] = tap
+            self._by_key[tap.key] = tap
+            if not self._started:
+                self._started = True
+                for name, fn in (("feeder", self._feed_loop), ("dispatcher", self._check_loop)):
+                    t = threading.Thread(target=fn, name=f"crosscheck-{name}", daemon=True)
+                    t.start()
+                    self._threads.append(t)
+        return tap
+
+    def state(self, robot_id: str) -> CrosscheckState | None:
+        tap = self._by_robot.get(robot_id)
+        return None if tap is None else tap.state(enabled=True, every_s=self.every_s, cpu=self.cpu)
+
+    def latest(self, robot_id: str) -> CrosscheckReport | None:
+        tap = self._by_robot.get(robot_id)
+        return None if tap is None else tap.latest()
+
+    def request(self, robot_id: str) -> bool:
+        """Ask for a check of the robot's session now; False when it has no live session here."""
+        tap = self._by_robot.get(robot_id)
+        if tap is None or tap.closed:
+            return False
+        self._enqueue(tap, periodic=False)
+        return True
+
+    def pids(self) -> dict[str, int | None]:
+        return {"reference": self.reference.pid, "check": self.check.pid}
+
+    # ------------------------------------------------------------------ feeder (reference process)
+    def _feed_loop(self) -> None:
+        while not self._stop.wait(self._period):
+            try:
+                self._feed_once()
+            except Exception:  # noqa: BLE001 - the feeder never ends: logged, next tick
+                log.exception("cross-check feeder error (continuing)")
+
+    def _feed_once(self) -> None:
+        with self._lock:
+            taps = list(self._live)
+        if not taps:
+            return
+        ref = self.reference.get()
+        if ref is not None and self.reference.generation != self._ref_generation:
+            if self._ref_generation:  # a restarted process has no stream: rebuild each from its recording
+                for tap in taps:
+                    tap.opened, tap.inflight = False, 0
+                    if not tap.is_behind and tap.resume_at is None:
+                        with tap.lock:
+                            tap.is_behind = True
+                            tap.queue.clear()
+                        tap.behind_since = None
+            self._ref_generation = self.reference.generation
+        now = time.monotonic()
+        for tap in taps:
+            self._schedule(tap)
+            if tap.closed and not tap.queue:
+                with self._lock:
+                    self._live.remove(tap)
+                if ref is not None:
+                    self._send(ref, ("close", tap.key))
+                continue
+            if ref is None:
+                continue
+            if tap.is_behind:
+                if tap.behind_since is None:
+                    tap.behind_since = now
+                    self._behind_event(tap)
+                if now - tap.behind_since >= self._retry_s and tap.inflight == 0:
+                    self._replay(ref, tap)
+                continue
+            if not tap.opened:  # a new session: its queue holds every input since its start
+                if not self._send(ref, ("open", tap.key, tap.robot_id, tap.config_json)):
+                    continue
+                tap.opened = True
+            while tap.inflight < self._max_inflight and tap.queue:
+                items = tap.take(_BATCH)
+                tap.inflight += len(items)
+                tap.c["inputs_sent"] += len(items)
+                if not self._send(ref, ("items", tap.key, items)):
+                    break
+
+    def _send(self, proc: WriterProcess, msg: tuple[Any, ...]) -> bool:
+        try:
+            proc.send(msg)
+            return True
+        except RecorderError:
+            return False
+
+    def _replay(self, ref: WriterProcess, tap: CrosscheckTap) -> None:
+        """Rebuild the tap's reference from its recording, then feed it live again."""
+        n = tap.resume()
+        try:
+            paths = self._snapshot(tap, f"replay-{tap.key}")
+        except Exception as exc:  # noqa: BLE001 - recorder down or not recording: retried later
+            with tap.lock:
+                tap.is_behind, tap.resume_at = True, None
+            tap.behind_since = time.monotonic()
+            log.warning("robot %s: cross-check cannot rebuild its reference yet: %s", tap.robot_id, exc)
+            return
+        try:
+            count, last, failed = ref.call(("replay", tap.key, tap.robot_id, tap.config_json,
+                                            [str(p) for p in paths], n), 600.0)
+        except RecorderError as exc:
+            log.warning("robot %s: cross-check reference rebuild failed: %s", tap.robot_id, exc)
+            with tap.lock:
+                tap.is_behind, tap.resume_at = True, None
+            tap.behind_since = time.monotonic()
+            return
+        finally:
+            paths[-1].unlink(missing_ok=True)
+        tap.reference_failed = failed
+        if count < n:
+            log.warning("robot %s: the recording had %d of %d inputs for the reference", tap.robot_id, count, n)
+        tap.opened, tap.inflight, tap.resume_at, tap.behind_since = True, 0, None, None
+        tap.c["reference_restarts"] += 1
+        self._publish_poses(tap, last)
+
+    def _on_ref_note(self, _proc: Any, kind: str, key: Any, value: Any) -> None:
+        tap = self._by_key.get(key)
+        if tap is None:
+            return
+        if kind == "done":
+            n, errors, failed = value
+            tap.inflight = max(0, tap.inflight - n)
+            tap.c["inputs_skipped"] = errors
+            tap.reference_failed = failed
+        elif kind == "poses":
+            self._publish_poses(tap, value)
+
+    def _publish_poses(self, tap: CrosscheckTap, poses: list[tuple[int, bytes, float, float, float]]) -> None:
+        fresh = [p for p in poses if p[0] > tap.last_ref_stamp]
+        if not fresh:
+            return
+        rec = None if tap.session is None else tap.session.recorder
+        for stamp, data, x, y, th in fresh:
+            if rec is not None:
+                try:
+                    rec.write_reference(stamp, data, x, y, th)
+                except RecorderError:
+                    pass  # the session's recording is closed
+        tap.last_ref_stamp = fresh[-1][0]
+        tap.reference = ReferencePose.model_validate_json(fresh[-1][1])
+        tap.c["reference_poses"] += len(fresh)
+        self._put(f"sofastslam/slam/{tap.robot_id}/reference/pose", fresh[-1][1])
+
+    def _put(self, key: str, data: bytes) -> None:
+        if self._zs is None:
+            return
+        try:
+            import zenoh
+
+            self._zs.put(key, data, congestion_control=zenoh.CongestionControl.DROP)
+        except Exception as exc:  # noqa: BLE001 - the zenoh session may be closing
+            log.debug("cross-check put %s failed: %s", key, exc)
+
+    def _behind_event(self, tap: CrosscheckTap) -> None:
+        self._events.emit(
+            tap.robot_id, "crosscheck_behind",
+            f"robot {tap.robot_id}: the cross-check's reference fell behind the stream (its queue of "
+            f"{tap.max_queue} inputs overflowed or its process restarted); it is rebuilt from the recording",
+            reason="behind", throttle_s=10.0, inputs=tap.seen,
+        )
+
+    # ------------------------------------------------------------------ checks (check process)
+    def _schedule(self, tap: CrosscheckTap) -> None:
+        if self.every_s <= 0 or tap.last_stamp is None or tap.closed:
+            return
+        period = int(self.every_s * 1e9)
+        if tap.next_due is None:
+            tap.next_due = (tap.first_stamp or 0) + period
+        if tap.last_stamp >= tap.next_due:
+            tap.next_due += period * (1 + (tap.last_stamp - tap.next_due) // period)
+            self._enqueue(tap, periodic=True)
+
+    def _enqueue(self, tap: CrosscheckTap, *, periodic: bool) -> None:
+        with self._lock:
+            tap.c["checks_requested"] += 1
+            for i, (t, p) in enumerate(self._requests):
+                if t is tap:
+                    tap.c["requests_dropped"] += 1
+                    self._requests[i] = (tap, p and periodic)  # a request by hand is never skipped
+                    return
+            self._requests.append((tap, periodic))
+            tap.pending = True
+            self._wake.notify_all()
+
+    def _check_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                while not self._requests and not self._stop.is_set():
+                    self._wake.wait(0.5)
+                if self._stop.is_set():
+                    return
+                tap, periodic = self._requests.popleft()
+            try:
+                idle = self._run_check(tap, periodic)
+            except Exception:  # noqa: BLE001 - the dispatcher never ends
+                log.exception("robot %s: cross-check dispatch failed", tap.robot_id)
+                idle = 1.0
+            finally:
+                with self._lock:
+                    tap.pending = any(t is tap for t, _p in self._requests)
+            self._stop.wait(idle)
+
+    def _run_check(self, tap: CrosscheckTap, periodic: bool) -> float:
+        """One check; returns the seconds to idle after it (the CPU bound)."""
+        if tap.closed:
+            return 0.0
+        if periodic and tap.last_check_s is not None and self.every_s > 0:
+            grown = tap.seen / max(1, tap.last_check_inputs)
+            if tap.last_check_s * grown > self.every_s:
+                tap.c["checks_skipped"] += 1
+                return 0.0
+        proc = self.check.get()
+        if proc is None:
+            self._requeue(tap, periodic, "the check process is not running")
+            return 1.0
+        inputs = tap.seen
+        paths = self._snapshot(tap, f"check-{tap.key}-{tap.check_index}")
+        request = {"robot_id": tap.robot_id, "check_index": tap.check_index, "paths": [str(p) for p in paths]}
+        t0 = time.monotonic()
+        try:
+            data = proc.call(("check", request), max(600.0, 10 * self.every_s))
+        except RecorderError as exc:
+            tap.c["checks_failed"] += 1
+            tap.last_error = str(exc)
+            if proc.dead:  # SIGKILL, crash: ask again once the worker is back
+                log.warning("robot %s: cross-check lost (%s); asking again", tap.robot_id, exc)
+                self._requeue(tap, periodic, str(exc))
+            return 1.0
+        finally:
+            paths[-1].unlink(missing_ok=True)
+        report = CrosscheckReport.model_validate_json(data)
+        wall = time.monotonic() - t0
+        tap.last_check_s, tap.last_check_inputs = wall, max(1, inputs)
+        self._on_report(tap, report, data)
+        busy = report.cpu_s if report.cpu_s is not None else wall
+        return busy * (1.0 / self.cpu - 1.0)
+
+    def _requeue(self, tap: CrosscheckTap, periodic: bool, why: str) -> None:
+        with self._lock:
+            if not any(t is tap for t, _p in self._requests):
+                self._requests.appendleft((tap, periodic))
+                tap.pending = True
+
+    def _snapshot(self, tap: CrosscheckTap, name: str) -> list[Path]:
+        """The session's recording so far: earlier files (after a writer restart) and a finished snapshot of the current one."""
+        rec = None if tap.session is None else tap.session.recorder
+        if rec is None:
+            raise RecorderError(f"robot {tap.robot_id}: the session is not recording")
+        self._tmp.mkdir(parents=True, exist_ok=True)
+        dest = self._tmp / f"{name}.mcap"
+        rec.snapshot(dest, 30.0)
+        return [p for p in rec.paths[:-1] if p.exists()] + [dest]
+
+    def _on_report(self, tap: CrosscheckTap, report: CrosscheckReport, data: bytes) -> None:
+        prev = tap.verdict
+        tap.reports.append(report)
+        tap.check_index = report.check_index + 1
+        tap.c["checks_run"] += 1
+        tap.last_error = None
+        rec = None if tap.session is None else tap.session.recorder
+        if rec is not None:
+            try:
+                rec.write_crosscheck(report.stamp_ns, data)
+            except RecorderError:
+                pass
+        self._put(f"sofastslam/slam/{tap.robot_id}/crosscheck", data)
+        if report.verdict != prev:
+            f = report.filter_vs_smoother
+            self._events.emit(
+                tap.robot_id, "crosscheck_verdict",
+                f"robot {tap.robot_id}: cross-check verdict {report.verdict}"
+                + (f" (was {prev})" if prev is not None else "") + (f": {'; '.join(report.reasons)}" if report.reasons else ""),
+                reason=report.verdict, previous=prev, check_index=report.check_index,
+                position_rmse_m=f.position_rmse_m, stamp_ns=report.stamp_ns,
+            )
+
+    # ------------------------------------------------------------------ end
+    def close(self) -> None:
+        self._stop.set()
+        with self._lock:
+            self._wake.notify_all()
+        for t in self._threads:
+            t.join(5.0)
+        self.reference.close()
+        self.check.close()
