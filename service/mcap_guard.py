@@ -84,6 +84,7 @@ class StreamFacts:
     summary_crc_checked: bool = False
     unknown_records: int = 0
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    profile: str = ""  # the Header's profile ("ros2" for a ROS 2 bag, "" for sofastslam logs)
 
 
 class VerifiedMcap:
@@ -100,6 +101,10 @@ class VerifiedMcap:
         self.facts = StreamFacts()
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
+
+    def schema_of(self, channel: Channel) -> Schema | None:
+        """The Schema record of ``channel`` (None for schema id 0); known once the channel was yielded."""
+        return self._schemas.get(channel.schema_id) if channel.schema_id else None
 
     # -- the pass ---------------------------------------------------------------------
     def messages(self) -> Iterator[tuple[Channel, Message]]:
@@ -147,7 +152,7 @@ class VerifiedMcap:
             if not seen_header:
                 if opcode != Opcode.HEADER:
                     raise McapCorrupt(start, f"a record with opcode 0x{opcode:02x}; expected the Header record first")
-                parse(Header.read, body, "Header", start)
+                self.facts.profile = parse(Header.read, body, "Header", start).profile
                 seen_header = True
                 data_crc = zlib.crc32(body, zlib.crc32(head, data_crc))
                 continue
