@@ -32,8 +32,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from clients.serve_flags import (
+    add_crosscheck_arguments,
     add_limit_arguments,
     add_security_arguments,
+    crosscheck_options_from_args,
     demo_security,
     session_options_from_args,
     zenoh_security_from_args,
@@ -105,6 +107,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "127.0.0.1:8765; loopback only; needs pip install -e '.[foxglove]' "
                         "($SOFASTSLAM_FOXGLOVE, default off; docs/foxglove-live.md)")
     add_limit_arguments(p)
+    add_crosscheck_arguments(p)
     add_security_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
                    choices=["debug", "info", "warning", "error"], help="($SOFASTSLAM_LOG_LEVEL, default %(default)s)")
@@ -130,7 +133,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         raise ValueError(f"--keep-recordings and --demo-keep: expected counts >= 0 (0 keeps all), got "
                          f"{args.keep_recordings} and {args.demo_keep}")
     check_foxglove(getattr(args, "foxglove", None), args.token)
-    options = session_options_from_args(args, keep_recordings=args.keep_recordings)
+    options = session_options_from_args(args, keep_recordings=args.keep_recordings,
+                                        **crosscheck_options_from_args(args))
     security, insecure = zenoh_security_from_args(args)
     if args.demo:
         demo_security(security)  # the demo robot needs the service's own credentials

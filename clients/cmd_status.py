@@ -78,6 +78,10 @@ def status_lines(s: SessionStatus) -> list[str]:
     if s.time_jump_back:
         pairs.append(("time jump back", f"at stamp {stamp_s(s.time_jump_back_stamp_ns)} s: dropping input until a reset"))
     pairs.append(("recording", s.recording or "off"))
+    pairs.append(("cross-check", "no report yet (off, or the first check has not finished)"
+                  if s.crosscheck_verdict is None else
+                  f"{s.crosscheck_verdict} (latest of {s.crosscheck_checks} checks, data to stamp "
+                  f"{stamp_s(s.crosscheck_stamp_ns)} s; GET /v1/robots/{s.robot_id}/crosscheck for the figures)"))
     return fields(pairs)
 
 

@@ -25,7 +25,13 @@ __all__ = [
     "add_security_arguments",
     "zenoh_security_from_args",
     "demo_security",
+    "add_crosscheck_arguments",
+    "crosscheck_options_from_args",
+    "SERVE_CROSSCHECK_EVERY_S",
 ]
+
+#: ``serve``'s default period of the live cross-check (the library's SessionOptions default is 0: off)
+SERVE_CROSSCHECK_EVERY_S = 60.0
 
 _MIB = 1024 * 1024
 _KIB = 1024
@@ -190,3 +196,43 @@ def demo_security(sec: ZenohSecurity | None) -> ZenohSecurity | None:
             f"--zenoh-password (or a line for user {DEFAULT_SERVICE_USER!r} in the --zenoh-auth file)"
         )
     return client_security(user=sec.user, password=sec.password)
+
+
+def add_crosscheck_arguments(p: argparse.ArgumentParser) -> None:
+    """``--crosscheck-every`` and ``--crosscheck-cpu`` (docs/crosscheck-live.md); parsed by
+    :func:`crosscheck_options_from_args`."""
+    g = p.add_argument_group("live GTSAM cross-check (docs/crosscheck-live.md)")
+    g.add_argument("--crosscheck-every", default=None, metavar="SECONDS",
+                   help="stream seconds between batch checks of every live session against the GTSAM smoother, "
+                        "beside a causal iSAM2 reference; 0 turns the cross-check off "
+                        f"($SOFASTSLAM_CROSSCHECK_EVERY, default {SERVE_CROSSCHECK_EVERY_S:g})")
+    g.add_argument("--crosscheck-cpu", default=None, metavar="FRACTION",
+                   help="CPU of the check worker, a fraction of one core in (0, 1]: it idles after each check "
+                        f"to stay under it, at low OS priority ($SOFASTSLAM_CROSSCHECK_CPU, default "
+                        f"{SessionOptions().crosscheck_cpu:g})")
+
+
+def crosscheck_options_from_args(args: argparse.Namespace) -> dict[str, float]:
+    """``crosscheck_every_s`` and ``crosscheck_cpu`` for :class:`SessionOptions` (flag, else variable, else
+    ``serve``'s default); ``ValueError`` naming the flag, the variable and what was expected."""
+    out: dict[str, float] = {}
+    for flag, env, option, default, ok, expected in (
+        ("--crosscheck-every", "SOFASTSLAM_CROSSCHECK_EVERY", "crosscheck_every_s", SERVE_CROSSCHECK_EVERY_S,
+         lambda v: v >= 0, "seconds >= 0 (0 turns the cross-check off)"),
+        ("--crosscheck-cpu", "SOFASTSLAM_CROSSCHECK_CPU", "crosscheck_cpu", SessionOptions().crosscheck_cpu,
+         lambda v: 0 < v <= 1, "a fraction of one core in (0, 1]"),
+    ):
+        raw = getattr(args, flag.lstrip("-").replace("-", "_"), None)
+        if raw is None:
+            raw = _env(env)
+        if raw is None:
+            out[option] = default
+            continue
+        try:
+            v = float(str(raw).strip())
+        except ValueError:
+            v = math.nan
+        if not (math.isfinite(v) and ok(v)):
+            raise ValueError(f"{flag} (${env}): expected {expected}, got {raw!r}")
+        out[option] = v
+    return out

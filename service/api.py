@@ -11,7 +11,8 @@ closes them in reverse order: extras, Zenoh and recordings, the worker pool, the
 Routes: service (here): ``GET /healthz``, ``GET /v1/ingest``; dashboard (:mod:`service.dashboard`):
 ``GET /`` with ``/static/...``, ``GET /v1/stream`` (Server-Sent Events of every robot); robots (:mod:`service.api_robots`):
 ``GET /v1/robots``, ``/v1/robots/{id}/pose|map|trajectory|status``, ``POST /v1/robots/{id}/reset``,
-``GET /v1/robots/{id}/recording``; evaluations (:mod:`service.api_evaluations`):
+``GET /v1/robots/{id}/recording``; the live cross-check (:mod:`service.api_crosscheck`):
+``GET`` and ``POST /v1/robots/{id}/crosscheck``; evaluations (:mod:`service.api_evaluations`):
 ``POST /v1/evaluations`` (raw MCAP body), ``POST /v1/evaluations/from-recording/{robot}``,
 ``GET /v1/evaluations``, ``GET /v1/evaluations/{job}``, ``.../report.json``, ``.../plots/{name}``,
 ``.../events`` (Server-Sent Events), ``DELETE /v1/evaluations/{job}`` (cancels a queued or running job,
@@ -35,6 +36,7 @@ from fastapi import Depends, FastAPI
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
+from .api_crosscheck import crosscheck_routes
 from .api_deps import ServiceConfig, Services, ServicesDep, require_token, without_paths
 from .api_evaluations import evaluation_routes
 from .api_models import Evaluation, EvaluationOptions, Health, IngestStats, RecorderState, RobotSummary
@@ -183,6 +185,7 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
     app.openapi = openapi  # type: ignore[method-assign]
     auth = Depends(require_token(config.token))
     app.include_router(robot_routes(auth))
+    app.include_router(crosscheck_routes(auth))
     app.include_router(evaluation_routes(auth))
     mount_dashboard(app)
 
