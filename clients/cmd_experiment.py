@@ -23,11 +23,13 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from clients.experiments import plan as ex
+from service.ray_connect import RAY_EXTRA
 
 if TYPE_CHECKING:
+    from clients.experiments.backends import Backend
     from clients.experiments.partial import PartialResults
 
 log = logging.getLogger(__name__)
@@ -75,6 +77,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the stopped sweep whose finished runs are in OUT/runs.partial.jsonl "
                         "(give the same flags; --jobs may differ)")  # fmt: skip
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the tasks as Ray tasks: on a new local Ray instance (loopback only; --jobs CPUs) "
+                        "when no ADDRESS is given, else on the cluster at ADDRESS ('auto', HOST:PORT); needs "
+                        f"{RAY_EXTRA} (docs/ray.md)")  # fmt: skip
+    p.add_argument("--ray-logs", default=None, metavar="DIR",
+                   help="with --ray: the simulated logs go to the workers by path, as MCAP files in DIR (storage "
+                        "every node mounts at the same path), not as Ray objects; they are kept there")  # fmt: skip
+    p.add_argument("--allow-dirty", action="store_true",
+                   help="run from a source tree with uncommitted changes (refused otherwise); the changed files "
+                        "are written into meta.json and results.md")  # fmt: skip
     p.add_argument("--from-csv", default=None, metavar="CSV",
                    help="do not run: rebuild the report and plots from an existing runs.csv (and its meta.json)")  # fmt: skip
     p.set_defaults(func=run)
@@ -101,8 +113,8 @@ def _build(args: argparse.Namespace) -> ex.Experiment:
     return ex.make_experiment(args.name, **kw)
 
 
-def canonical_command(exp: ex.Experiment, jobs: int, out: Path) -> str:
-    """The full command line (every setting explicit) that reproduces ``exp``."""
+def canonical_command(exp: ex.Experiment, jobs: int, out: Path, args: argparse.Namespace | None = None) -> str:
+    """The full command line (every setting explicit) that reproduces ``exp`` (with ``args``' backend flags)."""
     sc = exp.settings[0].scenario
     parts = ["sofastslam", "experiment", exp.name, "--runs", str(len(exp.seeds)), "--seed0", str(exp.seeds[0]),
              "--jobs", str(jobs), "--out", str(out), "--loops", str(sc.loops)]  # fmt: skip
@@ -115,6 +127,12 @@ def canonical_command(exp: ex.Experiment, jobs: int, out: Path) -> str:
         parts += ["--particles"] + [str(s.particles) for s in exp.settings]
         parts += ["--noise", f"{sc.sigma_r_m:g},{sc.sigma_b_deg:g}"]
     parts += ["--estimators", *exp.estimators]
+    if args is not None and getattr(args, "ray", None):
+        parts += ["--ray"] + ([] if args.ray == "local" else [args.ray])
+        if args.ray_logs:
+            parts += ["--ray-logs", args.ray_logs]
+    if args is not None and getattr(args, "allow_dirty", False):
+        parts.append("--allow-dirty")
     return shlex.join(parts)
 
 
@@ -183,19 +201,56 @@ def run(args: argparse.Namespace) -> int:
     jobs = args.jobs if args.jobs is not None else (1 if exp.name == "timing" else (os.cpu_count() or 1))
     if jobs < 1:
         raise ValueError("--jobs must be >= 1")
+    if args.ray_logs and not args.ray:
+        raise ValueError("--ray-logs: expected --ray as well (the local pool simulates each log in its worker)")
+    from clients.experiments import provenance
+
+    out = Path(args.out) if args.out else Path("results") / exp.name
+    git = provenance.git_state(exclude=out, allow_dirty=args.allow_dirty)
+    if git["dirty"] and not args.allow_dirty:
+        raise ValueError(provenance.dirty_error(git))
+    backend = _backend(args, jobs)  # Ray started (or reached) now: a missing extra or cluster fails before any file
+    try:
+        return _sweep(args, exp, jobs, out, git, backend)
+    finally:
+        close = getattr(backend, "close", None)
+        if close is not None:
+            close()
+
+
+def _backend(args: argparse.Namespace, jobs: int) -> Backend:
+    from clients.experiments.backends import make_backend
+
+    if not args.ray:
+        return make_backend(jobs)
+    from clients.experiments.ray_backend import RayBackend
+
+    local = args.ray == "local"
+    given = args.jobs is not None
+    b = RayBackend(None if local else args.ray, num_cpus=jobs if local else None, logs_dir=args.ray_logs,
+                   max_in_flight=2 * jobs if (given and not local) else None)  # fmt: skip
+    b.connect()
+    return b
+
+
+def _sweep(args: argparse.Namespace, exp: ex.Experiment, jobs: int, out: Path, git: dict[str, Any],
+           backend: Backend) -> int:  # fmt: skip
     from clients.experiments import provenance, report
     from clients.experiments.partial import PARTIAL_NAME
     from clients.experiments.runner import run_experiment
 
-    out = Path(args.out) if args.out else Path("results") / exp.name
     out.mkdir(parents=True, exist_ok=True)
-    command = canonical_command(exp, jobs, out)
+    command = canonical_command(exp, jobs, out, args)
     partial = _open_partial(out / PARTIAL_NAME, exp, command, args.resume)
-    meta = provenance.experiment_meta(exp, command, jobs)
+    describe = getattr(backend, "describe", None)
+    meta = provenance.experiment_meta(exp, command, jobs, git=git, backend=describe() if describe else None)
+    if git["dirty"]:
+        log.warning("running from a dirty tree (--allow-dirty): %d changed files, written into meta.json", len(git["changed"]))
     n_tasks = len(ex.build_tasks(exp))
     n_runs = len(exp.settings) * len(exp.estimators) * len(exp.seeds)
+    where = f"{jobs} job(s)" if backend.name != "ray" else f"ray ({meta['backend']['cpus']} CPUs at {meta['backend']['address']})"
     print(f"{exp.name}: {n_runs} runs ({len(exp.settings)} settings x {len(exp.estimators)} estimators x "
-          f"{len(exp.seeds)} seeds) on {jobs} job(s) -> {out}", file=sys.stderr)  # fmt: skip
+          f"{len(exp.seeds)} seeds) on {where} -> {out}", file=sys.stderr)  # fmt: skip
     if args.resume:
         meta["resumed"] = {"tasks_finished_before": len(partial.done), "first_started": partial.header.get("started")}
         print(f"{exp.name}: resuming: {len(partial.done)} of {n_tasks} tasks finished before", file=sys.stderr)
@@ -203,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
     got: list[int] = []  # the signal that stopped the sweep, if SIGTERM
     try:
         with _sigterm_as_interrupt(got):
-            rows = run_experiment(exp, jobs=jobs, on_result=partial.record, done=partial.done)
+            rows = run_experiment(exp, jobs=jobs, on_result=partial.record, done=partial.done, backend=backend)
     except KeyboardInterrupt:
         partial.close()
         have = len(partial.done) + partial.written

@@ -102,8 +102,11 @@ class Scenario:
     sigma_v_mps: float = 0.3
     sigma_g_deg: float = 3.0
 
-    def sim_config(self, seed: int) -> SimConfig:
-        """The simulator configuration of ``sofastslam simulate`` with these flags and ``--seed seed``."""
+    def sim_config(self, seed: int, world: Any = None) -> SimConfig:
+        """The simulator configuration of ``sofastslam simulate`` with these flags and ``--seed seed``.
+
+        ``world``: the map already loaded from :attr:`map_path` (a :class:`clients.simulator.WorldMap`,
+        e.g. sent to a Ray worker that cannot read the driver's file); default: read it here."""
         from clients.simulator import SimConfig, load_map
 
         return SimConfig(
@@ -113,7 +116,7 @@ class Scenario:
             sigma_b_rad=math.radians(self.sigma_b_deg),
             loops=self.loops,
             seed=int(seed),
-            world=load_map(self.map_path) if self.map_path else None,
+            world=world if world is not None else (load_map(self.map_path) if self.map_path else None),
         )
 
     def simulate_args(self, seed: int) -> list[str]:

@@ -1,4 +1,9 @@
-"""Provenance of a sweep: software, sources, machine, and the command lines that reproduce it."""
+"""Provenance of a sweep: software, sources, machine, the commit, and the command lines that reproduce it.
+
+:func:`git_state` is the commit of the source tree and whether it is dirty (tracked files changed, or
+files git does not ignore left untracked, outside the sweep's own output folder); ``sofastslam
+experiment`` refuses a dirty tree unless ``--allow-dirty``, which is then written into ``meta.json``
+and ``results.md`` (docs/experiments.md, "Provenance")."""
 
 from __future__ import annotations
 
@@ -11,7 +16,7 @@ from typing import Any
 
 from clients.experiments.plan import DIVERGENCE_RMSE_M, Experiment, plan_of
 
-__all__ = ["software_version", "git_revision", "SOURCE_DIRS", "source_fingerprint", "machine_info", "experiment_meta"]
+__all__ = ["software_version", "git_revision", "git_state", "dirty_error", "SOURCE_DIRS", "source_fingerprint", "machine_info", "experiment_meta"]
 
 
 def software_version() -> str:
@@ -34,6 +39,54 @@ def git_revision(cwd: Path | None = None) -> str:
     except (OSError, subprocess.SubprocessError):
         return ""
     return res.stdout.strip() if res.returncode == 0 else ""
+
+
+def _git(args: list[str], cwd: Path) -> str | None:
+    try:
+        res = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return res.stdout if res.returncode == 0 else None
+
+
+def git_state(root: Path | None = None, exclude: Path | None = None, allow_dirty: bool = False) -> dict[str, Any]:
+    """The commit of the git checkout holding ``root`` (default: this package's source tree) and its changes.
+
+    ``{"commit": full hash or "", "describe": git describe, "dirty": bool, "changed": [paths],
+    "allow_dirty": allow_dirty}``; ``changed`` lists ``git status --porcelain`` paths (tracked changes and
+    untracked files git does not ignore), those under ``exclude`` (the sweep's output folder) left out.
+    ``commit`` is "" (and ``dirty`` False) outside a git checkout, e.g. an installed package.
+    """
+    base = (root or Path(__file__).resolve().parents[2]).resolve()
+    top = _git(["rev-parse", "--show-toplevel"], base)
+    commit = _git(["rev-parse", "HEAD"], base)
+    if top is None or commit is None:
+        return {"commit": "", "describe": "", "dirty": False, "changed": [], "allow_dirty": allow_dirty}
+    top_path = Path(top.strip())
+    skip = None
+    if exclude is not None:
+        try:
+            skip = Path(exclude).resolve().relative_to(top_path)
+        except ValueError:  # the output folder is outside the checkout
+            skip = None
+    changed: list[str] = []
+    for line in (_git(["status", "--porcelain", "--untracked-files=all"], top_path) or "").splitlines():
+        path = line[3:].split(" -> ")[-1].strip().strip('"')
+        if not path:
+            continue
+        if skip is not None and (Path(path) == skip or skip in Path(path).parents):
+            continue
+        changed.append(path)
+    return {"commit": commit.strip(), "describe": git_revision(base), "dirty": bool(changed), "changed": changed,
+            "allow_dirty": allow_dirty}  # fmt: skip
+
+
+def dirty_error(state: dict[str, Any]) -> str:
+    """The refusal of a dirty tree: what changed (the first few paths) and the two ways on."""
+    changed = state["changed"]
+    shown = ", ".join(changed[:5]) + (f" and {len(changed) - 5} more" if len(changed) > 5 else "")
+    return (f"the source tree at {state['commit'][:12]} has uncommitted changes ({shown}): results must come from "
+            "a commit; commit (or stash) them, or pass --allow-dirty (written into meta.json and results.md)")
 
 
 #: Source files whose content determines the numbers (hashed into the metadata).
@@ -104,13 +157,20 @@ def _reproduce_command(exp: Experiment) -> str:
     return f"{sim} && {run}"
 
 
-def experiment_meta(exp: Experiment, command: str, jobs: int) -> dict[str, Any]:
-    """Provenance of a run of ``exp`` (completed with ``finished`` and ``wall_time_s`` afterwards)."""
+def experiment_meta(exp: Experiment, command: str, jobs: int, git: dict[str, Any] | None = None,
+                    backend: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Provenance of a run of ``exp`` (completed with ``finished`` and ``wall_time_s`` afterwards).
+
+    ``git``: :func:`git_state` (default: computed here); ``backend``: where the tasks ran (default the
+    local pool of ``jobs`` processes)."""
+    state = git if git is not None else git_state()
     return {
         "experiment": exp.name,
         "command": command,
         "software_version": software_version(),
-        "git": git_revision(),
+        "git": state.get("describe", ""),
+        "commit": state,
+        "backend": backend or {"backend": "in-process" if jobs == 1 else "process-pool", "jobs": jobs},
         "sources": source_fingerprint(),
         "machine": machine_info(),
         "jobs": jobs,

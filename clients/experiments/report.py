@@ -140,6 +140,27 @@ def claims_text(summary: Mapping[str, Any], experiment: str) -> str:
     return "\n".join(out)
 
 
+def _commit_lines(state: Mapping[str, Any] | None) -> list[str]:
+    """The commit line of ``results.md``: the commit, and a dirty tree's changes when ``--allow-dirty`` ran it."""
+    if not state:
+        return []
+    if not state.get("commit"):
+        return ["- commit: none (not run from a git checkout)"]
+    if not state.get("dirty"):
+        return [f"- commit: {state['commit']} (clean tree)"]
+    changed = list(state.get("changed", []))
+    shown = ", ".join(changed[:8]) + (f" and {len(changed) - 8} more" if len(changed) > 8 else "")
+    return [f"- commit: {state['commit']} with uncommitted changes, run with --allow-dirty: {shown}"]
+
+
+def _backend_text(b: Mapping[str, Any]) -> str:
+    if b.get("backend") == "ray":
+        where = "a local Ray instance" if b.get("local") else f"the Ray cluster at {b.get('address')}"
+        return (f"ray {b.get('ray', '')} on {where} ({b.get('nodes', '?')} node(s), {b.get('cpus', '?')} CPUs), "
+                f"logs as {b.get('logs')}")
+    return str(b.get("backend", ""))
+
+
 def _meta_text(meta: Mapping[str, Any]) -> str:
     m = meta["machine"]
     cpu = m.get("cpu_model") or m.get("processor") or m.get("machine")
@@ -150,6 +171,8 @@ def _meta_text(meta: Mapping[str, Any]) -> str:
         + f", Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, numba {m['numba']}"
         + (f"; sources sha256 {meta['sources']['sha256'][:16]}" if meta.get("sources") else "")
         + (f" (uncommitted: {', '.join(meta['sources']['uncommitted'])})" if meta.get("sources", {}).get("uncommitted") else ""),
+        *_commit_lines(meta.get("commit")),
+        *([f"- backend: {_backend_text(meta['backend'])}"] if meta.get("backend") else []),
         f"- machine: {m['platform']}, {cpu}, {m['cpu_count']} CPUs"
         + (f", load average at start {m['load_average']}" if "load_average" in m else ""),
         *([f"- one row directly (setting {meta['settings'][0]['name']}, seed {meta['seeds'][0]}): "

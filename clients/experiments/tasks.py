@@ -11,9 +11,9 @@ import math
 import time
 from typing import Any
 
-from clients.experiments.plan import ReferenceTask, Row, RunTask, Task, is_diverged
+from clients.experiments.plan import ReferenceTask, Row, RunTask, Scenario, Task, is_diverged
 
-__all__ = ["execute", "lost_row", "finite_or_nan", "NAN_METRICS"]
+__all__ = ["execute", "simulate_log", "lost_row", "finite_or_nan", "NAN_METRICS"]
 
 log = logging.getLogger(__name__)
 
@@ -29,12 +29,31 @@ def finite_or_nan(x: Any) -> float:
     return v if math.isfinite(v) else float("nan")
 
 
-def _reference_values(task: ReferenceTask) -> Row:
-    """Smoother and causal RMSE over the log of ``task`` (NaN with an error text if a solve fails)."""
+def simulate_log(scenario: Scenario, seed: int, world: Any = None) -> Any:
+    """The simulated sequence of ``(scenario, seed)`` (what ``sofastslam simulate`` writes), or the exception
+    that stopped the simulator (returned, not raised: every task of that log then fails with its text, as
+    it does when the task simulates the log itself). ``world``: the loaded map, as in :meth:`Scenario.sim_config`."""
     from clients.simulator import simulate
+
+    try:
+        return simulate(scenario.sim_config(seed, world))[1]
+    except Exception as exc:  # carried to the tasks of this log, which record it
+        return exc
+
+
+def _sequence(scenario: Scenario, seed: int, given: Any) -> Any:
+    """``given`` if given (a sequence made earlier, or the exception that stopped its simulation), else a new one."""
+    seq = simulate_log(scenario, seed) if given is None else given
+    if isinstance(seq, BaseException):
+        raise seq
+    return seq
+
+
+def _reference_values(task: ReferenceTask, sequence: Any = None) -> Row:
+    """Smoother and causal RMSE over the log of ``task`` (NaN with an error text if a solve fails)."""
     from service.scoring import reference_position_rmse
 
-    _, seq = simulate(task.scenario.sim_config(task.seed))
+    seq = _sequence(task.scenario, task.seed, sequence)
     out: Row = {"smoother_position_rmse_m": float("nan"), "causal_position_rmse_m": float("nan"), "error": ""}
     t0 = time.perf_counter()
     smoother, causal = reference_position_rmse(seq)
@@ -44,7 +63,7 @@ def _reference_values(task: ReferenceTask) -> Row:
     return out
 
 
-def _run_values(task: RunTask) -> Row:
+def _run_values(task: RunTask, sequence: Any = None) -> Row:
     """What ``sofastslam run LOG --estimator E --particles M --seed S`` reports for the log of ``task``.
 
     The simulated sequence equals the one ``sofastslam simulate`` writes and ``run`` reads back
@@ -52,9 +71,8 @@ def _run_values(task: RunTask) -> Row:
     ``run`` calls, so the numbers are the same (wall time aside).
     """
     from clients.cmd_run import run_and_score
-    from clients.simulator import simulate
 
-    _, seq = simulate(task.setting.scenario.sim_config(task.seed))
+    seq = _sequence(task.setting.scenario, task.seed, sequence)
     return dict(run_and_score(seq, task.estimator, task.setting.particles, task.seed))
 
 
@@ -82,17 +100,20 @@ def _failed_row(task: Task, error: str) -> Row:
     return row
 
 
-def execute(task: Task) -> Row:
-    """Run one task; never raises for a failing estimator or solver (the row records the failure)."""
+def execute(task: Task, sequence: Any = None) -> Row:
+    """Run one task; never raises for a failing estimator or solver (the row records the failure).
+
+    ``sequence``: the task's simulated sequence made earlier (:func:`simulate_log`; the Ray backend sends it
+    as an object), or None to simulate it here. The row is the same either way (wall time aside)."""
     if isinstance(task, ReferenceTask):
         try:
-            return _reference_values(task)
+            return _reference_values(task, sequence)
         except Exception as exc:  # a failed reference solve is recorded, not fatal
             log.warning("reference for seed %d failed: %s", task.seed, exc)
             return _failed_row(task, f"reference: {type(exc).__name__}: {exc}")
     row = _base_row(task)
     try:
-        values = _run_values(task)
+        values = _run_values(task, sequence)
     except Exception as exc:  # recorded as failed, never dropped
         log.warning("%s M=%d seed %d failed: %s", task.estimator, task.setting.particles, task.seed, exc)
         return _failed_row(task, f"{type(exc).__name__}: {exc}")
