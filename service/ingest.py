@@ -97,6 +97,9 @@ class Ingest:
         # under the lock: messages handled, and those taken by a session on that thread.
         self._received = 0
         self._routed = 0
+        # One message at a time through the pipeline: the JSON subscriber's callback thread and the
+        # ROS 2 decoder's (service.ros2_ingest) may differ; uncontended, this lock costs ~0.1 us.
+        self._take_lock = threading.Lock()
         self._admin = AdminQueue(opts.admin_queue_size, opts.admin_queue_bytes)
         self._admin_thread = threading.Thread(
             target=AdminWorker(self._admin, manager, self._count).run, name="ingest-admin", daemon=True
@@ -141,7 +144,8 @@ class Ingest:
     # ------------------------------------------------------------------ callback side
     def _on_sample(self, sample: Any) -> None:
         try:
-            self._take(str(sample.key_expr), sample.payload)
+            with self._take_lock:
+                self._take(str(sample.key_expr), sample.payload)
         except Exception:  # noqa: BLE001 - an exception here would only reach zenoh's thread
             log.exception("ingest: unexpected error on %s", sample.key_expr)
             self._count("internal_error")
@@ -151,8 +155,33 @@ class Ingest:
 
         False when it was rejected or dropped at once (counted). A config, or a message of a
         robot without a session, is handled later on the admin thread (:meth:`wait_idle`).
+        Another decoder (the ROS 2 one, :mod:`service.ros2_ingest`) hands its messages, turned
+        into this JSON schema, to the same pipeline here.
         """
-        return self._take(key, payload)
+        with self._take_lock:
+            return self._take(key, payload)
+
+    def reject(self, robot_id: str | None, reason: str, text: str) -> None:
+        """Count one message another decoder could not turn into a message of this schema.
+
+        It counts as handled (``received``) and rejected for ``reason``: on the robot's session
+        when ``robot_id`` has one (in order with the robot's pending admin work), else here as
+        ``rejected:<reason>``, so the accounting identity (docs/limits.md) holds for it too.
+        """
+        with self._take_lock:
+            self._received += 1
+            if robot_id is None:
+                self._count(f"rejected:{reason}")
+                self._rlog.warning(f"reject:{reason}", "ingest: rejected (%s): %s", reason, text)
+            else:
+                self._reject(robot_id, reason, text)
+
+    def absorbed(self, key: str) -> None:
+        """Count one message another decoder used up without producing a message of this schema (the
+        ROS 2 decoder's first odometry message, the reference of the increments): ``received`` and ``key``."""
+        with self._take_lock:
+            self._received += 1
+            self._count(key)
 
     def _take(self, key: str, payload: Any) -> bool:
         """``payload``: bytes, or a Zenoh ``ZBytes`` (copied out only once its size is checked)."""
