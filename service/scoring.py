@@ -51,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimators import particles as pc
-from estimators.base import Estimator, FilterConfig, ParticleEstimator, make_estimator
+from estimators.base import Estimate, Estimator, FilterConfig, ParticleEstimator, make_estimator
 from estimators.runner import RunResult, run_sequence
 from estimators.sequence import Sequence
 from reference import metrics as M
@@ -59,6 +59,8 @@ from reference.association import associate_to_map
 from reference.errors import MetricInputError
 from reference.smoother import (
     CausalResult,
+    MultiStartResult,
+    SmootherResult,
     Start,
     StartSpec,
     causal_reference,
@@ -70,6 +72,11 @@ from reference.smoother import (
 
 from .mcap_guard import GuardLimits
 from .score_types import STAMP_TOLERANCE_NS, Array, Progress, ScoreRun, truth_at
+from .scoring_figures import LANDMARK_MATCH_M, causal_vs_truth, map_vs_truth, smoother_vs_truth
+from .scoring_figures import json_float as _f
+from .scoring_figures import mean_nees as _mean_nees
+from .scoring_figures import paired as _paired
+from .scoring_figures import vs_truth as _vs_truth
 
 __all__ = [
     "score_sequence",
@@ -88,23 +95,17 @@ __all__ = [
     "reference_position_rmse",
     "reference_starts",
     "LANDMARK_MATCH_M",
+    "References",
+    "solve_references",
 ]
 
 log = logging.getLogger(__name__)
 
 
-#: Gate for nearest-neighbour landmark matching when ids are not comparable (no ids in the log).
-LANDMARK_MATCH_M = 5.0
 #: Huber threshold used by default on real logs (``RunConfig.source`` starting with ``dataset:``).
 DATASET_HUBER_K = 1.345
-
-
-def _f(x: Any) -> float | None:
-    """JSON-safe float: None for NaN/inf/None."""
-    if x is None:
-        return None
-    v = float(x)
-    return v if math.isfinite(v) else None
+#: Share of the references' progress given to the iSAM2 pass (score: 0.5-0.7 of 0.5-0.95)
+_CAUSAL_SHARE = 4.0 / 9.0
 
 
 def _scaled(progress: Progress | None, lo: float, hi: float) -> Progress | None:
@@ -214,19 +215,57 @@ def run_all(
     fr = run_filter_with_moments(seq, estimator, particles, seed, _scaled(progress, 0.0, 0.5))
     run, means, covs, filter_wall = fr.run, fr.epoch_pose_means, fr.epoch_pose_covs, fr.wall_time_s
 
-    association = filter_association(seq, run)
+    refs = solve_references(seq, run.final, smoother_options, _scaled(progress, 0.5, 0.95))
+    return ScoreRun(seq, run, covs, means, filter_wall, refs.association, refs.smoother, refs.causal, refs.huber_k,
+                    refs.starts)
+
+
+@dataclass(frozen=True)
+class References:
+    """The GTSAM references of one sequence as ``score`` computes them (:func:`solve_references`)."""
+
+    association: NDArray[np.int64] | None  # per observation, when the log has no ids
+    causal: CausalResult
+    smoother: SmootherResult
+    starts: MultiStartResult | None  # None: single start (dead reckoning)
+    huber_k: float | None
+
+
+def solve_references(
+    seq: Sequence,
+    final: Estimate | None,
+    smoother_options: dict[str, Any] | None = None,
+    progress: Progress | None = None,
+    causal: CausalResult | None = None,
+) -> References:
+    """The references of ``score`` (one code path for ``score`` and the cross-check, docs/crosscheck.md).
+
+    ``final``: the filter's final estimate over ``seq`` (its best particle's path and map give the
+    association when the log has no ids, and the smoother's ``filter`` start); None: no filter start
+    (then the log must carry ids). ``causal``: the iSAM2 pass over ``seq`` when already computed
+    (``reference.isam_stream.IsamStream.snapshot``, the same numbers), else it is run here.
+    The smoother starts from dead reckoning, the iSAM2 estimate and the filter (:func:`reference_starts`),
+    keeping the lowest final error, unless ``smoother_options`` has ``multi_start=False``.
+    """
+    association = filter_association(seq, final) if final is not None else None
+    if final is None and seq.n_observations and not seq.has_ids:
+        raise ValueError("the log carries no landmark ids: the references need the filter's final estimate")
     opts, multi_start = _smoother_opts(seq, smoother_options)
-    causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
-    ca = causal_reference(seq, association=association, progress=_scaled(progress, 0.5, 0.7), **causal_opts)
+    if causal is None:
+        causal_opts = {k: v for k, v in opts.items() if k in ("max_gap", "prior_sigmas", "huber_k")}
+        causal = causal_reference(
+            seq, association=association, progress=_scaled(progress, 0.0, _CAUSAL_SHARE), **causal_opts
+        )
     ms = None
     if multi_start:
         ms = smooth_multistart(
-            seq, reference_starts(seq, ca, run), association=association, progress=_scaled(progress, 0.7, 0.95), **opts
+            seq, reference_starts(seq, causal, final), association=association,
+            progress=_scaled(progress, _CAUSAL_SHARE, 1.0), **opts,
         )
         sm = ms.result
     else:
-        sm = smooth(seq, association=association, progress=_scaled(progress, 0.7, 0.95), **opts)
-    return ScoreRun(seq, run, covs, means, filter_wall, association, sm, ca, opts["huber_k"], ms)
+        sm = smooth(seq, association=association, progress=_scaled(progress, _CAUSAL_SHARE, 1.0), **opts)
+    return References(association, causal, sm, ms, opts["huber_k"])
 
 
 def _smoother_opts(seq: Sequence, smoother_options: dict[str, Any] | None) -> tuple[dict[str, Any], bool]:
@@ -240,7 +279,9 @@ def _smoother_opts(seq: Sequence, smoother_options: dict[str, Any] | None) -> tu
     return opts, multi_start
 
 
-def reference_starts(seq: Sequence, causal: CausalResult | None = None, run: RunResult | None = None) -> dict[str, StartSpec]:
+def reference_starts(
+    seq: Sequence, causal: CausalResult | None = None, run: RunResult | Estimate | None = None
+) -> dict[str, StartSpec]:
     """The smoother's initial guesses, in the order tried (ties keep the earlier): ``dead_reckoning``,
     ``causal`` (the iSAM2 pass densified with the dead-reckoned motion, its map) and ``filter`` (the
     highest-weight particle's path at the epochs, its map; other landmarks from their first sighting)."""
@@ -248,16 +289,17 @@ def reference_starts(seq: Sequence, causal: CausalResult | None = None, run: Run
     if causal is not None:
         starts["causal"] = lambda: causal_start(seq, causal)
     if run is not None:
-        fin = run.final
+        fin = run.final if isinstance(run, RunResult) else run
         starts["filter"] = lambda: path_start(seq, fin.path, fin.path_stamps_index, fin.landmark_ids, fin.landmarks)
     return starts
 
 
-def filter_association(seq: Sequence, run: RunResult) -> NDArray[np.int64] | None:
-    """None when the log has ids; else one landmark id per observation from the filter's best particle."""
+def filter_association(seq: Sequence, run: RunResult | Estimate) -> NDArray[np.int64] | None:
+    """None when the log has ids; else one landmark id per observation from the filter's best particle
+    (``run.final``, or the final :class:`~estimators.base.Estimate` itself)."""
     if seq.has_ids:
         return None
-    fin = run.final
+    fin = run.final if isinstance(run, RunResult) else run
     association = associate_to_map(seq, fin.path, fin.path_stamps_index, fin.landmark_ids, fin.landmarks, fin.landmark_covs)
     log.info(
         "no ids in the log: %d of %d observations associated from the filter's best particle",
@@ -270,86 +312,6 @@ def run_filter(seq: Sequence, estimator: str, particles: int, seed: int) -> RunR
     """Run ``estimator`` over ``seq`` exactly as :func:`run_all` does (same config and seeding)."""
     est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), estimator_rng(seed))
     return run_sequence(est, seq)
-
-
-def _paired(poses: Array, truth: Array) -> NDArray[np.bool_]:
-    return np.isfinite(truth[:, :2]).all(1) & np.isfinite(poses[:, :2]).all(1)
-
-
-def _mean_nees(poses: Array, truth: Array, covs: Array) -> tuple[float | None, int]:
-    """Mean pose NEES over rows with a truth pose (heading included), a finite and positive definite covariance."""
-    ok = np.isfinite(poses).all(1) & np.isfinite(truth).all(1) & np.isfinite(covs).all((1, 2))
-    vals = []
-    for i in np.flatnonzero(ok):
-        try:
-            vals.append(float(M.nees_pose(poses[i], truth[i], covs[i])))
-        except MetricInputError:
-            continue
-    return (_f(np.mean(vals)) if vals else None), len(vals)
-
-
-def _landmarks_vs_truth(seq: Sequence, est_ids: Array, est_xy: Array, align: bool = False) -> M.LandmarkErrors:
-    """Match by id when the log has ids, else by position (Hungarian, gate ``LANDMARK_MATCH_M``)."""
-    if seq.has_ids:
-        return M.landmark_errors(est_ids, est_xy, seq.true_landmark_ids, seq.true_landmarks, align=align)
-    le = M.landmark_errors_nearest(est_xy, seq.true_landmark_ids, seq.true_landmarks, max_distance=LANDMARK_MATCH_M)
-    if align and le.ids.size >= 2:
-        return M.landmark_errors(le.ids, est_xy[le.est_index], seq.true_landmark_ids, seq.true_landmarks, align=True)
-    return le
-
-
-def _vs_truth(
-    seq: Sequence,
-    poses: Array,
-    truth: Array,
-    nees: tuple[float | None, int],
-    lm: tuple[Array, Array] | None,
-) -> dict[str, Any] | None:
-    """Errors of ``poses`` against ``truth`` (paired rows; NaN truth = no pair); None if nothing pairs."""
-    ok = _paired(poses, truth)
-    if not ok.any():
-        return None
-    p, t = poses[ok], truth[ok]
-    out: dict[str, Any] = {
-        "position_rmse_m": _f(M.position_rmse(p, t)),
-        "heading_rmse_rad": _f(M.heading_rmse(p, t)) if np.isfinite(t[:, 2]).any() else None,
-        "final_position_error_m": _f(np.hypot(*(p[-1, :2] - t[-1, :2]))),
-        "landmark_rmse_m": None,
-        "landmarks_matched": 0,
-        "nees_pose_mean": nees[0],
-        "nees_pose_count": nees[1],
-        "pairs": int(ok.sum()),
-    }
-    try:
-        out["ate_aligned_rmse_m"] = _f(M.ate(p, np.where(np.isfinite(t), t, 0.0), align=True).rmse)
-    except MetricInputError:
-        out["ate_aligned_rmse_m"] = None
-    if lm is not None and seq.true_landmarks is not None and seq.true_landmark_ids is not None:
-        le = _landmarks_vs_truth(seq, lm[0], lm[1])
-        out["landmark_rmse_m"] = _f(le.rmse)
-        out["landmarks_matched"] = int(le.ids.size)
-    return out
-
-
-def _map_vs_truth(seq: Sequence, est_ids: Array, est_xy: Array) -> dict[str, Any]:
-    """Landmark RMSE against the true map, raw and after SE(2) alignment of the matched landmarks."""
-    raw = _landmarks_vs_truth(seq, est_ids, est_xy)
-    out: dict[str, Any] = {
-        "landmark_rmse_m": _f(raw.rmse),
-        "landmarks_matched": int(raw.ids.size),
-        "aligned_landmark_rmse_m": None,
-        "alignment": None,
-    }
-    if raw.ids.size >= 2:
-        a = est_xy[raw.est_index]
-        b = np.asarray(seq.true_landmarks)[raw.ref_index]
-        try:
-            tf = M.align_se2(a, b)
-        except MetricInputError:
-            return out
-        out["aligned_landmark_rmse_m"] = _f(np.sqrt(np.mean(np.sum((tf.apply_points(a) - b) ** 2, axis=1))))
-        out["alignment"] = {"theta_rad": _f(tf.theta), "tx_m": _f(tf.t[0]), "ty_m": _f(tf.t[1])}
-    return out
 
 
 def reference_position_rmse(
@@ -446,20 +408,13 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
     if seq.truth_poses is not None and seq.truth_stamps_ns is not None and len(seq.truth_stamps_ns):
         ctrl_truth = truth_at(seq, seq.control_stamps_ns)
         ep_truth = truth_at(seq, seq.epoch_stamps_ns)
-        kf_truth = truth_at(seq, sm.keyframe_stamps_ns)
         sections = {
             "filter_vs_truth": _vs_truth(
                 seq, run.mean_poses, ctrl_truth,
                 _mean_nees(sr.epoch_pose_means, ep_truth, sr.epoch_pose_covs), (fin.landmark_ids, fin.landmarks),
             ),
-            "reference_vs_truth": _vs_truth(
-                seq, sm.control_poses[1:], ctrl_truth,
-                _mean_nees(sm.poses[sm.pose_cov_keyframes], kf_truth[sm.pose_cov_keyframes], sm.pose_covs),
-                (sm.landmark_ids, sm.landmarks),
-            ),
-            "causal_reference_vs_truth": _vs_truth(
-                seq, ca.poses, kf_truth, _mean_nees(ca.poses, kf_truth, ca.pose_covs), (ca.landmark_ids, ca.landmarks)
-            ),
+            "reference_vs_truth": smoother_vs_truth(seq, sm),
+            "causal_reference_vs_truth": causal_vs_truth(seq, ca),
         }
         dr = _vs_truth(seq, sm.dead_reckoning[1:], ctrl_truth, (None, 0), None)
         if dr is not None:
@@ -470,9 +425,9 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
     if seq.true_landmarks is not None and seq.true_landmark_ids is not None and len(seq.true_landmark_ids):
         report["map_vs_truth"] = {
             "matching": "id" if seq.has_ids else f"nearest within {LANDMARK_MATCH_M} m",
-            "filter": _map_vs_truth(seq, fin.landmark_ids, fin.landmarks),
-            "reference": _map_vs_truth(seq, sm.landmark_ids, sm.landmarks),
-            "causal_reference": _map_vs_truth(seq, ca.landmark_ids, ca.landmarks),
+            "filter": map_vs_truth(seq, fin.landmark_ids, fin.landmarks),
+            "reference": map_vs_truth(seq, sm.landmark_ids, sm.landmarks),
+            "causal_reference": map_vs_truth(seq, ca.landmark_ids, ca.landmarks),
         }
 
     report["timing"] = {
