@@ -1,4 +1,5 @@
-"""``sofastslam export``: write a trajectory of a log (truth, filter or smoother) as a TUM file."""
+"""``sofastslam export``: a trajectory of a log (truth, filter or smoother) as a TUM file, or the log and a
+filter's estimates as a ROS 2 bag (``--rosbag2 DIR``, docs/rosbag2.md)."""
 
 from __future__ import annotations
 
@@ -14,17 +15,27 @@ WHICH = ("truth", "filter", "smoother", "causal", "dead-reckoning")
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export",
-        help="export a trajectory as a TUM file (t x y z qx qy qz qw) for evo and other tools",
-        description="truth: the log's ground truth (a NaN heading is written as 0); filter: the estimator's "
+        help="export a trajectory as a TUM file (t x y z qx qy qz qw) for evo, or the log and estimates as a ROS 2 bag",
+        description="--tum: truth: the log's ground truth (a NaN heading is written as 0); filter: the estimator's "
         "weighted mean after every control; smoother: the GTSAM batch smoother at every control stamp; "
-        "causal: the iSAM2 estimate of each keyframe right after its data; dead-reckoning: the controls integrated.",
+        "causal: the iSAM2 estimate of each keyframe right after its data; dead-reckoning: the controls integrated. "
+        "--rosbag2: the inputs (/odom, /landmarks, /truth) and the filter's estimates (/slam/pose, /slam/path, "
+        "/slam/landmarks, /tf) as a ROS 2 bag folder for ros2 bag play, RViz and Foxglove (docs/rosbag2.md).",
     )
     p.add_argument("log", help="MCAP log")
-    p.add_argument("--tum", required=True, metavar="FILE", help="output TUM trajectory file")
+    out = p.add_mutually_exclusive_group(required=True)
+    out.add_argument("--tum", metavar="FILE", help="output TUM trajectory file")
+    out.add_argument("--rosbag2", metavar="DIR", help="output ROS 2 bag folder (must not exist)")
     p.add_argument("--which", default="smoother", choices=WHICH, help="which trajectory (default smoother)")
     p.add_argument("--estimator", default="sofastslam", choices=estimator_names(), help="for --which filter (and smoother on a log without ids)")
     p.add_argument("--particles", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
+    bag = p.add_argument_group("--rosbag2")
+    bag.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
+    bag.add_argument("--inputs-only", action="store_true", help="no estimates: only /odom, /tf, /landmarks, /truth")
+    bag.add_argument("--map-frame", default="map", help="map frame id (default map)")
+    bag.add_argument("--odom-frame", default="odom", help="odometry frame id (default odom)")
+    bag.add_argument("--base-frame", default="base_link", help="robot frame id (default base_link)")
     p.set_defaults(func=run)
 
 
@@ -50,10 +61,26 @@ def trajectory(seq, which: str, estimator: str, particles: int, seed: int) -> tu
     return res.keyframe_stamps_ns, res.poses
 
 
+def run_rosbag2(args: argparse.Namespace) -> int:
+    from clients.rosbag2_export import Frames, filter_estimates, write_bag
+    from service.mcaplog import read_log, sequence_from_log
+
+    lg = read_log(args.log)
+    seq = sequence_from_log(lg)
+    assert lg.config is not None  # sequence_from_log raised otherwise
+    est = None if args.inputs_only else filter_estimates(seq, args.estimator, args.particles, args.seed)
+    frames = Frames(map=args.map_frame, odom=args.odom_frame, base=args.base_frame)
+    counts = write_bag(args.rosbag2, lg.config, seq, est, storage=args.storage, frames=frames)
+    print(f"wrote {args.rosbag2} ({args.storage}): " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from reference.tum import write_tum
     from service.mcaplog import read_sequence
 
+    if args.rosbag2 is not None:
+        return run_rosbag2(args)
     seq = read_sequence(args.log)
     stamps, poses = trajectory(seq, args.which, args.estimator, args.particles, args.seed)
     write_tum(args.tum, stamps, poses)

@@ -25,19 +25,34 @@ from .api_models import Evaluation, EvaluationLinks, EvaluationList, EvaluationO
 from .api_robots import recording_to
 from .jobs import PLOT_NAME
 from .storage import Job
-from .uploads import LogCheck, UploadRejected, UploadTooLarge, check_log, receive_body
+from .uploads import BagForm, LogCheck, UploadRejected, UploadTooLarge, check_log, convert_if_bag, read_form, receive_body
 
 __all__ = ["evaluation_routes", "evaluation_view"]
 
 SSE_POLL_S = 0.25
 
+_BAG_FIELDS = {
+    name: {"type": "string", "description": f.description or name}
+    for name, f in BagForm.model_fields.items()
+}
 _RAW_BODY = {
     "requestBody": {
         "required": True,
-        "description": "the MCAP log, as raw bytes",
-        "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+        "description": "the MCAP log or ROS 2 MCAP bag as raw bytes (a bag with the default topics), or a form "
+        "with the file and a ROS 2 bag's topic mapping (docs/rosbag2.md)",
+        "content": {
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {"file": {"type": "string", "format": "binary"}, **_BAG_FIELDS},
+                }
+            },
+        },
     }
 }
+_FORMS = ("application/octet-stream", "multipart/form-data")
 
 
 def _ts(t: float | None) -> datetime | None:
@@ -80,6 +95,25 @@ def existing_job(job_id: JobId, services: ServicesDep) -> Job:
 JobDep = Annotated[Job, Depends(existing_job)]
 
 
+def _accept_upload(
+    services: Services, path: Path, form: dict[str, str], options: EvaluationOptions, response: Response
+) -> Evaluation:
+    """Convert a ROS 2 bag to a log (docs/rosbag2.md), then accept the log."""
+    cfg = services.config
+    converted = path.with_name(path.name + ".log")
+    try:
+        log_path = convert_if_bag(
+            path,
+            converted,
+            form,
+            max_record_bytes=cfg.max_record_bytes,
+            max_decompressed_bytes=cfg.max_decompressed_bytes,
+        )
+        return _accept(services, log_path, options, "upload" if log_path == path else "upload:rosbag2", response)
+    finally:
+        converted.unlink(missing_ok=True)
+
+
 def _accept(services: Services, path: Path, options: EvaluationOptions, source: str, response: Response) -> Evaluation:
     cfg = services.config
     check = check_log(
@@ -105,33 +139,51 @@ def evaluation_routes(auth: Any) -> APIRouter:
         response_model=Evaluation,
         dependencies=[auth],
         openapi_extra=_RAW_BODY,
-        summary="Upload an MCAP log (raw body) and queue its evaluation",
+        summary="Upload an MCAP log or a ROS 2 MCAP bag (raw body or form) and queue its evaluation",
         responses=errors(
             401, 413, 415, 422,
             e413="the body is larger than --max-upload-mb",
-            e415="the body is not application/octet-stream",
-            e422="a bad query option, or the body is not a valid sofastslam log (the reason is in 'detail')",
+            e415="the body is neither application/octet-stream nor multipart/form-data",
+            e422="a bad query option or form field, or the body is not a valid sofastslam log or ROS 2 bag with the "
+            "mapped topics (the reason is in 'detail')",
         ),
     )
     async def create(
         request: Request, response: Response, options: Annotated[EvaluationOptions, Query()], services: ServicesDep
     ) -> Evaluation:
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-        if ctype != "application/octet-stream":
+        if ctype not in _FORMS:
             raise HTTPException(
                 415,
-                f"expected the MCAP log as a raw body with Content-Type application/octet-stream, got {ctype or 'none'}",
+                "expected the MCAP log as a raw body with Content-Type application/octet-stream, or a "
+                f"multipart/form-data form with a 'file' part, got {ctype or 'none'}",
             )
         tmp = services.upload_dir / f"{uuid.uuid4().hex}.part"
+        part = tmp.with_name(tmp.name + ".file")
         try:
             await receive_body(request, tmp, services.config.max_upload_bytes)
-            return await run_in_threadpool(_accept, services, tmp, options, "upload", response)
+            form: dict[str, str] = {}
+            path = tmp
+            if ctype == "multipart/form-data":
+                form = await read_form(request.headers, tmp, part)
+                tmp.unlink()
+                path = part
+                from .rosbag2_upload import ROS2_PROFILE, mcap_profile  # rosbags only when a form comes
+
+                if mcap_profile(part, services.config.max_record_bytes) != ROS2_PROFILE:
+                    raise HTTPException(
+                        415,
+                        "a multipart form is for a ROS 2 MCAP bag and its topic mapping (docs/rosbag2.md); expected a "
+                        "sofastslam log as a raw body with Content-Type application/octet-stream",
+                    )
+            return await run_in_threadpool(_accept_upload, services, path, form, options, response)
         except UploadTooLarge as exc:
             raise HTTPException(413, str(exc)) from None
         except UploadRejected as exc:
             raise HTTPException(422, str(exc)) from None
         finally:
             tmp.unlink(missing_ok=True)  # accepted uploads were moved into the job folder
+            part.unlink(missing_ok=True)
 
     @r.post(
         "/from-recording/{robot_id}",

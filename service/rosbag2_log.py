@@ -36,6 +36,7 @@ from .mcaplog import sequence_fields
 from .messages import MAX_RANGE_M, MessageError, Odometry, RunConfig, SensorModel, TrueMap
 from .rosbag2_decode import (
     ODOMETRY,
+    ROLE_TYPES,
     BagError,
     RangeBearing,
     StampedPose,
@@ -57,11 +58,13 @@ TRUE_MAP_KEY = "sofastslam.true_map"
 
 @dataclass(frozen=True)
 class BagTopics:
-    """Which topic plays which role (docs/rosbag2.md); ``truth`` is optional."""
+    """Which topic plays which role (docs/rosbag2.md); ``truth`` is optional, and with
+    ``truth_optional`` a bag without that topic is read without truth."""
 
     odom: str = "/odom"
     landmarks: str = "/landmarks"
     truth: str | None = None
+    truth_optional: bool = False
 
     def roles(self) -> dict[str, str]:
         out = {self.odom: "odom", self.landmarks: "landmarks"}
@@ -146,6 +149,9 @@ class BagAssembler:
         if role is None:
             self.other_topics.add(topic)
             return False
+        if role == "truth" and self.topics.truth_optional and msgtype not in ROLE_TYPES["truth"]:
+            self.other_topics.add(topic)  # a default truth topic of another type: not the truth
+            return False
         known = self._types.get(topic)
         if known is not None and known != msgtype:
             raise BagError(f"{self.label}: topic {topic} carries both {known} and {msgtype}; expected one type per topic")
@@ -187,7 +193,7 @@ class BagAssembler:
                     f"{self.label}: no topic {topic}; expected {role} on it (topics in the bag: {', '.join(found) or 'none'}; "
                     "map them with --odom/--landmarks/--truth)"
                 )
-        if self.topics.truth and self.topics.truth not in self._types:
+        if self.topics.truth and self.topics.truth not in self._types and not self.topics.truth_optional:
             raise BagError(f"{self.label}: no topic {self.topics.truth}; expected the truth on it")
 
     def finish(self, options: BagOptions, custom: dict[str, str] | None = None) -> BagConversion:
@@ -268,7 +274,7 @@ class BagAssembler:
             true_landmarks=true_xy,
         )
         read = {f"{self.topics.odom} ({ODOMETRY})": len(self.odom), f"{self.topics.landmarks} (RangeBearingArray)": len(self.obs)}
-        if self.topics.truth:
+        if self.topics.truth in self._types:
             read[f"{self.topics.truth} ({self._types[self.topics.truth]})"] = len(self.truth)
         if self.other_messages:
             read["messages on other topics (ignored)"] = self.other_messages
