@@ -197,3 +197,41 @@ def test_sqrt_psd_singular() -> None:
     np.testing.assert_allclose(s @ s.T, c, atol=1e-12)
     with pytest.raises(ValueError):
         pc.sqrt_psd(-np.eye(3))
+
+
+@pytest.mark.parametrize("sorted_idx", [True, False])
+def test_in_place_resample_equals_the_gather(sorted_idx: bool) -> None:
+    """Sorted indices are gathered in place (used slots only), others by fancy indexing: same values;
+    the free slots stay free (ids -1, zeros) and the rows never share storage."""
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        m = int(rng.integers(1, 40))
+        ps = _filled(m=m, n_lm=3, seed=trial)
+        pc.ensure_capacity(ps, 8)  # free slots beyond the used ones
+        extra_rows = int(rng.integers(0, m))
+        pc.add_landmarks(ps, rng.integers(0, m, extra_rows), rng.normal(size=(extra_rows, 2)),
+                         np.tile(np.eye(2), (extra_rows, 1, 1)))  # fmt: skip
+        idx = rng.integers(0, m, m)
+        if sorted_idx:
+            idx = np.sort(idx)
+        ref = {k: getattr(ps, k)[idx].copy() for k in ("poses", "lm_mean", "lm_sqrt", "lm_count", "lm_misses", "lm_ids", "n_lm", "pending_parent")}
+        ref_extra = ps.extra["pose_sqrt"][idx].copy()
+        pc.resample(ps, idx)
+        for k, v in ref.items():
+            np.testing.assert_array_equal(getattr(ps, k), v, err_msg=k)
+        np.testing.assert_array_equal(ps.extra["pose_sqrt"], ref_extra)
+        np.testing.assert_array_equal(ps.log_weights, np.full(m, -np.log(m)))
+        for i in range(m):  # invariant: slots from n_lm on are free
+            assert np.all(ps.lm_ids[i, ps.n_lm[i]:] == -1) and not np.any(ps.lm_mean[i, ps.n_lm[i]:])
+        ps.lm_mean[0, 0] += 1.0  # rows are copies: the other copies of the same source keep their values
+        np.testing.assert_array_equal(ps.lm_mean[1:], ref["lm_mean"][1:])
+
+
+def test_sorted_in_range_guards_the_in_place_path() -> None:
+    from estimators import _particle_kernels as pk
+
+    assert pk.sorted_in_range(np.array([0, 0, 2]), 3)
+    assert not pk.sorted_in_range(np.array([0, 2, 1]), 3)
+    assert not pk.sorted_in_range(np.array([-1, 0, 1]), 3)  # negative: numpy's wrap-around, gather path
+    assert not pk.sorted_in_range(np.array([0, 1, 3]), 3)
+    assert not pk.sorted_in_range(np.array([0, 1]), 3)
