@@ -94,6 +94,9 @@ class CrosscheckReport(Msg):
     reasons: list[str] = Field(default_factory=list, description="the thresholds that decided, in words, with numbers")
     filter_vs_smoother: CrosscheckFigures
     filter_vs_reference: CrosscheckFigures
+    filter_vs_smoother_recent: CrosscheckFigures | None = Field(
+        default=None, description="filter vs smoother over the last thresholds['recent_s'] seconds: what decides"
+    )
     smoother_vs_truth: CrosscheckFigures | None = None
     filter_vs_truth: CrosscheckFigures | None = None
     reference_vs_truth: CrosscheckFigures | None = None
