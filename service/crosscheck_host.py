@@ -105,7 +105,7 @@ class CrosscheckHost:
     def __init__(
         self, zenoh_session: Any | None, events: Any, *, every_s: float, cpu: float, tmp_dir: Path,
         feed_period_s: float = 0.05, max_inflight: int = 4096, behind_retry_s: float = 2.0,
-        command: tuple[str, ...] = PROC_COMMAND,
+        max_queue: int = 20_000, command: tuple[str, ...] = PROC_COMMAND,
     ) -> None:
         if not every_s >= 0 or not 0 < cpu <= 1:
             raise ValueError(f"cross-check: expected every_s >= 0 and 0 < cpu <= 1, got {every_s}, {cpu}")
@@ -117,6 +117,8 @@ class CrosscheckHost:
         self._period = feed_period_s
         self._max_inflight = max_inflight
         self._retry_s = behind_retry_s
+        #: inputs a session's tap queues at most (beyond: ``behind``, rebuilt from the recording)
+        self.max_queue = int(max_queue)
         self._lock = threading.Lock()
         self._live: list[CrosscheckTap] = []  # taps fed by the feeder, until closed and drained
         self._by_robot: dict[str, CrosscheckTap] = {}  # the newest tap of every robot (state for readers)
@@ -144,7 +146,7 @@ class CrosscheckHost:
         """The tap factory registered with service/session_taps.py (None for other managers' sessions)."""
         if _building.get() is not self or self._stop.is_set():
             return None
-        tap = CrosscheckTap(robot_id, config)
+        tap = CrosscheckTap(robot_id, config, max_queue=self.max_queue)
         with self._lock:
             self._live.append(tap)
             self._by_robot[robot_id] = tap
@@ -249,7 +251,7 @@ class CrosscheckHost:
             return
         try:
             count, last, failed = ref.call(("replay", tap.key, tap.robot_id, tap.config_json,
-                                            [str(p) for p in paths], n), 600.0)
+                                            [str(p) for p in paths], n, tap.last_ref_stamp), 600.0)
         except RecorderError as exc:
             log.warning("robot %s: cross-check reference rebuild failed: %s", tap.robot_id, exc)
             with tap.lock:
@@ -278,6 +280,7 @@ class CrosscheckHost:
             self._publish_poses(tap, value)
 
     def _publish_poses(self, tap: CrosscheckTap, poses: list[tuple[int, bytes, float, float, float]]) -> None:
+        """Record every new keyframe's pose (a rebuild's too: the recording misses none); put the latest on Zenoh."""
         fresh = [p for p in poses if p[0] > tap.last_ref_stamp]
         if not fresh:
             return

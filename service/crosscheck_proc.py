@@ -9,8 +9,8 @@ service's process; both lower their OS priority at start (docs/crosscheck-live.m
 - ``reference``: one :class:`reference.isam_stream.IsamStream` per live session (``key``), fed the
   session's inputs as received (``("open", key, robot_id, config_json)``, ``("items", key,
   [(topic, stamp_ns, raw), ...])``, ``("close", key)``; ``("replay", token, key, robot_id,
-  config_json, paths, n)`` rebuilds a session's stream from the first ``n`` inputs of its recording
-  files). After every batch it notes ``("poses", key, [(stamp_ns, reference_pose_json, x, y, theta),
+  config_json, paths, n, after)`` rebuilds a session's stream from the first ``n`` inputs of its
+  recording files and answers the poses of keyframes after stamp ``after``). After every batch it notes ``("poses", key, [(stamp_ns, reference_pose_json, x, y, theta),
   ...])`` (one per new keyframe) and ``("done", key, (items, errors, failed))``.
 - ``check``: ``("check", token, request)`` runs :func:`service.crosscheck.check_prefix` over a
   session's recording so far and answers the report's JSON.
@@ -66,13 +66,15 @@ class _Ref:
     """One session's causal reference."""
 
     def __init__(self, robot_id: str, config_json: bytes | str) -> None:
-        from reference.isam_stream import IsamStream
+        from reference.isam_stream import IsamStream, StreamModel
 
-        from .crosscheck import stream_model
+        from .mcaplog import Log, sequence_from_log
         from .messages import RunConfig
 
         self.robot_id = robot_id
-        self.stream = IsamStream(stream_model(RunConfig.from_json(config_json)))
+        # the run's models exactly as an offline pass over its log reads them; causal_reference's options
+        model = StreamModel.from_sequence(sequence_from_log(Log(config=RunConfig.from_json(config_json))))
+        self.stream = IsamStream(model)
         self.errors = 0
         self.failed: str | None = None
 
@@ -151,13 +153,13 @@ def reference_main(conn: Any) -> None:
             elif op == "close":
                 refs.pop(req[1], None)
             elif op == "replay":
-                _op, token, key, robot_id, cfg, paths, n = req
+                _op, token, key, robot_id, cfg, paths, n, after = req
                 ref = _Ref(robot_id, cfg)
                 items = recorded_inputs(paths, n)
-                ref.feed(items, None)
+                rebuilt: list[tuple[int, bytes, float, float, float]] = []
+                ref.feed(items, rebuilt)
                 refs[key] = ref
-                last = [ref.pose_item()] if ref.stream.n_keyframes else []
-                conn.send(("reply", token, (len(items), last, ref.failed), None))
+                conn.send(("reply", token, (len(items), [p for p in rebuilt if p[0] > after], ref.failed), None))
             elif op == "ping":
                 conn.send(("reply", req[1], "pong", None))
             elif op == "exit":
