@@ -219,6 +219,8 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
             self._end_epoch(False)
             return
         known = self.use_known(ids)
+        if known and self.backend == "numba" and self._epoch_known(z, ids):
+            return
         if known:
             kind, slot = da.associate_known(ps, np.asarray(ids, dtype=np.int64))
         else:
@@ -247,6 +249,11 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
                 c.sigma_range_m, c.sigma_bearing_rad, normals, self.h,
             )  # fmt: skip
         ps.log_weights += loglik
+        self._finish(ps, kind, slot, nis, best)
+
+    def _finish(self, ps: pc.ParticleSet, kind: NDArray[np.int8], slot: NDArray[np.int64], nis: Array, best: int) -> None:
+        """After the weights: normalise, the NIS of ``best``, pruning, resampling, the path row."""
+        c = self.config
         pc.normalise(ps)
         self._last_nis = nis[best][kind[best] == da.KNOWN]
         if c.prune_misses > 0:
@@ -254,3 +261,29 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
         pc.maybe_resample(ps, self.rng, c.resample_threshold, c.resampler)
         pc.record_history(ps)
         self._end_epoch(True)
+
+    def _epoch_known(self, z: Array, ids: NDArray[np.int64] | None) -> bool:
+        """The epoch in one compiled call (``_sofastslam_kernels.epoch_known_kernel``) when it applies:
+        ids given, in the slot table's range, and room for every new landmark without growing the
+        arrays (else the caller's separate passes, same numbers). Returns whether it ran."""
+        if ids is None:
+            return False
+        ids_a = np.ascontiguousarray(ids, dtype=np.int64).reshape(-1)
+        ps = self.ps
+        k = z.shape[0]
+        n_used = ps.max_landmarks
+        if ids_a.shape[0] != k or ids_a.min() < 0 or ids_a.max() > 1 << 16 or n_used + k > ps.capacity:
+            return False
+        c = self.config
+        m = ps.m
+        kind = np.empty((m, k), dtype=np.int8)
+        slot = np.empty((m, k), dtype=np.int64)
+        nis = np.empty((m, k))
+        normals = self.rng.standard_normal((m, 3))
+        best = kern.epoch_known_kernel(
+            ids_a, n_used, c.max_landmarks, ps.lm_ids, ps.n_lm, ps.lm_count, ps.lm_misses, ps.lm_mean, ps.lm_sqrt,
+            ps.poses, ps.extra["pose_sqrt"], ps.log_weights, z, c.sigma_range_m, c.sigma_bearing_rad, normals, self.h,
+            kind, slot, nis,
+        )  # fmt: skip
+        self._finish(ps, kind, slot, nis, int(best))
+        return True
