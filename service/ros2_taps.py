@@ -2,8 +2,7 @@
 
 For each robot of the mapping (:class:`service.ros2_mapping.Ros2Mapping`), on topics relative
 to its namespace unless absolute (defaults ``slam/pose``, ``slam/path``, ``slam/landmarks``, ``/tf``):
-the pose after each update (at most as often as the Foxglove pose: control updates decimated by
-the session), and the path and landmark markers at each map publication, plus the transform
+the pose (and the transform) after each update, as the session's own Zenoh pose, and the path and landmark markers at each map publication, plus the transform
 ``map -> <robot>/odom`` (from the estimate and the robot's odometry pose at the same stamp).
 Each publisher has its rmw_zenoh liveliness token (``MP``) so ``ros2 topic list`` shows it, and
 its samples carry the rmw_zenoh attachment (sequence number, source timestamp, gid).
@@ -200,8 +199,7 @@ class Ros2RobotTap:
                      foxglove_pose: bool = True) -> None:
         if topic.endswith("observations"):
             self._epoch_stamps.append(stamp_ns)
-        if foxglove_pose:
-            self._p.submit(self._p.publish_pose, self.robot_id, stamp_ns, data, x, y, theta)
+        self._p.submit(self._p.publish_pose, self.robot_id, stamp_ns, data, x, y, theta)
 
     def write_map(self, m: Any, path_poses: Any | None = None, *, data: bytes | None = None) -> None:
         path = None if path_poses is None else np.array(path_poses, dtype=np.float64)  # a copy: the session keeps its own
