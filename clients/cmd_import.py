@@ -48,6 +48,16 @@ def _positive(text: str) -> float:
     return v
 
 
+def _nonnegative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds >= 0, got {text!r}")
+    return v
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, help="output MCAP log")
     p.add_argument("--sigma-range", type=_positive, default=None, help="range noise std, m (overrides the default)")
@@ -68,6 +78,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="estimate sigma_range, sigma_bearing and the control noise from RobotN_Groundtruth.dat (required)",
     )
     m.add_argument("--control-noise", type=_floats(2, "v m/s, omega rad/s"), default=None, metavar="V,W", help="control noise std per control")
+    m.add_argument(
+        "--command-delay", type=_nonnegative, default=None, metavar="S",
+        help="seconds between a velocity command's stamp and the robot's response (default: the importer's, see docs/real-data.md)",
+    )
     m.add_argument("--duration", type=_positive, default=None, help="keep only the first seconds of the run")
     m.add_argument(
         "--swap-truth", type=_pair, action="append", default=[], metavar="A,B",
@@ -132,6 +146,7 @@ def run_mrclam(args: argparse.Namespace) -> int:
         control_noise=args.control_noise,
         duration_s=args.duration,
         swap_truth=tuple(args.swap_truth),
+        command_delay_s=args.command_delay,
     )
     return _finish(result, args, t0)
 

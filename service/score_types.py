@@ -1,4 +1,4 @@
-"""Types shared by scoring and its plots: :class:`ScoreRun` and :func:`truth_at`.
+"""Types shared by scoring and its plots: :class:`ScoreRun`, :func:`truth_at` and :class:`EpochRecorder`.
 
 ``service/scoring.py`` computes a score and ``service/plots.py`` draws one; both import
 this module, so neither imports the other (docs/design.md: imports point down only).
@@ -6,18 +6,21 @@ this module, so neither imports the other (docs/design.md: imports point down on
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from estimators import particles as pc
+from estimators.base import Estimator, ParticleEstimator
 from estimators.runner import RunResult
 from estimators.sequence import Sequence
 from reference import metrics as M
 from reference.smoother import CausalResult, MultiStartResult, SmootherResult
 
-__all__ = ["ScoreRun", "truth_at", "Progress", "Array", "STAMP_TOLERANCE_NS"]
+__all__ = ["ScoreRun", "truth_at", "Progress", "Array", "STAMP_TOLERANCE_NS", "EpochRecorder"]
 
 Progress = Callable[[float, str], None]
 Array = NDArray[np.float64]
@@ -54,3 +57,33 @@ def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64], tolerance_ns: int = ST
     ia, ib = M.associate_nearest(q, np.asarray(seq.truth_stamps_ns, dtype=np.int64), tolerance_ns)
     out[ia] = np.asarray(seq.truth_poses, dtype=np.float64)[ib]
     return out
+
+
+class EpochRecorder:
+    """An ``on_epoch`` hook of :func:`estimators.runner.run_sequence`: after each epoch, the weighted
+    particle pose mean and covariance (for the NEES) and the NIS total and count of the update's
+    finite known-landmark innovations (``last_nis``, for the divergence signal, docs/real-data.md).
+
+    ``spent_s``: time spent in the hook (to subtract from the run's wall time)."""
+
+    def __init__(self, n_epochs: int) -> None:
+        self.pose_means = np.full((n_epochs, 3), np.nan)
+        self.pose_covs = np.full((n_epochs, 3, 3), np.nan)
+        self.nis_sums = np.zeros(n_epochs)
+        self.nis_counts = np.zeros(n_epochs, dtype=np.int64)
+        self.spent_s = 0.0
+
+    def __call__(self, e: int, est: Estimator) -> None:
+        t0 = time.perf_counter()
+        if isinstance(est, ParticleEstimator):
+            self.pose_means[e], self.pose_covs[e] = pc.pose_mean_cov(est.ps)
+        else:
+            snap = est.estimate()
+            self.pose_means[e], self.pose_covs[e] = snap.pose, snap.pose_cov
+        nis = getattr(est, "last_nis", None)
+        if nis is not None:
+            v = np.asarray(nis, dtype=np.float64).reshape(-1)
+            v = v[np.isfinite(v)]
+            self.nis_sums[e] = float(v.sum())
+            self.nis_counts[e] = int(v.size)
+        self.spent_s += time.perf_counter() - t0

@@ -75,6 +75,11 @@ DEFAULT_CONTROL_NOISE = (0.1, 0.3)  # (v [m/s], omega [rad/s]) per control (~67 
 MAX_RANGE_M = 8.5
 FOV_RAD = 1.3
 
+#: The robots move about 0.2 s after their logged velocity commands (Dataset 6 against Vicon,
+#: docs/results/real-data.md "command delay"): each command acts from its stamp plus this delay.
+DEFAULT_COMMAND_DELAY_S = 0.0
+MAX_COMMAND_DELAY_S = 2.0
+
 #: Window (s) over which --estimate-noise compares the commands with the ground-truth motion.
 NOISE_WINDOW_S = 1.0
 
@@ -113,6 +118,22 @@ def _interp_poses(stamps: NDArray[np.int64], poses: NDArray[np.float64], at: NDA
     return np.column_stack([np.interp(q, t, poses[:, 0]), np.interp(q, t, poses[:, 1]), wrap(np.interp(q, t, th))])
 
 
+#: A detection or window end is compared with the truth only within this of a truth stamp (Vicon
+#: runs at ~60 Hz with gaps of up to 2 s; robot 1 of Dataset 6 has no truth for its last 128 s).
+TRUTH_PAIR_NS = 50_000_000
+
+
+def _near_truth(truth_stamps_ns: NDArray[np.int64], at: NDArray[np.int64]) -> NDArray[np.bool_]:
+    """Stamps in ``at`` within ``TRUTH_PAIR_NS`` of some truth stamp (never extrapolated past its ends)."""
+    ts = np.asarray(truth_stamps_ns, dtype=np.int64)
+    q = np.asarray(at, dtype=np.int64)
+    if ts.size == 0:
+        return np.zeros(q.shape, dtype=bool)
+    i = np.clip(np.searchsorted(ts, q), 1, max(ts.size - 1, 1))
+    d = np.minimum(np.abs(q - ts[i - 1]), np.abs(ts[np.minimum(i, ts.size - 1)] - q))
+    return d <= TRUTH_PAIR_NS
+
+
 def estimate_noise(
     control_stamps_ns: NDArray[np.int64],
     controls: NDArray[np.float64],
@@ -128,14 +149,15 @@ def estimate_noise(
 ) -> dict[str, float]:
     """Noise std from the data and the robot ground truth (robust: 1.4826 x median absolute error).
 
-    Sensor: the range/bearing error of every detection against the one predicted from the
-    interpolated true pose and the true landmark. Controls: over windows of ``window_s`` the
+    Sensor: the range/bearing error of every detection within ``TRUTH_PAIR_NS`` of a truth stamp
+    against the one predicted from the interpolated true pose and the true landmark (detections
+    after the truth ends, or in its gaps, are not used). Controls: over windows of ``window_s`` the
     displacement along the heading and the heading change from the truth are compared with those
     integrated from the commands; the model perturbs each control independently, so a window's
     error has std ``sigma * sqrt(sum dt_i^2)`` and ``sigma = err / sqrt(sum dt_i^2)``.
     """
     lm = {int(i): p for i, p in zip(landmark_ids, landmarks)}
-    keep = np.array([int(i) in lm for i in z_ids], dtype=bool)
+    keep = np.array([int(i) in lm for i in z_ids], dtype=bool) & _near_truth(truth_stamps_ns, z_stamps_ns)
     poses = _interp_poses(truth_stamps_ns, truth_poses, z_stamps_ns[keep])
     m = np.array([lm[int(i)] for i in z_ids[keep]]).reshape(-1, 2)
     d = m - poses[:, :2]
@@ -154,7 +176,7 @@ def estimate_noise(
         a = int(sel[0])
         t0 = int(control_stamps_ns[a - 1]) if a > 0 else int(start_stamp_ns)
         t1 = int(control_stamps_ns[sel[-1]])
-        if t0 < truth_stamps_ns[0] or t1 > truth_stamps_ns[-1]:
+        if t0 < truth_stamps_ns[0] or t1 > truth_stamps_ns[-1] or not _near_truth(truth_stamps_ns, np.array([t0, t1])).all():
             continue
         p0, p1 = _interp_poses(truth_stamps_ns, truth_poses, np.array([t0, t1], dtype=np.int64))
         p = np.zeros(3)
@@ -193,6 +215,7 @@ def import_mrclam(
     duration_s: float | None = None,
     dataset_name: str | None = None,
     swap_truth: tuple[tuple[int, int], ...] = (),
+    command_delay_s: float | None = None,
 ) -> ImportResult:
     """Import robot ``robot`` (1-5) of the MRCLAM dataset in ``directory``.
 
@@ -232,8 +255,12 @@ def import_mrclam(
     skipped: Counter[str] = Counter()
     assert odo.stamps_ns is not None and meas.stamps_ns is not None
 
-    start = int(odo.stamps_ns[0])
-    c_stamps, controls, zero_rows, last_rows = zero_order_hold(odo.stamps_ns, odo.values[:, 1:3])
+    delay = DEFAULT_COMMAND_DELAY_S if command_delay_s is None else float(command_delay_s)
+    if not (math.isfinite(delay) and 0.0 <= delay <= MAX_COMMAND_DELAY_S):
+        raise ValueError(f"--command-delay: expected seconds in [0, {MAX_COMMAND_DELAY_S:g}], got {delay!r}")
+    odo_stamps = odo.stamps_ns + int(round(delay * 1e9))
+    start = int(odo_stamps[0])
+    c_stamps, controls, zero_rows, last_rows = zero_order_hold(odo_stamps, odo.values[:, 1:3])
     skipped["odometry rows with a repeated stamp (hold no time)"] += zero_rows
     skipped["last odometry row (nothing follows it)"] += last_rows
 
