@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from .dashboard_crosscheck import crosscheck_frame, crosscheck_key, crosscheck_source
 from .messages import GroundTruth, MessageError, TrueMap, is_robot_id, parse
 
 __all__ = ["DashboardFeed", "Track", "ellipse_2sigma"]
@@ -95,6 +96,9 @@ class _Robot:
     version: int = 0
     frame: dict[str, Any] = field(default_factory=dict)
     next_traj: float = 0.0
+    cc_report: Any = None  # the latest GTSAM cross-check report seen, its key and when it was first seen
+    cc_key: tuple[int, int, int] | None = None
+    cc_seen: float = 0.0
 
 
 class DashboardFeed:
@@ -111,6 +115,8 @@ class DashboardFeed:
         max_track_points: int = 4000,
     ) -> None:
         self._manager = manager
+        self._crosscheck = crosscheck_source(manager)  # None: this service runs no live cross-check
+        self._crosscheck_failed = False
         self.period_s = period_s
         self.trajectory_period_s = trajectory_period_s
         self._min_step = min_step_m
@@ -220,6 +226,7 @@ class DashboardFeed:
         pose = s.pose()
         update = -1 if pose is None else pose.update_index
         m = s.map()
+        report = self._latest_crosscheck(rid)
         traj = None
         if now >= r.next_traj and update != r.last_update:
             traj = s.trajectory()
@@ -234,7 +241,11 @@ class DashboardFeed:
                                         "a": round(a, 3), "b": round(b, 3), "angle": round(ang, 4)})
             if traj is not None:
                 self._consume_mean(r, traj.mean_stamps_ns, traj.mean)
-            changed = update != r.last_update or traj is not None or not r.frame
+            key = crosscheck_key(report)
+            cc_changed = key != r.cc_key
+            if cc_changed:
+                r.cc_report, r.cc_key, r.cc_seen = report, key, now
+            changed = update != r.last_update or traj is not None or not r.frame or cc_changed
             r.last_update = update
             if not changed and r.frame and r.frame["status"] == _counters(st):
                 return
@@ -251,8 +262,23 @@ class DashboardFeed:
                 "rmse_epochs": r.n_matched,
                 "has_truth": bool(r.truth.xy) or bool(r.truth_track.points),
                 "true_landmarks": [{"id": i, "x": x, "y": y} for i, x, y in r.truth.true_map],
-                "crosscheck": None,  # the GTSAM cross-check of a live session (issue 16)
+                "crosscheck_available": self._crosscheck is not None,
+                "crosscheck": None if r.cc_report is None else crosscheck_frame(
+                    r.cc_report, age_s=now - r.cc_seen, live_stamp_ns=None if pose is None else pose.stamp_ns),
             }
+
+    def _latest_crosscheck(self, rid: str) -> Any:
+        """The robot's latest GTSAM cross-check report (None: none yet, or no live cross-check here);
+        a failing lookup is logged once and shows as none."""
+        if self._crosscheck is None:
+            return None
+        try:
+            return self._crosscheck(rid)
+        except Exception:  # noqa: BLE001 - the dashboard must outlive a failing lookup
+            if not self._crosscheck_failed:
+                self._crosscheck_failed = True
+                log.exception("dashboard: the cross-check of %s could not be read", rid)
+            return None
 
     def _consume_mean(self, r: _Robot, stamps: list[int], mean: list[tuple[float, float, float]]) -> None:
         """Add the mean poses newer than the last consumed one to the track, and to the RMSE where truth

@@ -27,6 +27,8 @@ from service.options import SessionOptions
 from service_helpers import api_config, write_small_log
 
 WAIT = 120.0
+#: issue 16's live cross-check is in this service (serve runs it by default: --crosscheck-every 60)
+LIVE_CROSSCHECK = hasattr(SessionManager, "crosscheck_latest")
 
 
 def test_ellipse_2sigma_is_the_scaled_eigen_decomposition() -> None:
@@ -103,7 +105,7 @@ def test_feed_frames_match_the_session_and_truth(tmp_path: Path) -> None:
             for got, lm in zip(f["landmarks"], mp.landmarks):
                 a, b, _ = ellipse_2sigma(lm.covariance)
                 assert (got["a"], got["b"]) == (round(a, 3), round(b, 3))
-            assert f["crosscheck"] is None
+            assert f["crosscheck"] is None and f["crosscheck_available"] is False  # SessionOptions: off by default
 
             # nothing new: no frame; a restarted session resets the client's tracks
             feed.sample(now=2e9)
@@ -204,7 +206,9 @@ def test_stream_pushes_consistent_deltas(demo_service) -> None:
         for lm in e["landmarks"]:
             assert lm["a"] >= lm["b"] >= 0
     last = events[-1]
-    assert last["has_truth"] and last["true_landmarks"] and last["crosscheck"] is None
+    assert last["has_truth"] and last["true_landmarks"]
+    assert last["crosscheck_available"] is LIVE_CROSSCHECK
+    assert last["crosscheck"] is None or last["crosscheck"]["verdict"] in ("consistent", "drifting", "diverged")
     st = httpx.get(f"{url}/v1/robots/sim/status", timeout=30).json()
     assert st["controls_processed"] >= last["status"]["controls"]
 
@@ -248,7 +252,9 @@ def test_dashboard_in_chromium(demo_service, tmp_path: Path) -> None:
             assert page.locator("#map-sim .pose-ellipse").count() == 1
             row = page.locator('#robots tr[data-robot="sim"]')
             assert int(row.locator('[data-col="controls"]').inner_text()) > 0
-            assert row.locator('[data-col="crosscheck"]').inner_text() == "no GTSAM cross-check yet"
+            cc = row.locator('[data-col="crosscheck"]').inner_text()
+            if not LIVE_CROSSCHECK:
+                assert cc == "cross-check off in this service"
             page.wait_for_function(
                 "() => /^[0-9.]+ \\(\\d+ epochs\\)$/.test("
                 "document.querySelector('#robots tr[data-robot=\"sim\"] [data-col=\"rmse\"]').textContent)",
@@ -269,6 +275,10 @@ def test_dashboard_in_chromium(demo_service, tmp_path: Path) -> None:
             )
             assert page.locator("#report-summary tbody tr").count() > 5
             assert page.inner_text("#upload-error") == ""
+            if LIVE_CROSSCHECK:  # the demo robot's GTSAM cross-check arrives and is shown with its figures
+                page.wait_for_selector('#robots tr[data-robot="sim"] [data-col="crosscheck"][data-verdict]:not([data-verdict=""])',
+                                       timeout=COLD_START_S * 1000)
+                assert page.locator('#crosscheck-sim table.cc-figures tbody tr[data-key="filter_vs_smoother"]').count() == 1
             page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
         except BaseException:
             page.screenshot(path=str(tmp_path / "dashboard-failure.png"), full_page=True)

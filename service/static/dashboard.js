@@ -63,8 +63,10 @@ function robotEntry(id) {
   card.appendChild(legend);
   const poseText = el("div", {"class": "legend pose-text", "id": `pose-${id}`});
   card.appendChild(poseText);
+  const cc = el("div", {"class": "crosscheck", "id": `crosscheck-${id}`});
+  card.appendChild(cc);
   document.getElementById("maps").appendChild(card);
-  r = {row, cells, card, svg: s, g, poseText, track: [], truth: [], bounds: null};
+  r = {row, cells, card, svg: s, g, poseText, cc, ccFrame: null, ccAt: 0, track: [], truth: [], bounds: null};
   robots.set(id, r);
   document.getElementById("no-robots").hidden = true;
   return r;
@@ -119,7 +121,7 @@ function onRobot(f) {
   }
   c.n_eff.textContent = fmt(f.n_eff, 3);
   c.rmse.textContent = f.rmse_m === null ? (f.has_truth ? "waiting" : "no truth") : `${fmt(f.rmse_m, 3)} (${f.rmse_epochs} epochs)`;
-  c.crosscheck.textContent = f.crosscheck === null ? "no GTSAM cross-check yet" : fmt(f.crosscheck.position_rmse_m, 3);
+  renderCrosscheck(r, f);
 
   applyTrack(r.track, f.track);
   applyTrack(r.truth, f.truth_track);
@@ -158,6 +160,76 @@ function onRobot(f) {
       (p.ellipse ? `; 2σ ellipse ${fmt(p.ellipse.a, 3)} × ${fmt(p.ellipse.b, 3)} m` : "") + ` (update ${p.update_index})`;
   }
 }
+
+// ------------------------------------------------------------------ GTSAM cross-check (docs/dashboard.md)
+const CC_COLUMNS = [["position_rmse_m", "position RMSE (m)", 3], ["heading_rmse_deg", "heading RMSE (deg)", 3],
+                    ["final_position_error_m", "final position error (m)", 3], ["landmark_rmse_m", "landmark RMSE (m)", 3],
+                    ["landmarks_matched", "landmarks matched", 0], ["nees_mean", "mean NEES (3 dof)", 3], ["poses", "poses", 0]];
+
+function ccAge(r) {  // wall seconds since the service first saw the check, ticking on between frames
+  return r.ccFrame.age_s + (performance.now() - r.ccAt) / 1000;
+}
+
+function ccAgeText(r) {
+  const a = ccAge(r);
+  return a < 90 ? `${Math.round(a)} s ago` : `${fmt(a / 60, 2)} min ago`;
+}
+
+function renderCrosscheck(r, f) {
+  const cell = r.cells.crosscheck;
+  const x = f.crosscheck;
+  if (!x) {
+    r.ccFrame = null;
+    cell.dataset.verdict = "";
+    cell.textContent = f.crosscheck_available ? "no GTSAM cross-check yet" : "cross-check off in this service";
+    r.cc.replaceChildren();
+    return;
+  }
+  const same = r.ccFrame && r.ccFrame.check_index === x.check_index && r.ccFrame.stamp_s === x.stamp_s;
+  r.ccFrame = x;
+  r.ccAt = performance.now();
+  const vs = x.figures.find((g) => g.key === "filter_vs_smoother");
+  cell.dataset.verdict = x.verdict;
+  cell.className = `verdict-${x.verdict}`;
+  cell.title = x.reasons.join("; ");
+  cell.textContent = x.verdict + (vs && vs.position_rmse_m !== null ? ` · ${fmt(vs.position_rmse_m, 3)} m vs smoother` : "") +
+                     ` · ${ccAgeText(r)}`;
+  if (same) { r.cc.querySelector(".cc-age").textContent = ccAgeText(r) + ccBehind(x); return; }
+  const head = el("div", {"class": "cc-head"});
+  head.appendChild(el("span", {"class": `verdict verdict-${x.verdict}`, "data-verdict": x.verdict}, x.verdict));
+  head.appendChild(document.createTextNode(
+    ` GTSAM cross-check #${x.check_index}: stream ${fmt(x.window_start_s, 4)}–${fmt(x.stamp_s, 4)} s ` +
+    `(${x.controls} controls, ${x.epochs} epochs), took ${fmt(x.duration_s, 3)} s; `));
+  head.appendChild(el("span", {"class": "cc-age"}, ccAgeText(r) + ccBehind(x)));
+  const table = el("table", {"class": "cc-figures"});
+  const hr = el("tr");
+  hr.appendChild(el("th", {}, "comparison"));
+  for (const [, label] of CC_COLUMNS) hr.appendChild(el("th", {}, label));
+  table.appendChild(el("thead")).appendChild(hr);
+  const body = table.appendChild(el("tbody"));
+  for (const g of x.figures) {
+    const tr = el("tr", {"data-key": g.key});
+    tr.appendChild(el("td", {}, g.label));
+    for (const [k, , digits] of CC_COLUMNS) tr.appendChild(el("td", {"data-col": k}, digits ? fmt(g[k], digits) : fmt(g[k])));
+    body.appendChild(tr);
+  }
+  const reasons = el("div", {"class": "legend cc-reasons"}, x.reasons.length ? `why: ${x.reasons.join("; ")}` : "");
+  r.cc.replaceChildren(head, table, reasons);
+}
+
+function ccBehind(x) {
+  return x.behind_s === null ? "" : `, ${fmt(x.behind_s, 3)} s of stream behind the live pose`;
+}
+
+setInterval(() => {  // ages tick between frames (an idle robot sends none)
+  for (const r of robots.values()) {
+    if (!r.ccFrame) continue;
+    const age = r.cc.querySelector(".cc-age");
+    if (age) age.textContent = ccAgeText(r) + ccBehind(r.ccFrame);
+    const cell = r.cells.crosscheck;
+    cell.textContent = cell.textContent.replace(/ · [^·]* ago$/, ` · ${ccAgeText(r)}`);
+  }
+}, 1000);
 
 function onGone(d) {
   const r = robots.get(d.id);
