@@ -19,6 +19,7 @@ from service.messages import Odometry, RunConfig, SensorModel
 
 DT_NS = 100_000_000
 START_NS = 1_700_000_000_123_456_789  # a realistic epoch stamp: nanoseconds must survive exactly
+T0_NS = 50 * 10**9  # the hand-built bags start here
 
 
 def odometry_run(n_controls: int = 120, observe_every: int = 4, has_ids: bool = True, seed: int = 5) -> tuple[RunConfig, Sequence]:
