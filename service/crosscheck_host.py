@@ -131,6 +131,11 @@ class CrosscheckHost:
         self._ref_generation = 0
         self._threads: list[threading.Thread] = []
         self._started = False
+        #: the check worker's busy seconds (its CPU per check) and the dispatcher's idle seconds after them
+        self.busy_s = 0.0
+        self.idle_s = 0.0
+        #: the robot whose check the worker is running now (None between checks)
+        self.running: str | None = None
 
     # ------------------------------------------------------------------ sessions
     @contextlib.contextmanager
@@ -372,6 +377,7 @@ class CrosscheckHost:
         paths = self._snapshot(tap, f"check-{tap.key}-{tap.check_index}")
         request = {"robot_id": tap.robot_id, "check_index": tap.check_index, "paths": [str(p) for p in paths]}
         t0 = time.monotonic()
+        self.running = tap.robot_id
         try:
             data = proc.call(("check", request), max(600.0, 10 * self.every_s))
         except RecorderError as exc:
@@ -382,13 +388,17 @@ class CrosscheckHost:
                 self._requeue(tap, periodic, str(exc))
             return 1.0
         finally:
+            self.running = None
             paths[-1].unlink(missing_ok=True)
         report = CrosscheckReport.model_validate_json(data)
         wall = time.monotonic() - t0
         tap.last_check_s, tap.last_check_inputs = wall, max(1, inputs)
         self._on_report(tap, report, data)
         busy = report.cpu_s if report.cpu_s is not None else wall
-        return busy * (1.0 / self.cpu - 1.0)
+        idle = busy * (1.0 / self.cpu - 1.0)
+        self.busy_s += busy
+        self.idle_s += idle
+        return idle
 
     def _requeue(self, tap: CrosscheckTap, periodic: bool, why: str) -> None:
         with self._lock:

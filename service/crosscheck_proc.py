@@ -66,15 +66,13 @@ class _Ref:
     """One session's causal reference."""
 
     def __init__(self, robot_id: str, config_json: bytes | str) -> None:
-        from reference.isam_stream import IsamStream, StreamModel
+        from reference.isam_stream import IsamStream
 
-        from .mcaplog import Log, sequence_from_log
+        from .crosscheck_inputs import stream_model
         from .messages import RunConfig
 
         self.robot_id = robot_id
-        # the run's models exactly as an offline pass over its log reads them; causal_reference's options
-        model = StreamModel.from_sequence(sequence_from_log(Log(config=RunConfig.from_json(config_json))))
-        self.stream = IsamStream(model)
+        self.stream = IsamStream(stream_model(RunConfig.from_json(config_json)))  # score's iSAM2 options
         self.errors = 0
         self.failed: str | None = None
 
