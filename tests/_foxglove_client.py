@@ -11,7 +11,8 @@ from typing import Any
 
 import websockets
 
-# foxglove-sdk 0.30 accepts only the renamed subprotocol; the Foxglove app offers both, so does this client
+# foxglove-sdk accepts only the renamed subprotocol (docs/foxglove-live.md "Subprotocol"); offering both
+# names, as Lichtblick does, works with it and with foxglove.websocket.v1 servers
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 WAIT_S = 60.0  # generous: the machine is shared
 
