@@ -11,8 +11,8 @@ As rmw_zenoh (the ROS 2 middleware on Zenoh) lays them out (its ``docs/design.md
   written ``%`` and an empty enclave or namespace is ``%``; the QoS part lists only what differs
   from the default profile (reliable, volatile, keep last 10): ``::,:,:,:,,`` is the default;
 - each sample carries an attachment, serialised with zenoh-ext's serializer: ``int64 sequence
-  number, int64 source timestamp [ns], 16-byte gid`` (33 bytes, rmw_zenoh from Kilted/Rolling),
-  or the same with a name string before each field (Jazzy's layout). Both are read; the short
+  number, int64 source timestamp [ns], 16-byte gid`` (33 bytes, current rmw_zenoh), or the
+  same with a name string before each field (77 bytes, earlier releases). Both are read; the short
   one is written.
 
 Serialisation of the attachment uses ``zenoh.ext`` (the same serializer rmw_zenoh's zenoh-cpp
@@ -151,5 +151,5 @@ def decode_attachment(raw: Any) -> Attachment:
         pass
     raise AttachmentError(
         f"attachment of {len(data)} bytes: expected rmw_zenoh's layout, 33 bytes (int64 sequence number, "
-        "int64 source timestamp, 16-byte gid) or the same with field names (Jazzy)"
+        "int64 source timestamp, 16-byte gid) or the same with field names (earlier rmw_zenoh)"
     )

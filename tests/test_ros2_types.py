@@ -130,3 +130,8 @@ def test_attachments_both_layouts_and_bad_ones():
     for bad in (None, b"", b"\x01\x02\x03", new[:-1], new + b"\x00", jazzy[:-3], jazzy.replace(b"source_gid", b"source_xyz")):
         with pytest.raises(g.AttachmentError, match="expected"):
             g.decode_attachment(bad)
+
+
+def test_the_docs_quote_the_computed_hash_of_the_interface_type():
+    text = (rt.INTERFACE_DIR.parents[1] / "docs" / "ros2.md").read_text()
+    assert rt.type_hash(rt.RANGE_BEARING_ARRAY) in text
