@@ -148,6 +148,11 @@ def test_progress_eta_and_lines():
 # ---------------------------------------------------------------------------------------------
 # end to end on a short scenario: structure of the outputs, and every number equals a direct run
 
+#: the tests run in a working tree that may hold uncommitted changes (tests/test_experiments_provenance.py
+#: checks the refusal itself)
+DIRTY = ["--allow-dirty"]
+
+
 @pytest.fixture(scope="module")
 def short_map(tmp_path_factory):
     return write_short_map(tmp_path_factory.mktemp("map"))
@@ -157,7 +162,7 @@ def _experiment(tmp_path_factory, short_map, name, extra):
     from clients.cli import main
 
     out = tmp_path_factory.mktemp(name)
-    argv = ["experiment", name, "--runs", "2", "--loops", "1", "--map", short_map, "--out", str(out), *extra]
+    argv = ["experiment", name, "--runs", "2", "--loops", "1", "--map", short_map, "--out", str(out), *extra, *DIRTY]
     assert main(argv) == 0
     return out
 
@@ -324,7 +329,7 @@ def test_ctrl_c_stops_the_sweep_keeping_finished_runs_and_resume_gives_the_same_
     from clients.cli import main
 
     out = tmp_path / "stopped"
-    argv = ["experiment", "noise", *SWEEP_ARGS, "--map", short_map, "--out", str(out)]
+    argv = ["experiment", "noise", *SWEEP_ARGS, "--map", short_map, "--out", str(out), *DIRTY]
     partial = out / "runs.partial.jsonl"
     rc, stopped_s, text, workers = stop_sweep(argv, partial, signal.SIGINT, tmp_path / "stderr.txt")
     assert stopped_s < 2.0, (stopped_s, text)

@@ -82,7 +82,7 @@ def test_experiment_refuses_to_overwrite_finished_runs(tmp_path, short_map, caps
     p.close()
     before = (tmp_path / "runs.partial.jsonl").read_text()
     argv = ["experiment", "noise", "--runs", "1", "--loops", "1", "--map", short_map, "--noise", "0.1,1",
-            "--estimators", "fastslam1", "--jobs", "1", "--out", str(tmp_path)]  # fmt: skip
+            "--allow-dirty", "--estimators", "fastslam1", "--jobs", "1", "--out", str(tmp_path)]  # fmt: skip
     assert main(argv) == 2
     assert "--resume" in capsys.readouterr().err
     assert (tmp_path / "runs.partial.jsonl").read_text() == before  # nothing lost
@@ -133,7 +133,7 @@ def test_sigterm_stops_the_sweep_like_ctrl_c(tmp_path, short_map):
 
     out = tmp_path / "out"
     argv = ["experiment", "particles", "--runs", "2", "--loops", "1", "--jobs", "2", "--particles", "5", "20",
-            "--map", short_map, "--out", str(out)]  # fmt: skip
+            "--map", short_map, "--out", str(out), "--allow-dirty"]  # fmt: skip
     rc, _, text, workers = stop_sweep(argv, out / "runs.partial.jsonl", signal.SIGTERM, tmp_path / "stderr.txt")
     assert rc == 128 + signal.SIGTERM and "Traceback" not in text and "--resume" in text, text
     assert workers and all_exit(workers)  # no worker left running (within 2 s of the exit)
