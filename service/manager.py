@@ -115,7 +115,7 @@ class SessionManager:
         self.crosscheck: CrosscheckHost | None = None
         self._untap = None
         if options.crosscheck_every_s > 0 and self._records:
-            self.crosscheck = CrosscheckHost(zenoh_session, self.events, every_s=options.crosscheck_every_s,
+            self.crosscheck = CrosscheckHost(zenoh_session if options.publish else None, self.events, every_s=options.crosscheck_every_s,
                                              cpu=options.crosscheck_cpu, tmp_dir=self.data_dir / "run" / "crosscheck")
             self._untap = register_tap_factory(self.crosscheck.tap_for)
 
