@@ -141,6 +141,44 @@ def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float]
     return ("consistent", "drifting", "diverged")[worst], reasons
 
 
+def _versus_causal(
+    seq: Sequence, ca: CausalResult, track: FilterTrack, recent_from: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Filter against iSAM2 (both causal): the filter's pose after each epoch against the epoch's keyframe
+    right after its data, over the window and over its recent part (with the NEES of the filter's moments
+    at the keyframe of the same number of controls)."""
+    stamps, poses = track.stamps_ns, track.poses
+    whole: dict[str, Any] = {"poses": 0}
+    recent: dict[str, Any] = {"poses": 0}
+    if not (seq.n_epochs and stamps.size):
+        return whole, recent
+    j = np.searchsorted(stamps, seq.epoch_stamps_ns, side="right") - 1
+    ok = (j >= 0) & (stamps[np.maximum(j, 0)] == seq.epoch_stamps_ns)
+    est = np.where(ok[:, None], poses[np.maximum(j, 0)], np.nan)
+    ref = ca.poses[ca.epoch_keyframe]
+    whole = _pose_figures(est, ref)
+    r = seq.epoch_stamps_ns > recent_from
+    recent = _pose_figures(est[r], ref[r])
+    # moments: the keyframe after as many controls, when there is one (an epoch's or a gap's)
+    c = np.searchsorted(seq.control_stamps_ns, track.moment_stamps_ns, side="right")
+    k = np.searchsorted(ca.keyframe_control_index, c)
+    has = (k < ca.keyframe_control_index.shape[0]) & (ca.keyframe_control_index[np.minimum(k, len(ca.poses) - 1)] == c)
+    rm = has & (track.moment_stamps_ns > recent_from)
+    nees = mean_nees(track.moment_poses[rm], ca.poses[k[rm]], track.moment_covs[rm])
+    recent.update(nees_mean=nees[0], nees_count=nees[1])
+    return whole, recent
+
+
+def _chi2_ratio(seq: Sequence, sm: SmootherResult, association: NDArray[np.int64] | None) -> float | None:
+    """``2 * final error / dof`` of the smoother's graph: about 1 when the data fit the config's noise models
+    (chi2 with dof = measurement dimensions less variable dimensions), far above when a noise is too small."""
+    ids = seq.obs_ids if association is None else association
+    n_obs = int(np.sum(np.asarray(ids) >= 0))
+    k, n_lm = int(sm.poses.shape[0]), int(sm.landmark_ids.shape[0])
+    dof = 3 + 3 * (k - 1) + 2 * n_obs - 3 * k - 2 * n_lm
+    return json_float(2.0 * sm.final_error / dof) if dof > 0 else None
+
+
 def _map_extent(sm: SmootherResult) -> float | None:
     pts = np.vstack([sm.poses[:, :2], sm.landmarks.reshape(-1, 2)])
     pts = pts[np.isfinite(pts).all(1)]
@@ -185,14 +223,10 @@ def check_prefix(
     vs_sm.update(nees_mean=nees[0], nees_count=nees[1])
 
     # filter after each epoch against iSAM2 at the epoch's keyframe (score's filter_vs_causal_reference)
-    vs_ca: dict[str, Any] = {"poses": 0}
-    if seq.n_epochs and stamps.size:
-        j = np.searchsorted(stamps, seq.epoch_stamps_ns, side="right") - 1
-        ok = (j >= 0) & (stamps[np.maximum(j, 0)] == seq.epoch_stamps_ns)
-        vs_ca = _pose_figures(np.where(ok[:, None], poses[np.maximum(j, 0)], np.nan), ca.poses[ca.epoch_keyframe])
+    recent_from = end - int(th["recent_s"] * 1e9)
+    vs_ca, vs_ca_recent = _versus_causal(seq, ca, track, recent_from)
     vs_ca.update(_landmarks(track, ca.landmark_ids, ca.landmarks))
 
-    recent_from = end - int(th["recent_s"] * 1e9)
     r = stamps > recent_from
     recent = _pose_figures(poses[r], sm_at[r])
     rm = track.moment_stamps_ns > recent_from
@@ -221,9 +255,11 @@ def check_prefix(
         filter_vs_smoother=CrosscheckFigures(**vs_sm),
         filter_vs_reference=CrosscheckFigures(**vs_ca),
         filter_vs_smoother_recent=CrosscheckFigures(**recent, nees_mean=nees_recent[0], nees_count=nees_recent[1]),
+        filter_vs_reference_recent=CrosscheckFigures(**vs_ca_recent),
         **truth_sections,
         thresholds={k: float(x) for k, x in th.items()},
         smoother_final_error=json_float(sm.final_error),
+        smoother_chi2_ratio=_chi2_ratio(seq, sm, refs.association),
         smoother_start_used=starts.start_used if starts is not None else "dead_reckoning",
         smoother_keyframes=int(sm.poses.shape[0]),
         map_extent_m=_map_extent(sm),

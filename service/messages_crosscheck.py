@@ -95,13 +95,19 @@ class CrosscheckReport(Msg):
     filter_vs_smoother: CrosscheckFigures
     filter_vs_reference: CrosscheckFigures
     filter_vs_smoother_recent: CrosscheckFigures | None = Field(
-        default=None, description="filter vs smoother over the last thresholds['recent_s'] seconds: what decides"
+        default=None, description="filter vs smoother over the last thresholds['recent_s'] seconds of the window"
+    )
+    filter_vs_reference_recent: CrosscheckFigures | None = Field(
+        default=None, description="filter vs the causal reference over the last thresholds['recent_s'] seconds"
     )
     smoother_vs_truth: CrosscheckFigures | None = None
     filter_vs_truth: CrosscheckFigures | None = None
     reference_vs_truth: CrosscheckFigures | None = None
     thresholds: dict[str, Finite] = Field(default_factory=dict)
     smoother_final_error: NonNeg | None = Field(default=None, description="final graph error of the chosen start")
+    smoother_chi2_ratio: NonNeg | None = Field(
+        default=None, description="2 * final error / degrees of freedom of the smoother's graph (about 1 if the noise models fit)"
+    )
     smoother_start_used: str | None = Field(default=None, description="initial guess the smoother kept")
     smoother_keyframes: Count = 0
     map_extent_m: NonNeg | None = Field(default=None, description="diagonal of the smoother's map and path bounds")
