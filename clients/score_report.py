@@ -125,6 +125,35 @@ def _timing_lines(report: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _divergence_lines(report: Mapping[str, Any]) -> list[str]:
+    """The divergence signal (estimators.divergence, docs/real-data.md), when the report has it."""
+    d = report.get("divergence")
+    if not isinstance(d, Mapping):
+        return []
+    rule = d.get("rule") or {}
+    head = (f"divergence: NIS window of {rule.get('window', MISSING)} updates against its "
+            f"{num(100 * rule['p'], trim=True) if isinstance(rule.get('p'), (int, float)) else MISSING} % chi2 band")
+    if d.get("diverged"):
+        spans = d.get("spans") or []
+        first = d.get("first_divergence_s")
+        lines = [
+            f"{head}: DIVERGED from {seconds(first)} s (above the band for {rule.get('persist', MISSING)} consecutive updates), "
+            f"{num(100 * d['diverged_fraction'], 3)} % of the updates"
+            if isinstance(d.get("diverged_fraction"), (int, float)) else f"{head}: DIVERGED",
+        ]
+        if spans:
+            shown = ", ".join(f"{seconds(a)}-{seconds(b)} s" for a, b in spans[:5])
+            lines.append(f"  diverged over {plural(len(spans), 'span')}: {shown}{' ...' if len(spans) > 5 else ''}")
+    else:
+        lines = [f"{head}: not diverged"]
+    lines.append(
+        f"  mean NIS per innovation {num(d.get('mean_nis'), 3)} (2 if consistent); window above the band "
+        f"{num(None if d.get('fraction_above') is None else 100 * d['fraction_above'], 3)} % of the updates, below "
+        f"{num(None if d.get('fraction_below') is None else 100 * d['fraction_below'], 3)} %"
+    )
+    return lines
+
+
 def report_lines(report: Mapping[str, Any], *, log_name: str | None = None) -> list[str]:
     """The human summary of a score report. ``log_name`` replaces the report's own file name
     (a remote evaluation stores the upload under a name of its own)."""
@@ -139,6 +168,7 @@ def report_lines(report: Mapping[str, Any], *, log_name: str | None = None) -> l
         "",
         *_truth_table(report),
         "",
+        *[*_divergence_lines(report), ""][: None if report.get("divergence") else 0],  # a lost filter, seen first
         *_cross_table(report),
         "",
         *_smoother_lines(report),

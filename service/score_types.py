@@ -43,6 +43,8 @@ class ScoreRun:
     causal: CausalResult
     huber_k: float | None = None
     smoother_starts: MultiStartResult | None = None  # None: single start (dead reckoning)
+    epoch_nis_sums: Array | None = None  # (E,) NIS total of each epoch's finite innovations (EpochRecorder)
+    epoch_nis_counts: NDArray[np.int64] | None = None  # (E,) how many; None: not recorded
 
 
 def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64], tolerance_ns: int = STAMP_TOLERANCE_NS) -> Array:
