@@ -2,7 +2,7 @@
 
 One :class:`rosbags.typesys.store.Typestore` holds the standard ROS 2 types of a distribution
 (default Jazzy, the first LTS with rmw_zenoh as a tier-1 middleware) plus this project's interface
-package ``sofastslam_msgs`` (``ros2/sofastslam_msgs/msg/*.msg`` in the repository, a real ROS 2
+package ``sofastslam_msgs`` (``service/ros2_msgs/sofastslam_msgs/msg/*.msg`` in the repository, a real ROS 2
 package: docs/ros2.md). Serialisation is rosbags' CDR (little-endian, with the 4-byte
 encapsulation header), never hand-written. Type hashes are computed from the type definitions
 (REP 2011: SHA-256 of the type description, ``RIHS01_<hex>``) by rosbags'
@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_DISTRO = "jazzy"
 INTERFACE_PACKAGE = "sofastslam_msgs"
-INTERFACE_DIR = Path(__file__).resolve().parents[1] / "ros2" / INTERFACE_PACKAGE
+INTERFACE_DIR = Path(__file__).resolve().parent / "ros2_msgs" / INTERFACE_PACKAGE
 """The interface package in the repository (package.xml, CMakeLists.txt, msg/*.msg)."""
 
 RANGE_BEARING_ARRAY = f"{INTERFACE_PACKAGE}/msg/RangeBearingArray"

@@ -23,7 +23,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from clients.simulator import SimConfig, simulate
 
-MSG = Path(__file__).resolve().parents[1] / "ros2" / "sofastslam_msgs" / "msg" / "RangeBearingArray.msg"
+MSG = Path(__file__).resolve().parents[1] / "service" / "ros2_msgs" / "sofastslam_msgs" / "msg" / "RangeBearingArray.msg"
 T0_NS = 1_765_000_000 * 1_000_000_000  # a ROS-like wall-clock epoch for the stamps
 
 

@@ -133,5 +133,5 @@ def test_attachments_both_layouts_and_bad_ones():
 
 
 def test_the_docs_quote_the_computed_hash_of_the_interface_type():
-    text = (rt.INTERFACE_DIR.parents[1] / "docs" / "ros2.md").read_text()
+    text = (rt.INTERFACE_DIR.parents[2] / "docs" / "ros2.md").read_text()
     assert rt.type_hash(rt.RANGE_BEARING_ARRAY) in text
