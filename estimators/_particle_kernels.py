@@ -18,7 +18,35 @@ from numba import njit
 if TYPE_CHECKING:  # pragma: no cover
     from .particles import ParticleSet
 
-__all__ = ["sorted_in_range", "gather_sorted_rows", "resample_in_place"]
+__all__ = ["strata_indices", "sorted_in_range", "gather_sorted_rows", "resample_in_place"]
+
+
+@njit(cache=True, nogil=True)
+def strata_indices(w: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Resampling indices for the points ``u_i = (i + r_i) / M`` (``r`` (M,) stratified, (1,) systematic).
+
+    ``c = cumsum(w) / c[-1]`` (a running sum, as ``np.cumsum``); index ``i`` = the number of
+    ``c`` at most ``u_i`` (``np.searchsorted(c, u, "right")``), at most ``M - 1``. The points rise,
+    so one merge pass finds them all. Non-decreasing by construction.
+    """
+    m = w.shape[0]
+    c = np.empty(m)
+    acc = 0.0
+    for i in range(m):
+        acc += w[i]
+        c[i] = acc
+    last = c[m - 1]
+    for i in range(m):
+        c[i] /= last
+    out = np.empty(m, dtype=np.int64)
+    one = r.shape[0] == 1
+    j = 0
+    for i in range(m):
+        u = (i + (r[0] if one else r[i])) / m
+        while j < m and c[j] <= u:
+            j += 1
+        out[i] = j if j < m else m - 1
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -50,21 +78,39 @@ def gather_sorted_rows(a: np.ndarray, idx: np.ndarray, width: int) -> None:
                 a[i, c] = a[p, c]
 
 
+@njit(cache=True, nogil=True)
+def _gather_particles(idx, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids):
+    """:func:`gather_sorted_rows` of the standard particle arrays (2-D row views) in one call."""
+    gather_sorted_rows(poses, idx, poses.shape[1])
+    gather_sorted_rows(n_lm, idx, 1)
+    gather_sorted_rows(parent, idx, 1)
+    gather_sorted_rows(lm_mean, idx, 2 * n)
+    gather_sorted_rows(lm_sqrt, idx, 4 * n)
+    gather_sorted_rows(lm_count, idx, n)
+    gather_sorted_rows(lm_misses, idx, n)
+    gather_sorted_rows(lm_ids, idx, n)
+
+
 def resample_in_place(ps: ParticleSet, idx: np.ndarray) -> bool:
-    """``particles.resample`` in place when ``idx`` is sorted and every array C-contiguous; whether it ran."""
+    """``particles.resample`` in place when ``idx`` is sorted and every array C-contiguous; whether it ran.
+
+    Of the landmark arrays only the first ``max_landmarks`` slots are gathered: the slots from
+    ``n_lm[i]`` on are free (id -1, zeros) in every particle ``i``, so those beyond the largest
+    ``n_lm`` are free in every source and every destination row alike.
+    """
     m = ps.m
-    whole = [ps.poses, ps.n_lm, ps.pending_parent, *ps.extra.values()]
-    slots = [ps.lm_mean, ps.lm_sqrt, ps.lm_count, ps.lm_misses, ps.lm_ids]
+    extra = list(ps.extra.values())
+    std = [ps.poses, ps.n_lm, ps.pending_parent, ps.lm_mean, ps.lm_sqrt, ps.lm_count, ps.lm_misses, ps.lm_ids]
     if idx.ndim != 1 or not sorted_in_range(idx, m):
         return False
-    if not all(a.flags.c_contiguous and a.shape[0] == m and a.dtype.kind in "fiub" for a in whole + slots):
+    if not all(a.flags.c_contiguous and a.shape[0] == m and a.dtype.kind in "fiub" for a in std + extra):
         return False
-    n = ps.max_landmarks
-    for a in whole:
-        rows = a.reshape(m, -1)  # a view (C-contiguous)
-        gather_sorted_rows(rows, idx, rows.shape[1])
-    for a in slots:
-        rows = a.reshape(m, -1)
-        gather_sorted_rows(rows, idx, n * (rows.shape[1] // a.shape[1]))  # the used slots only
+    if ps.lm_sqrt.shape[2:] != (2, 2) or ps.lm_mean.shape[2:] != (2,) or ps.poses.ndim != 2:
+        return False
+    rows = [a.reshape(m, -1) for a in std]  # views (C-contiguous)
+    _gather_particles(idx, ps.max_landmarks, *rows)
+    for a in extra:
+        r = a.reshape(m, -1)
+        gather_sorted_rows(r, idx, r.shape[1])
     ps.log_weights = np.full(m, -np.log(m))
     return True

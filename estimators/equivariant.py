@@ -52,7 +52,6 @@ __all__ = [
     "time_update_option",
     "Interval",
     "EquivariantTimeUpdate",
-    "weighted_sums",
     "map_sqrt",
     "map_cov",
     "map_sqrt_numpy",
@@ -80,32 +79,6 @@ def time_update_option(options: Mapping[str, Any]) -> str:
 # --------------------------------------------------------------------------------------------
 # kernels: the map from the canonical particle to every particle, and the epoch sums
 # --------------------------------------------------------------------------------------------
-
-
-@njit(cache=True, nogil=True)
-def weighted_sums(poses: np.ndarray, log_weights: np.ndarray, out: np.ndarray) -> None:
-    """``out`` (4,) = normalised ``(sum w x, sum w y, sum w cos th, sum w sin th)`` (as ``kernels.weighted_mean_pose``)."""
-    m = poses.shape[0]
-    mx = -np.inf
-    for i in range(m):
-        if log_weights[i] > mx:
-            mx = log_weights[i]
-    sw = 0.0
-    sx = 0.0
-    sy = 0.0
-    sc = 0.0
-    ss = 0.0
-    for i in range(m):
-        w = math.exp(log_weights[i] - mx)
-        sw += w
-        sx += w * poses[i, 0]
-        sy += w * poses[i, 1]
-        sc += w * math.cos(poses[i, 2])
-        ss += w * math.sin(poses[i, 2])
-    out[0] = sx / sw
-    out[1] = sy / sw
-    out[2] = sc / sw
-    out[3] = ss / sw
 
 
 @njit(cache=True, nogil=True)
@@ -236,7 +209,8 @@ class Interval:
 
     ``mean`` (1, 3) and ``spread`` (1, 3, 3) are the canonical particle's pose and its square root
     (DD2) or covariance (EKF), in the arrays the per-particle update takes; ``sums`` the weighted
-    sums of the anchors (:func:`weighted_sums`); ``stale`` whether the particle arrays lag behind.
+    sums of the anchors (normalised ``sum w x``, ``sum w y``, ``sum w cos``, ``sum w sin``, from
+    ``kernels.weighted_pose_sums``); ``stale`` whether the particle arrays lag behind.
     """
 
     anchors: Array
@@ -326,7 +300,9 @@ class EquivariantTimeUpdate:
         d = self.__dict__
         d["_pending"] = False
         stats = self._eq_counts()
-        reason = self._equivariance_blocker()
+        if "_blocker" not in d:  # the configuration is fixed: ask once
+            d["_blocker"] = self._equivariance_blocker()
+        reason = d["_blocker"]
         ps = d["_ps"]
         if reason is None and np.any(ps.extra[self._spread_key]):
             reason = "a particle's pose covariance was not zero at the start of the interval"
@@ -339,10 +315,8 @@ class EquivariantTimeUpdate:
             stats["fallbacks"][reason] = stats["fallbacks"].get(reason, 0) + 1
             return
         stats["equivariant_intervals"] += 1
-        sums = np.empty(4)
-        weighted_sums(ps.poses, ps.log_weights, sums)
-        wx, wy, c, s = sums.tolist()
-        d["_iv"] = Interval(anchors=ps.poses.copy(), sums=(wx, wy, c, s), mean=np.zeros((1, 3)), spread=np.zeros((1, 3, 3)))
+        wx, wy, ss, sc, sw = kn.weighted_pose_sums(ps.poses, ps.log_weights)
+        d["_iv"] = Interval(anchors=ps.poses.copy(), sums=(wx, wy, sc / sw, ss / sw), mean=np.zeros((1, 3)), spread=np.zeros((1, 3, 3)))
 
     def _time_update(self, control: Array, dt: float) -> None:
         """One control: the canonical particle if an interval is open (or can open), else every particle."""

@@ -54,6 +54,7 @@ __all__ = [
     "gauss_loglik2",
     "chol3",
     "tria_inplace",
+    "weighted_pose_sums",
     "weighted_mean_pose",
 ]
 
@@ -237,8 +238,12 @@ def tria_inplace(a: np.ndarray, n: int) -> None:
 
 
 @njit(cache=True, nogil=True)
-def weighted_mean_pose(poses: np.ndarray, log_weights: np.ndarray, out: np.ndarray) -> None:
-    """Weighted mean of (x, y) and circular mean of theta into ``out`` (3,), from log weights."""
+def weighted_pose_sums(poses: np.ndarray, log_weights: np.ndarray):
+    """``(sum w x / W, sum w y / W, sum w sin th, sum w cos th, W)`` with ``w = exp(lw - max lw)``, ``W = sum w``.
+
+    The one pass over the particles behind :func:`weighted_mean_pose` and the equivariant update's
+    epoch sums (``estimators.equivariant``).
+    """
     m = poses.shape[0]
     mx = -np.inf
     for i in range(m):
@@ -256,6 +261,13 @@ def weighted_mean_pose(poses: np.ndarray, log_weights: np.ndarray, out: np.ndarr
         sy += w * poses[i, 1]
         ss += w * math.sin(poses[i, 2])
         sc += w * math.cos(poses[i, 2])
-    out[0] = sx / sw
-    out[1] = sy / sw
+    return sx / sw, sy / sw, ss, sc, sw
+
+
+@njit(cache=True, nogil=True)
+def weighted_mean_pose(poses: np.ndarray, log_weights: np.ndarray, out: np.ndarray) -> None:
+    """Weighted mean of (x, y) and circular mean of theta into ``out`` (3,), from log weights."""
+    mx, my, ss, sc, _ = weighted_pose_sums(poses, log_weights)
+    out[0] = mx
+    out[1] = my
     out[2] = math.atan2(ss, sc)

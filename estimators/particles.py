@@ -249,6 +249,10 @@ def logsumexp(a: Array) -> float:
 def normalise(ps: ParticleSet) -> None:
     """Normalise the log weights in place with log-sum-exp (NaN/+inf count as zero weight; all zero -> uniform)."""
     lw = ps.log_weights
+    mx = float(np.max(lw))
+    if np.isfinite(mx):  # no NaN or +inf (the max would be one): logsumexp's steps without the checks
+        lw -= mx + float(np.log(np.sum(np.exp(lw - mx))))
+        return
     bad = ~np.isfinite(lw) & ~(lw == -np.inf)
     if bad.any():
         lw[bad] = -np.inf
@@ -272,25 +276,17 @@ def n_eff(ps: ParticleSet) -> float:
     return float(1.0 / np.dot(w, w))
 
 
-def _indices_from_points(w: Array, u: Array) -> IntArray:
-    c = np.cumsum(w)
-    c /= c[-1]
-    idx = np.searchsorted(c, u, side="right")
-    return np.minimum(idx, w.shape[0] - 1).astype(np.int64)
-
-
 def stratified_indices(w: Array, rng: np.random.Generator) -> IntArray:
-    """Stratified resampling: one uniform draw in each stratum [i/M, (i+1)/M)."""
-    m = w.shape[0]
-    u = (np.arange(m) + rng.random(m)) / m
-    return _indices_from_points(w, u)
+    """Stratified resampling: one uniform draw in each stratum [i/M, (i+1)/M) (``u = (i + r_i) / M``,
+    index = how many normalised cumulative weights are <= u; compiled, ``_particle_kernels.strata_indices``)."""
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    return pk.strata_indices(w, rng.random(w.shape[0]))
 
 
 def systematic_indices(w: Array, rng: np.random.Generator) -> IntArray:
     """Systematic resampling: one uniform offset shared by all strata."""
-    m = w.shape[0]
-    u = (np.arange(m) + rng.random()) / m
-    return _indices_from_points(w, u)
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    return pk.strata_indices(w, np.full(1, rng.random()))
 
 
 def resample(ps: ParticleSet, idx: IntArray) -> None:

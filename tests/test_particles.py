@@ -235,3 +235,26 @@ def test_sorted_in_range_guards_the_in_place_path() -> None:
     assert not pk.sorted_in_range(np.array([-1, 0, 1]), 3)  # negative: numpy's wrap-around, gather path
     assert not pk.sorted_in_range(np.array([0, 1, 3]), 3)
     assert not pk.sorted_in_range(np.array([0, 1]), 3)
+
+
+def test_compiled_strata_indices_equal_the_numpy_formulation() -> None:
+    """``stratified_indices`` / ``systematic_indices`` equal cumsum + searchsorted("right") on the same draws."""
+    rng = np.random.default_rng(11)
+    for trial in range(200):
+        m = int(rng.integers(1, 300))
+        w = rng.random(m) ** 4
+        w[rng.random(m) < 0.3] = 0.0  # zero weights: repeated cumulative values (ties)
+        if not w.any():
+            w[0] = 1.0
+        w /= w.sum()
+        for method in ("stratified", "systematic"):
+            seed = int(rng.integers(1 << 30))
+            fn = pc.stratified_indices if method == "stratified" else pc.systematic_indices
+            got = fn(w, np.random.default_rng(seed))
+            r = np.random.default_rng(seed)
+            u = (np.arange(m) + (r.random(m) if method == "stratified" else r.random())) / m
+            c = np.cumsum(w)
+            c /= c[-1]
+            ref = np.minimum(np.searchsorted(c, u, side="right"), m - 1)
+            np.testing.assert_array_equal(got, ref)
+            assert got.dtype == np.int64 and np.all(np.diff(got) >= 0)
