@@ -122,7 +122,8 @@ def test_reports_equal_check_recording_and_a_heading_offset_turns_the_verdict(
     assert recorded_reports(rec) == reports
     for r in reports:
         assert r.controls > 0 and r.epochs > 0
-        same_report(r, check_recording([cut_at(rec, tmp_path / f"cut{r.check_index}.mcap", r.stamp_ns)]))
+        cut = cut_at(rec, tmp_path / f"cut{r.check_index}.mcap", r.stamp_ns)
+        same_report(r, check_recording([cut], check_index=r.check_index))
 
 
 def test_sigkill_of_the_check_worker(tmp_path: Path, world: tuple[RunConfig, list[Any]]) -> None:
