@@ -24,6 +24,7 @@ __all__ = [
     "DEFAULT_URL",
     "ApiError",
     "Number",
+    "ServiceUnreachable",
     "UnexpectedAnswer",
     "add_http_arguments",
     "default_url",
@@ -48,6 +49,10 @@ class ApiError(RuntimeError):
 
 class UnexpectedAnswer(ValueError):
     """The service answered 2xx with something that is not the expected JSON object."""
+
+
+class ServiceUnreachable(OSError):
+    """No answer from the service (refused, timed out, name not resolved, TLS failure)."""
 
 
 class Number(float):
@@ -132,8 +137,8 @@ def _detail(body: bytes, fallback: str) -> str:
 
 def get_json(url: str, path: str, *, token: str | None = None, timeout_s: float = 30.0) -> Any:
     """``GET url + path``, parsed by :func:`loads`. Raises :class:`ApiError` on an error status,
-    :class:`UnexpectedAnswer` when a success is not JSON, and ``OSError`` (``urllib.error.URLError``)
-    when the service cannot be reached."""
+    :class:`UnexpectedAnswer` when a success is not JSON, and :class:`ServiceUnreachable` when the
+    service cannot be reached."""
     import urllib.error
     import urllib.request
 
@@ -147,6 +152,8 @@ def get_json(url: str, path: str, *, token: str | None = None, timeout_s: float 
             body = r.read()
     except urllib.error.HTTPError as exc:
         raise ApiError(exc.code, _detail(exc.read(), str(exc.reason)), "GET", full) from None
+    except OSError as exc:  # urllib.error.URLError, timeouts, refused connections
+        raise ServiceUnreachable(str(getattr(exc, "reason", exc))) from exc
     try:
         return loads(body)
     except ValueError as exc:
@@ -180,7 +187,6 @@ def run_rest_command(args: Any, body: Callable[[Callable[[str], Any]], int]) -> 
     except UnexpectedAnswer as exc:
         print(f"sofastslam {args.command}: unexpected answer from the service: {exc}", file=sys.stderr)
         return 1
-    except OSError as exc:  # urllib.error.URLError, timeouts, refused connections
-        reason = getattr(exc, "reason", exc)
-        print(f"sofastslam {args.command}: cannot reach the service at {args.url}: {reason}", file=sys.stderr)
+    except ServiceUnreachable as exc:
+        print(f"sofastslam {args.command}: cannot reach the service at {args.url}: {exc}", file=sys.stderr)
         return 1

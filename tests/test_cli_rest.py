@@ -168,3 +168,17 @@ def test_pose_and_map_import_neither_httpx_nor_models(url: str) -> None:
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
     assert r.stdout.strip().splitlines()[-1] == "[0, 0] []"
+
+
+def test_a_reader_that_leaves_ends_the_command_quietly(url: str) -> None:
+    """``sofastslam map | head -1``: the pipe closes before the output is written; exit 141, nothing on
+    stderr (no traceback, no 'Exception ignored' at the interpreter's exit)."""
+    code = (
+        "import os, sys\n"
+        "r, w = os.pipe(); os.close(r); os.dup2(w, 1)\n"
+        "from clients.cli import main\n"
+        f"rc = main(['map', '--url', {url!r}])\n"
+        "os.write(2, f'rc={rc}'.encode())\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert (r.returncode, r.stderr) == (0, "rc=141")
