@@ -95,7 +95,7 @@ def increment_variances(seq: Sequence, increments: NDArray[np.float64]) -> NDArr
     from estimators.models import motion
 
     u = seq.controls
-    dts = seq.dts()
+    dts = seq.dts()  # element-wise models: the stamps' intervals broadcast like the controls
     zero = np.zeros((u.shape[0], 3))
     out = np.zeros((u.shape[0], 3))
     for j in range(u.shape[1]):
@@ -103,8 +103,7 @@ def increment_variances(seq: Sequence, increments: NDArray[np.float64]) -> NDArr
         up, dn = u.copy(), u.copy()
         up[:, j] += h
         dn[:, j] -= h
-        col = np.stack([motion(seq.motion_model, zero[i], up[i], dts[i], seq.motion_params)
-                        - motion(seq.motion_model, zero[i], dn[i], dts[i], seq.motion_params) for i in range(u.shape[0])])
+        col = motion(seq.motion_model, zero, up, dts, seq.motion_params) - motion(seq.motion_model, zero, dn, dts, seq.motion_params)
         col[:, 2] = np.arctan2(np.sin(col[:, 2]), np.cos(col[:, 2]))
         out += (col / (2 * h[:, None])) ** 2 * cn2[j]
     return out

@@ -8,6 +8,7 @@ heading is a rotation about z. Covariances of (x, y, yaw) go into the 6x6 ROS la
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -42,6 +43,7 @@ __all__ = [
 _POSE_INDEX = (0, 1, 5)  # x, y, yaw in the 6x6 (x, y, z, rot x, rot y, rot z) layout
 
 
+@functools.lru_cache(maxsize=None)
 def _m(name: str) -> Any:
     return msg_class(name)
 

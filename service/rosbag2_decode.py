@@ -132,7 +132,7 @@ def check_connection(
         if theirs != ours:
             raise BagError(
                 f"topic {topic}: the bag defines {msgtype} differently ({theirs}); expected {ours} "
-                "(docs/rosbag2.md, the interface package in ros2/sofastslam_msgs)"
+                "(docs/rosbag2.md, the interface package service/ros2_msgs/sofastslam_msgs)"
             )
     if digest and digest.startswith("RIHS01_") and digest != ours:
         raise BagError(f"topic {topic}: the bag declares {msgtype} with type hash {digest}; expected {ours}")

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from service.mcap_guard import GuardLimits
 from service.mcap_guard_records import McapCorrupt
 from service.rosbag2_decode import BagError
 from service.rosbag2_log import BagAssembler, BagConversion, BagOptions, BagTopics, custom_data_from_yaml
@@ -24,9 +25,12 @@ from service.rosbag2_upload import read_bag_mcap
 
 from .common import ImportResult
 
-__all__ = ["import_rosbag2", "read_bag"]
+__all__ = ["import_rosbag2", "read_bag", "LOCAL_LIMITS"]
 
 log = logging.getLogger(__name__)
+
+#: a local file is the user's own: the verified pass keeps its checks but not the upload size limits
+LOCAL_LIMITS = GuardLimits(max_record_bytes=2**32, max_decompressed_bytes=2**62)
 
 
 def _with_rosbags(path: Path, topics: BagTopics, options: BagOptions) -> BagConversion:
@@ -77,7 +81,7 @@ def read_bag(path: str | Path, topics: BagTopics, options: BagOptions) -> BagCon
         raise BagError(f"{p}: no such file or folder; expected a ROS 2 bag (folder with metadata.yaml, .db3 or .mcap)")
     if p.is_file() and p.suffix == ".mcap":
         try:
-            return read_bag_mcap(p, topics, options, label=p.name)
+            return read_bag_mcap(p, topics, options, LOCAL_LIMITS, label=p.name)
         except McapCorrupt as exc:
             raise BagError(f"{p.name}: {exc}") from None
     return _with_rosbags(p, topics, options)
