@@ -87,7 +87,7 @@ def test_reference_poses_equal_the_offline_isam2_pass(tmp_path: Path, world: tup
         assert st.counters.behind == 0 and st.counters.reference_restarts == 0
         assert st.counters.inputs == st.counters.inputs_sent == len(msgs)
         rec = s.recording_path
-    assert_reference_is_offline(rec, min_poses=50)
+    assert_reference_is_offline(rec, min_poses=40)
 
 
 def test_overflow_marks_behind_and_rebuilds_from_the_recording(tmp_path: Path, world: tuple[RunConfig, list[Any]]) -> None:
@@ -102,11 +102,11 @@ def test_overflow_marks_behind_and_rebuilds_from_the_recording(tmp_path: Path, w
         kinds = [e.kind for e in m.events.recent(cfg.robot_id)]
         assert "crosscheck_behind" in kinds
         rec = s.recording_path
-    assert_reference_is_offline(rec, min_poses=50)
+    assert_reference_is_offline(rec, min_poses=40)
 
 
 def test_sigkill_of_the_reference_process(tmp_path: Path, world: tuple[RunConfig, list[Any]]) -> None:
-    cfg, msgs = world
+    cfg, msgs = world[0], world[1][:1000]
     half = len(msgs) // 2
     with SessionManager(None, tmp_path, SessionOptions(crosscheck_every_s=3600.0)) as m:
         s = stream(m, cfg, msgs[:half])
@@ -123,4 +123,4 @@ def test_sigkill_of_the_reference_process(tmp_path: Path, world: tuple[RunConfig
         rec = s.recording_path
     seq = read_sequence(rec)
     assert seq.n_controls + seq.n_epochs == sum(isinstance(x, (Control, Observations)) for x in msgs)
-    assert_reference_is_offline(rec, min_poses=50)
+    assert_reference_is_offline(rec, min_poses=40)

@@ -38,6 +38,12 @@ def world() -> tuple[RunConfig, list[Any]]:
     return cfg.model_copy(update={"particles": 100, "seed": 3}), msgs[1:PREFIX]
 
 
+def small(world: tuple[RunConfig, list[Any]]) -> tuple[RunConfig, list[Any]]:
+    """A shorter, cheaper session for the tests that do not look at the verdict."""
+    cfg, msgs = world
+    return cfg.model_copy(update={"particles": 20}), msgs[:1200]
+
+
 def options(**kw: Any) -> SessionOptions:
     return SessionOptions(**{"crosscheck_every_s": 3600.0, "crosscheck_cpu": 1.0, "map_period_s": 0.05, **kw})
 
@@ -127,7 +133,7 @@ def test_reports_equal_check_recording_and_a_heading_offset_turns_the_verdict(
 
 
 def test_sigkill_of_the_check_worker(tmp_path: Path, world: tuple[RunConfig, list[Any]]) -> None:
-    cfg, msgs = world
+    cfg, msgs = small(world)
     half = len(msgs) // 2
     with SessionManager(None, tmp_path, options(crosscheck_cpu=0.9)) as m:
         host = m.crosscheck
@@ -159,7 +165,7 @@ def test_sigkill_of_the_check_worker(tmp_path: Path, world: tuple[RunConfig, lis
 
 
 def test_periodic_checks_skip_what_would_outrun_the_period(tmp_path: Path, world: tuple[RunConfig, list[Any]]) -> None:
-    cfg, msgs = world
+    cfg, msgs = small(world)
     n = len(msgs) // CHUNKS
     every = 0.05  # stream seconds: a check of the prefix takes longer than that
     with SessionManager(None, tmp_path, options(crosscheck_every_s=every)) as m:
