@@ -5,8 +5,10 @@ package, the optional extra ``pip install -e ".[foxglove]"``). Each robot's chan
 recording's channels (docs/recording.md) with the robot id in front: ``/<robot>/slam/pose``,
 ``/<robot>/slam/path``, ``/<robot>/slam/landmarks``, ``/<robot>/slam/map``,
 ``/<robot>/slam/estimate``, ``/<robot>/config``, ``/<robot>/control``, ``/<robot>/observations``,
-``/<robot>/truth``, ``/<robot>/truth/map``; same schemas (name and bytes), same ``json``
-payloads, ``log_time`` = the stamp. docs/foxglove-live.md has the details.
+``/<robot>/truth``, ``/<robot>/truth/map``, and the live cross-check's ``/<robot>/reference/estimate``,
+``/<robot>/reference/pose``, ``/<robot>/crosscheck`` (fed by :func:`write_reference` and
+:func:`write_crosscheck`); same schemas (name and bytes), same ``json`` payloads, ``log_time`` =
+the stamp. docs/foxglove-live.md has the details.
 
 A session feeds it through a :class:`~service.foxglove_live_sink.RobotSink` (from
 :meth:`FoxgloveLive.robot`, or :func:`robot_sink` for the process's installed server), which has
@@ -42,6 +44,8 @@ __all__ = [
     "active",
     "robot_sink",
     "robot_topic",
+    "write_crosscheck",
+    "write_reference",
     "parse_address",
     "check_address",
     "is_loopback_host",
@@ -102,6 +106,21 @@ def robot_sink(robot_id: str) -> "RobotSink | None":
         return live.robot(robot_id)
     except RuntimeError:  # closed meanwhile
         return None
+
+
+def write_reference(robot_id: str, stamp_ns: int, data: bytes, x: float, y: float, theta: float) -> None:
+    """The live cross-check's reference pose on ``/<robot>/reference/estimate`` and ``.../reference/pose``
+    of the installed server, when the robot has live channels (a running session); else nothing. Never raises."""
+    live = _ACTIVE
+    if live is not None:
+        live.feed_output(robot_id, "reference", int(stamp_ns), data, x, y, theta)
+
+
+def write_crosscheck(robot_id: str, stamp_ns: int, data: bytes) -> None:
+    """A cross-check report on ``/<robot>/crosscheck`` of the installed server (as :func:`write_reference`)."""
+    live = _ACTIVE
+    if live is not None:
+        live.feed_output(robot_id, "crosscheck", int(stamp_ns), data)
 
 
 class FoxgloveLive:
@@ -193,6 +212,23 @@ class FoxgloveLive:
                     self._by_channel[t.channel.id()] = (f, t)
             f.refs += 1
             return RobotSink(f)
+
+    def feed_output(self, robot_id: str, kind: str, stamp_ns: int, data: bytes, *pose: float) -> None:
+        """Send an output produced beside the session (``kind`` ``"reference"`` with ``x, y, theta``, or
+        ``"crosscheck"``) on the robot's channels, if it has any. Never raises (counted as a failure)."""
+        with self._lock:
+            f = self._robots.get(robot_id)
+        if f is None:
+            return
+        try:
+            if kind == "reference":
+                f.write_reference(stamp_ns, data, *pose)
+            elif kind == "crosscheck":
+                f.write_crosscheck(stamp_ns, data)
+            else:
+                raise ValueError(f"{kind!r}: expected 'reference' or 'crosscheck'")
+        except Exception:  # noqa: BLE001 - the live view never breaks the cross-check
+            f.failed(f"a {kind} output")
 
     def _release(self, f: RobotFeed) -> None:
         with self._lock:

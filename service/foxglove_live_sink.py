@@ -1,7 +1,8 @@
 """One robot's live Foxglove channels and the session's handle on them (docs/foxglove-live.md).
 
 :class:`RobotSink` has the producer calls of :class:`service.recorder.Recorder`
-(``write_input``, ``write_update``, ``write_estimate``, ``write_map``, ``closed``, ``close``),
+(``write_input``, ``write_update``, ``write_estimate``, ``write_map``, ``write_reference``,
+``write_crosscheck``, ``closed``, ``close``),
 so a session feeds it like a second recorder. The channels are the recording's
 (docs/recording.md) with the robot id in front (:func:`robot_topic`), the same schema names and
 bytes (:data:`CHANNEL_SUFFIXES`) and the same ``json`` payloads the recorder's writer encodes,
@@ -27,7 +28,8 @@ import numpy as np
 from . import foxglove as fx
 from .mcaplog import TOPICS
 from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, schema_bytes
-from .recorder_writer import OUTPUT_TOPICS
+from .messages_crosscheck import CrosscheckReport, ReferencePose
+from .recorder_writer import CROSSCHECK_TOPICS, OUTPUT_TOPICS
 
 if TYPE_CHECKING:
     from .messages import Control, GroundTruth, Observations, RunConfig, TrueMap
@@ -44,12 +46,18 @@ CHANNEL_SUFFIXES: dict[str, tuple[str, bytes]] = {
             else schema_bytes(PoseEstimate if t == "/slam/estimate" else MapEstimate))
         for t, name in OUTPUT_TOPICS.items()
     },
+    **{
+        t: (name, fx.schema_bytes(name) if name.startswith("foxglove.")
+            else schema_bytes(ReferencePose if t == "/reference/estimate" else CrosscheckReport))
+        for t, name in CROSSCHECK_TOPICS.items()
+    },
 }
 _STATE_INPUTS = ("/config", "/truth/map")
 _ESTIMATE = ("/slam/estimate", "/slam/pose")
 _MAP = ("/slam/map", "/slam/landmarks", "/slam/path")
+_REFERENCE = ("/reference/estimate", "/reference/pose")
 #: suffixes whose newest message a new subscriber gets at once (the inputs that are state, and every output)
-LATCHED = frozenset(_STATE_INPUTS + _ESTIMATE + _MAP)
+LATCHED = frozenset(_STATE_INPUTS + _ESTIMATE + _MAP + _REFERENCE + ("/crosscheck",))
 _INPUT_SUFFIX: dict[type, str] = {m: t for t, m in TOPICS.items()}
 
 
@@ -111,6 +119,7 @@ class RobotFeed:
         self.last: dict[str, tuple[int, bytes]] = {}  # newest /config and /truth/map: (stamp, payload)
         self.last_est: tuple[int, bytes, float, float, float] | None = None
         self.last_map: tuple[MapEstimate, np.ndarray | None, bytes | None] | None = None
+        self.last_ref: tuple[int, bytes, float, float, float] | None = None  # the cross-check's reference pose
         self.errors = 0
 
     def send_est(self, stamp: int, data: bytes, x: float, y: float, th: float, pose: bool) -> None:
@@ -143,16 +152,42 @@ class RobotFeed:
                 item = self.last.get(suffix)
                 if item is not None:
                     t.log(item[1], item[0])
-            elif suffix in _ESTIMATE:
-                e = self.last_est
+            elif suffix in _ESTIMATE or suffix in _REFERENCE:
+                e = self.last_est if suffix in _ESTIMATE else self.last_ref
                 if e is not None:
                     stamp, data, x, y, th = e
-                    if suffix == "/slam/estimate":
+                    if suffix in ("/slam/estimate", "/reference/estimate"):
                         t.log(data, stamp)
                     elif _finite(x, y, th):
                         t.log(fx.pose_in_frame_json(stamp, x, y, th), stamp)
+            elif suffix == "/crosscheck":
+                item = self.last.get(suffix)
+                if item is not None:
+                    t.log(item[1], item[0])
             elif self.last_map is not None:
                 self.send_map(*self.last_map, only=suffix)
+
+    def write_reference(self, stamp: int, data: bytes, x: float, y: float, th: float) -> None:
+        """``/reference/estimate`` (a ReferencePose's JSON) and ``/reference/pose`` (PoseInFrame; not for a
+        non-finite pose), as the recorder's writer writes them. Any thread."""
+        self.last_ref = (stamp, data, x, y, th)
+        if not self.active or self.closed:
+            return
+        with self.lock:
+            t = self.t["/reference/estimate"]
+            if t.subs:
+                t.log(data, stamp)
+            p = self.t["/reference/pose"]
+            if p.subs and _finite(x, y, th):
+                p.log(fx.pose_in_frame_json(stamp, x, y, th), stamp)
+
+    def write_crosscheck(self, stamp: int, data: bytes) -> None:
+        """``/crosscheck`` (a CrosscheckReport's JSON). Any thread."""
+        self.last["/crosscheck"] = (stamp, data)
+        t = self.t["/crosscheck"]
+        if self.active and t.subs and not self.closed:
+            with self.lock:
+                t.log(data, stamp)
 
     def failed(self, what: str) -> None:
         self.errors += 1
@@ -254,6 +289,25 @@ class RobotSink:
                     f.send_map(m, path, data)
         except Exception:  # noqa: BLE001
             f.failed("a map")
+
+    def write_reference(self, stamp_ns: int, data: bytes, x: float, y: float, theta: float) -> None:
+        """The live cross-check's causal reference pose: ``/reference/estimate`` (``data``: a ReferencePose's
+        JSON) and ``/reference/pose`` (as :meth:`service.recorder.Recorder.write_reference`)."""
+        if self._closed:
+            return
+        try:
+            self._f.write_reference(int(stamp_ns), data, x, y, theta)
+        except Exception:  # noqa: BLE001
+            self._f.failed("a reference pose")
+
+    def write_crosscheck(self, stamp_ns: int, data: bytes) -> None:
+        """One cross-check report on ``/crosscheck`` (``data``: a CrosscheckReport's JSON)."""
+        if self._closed:
+            return
+        try:
+            self._f.write_crosscheck(int(stamp_ns), data)
+        except Exception:  # noqa: BLE001
+            self._f.failed("a cross-check report")
 
     def close(self) -> None:
         """Idempotent; the robot's channels are unadvertised once its last sink closes."""
