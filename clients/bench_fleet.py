@@ -179,3 +179,41 @@ def run_fleet(
         service_cpu_s=None if cpu0 is None or cpu1 is None else cpu1 - cpu0, cpu_wall_s=cpu_wall,
         statuses=statuses, errors=errors,
     )
+
+
+def serve_main(argv: list[str] | None = None) -> int:
+    """``python -m clients.bench_fleet --zenoh-listen EP --ready-file F [--data-dir D] [--crosscheck-every S]
+    [--crosscheck-cpu C]``: the live side alone (as ``python -m service.ingest``) with the live cross-check's
+    options, for ``bench-service --crosscheck-every`` (docs/crosscheck-live.md)."""
+    import argparse
+    import signal
+    from pathlib import Path
+
+    from service.ingest import LiveService
+    from service.options import SessionOptions
+    from service.zenoh_config import make_config
+
+    p = argparse.ArgumentParser(prog="python -m clients.bench_fleet", description="bench-service's live side")
+    p.add_argument("--zenoh-listen", required=True)
+    p.add_argument("--ready-file", required=True)
+    p.add_argument("--data-dir", default=None)
+    p.add_argument("--crosscheck-every", type=float, default=0.0)
+    p.add_argument("--crosscheck-cpu", type=float, default=0.5)
+    a = p.parse_args(argv)
+    opts = SessionOptions(record=a.data_dir is not None, crosscheck_every_s=a.crosscheck_every,
+                          crosscheck_cpu=a.crosscheck_cpu)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda _s, _f: stop.set())
+    with LiveService(make_config(listen=[a.zenoh_listen]), a.data_dir, opts):
+        Path(a.ready_file).write_text("ready\n")
+        while not stop.wait(0.2):
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(serve_main(sys.argv[1:]))

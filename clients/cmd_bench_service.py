@@ -60,6 +60,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-realtime", action="store_true", help="skip the real-time multi-robot test")
     p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
                    help="benchmark a running service at ENDPOINT instead of starting one")
+    p.add_argument("--crosscheck-every", type=float, default=0.0, metavar="SECONDS",
+                   help="run the live GTSAM cross-check in the service, a check every SECONDS of stream time "
+                        "(default 0: off; docs/crosscheck-live.md)")
+    p.add_argument("--crosscheck-cpu", type=float, default=0.5, metavar="FRACTION",
+                   help="the check worker's CPU bound with --crosscheck-every (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -81,9 +86,13 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
-def _start_service(data_dir: Path | None, endpoint: str, workdir: Path) -> subprocess.Popen:
+def _start_service(data_dir: Path | None, endpoint: str, workdir: Path, crosscheck: tuple[float, float] = (0.0, 0.5),
+                   ) -> subprocess.Popen:
     ready = workdir / "ready"
     cmd = [sys.executable, "-m", "service.ingest", "--zenoh-listen", endpoint, "--ready-file", str(ready)]
+    if crosscheck[0] > 0:  # the live side with the cross-check's options (clients/bench_fleet.py)
+        cmd = [sys.executable, "-m", "clients.bench_fleet", "--zenoh-listen", endpoint, "--ready-file", str(ready),
+               "--crosscheck-every", repr(crosscheck[0]), "--crosscheck-cpu", repr(crosscheck[1])]
     if data_dir is not None:
         cmd += ["--data-dir", str(data_dir)]
     logf = open(workdir / "service.log", "wb")
@@ -131,14 +140,18 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     from service.session import filter_config_for
     from service.zenoh_config import free_endpoint
 
-    results: dict[str, Any] = {"estimator": args.estimator, "particles": args.particles, "truth": not args.no_truth}
+    if args.crosscheck_every > 0 and args.no_record:
+        raise SystemExit("bench-service: --crosscheck-every needs the recording (the checks read it); drop --no-record")
+    results: dict[str, Any] = {"estimator": args.estimator, "particles": args.particles, "truth": not args.no_truth,
+                               "crosscheck_every_s": args.crosscheck_every, "crosscheck_cpu": args.crosscheck_cpu}
     with tempfile.TemporaryDirectory(prefix="sofastslam-bench-") as tmp:
         work = Path(tmp)
         proc = None
         endpoint = args.zenoh_connect
         if endpoint is None:
             endpoint = free_endpoint()
-            proc = _start_service(None if args.no_record else work / "data", endpoint, work)
+            proc = _start_service(None if args.no_record else work / "data", endpoint, work,
+                                  (args.crosscheck_every, args.crosscheck_cpu))
         results["service"] = "external " + endpoint if proc is None else f"subprocess on {endpoint}"
         try:
             with open_client_session([endpoint]) as zs:
@@ -312,6 +325,9 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
         "put_lag_ms": fr.put_lag_ms,
         "service_cpu_s": fr.service_cpu_s,
         "cpu_wall_s": fr.cpu_wall_s,
+        "crosscheck_checks": sum(int(getattr(st, "crosscheck_checks", 0) or 0) for st in fr.statuses if st is not None),
+        "crosscheck_verdicts": sorted({st.crosscheck_verdict for st in fr.statuses
+                                       if st is not None and getattr(st, "crosscheck_verdict", None)}),
     }
     out["held"] = held(out)
     return out
@@ -319,7 +335,8 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
 
 def _print(res: dict[str, Any]) -> None:
     print(f"bench-service: {res['estimator']}, {res['particles']} particles, truth {'on' if res['truth'] else 'off'}; "
-          f"service {res['service']}")
+          f"service {res['service']}; live cross-check "
+          + (f"every {res['crosscheck_every_s']:g} s, cpu {res['crosscheck_cpu']:g}" if res.get("crosscheck_every_s") else "off"))
     f = res.get("fast")
     if f:
         lat = f["latency_ms"]
@@ -357,6 +374,8 @@ def _print(res: dict[str, Any]) -> None:
               f"all processed {r['all_processed']}; service CPU (with its writer) "
               + ("n/a" if cpu is None else f"{cpu:.2f} s = {cpu / r['cpu_wall_s']:.2f} cores over {r['cpu_wall_s']:.1f} s "
                  "(the stream and its backlog)"))
+        if res.get("crosscheck_every_s"):
+            print(f"    cross-checks run {r.get('crosscheck_checks', 0)}, verdicts {r.get('crosscheck_verdicts') or '-'}")
         if r["errors"]:
             print(f"    errors: {r['errors'][:5]}")
     if "largest_held" in res:
