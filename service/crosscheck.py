@@ -12,6 +12,7 @@ GTSAM holds the GIL while it solves: run these in a worker process inside the se
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from estimators.base import Estimate
 from estimators.sequence import Sequence
@@ -47,16 +49,19 @@ log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-#: The verdict's thresholds (docs/crosscheck.md, "Verdict", states the measurements behind each).
-#: ``recent_s``: the figures that decide cover the last ``recent_s`` seconds of stream time of the window.
+#: The verdict's thresholds (docs/crosscheck.md, "Verdict", gives the measurements behind each).
+#: ``recent_s``: the filter-vs-smoother figures that decide cover the last ``recent_s`` seconds of the window.
+#: ``*_frac``: a fraction of the map's extent (the diagonal of the smoother's path and map).
+#: ``chi2_p``: the smoother's graph error above the ``chi2_p`` quantile of chi2(dof) (not with a Huber loss).
 DEFAULT_THRESHOLDS: dict[str, float] = {
     "recent_s": 60.0,
-    "nees_drifting": 30.0,
-    "nees_diverged": 300.0,
-    "position_drifting_m": 8.0,
-    "position_diverged_m": 25.0,
-    "heading_drifting_rad": 0.25,
-    "heading_diverged_rad": 0.8,
+    "nees_drifting": 5e5,
+    "nees_diverged": 1e9,
+    "position_drifting_frac": 0.075,
+    "position_diverged_frac": 0.2,
+    "heading_drifting_rad": 0.15,
+    "heading_diverged_rad": 0.5,
+    "chi2_p": 0.9999,
     "min_poses": 20.0,
 }
 
@@ -107,36 +112,47 @@ def _figures(section: dict[str, Any] | None) -> CrosscheckFigures | None:
     )
 
 
-def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float] = DEFAULT_THRESHOLDS) -> tuple[str, list[str]]:
+def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float] | None = None) -> tuple[str, list[str]]:
     """``(verdict, reasons)`` of the deciding figures (docs/crosscheck.md, "Verdict").
 
-    ``figures``: ``nees``, ``position_m``, ``heading_rad`` (over the recent window of the filter against the
-    smoother) and ``poses`` (how many poses that window compared). The worst rule that fires decides; every
-    rule that fires is a reason. Too few poses: ``consistent`` with that reason (nothing to judge yet).
+    ``figures``: ``nees``, ``position_m``, ``heading_rad`` and ``poses`` (the filter against the smoother over
+    the recent window), ``map_extent_m``, ``chi2_ratio`` and ``chi2_dof`` (the smoother's graph; ``chi2_ratio``
+    None: not judged, as with a Huber loss). The worst rule that fires decides; every rule that fires is a
+    reason, with its numbers. Fewer than ``min_poses`` poses: ``consistent``, not judged yet.
     """
-    t = {**DEFAULT_THRESHOLDS, **thresholds}
+    t = {**DEFAULT_THRESHOLDS, **(thresholds or {})}
     poses = figures.get("poses") or 0
     if poses < t["min_poses"]:
         return "consistent", [f"only {int(poses)} poses in the recent window (fewer than {int(t['min_poses'])}): not judged"]
-    rules = (
-        ("nees", "mean pose NEES against the smoother", "", "nees_drifting", "nees_diverged"),
-        ("position_m", "position RMSE against the smoother", " m", "position_drifting_m", "position_diverged_m"),
-        ("heading_rad", "heading RMSE against the smoother", " rad", "heading_drifting_rad", "heading_diverged_rad"),
-    )
+    extent = figures.get("map_extent_m")
+    rules: list[tuple[str, str, str, float, float, str]] = [
+        ("nees", "mean pose NEES against the smoother", "", t["nees_drifting"], t["nees_diverged"], "nees"),
+        ("heading_rad", "heading RMSE against the smoother", " rad", t["heading_drifting_rad"],
+         t["heading_diverged_rad"], "heading"),
+    ]
+    if extent:
+        rules.append(("position_m", f"position RMSE against the smoother (map extent {extent:.3g} m)", " m",
+                      t["position_drifting_frac"] * extent, t["position_diverged_frac"] * extent, "position"))
+    dof = figures.get("chi2_dof")
+    if figures.get("chi2_ratio") is not None and dof:
+        bound = float(chi2.ppf(t["chi2_p"], dof) / dof)
+        rules.append(("chi2_ratio", f"smoother's graph error per degree of freedom (dof {int(dof)})", "", bound,
+                      math.inf, "chi2"))
     worst = 0
     reasons: list[str] = []
-    for key, what, unit, drift, diverge in rules:
+    for key, what, unit, drift, diverge, name in rules:
         v = figures.get(key)
         if v is None:
             continue
-        if v > t[diverge]:
+        if v > diverge:
             worst = max(worst, 2)
-            reasons.append(f"{what} {v:.3g}{unit} > {t[diverge]:.3g}{unit} ({diverge})")
-        elif v > t[drift]:
+            reasons.append(f"{what} {v:.3g}{unit} > {diverge:.3g}{unit} ({name}: diverged)")
+        elif v > drift:
             worst = max(worst, 1)
-            reasons.append(f"{what} {v:.3g}{unit} > {t[drift]:.3g}{unit} ({drift})")
+            reasons.append(f"{what} {v:.3g}{unit} > {drift:.3g}{unit} ({name}: drifting)")
     if not reasons:
-        vals = ", ".join(f"{k} {figures.get(k):.3g}" for k in ("nees", "position_m", "heading_rad") if figures.get(k) is not None)
+        vals = ", ".join(f"{k} {figures[k]:.3g}" for k in ("nees", "position_m", "heading_rad", "chi2_ratio")
+                         if figures.get(k) is not None)
         reasons.append(f"every figure within its drifting threshold ({vals})")
     return ("consistent", "drifting", "diverged")[worst], reasons
 
@@ -169,14 +185,14 @@ def _versus_causal(
     return whole, recent
 
 
-def _chi2_ratio(seq: Sequence, sm: SmootherResult, association: NDArray[np.int64] | None) -> float | None:
-    """``2 * final error / dof`` of the smoother's graph: about 1 when the data fit the config's noise models
-    (chi2 with dof = measurement dimensions less variable dimensions), far above when a noise is too small."""
+def _chi2(seq: Sequence, sm: SmootherResult, association: NDArray[np.int64] | None) -> tuple[float | None, int]:
+    """``(2 * final error / dof, dof)`` of the smoother's graph: the ratio is about 1 when the data fit the
+    config's noise models (chi2 with dof = measurement dimensions less variable dimensions)."""
     ids = seq.obs_ids if association is None else association
     n_obs = int(np.sum(np.asarray(ids) >= 0))
     k, n_lm = int(sm.poses.shape[0]), int(sm.landmark_ids.shape[0])
-    dof = 3 + 3 * (k - 1) + 2 * n_obs - 3 * k - 2 * n_lm
-    return json_float(2.0 * sm.final_error / dof) if dof > 0 else None
+    dof = max(3 + 3 * (k - 1) + 2 * n_obs - 3 * k - 2 * n_lm, 0)
+    return (json_float(2.0 * sm.final_error / dof) if dof > 0 else None), dof
 
 
 def _map_extent(sm: SmootherResult) -> float | None:
@@ -231,8 +247,11 @@ def check_prefix(
     recent = _pose_figures(poses[r], sm_at[r])
     rm = track.moment_stamps_ns > recent_from
     nees_recent = mean_nees(track.moment_poses[rm], _smoother_at(seq, sm, track.moment_stamps_ns[rm]), track.moment_covs[rm])
+    ratio, dof = _chi2(seq, sm, refs.association)
+    extent = _map_extent(sm)
     decide = {"nees": nees_recent[0], "position_m": recent.get("position_rmse_m"),
-              "heading_rad": recent.get("heading_rmse_rad"), "poses": recent.get("poses", 0)}
+              "heading_rad": recent.get("heading_rmse_rad"), "poses": recent.get("poses", 0), "map_extent_m": extent,
+              "chi2_ratio": ratio if refs.huber_k is None else None, "chi2_dof": dof}
     v, reasons = verdict(decide, th)
 
     truth_sections: dict[str, CrosscheckFigures | None] = {}
@@ -259,10 +278,11 @@ def check_prefix(
         **truth_sections,
         thresholds={k: float(x) for k, x in th.items()},
         smoother_final_error=json_float(sm.final_error),
-        smoother_chi2_ratio=_chi2_ratio(seq, sm, refs.association),
+        smoother_chi2_ratio=ratio,
+        smoother_dof=dof,
         smoother_start_used=starts.start_used if starts is not None else "dead_reckoning",
         smoother_keyframes=int(sm.poses.shape[0]),
-        map_extent_m=_map_extent(sm),
+        map_extent_m=extent,
         duration_s=time.perf_counter() - t0,
         cpu_s=time.process_time() - c0,
     )

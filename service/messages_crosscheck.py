@@ -108,6 +108,7 @@ class CrosscheckReport(Msg):
     smoother_chi2_ratio: NonNeg | None = Field(
         default=None, description="2 * final error / degrees of freedom of the smoother's graph (about 1 if the noise models fit)"
     )
+    smoother_dof: Count = Field(default=0, description="degrees of freedom of the smoother's graph")
     smoother_start_used: str | None = Field(default=None, description="initial guess the smoother kept")
     smoother_keyframes: Count = 0
     map_extent_m: NonNeg | None = Field(default=None, description="diagonal of the smoother's map and path bounds")
