@@ -1,0 +1,87 @@
+"""MRCLAM Dataset 6 through ``import mrclam`` (the real files; skipped without them).
+
+Needs ``../shared/datasets/utias_mrclam_dataset6`` next to the repository (or the folder in
+``SOFASTSLAM_MRCLAM6``). The expected counts are read from the files here with plain Python,
+independently of the importer; the barcode map is Dataset 6's own (barcode 63 is landmark 6
+there, landmark 20 in Dataset 1).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.importers import import_mrclam
+from clients.importers.mrclam import read_barcodes
+from service.score_types import truth_at
+
+MRCLAM6 = Path(os.environ.get("SOFASTSLAM_MRCLAM6", Path(__file__).resolve().parents[2] / "shared" / "datasets" / "utias_mrclam_dataset6"))
+
+pytestmark = pytest.mark.skipif(
+    not (MRCLAM6 / "Robot1_Groundtruth.dat").is_file(), reason=f"MRCLAM Dataset 6 not found at {MRCLAM6}"
+)
+
+ROBOT_BARCODES = {5, 14, 41, 32, 23}
+
+
+def _rows(name: str) -> list[list[str]]:
+    lines = (MRCLAM6 / name).read_text().splitlines()
+    return [ln.split() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+def test_dataset6_barcode_map_is_its_own() -> None:
+    codes = read_barcodes(MRCLAM6 / "Barcodes.dat")
+    assert {b for b, s in codes.items() if s <= 5} == ROBOT_BARCODES
+    assert codes[63] == 6 and codes[81] == 7 and codes[25] == 20 and codes[72] == 19  # README's Dataset 6 map
+    seq = import_mrclam(MRCLAM6, 1).sequence
+    raw = [row for row in _rows("Robot1_Measurement.dat") if int(row[1]) == 63]
+    assert len(raw) > 10 and int(np.sum(seq.obs_ids == 6)) == len(raw)
+
+
+@pytest.mark.parametrize("robot", [1, 2, 3, 4, 5])
+def test_dataset6_counts_and_truth(robot: int) -> None:
+    r = import_mrclam(MRCLAM6, robot)
+    seq = r.sequence
+    meas = _rows(f"Robot{robot}_Measurement.dat")
+    codes = read_barcodes(MRCLAM6 / "Barcodes.dat")
+    start_s = float(_rows(f"Robot{robot}_Odometry.dat")[0][0])
+    robots = sum(int(m[1]) in ROBOT_BARCODES for m in meas)
+    unknown = sum(int(m[1]) not in codes for m in meas)
+    landmark = [m for m in meas if int(m[1]) in codes and codes[int(m[1])] > 5 and float(m[0]) >= start_s]
+    assert r.read[f"Robot{robot}_Measurement.dat rows"] == len(meas)
+    assert r.skipped["robot-to-robot sightings"] == robots
+    assert sum(v for k, v in r.skipped.items() if k.startswith("unknown barcodes")) == unknown
+    assert seq.n_observations == len(landmark)
+    assert set(seq.obs_ids.tolist()) <= set(range(6, 21))
+    # the truth is Vicon's, from the first odometry stamp on; the run starts at the Vicon pose
+    gt = np.array(_rows(f"Robot{robot}_Groundtruth.dat"), dtype=np.float64)
+    assert seq.truth_poses is not None and seq.truth_stamps_ns is not None
+    assert seq.truth_stamps_ns.shape[0] == int(np.sum(gt[:, 0] >= start_s - 5e-4))
+    i = int(np.searchsorted(gt[:, 0], start_s))
+    lo, hi = sorted((gt[i - 1, 1], gt[i, 1]))
+    assert lo - 1e-9 <= seq.initial_pose[0] <= hi + 1e-9
+    assert r.config.initial_pose == tuple(seq.initial_pose)
+
+
+def test_dataset6_robot1_truth_ends_early_and_is_scored_only_where_it_exists() -> None:
+    seq = import_mrclam(MRCLAM6, 1).sequence
+    gap = (int(seq.control_stamps_ns[-1]) - int(seq.truth_stamps_ns[-1])) * 1e-9
+    assert 125.0 < gap < 131.0  # README: truth ends about 128 s before the odometry
+    paired = truth_at(seq, seq.control_stamps_ns)
+    after = seq.control_stamps_ns > seq.truth_stamps_ns[-1] + 10_000_000  # beyond the 10 ms pairing tolerance
+    assert after.sum() > 5000 and np.isnan(paired[after]).all()
+    assert np.isfinite(paired[~after][:, 0]).mean() > 0.5
+
+
+def test_dataset6_estimate_noise_uses_detections_with_truth_only() -> None:
+    r = import_mrclam(MRCLAM6, 1, estimate_noise_from_truth=True)
+    est = r.details["noise_estimate"]
+    seq = r.sequence
+    assert est["detections_used"] <= seq.n_observations
+    # the estimate against Vicon: camera range about 0.1 m, bearing about 0.01 rad (README: camera detections)
+    assert 0.05 < est["sigma_range_m"] < 0.3 and 0.003 < est["sigma_bearing_rad"] < 0.03
+    assert all(math.isfinite(v) for v in est.values())
