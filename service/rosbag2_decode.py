@@ -189,29 +189,36 @@ def pose_stamped(msg: Any, where: str, *, unknown_heading_ok: bool = False) -> S
     return StampedPose(stamp_ns(msg.header, where), x, y, yaw)
 
 
+_NO_IDS = np.zeros(0, dtype=np.int64)
+_NO_FLOATS = np.zeros(0, dtype=np.float64)
+
+
 def range_bearing(msg: Any, where: str) -> RangeBearing:
     """A sofastslam_msgs/RangeBearingArray's observations, checked (docs/rosbag2.md)."""
     r = np.asarray(msg.ranges, dtype=np.float64).reshape(-1)
     b = np.asarray(msg.bearings, dtype=np.float64).reshape(-1)
+    ids = np.asarray(msg.ids, dtype=np.int64).reshape(-1)
+    cov = np.asarray(msg.covariances, dtype=np.float64).reshape(-1)
     n = r.shape[0]
     if b.shape[0] != n:
         raise BagError(f"{where}: {n} ranges and {b.shape[0]} bearings; expected one bearing per range")
-    ids = np.asarray(msg.ids, dtype=np.int64).reshape(-1)
+    if ids.shape[0] not in (0, n):
+        raise BagError(f"{where}: {ids.shape[0]} ids for {n} observations; expected none or one per observation")
+    if cov.shape[0] not in (0, 4 * n):
+        raise BagError(f"{where}: {cov.shape[0]} covariance numbers for {n} observations; expected none or 4 per observation")
+    stamp = stamp_ns(msg.header, where)
+    if n == 0:  # an epoch without detections: nothing else to check
+        return RangeBearing(stamp, _NO_FLOATS, _NO_FLOATS, _NO_IDS, None)
+    if not (np.isfinite(r).all() and (r >= 0).all() and np.isfinite(b).all()):
+        raise BagError(f"{where}: ranges {r.tolist()[:8]}, bearings {b.tolist()[:8]}; expected finite ranges >= 0 and finite bearings")
     if ids.shape[0] == 0:
         ids = np.full(n, -1, dtype=np.int64)
-    elif ids.shape[0] != n:
-        raise BagError(f"{where}: {ids.shape[0]} ids for {n} observations; expected none or one per observation")
-    if not (np.all(np.isfinite(r)) and np.all(r >= 0) and np.all(np.isfinite(b))):
-        raise BagError(f"{where}: ranges {r.tolist()[:8]}, bearings {b.tolist()[:8]}; expected finite ranges >= 0 and finite bearings")
-    cov = np.asarray(msg.covariances, dtype=np.float64).reshape(-1)
     covs: NDArray[np.float64] | None = None
-    if cov.shape[0] == 4 * n and n > 0:
+    if cov.shape[0]:
         covs = cov.reshape(n, 2, 2)
         d = np.diagonal(covs, axis1=1, axis2=2)
-        if not (np.all(np.isfinite(covs)) and np.all(d >= 0)):
+        if not (np.isfinite(cov).all() and (d >= 0).all()):
             raise BagError(f"{where}: covariances with negative or non-finite variances; expected 2x2 covariances (range, bearing)")
-        if np.all(d == 0):
+        if not d.any():
             covs = None
-    elif cov.shape[0] != 0:
-        raise BagError(f"{where}: {cov.shape[0]} covariance numbers for {n} observations; expected none or 4 per observation")
-    return RangeBearing(stamp_ns(msg.header, where), r, b, ids, covs)
+    return RangeBearing(stamp, r, b, ids, covs)

@@ -38,14 +38,13 @@ from .rosbag2_decode import (
     ODOMETRY,
     ROLE_TYPES,
     BagError,
-    RangeBearing,
-    StampedPose,
     check_connection,
     deserialize,
     odometry_pose,
     pose_stamped,
     range_bearing,
 )
+from .rosbag2_store import ObservationStore, PoseTrack
 
 __all__ = ["BagTopics", "BagOptions", "BagConversion", "BagAssembler", "CUSTOM_KEY", "TRUE_MAP_KEY", "custom_data_from_yaml", "odometry_increments"]
 
@@ -139,9 +138,9 @@ class BagAssembler:
         self._seen: Counter[str] = Counter()
         self.other_topics: set[str] = set()
         self.other_messages = 0
-        self.odom: list[StampedPose] = []
-        self.truth: list[StampedPose] = []
-        self.obs: list[RangeBearing] = []
+        self.odom = PoseTrack()
+        self.truth = PoseTrack()
+        self.obs = ObservationStore()
 
     def connection(self, topic: str, msgtype: str, **kwargs: Any) -> bool:
         """Register one connection; checks it when the topic is mapped (:func:`check_connection` keywords)."""
@@ -170,19 +169,14 @@ class BagAssembler:
         msgtype = self._types[topic]
         msg = deserialize(data, msgtype, where)
         if role == "landmarks":
-            rb = range_bearing(msg, where)
-            if self.stamps == "log":
-                rb = RangeBearing(int(log_time_ns), rb.ranges, rb.bearings, rb.ids, rb.covariances)
-            self.obs.append(rb)
+            self.obs.add(range_bearing(msg, where), log_time_ns if self.stamps == "log" else None)
             return
         unknown_ok = role == "truth"
         if msgtype == ODOMETRY:
             pose = odometry_pose(msg, where, unknown_heading_ok=unknown_ok)
         else:
             pose = pose_stamped(msg, where, unknown_heading_ok=unknown_ok)
-        if self.stamps == "log":
-            pose = StampedPose(int(log_time_ns), pose.x, pose.y, pose.yaw, pose.twist_var)
-        (self.odom if role == "odom" else self.truth).append(pose)
+        (self.odom if role == "odom" else self.truth).add(pose, log_time_ns if self.stamps == "log" else None)
 
     # -- the run --------------------------------------------------------------------------------
     def _require_topics(self) -> None:
@@ -203,45 +197,35 @@ class BagAssembler:
         notes: list[str] = []
         prior = _prior_config(custom or {}, self.label)
         true_ids, true_xy = _true_map(custom or {}, self.label)
-        odom = sorted(self.odom, key=lambda p: p.stamp_ns)
-        kept = [odom[0]] if odom else []
-        for p in odom[1:]:
-            if p.stamp_ns > kept[-1].stamp_ns:
-                kept.append(p)
-            else:
-                skipped["odometry messages not after the previous one (stamp)"] += 1
-        if len(kept) < 2:
+        stamps, poses, tvar = self.odom.sorted()
+        if stamps.size:
+            # a message whose stamp does not follow the last one kept (the stamps are sorted: repeats)
+            fresh = np.concatenate(([True], np.diff(stamps) > 0))
+            skipped["odometry messages not after the previous one (stamp)"] += int(np.count_nonzero(~fresh))
+            stamps, poses, tvar = stamps[fresh], poses[fresh], tvar[fresh]
+        if stamps.size < 2:
             raise BagError(
-                f"{self.label}: {len(kept)} usable {ODOMETRY} messages on {self.topics.odom}; expected at least 2 (one control)"
+                f"{self.label}: {stamps.size} usable {ODOMETRY} messages on {self.topics.odom}; expected at least 2 (one control)"
             )
-        stamps = np.array([p.stamp_ns for p in kept], dtype=np.int64)
-        poses = np.array([[p.x, p.y, p.yaw] for p in kept], dtype=np.float64)
         controls = odometry_increments(poses)
         start = int(stamps[0])
-        noise = self._control_noise(options, prior, kept, stamps, notes)
+        noise = self._control_noise(options, prior, tvar, stamps, notes)
 
-        obs = sorted(self.obs, key=lambda o: o.stamp_ns)
-        early = [o for o in obs if o.stamp_ns < start]
-        if early:
-            skipped["landmark messages before the first odometry message"] += len(early)
-        obs = [o for o in obs if o.stamp_ns >= start]
-        epochs, merged = _epochs(obs)
-        if merged:
-            notes.append(f"{merged} landmark messages shared a stamp with the one before; merged into its epoch")
-        z = np.concatenate([np.stack([o.ranges, o.bearings], axis=1) for o in obs]) if obs else np.zeros((0, 2))
-        ids = np.concatenate([o.ids for o in obs]) if obs else np.zeros(0, dtype=np.int64)
+        ep = self.obs.epochs(start)
+        skipped["landmark messages before the first odometry message"] += ep.early
+        if ep.merged:
+            notes.append(f"{ep.merged} landmark messages shared a stamp with the one before; merged into its epoch")
+        z, ids = ep.z, ep.ids
         has_ids = bool(ids.size == 0 or np.all(ids >= 0))
         if prior is not None and not prior.observations_have_ids:
             has_ids = False
         if not has_ids and ids.size and np.any(ids >= 0):
             notes.append("some observations have no id; all are treated as without ids (data association by the filter)")
-        sensor = self._sensor(options, prior, obs, z, notes)
+        sensor = self._sensor(options, prior, ep.var, z, notes)
 
         truth_stamps = truth_poses = None
-        if self.truth:
-            tr = sorted(self.truth, key=lambda p: p.stamp_ns)
-            truth_stamps = np.array([p.stamp_ns for p in tr], dtype=np.int64)
-            truth_poses = np.array([[p.x, p.y, p.yaw] for p in tr], dtype=np.float64)
+        if len(self.truth):
+            truth_stamps, truth_poses, _ = self.truth.sorted()
         initial = self._initial(options, poses, truth_stamps, truth_poses, start, notes)
 
         robot = options.robot_id or (prior.robot_id if prior else "rosbag2")
@@ -264,8 +248,8 @@ class BagAssembler:
             **sequence_fields(config),
             control_stamps_ns=stamps[1:],
             controls=controls,
-            epoch_stamps_ns=epochs[0],
-            obs_offsets=epochs[1],
+            epoch_stamps_ns=ep.stamps,
+            obs_offsets=ep.offsets,
             obs_z=z,
             obs_ids=ids if has_ids else np.full(ids.shape, -1, dtype=np.int64),
             truth_stamps_ns=truth_stamps,
@@ -281,31 +265,32 @@ class BagAssembler:
         return BagConversion(config, seq, read, Counter({k: v for k, v in skipped.items() if v}), notes)
 
     def _control_noise(
-        self, options: BagOptions, prior: RunConfig | None, kept: list[StampedPose], stamps: NDArray[np.int64], notes: list[str]
+        self, options: BagOptions, prior: RunConfig | None, tvar: NDArray[np.float64], stamps: NDArray[np.int64], notes: list[str]
     ) -> tuple[float, float, float]:
         if options.control_noise is not None:
             return tuple(float(v) for v in options.control_noise)  # type: ignore[return-value]
         if prior is not None and prior.motion_model.name == "odometry" and len(prior.control_noise) == 3:
             return tuple(float(v) for v in prior.control_noise)  # type: ignore[return-value]
         dt = np.diff(stamps).astype(np.float64) * 1e-9
-        rows = [(np.sqrt(p.twist_var) * d) for p, d in zip(kept[1:], dt) if p.twist_var is not None]
-        if not rows:
+        known = np.all(np.isfinite(tvar[1:]), axis=1)
+        rows = np.sqrt(tvar[1:][known]) * dt[known, None]
+        if not rows.shape[0]:
             raise BagError(
                 f"{self.label}: the {ODOMETRY} messages on {self.topics.odom} have no twist covariance; "
                 "expected --control-noise DX,DY,DTH (std per control: m, m, rad)"
             )
-        noise = tuple(float(v) for v in np.median(np.array(rows), axis=0))
+        noise = tuple(float(v) for v in np.median(rows, axis=0))
         notes.append(f"control noise from the twist covariance (std x time since the previous message, median): {noise}")
         return noise  # type: ignore[return-value]
 
     def _sensor(
-        self, options: BagOptions, prior: RunConfig | None, obs: list[RangeBearing], z: NDArray[np.float64], notes: list[str]
+        self, options: BagOptions, prior: RunConfig | None, var: NDArray[np.float64], z: NDArray[np.float64], notes: list[str]
     ) -> SensorModel:
         base = prior.sensor if prior is not None else None
-        covs = [o.covariances for o in obs if o.covariances is not None]
+        known = np.all(np.isfinite(var), axis=1)
         med = None
-        if covs:
-            d = np.sqrt(np.concatenate([np.diagonal(c, axis1=1, axis2=2) for c in covs]))
+        if np.any(known):
+            d = np.sqrt(var[known])
             med = (float(np.median(d[:, 0])), float(np.median(d[:, 1])))
 
         def pick(given: float | None, from_prior: float | None, from_msgs: float | None, flag: str, what: str) -> float:
@@ -349,21 +334,6 @@ class BagAssembler:
             notes.append(f"initial pose: the truth at {(int(truth_stamps[i]) - start) * 1e-9:+.3f} s from the start")
             return tuple(float(v) for v in truth_poses[i])  # type: ignore[return-value]
         return tuple(float(v) for v in poses[0])  # type: ignore[return-value]
-
-
-def _epochs(obs: list[RangeBearing]) -> tuple[tuple[NDArray[np.int64], NDArray[np.int64]], int]:
-    """``((epoch stamps, offsets), merged)`` of stamp-sorted messages, equal stamps in one epoch."""
-    stamps: list[int] = []
-    offsets = [0]
-    merged = 0
-    for o in obs:
-        if stamps and stamps[-1] == o.stamp_ns:
-            offsets[-1] += o.ranges.shape[0]
-            merged += 1
-        else:
-            stamps.append(o.stamp_ns)
-            offsets.append(offsets[-1] + o.ranges.shape[0])
-    return (np.array(stamps, dtype=np.int64), np.array(offsets, dtype=np.int64)), merged
 
 
 def _prior_config(custom: dict[str, str], label: str) -> RunConfig | None:
