@@ -205,3 +205,23 @@ def test_export_cli_writes_a_bag_and_refuses_an_existing_folder(tmp_path: Path, 
     assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "bag"), "--inputs-only"]) == 2
     assert "already exists" in capsys.readouterr().err
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary folder left
+
+
+_WIRED = "add_rosbag2_parser" in (Path(__file__).resolve().parents[1] / "clients" / "cmd_import.py").read_text()
+
+
+@pytest.mark.skipif(not _WIRED, reason="clients/cmd_import.py does not add the rosbag2 kind yet")
+def test_import_rosbag2_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from clients.cli import main
+
+    cfg, seq = odometry_run()
+    write_bag(tmp_path / "bag", cfg, seq, None)
+    out = tmp_path / "log.mcap"
+    assert main(["import", "rosbag2", str(tmp_path / "bag"), "--odom", "/odom", "--landmarks", "/landmarks",
+                 "--truth", "/truth", "-o", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert_same_run(seq, read_sequence(out))
+    assert main(["import", "rosbag2", str(tmp_path / "bag"), "--odom", "/nope", "--landmarks", "/landmarks",
+                 "-o", str(tmp_path / "x.mcap")]) == 2
+    assert "no topic /nope; expected odom on it" in capsys.readouterr().err
+    assert not (tmp_path / "x.mcap").exists()
