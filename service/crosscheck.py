@@ -55,13 +55,11 @@ Array = NDArray[np.float64]
 #: ``chi2_p``: the smoother's graph error above the ``chi2_p`` quantile of chi2(dof) (not with a Huber loss).
 DEFAULT_THRESHOLDS: dict[str, float] = {
     "recent_s": 60.0,
-    "nees_drifting": 5e5,
-    "nees_diverged": 1e9,
     "position_drifting_frac": 0.075,
     "position_diverged_frac": 0.2,
     "heading_drifting_rad": 0.15,
     "heading_diverged_rad": 0.5,
-    "chi2_p": 0.9999,
+    "chi2_p": 0.99,
     "min_poses": 20.0,
 }
 
@@ -115,10 +113,12 @@ def _figures(section: dict[str, Any] | None) -> CrosscheckFigures | None:
 def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float] | None = None) -> tuple[str, list[str]]:
     """``(verdict, reasons)`` of the deciding figures (docs/crosscheck.md, "Verdict").
 
-    ``figures``: ``nees``, ``position_m``, ``heading_rad`` and ``poses`` (the filter against the smoother over
-    the recent window), ``map_extent_m``, ``chi2_ratio`` and ``chi2_dof`` (the smoother's graph; ``chi2_ratio``
-    None: not judged, as with a Huber loss). The worst rule that fires decides; every rule that fires is a
-    reason, with its numbers. Fewer than ``min_poses`` poses: ``consistent``, not judged yet.
+    ``figures``: ``position_m``, ``heading_rad`` and ``poses`` (the filter against the smoother over the recent
+    window), ``map_extent_m``, ``chi2_ratio`` and ``chi2_dof`` (the smoother's graph; ``chi2_ratio`` None: not
+    judged, as with a Huber loss). ``nees`` is shown in the reasons but decides nothing: a healthy particle
+    filter's pose covariance collapses after a loop closure (docs/crosscheck.md). The worst rule that fires
+    decides; every rule that fires is a reason, with its numbers. Fewer than ``min_poses`` poses:
+    ``consistent``, not judged yet.
     """
     t = {**DEFAULT_THRESHOLDS, **(thresholds or {})}
     poses = figures.get("poses") or 0
@@ -126,7 +126,6 @@ def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float]
         return "consistent", [f"only {int(poses)} poses in the recent window (fewer than {int(t['min_poses'])}): not judged"]
     extent = figures.get("map_extent_m")
     rules: list[tuple[str, str, str, float, float, str]] = [
-        ("nees", "mean pose NEES against the smoother", "", t["nees_drifting"], t["nees_diverged"], "nees"),
         ("heading_rad", "heading RMSE against the smoother", " rad", t["heading_drifting_rad"],
          t["heading_diverged_rad"], "heading"),
     ]

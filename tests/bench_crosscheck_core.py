@@ -8,7 +8,7 @@ Simulates the paper's world (two loops, 434.55 s), runs the filter once per case
 (``service.crosscheck.check_prefix`` on the prefix ending at the last epoch before it, with the stream's
 snapshot as the iSAM2 pass). Cases: ``healthy`` (seeded), ``noise/10`` (the filter's and the log's
 control noise ten times too small, the data noisy as declared before), ``heading+0.3`` (every particle's
-heading turned 0.3 rad at 200 s). Prints one line per check; ``--timing`` times one check on the 60 s,
+heading turned 0.3 or 0.6 rad at 200 s). Prints one line per check; ``--timing`` times one check on the 60 s,
 300 s and full prefixes with the iSAM2 pass run by the check itself (as ``check_recording`` does).
 Not a test: a command that prints figures (the machine may be shared; quote ratios of one run).
 """
@@ -44,7 +44,7 @@ def _line(case: str, seed: int, rep) -> str:  # noqa: ANN001
         f"vs iSAM2 recent: nees {c.nees_mean if c.nees_mean is not None else float('nan'):8.3g} "
         f"pos {c.position_rmse_m:6.3f} head {c.heading_rmse_rad:6.3f} final {c.final_position_error_m:6.3f} m "
         f"{c.final_heading_error_rad:6.3f} rad | "
-        f"chi2 {rep.smoother_chi2_ratio:6.3f} | "
+        f"chi2 {rep.smoother_chi2_ratio:6.3f} dof {rep.smoother_dof} extent {rep.map_extent_m:5.1f} m | "
         f"smoother vs truth {rep.smoother_vs_truth.position_rmse_m:6.3f} m | {rep.duration_s:5.2f} s"
     )
 
@@ -55,7 +55,7 @@ def main() -> int:
     ap.add_argument("--every", type=float, default=60.0)
     ap.add_argument("--particles", type=int, default=100)
     ap.add_argument("--timing", action="store_true")
-    ap.add_argument("--cases", nargs="+", default=["healthy", "noise/10", "heading+0.3"])
+    ap.add_argument("--cases", nargs="+", default=["healthy", "noise/10", "heading+0.3", "heading+0.6"])
     a = ap.parse_args()
     for seed in a.seeds:
         _cfg, seq = simulate(SimConfig(seed=seed))

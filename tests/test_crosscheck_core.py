@@ -146,9 +146,10 @@ def test_verdict_follows_the_thresholds_and_says_which_decided() -> None:
     v, reasons = verdict(drift)
     assert v == "drifting" and len(reasons) == 1 and "position: drifting" in reasons[0]
     assert f"{drift['position_m']:.3g} m" in reasons[0]
-    worst = {**drift, "nees": t["nees_diverged"] * 2}
+    worst = {**drift, "heading_rad": t["heading_diverged_rad"] * 2, "nees": 1e20}
     v, reasons = verdict(worst)
-    assert v == "diverged" and len(reasons) == 2 and any("nees: diverged" in r for r in reasons)
+    assert v == "diverged" and len(reasons) == 2 and any("heading: diverged" in r for r in reasons)
+    assert verdict({**ok, "nees": 1e20})[0] == "consistent"  # the NEES is shown, never decides
     assert verdict({**worst, "poses": t["min_poses"] - 1})[0] == "consistent"  # too little to judge
     assert verdict({**ok, "nees": None})[0] == "consistent"  # a missing figure decides nothing
     assert verdict(drift, {"position_drifting_frac": math.inf})[0] == "consistent"  # thresholds are parameters
