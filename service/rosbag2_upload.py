@@ -15,6 +15,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from mcap.records import Channel
+
 from .mcap_guard import GuardLimits, VerifiedMcap
 from .mcap_guard_records import MCAP_MAGIC, RECORD_HEAD, McapCorrupt, parse
 from .mcaplog import write_sequence
@@ -74,7 +76,7 @@ def read_bag_mcap(
             if mapped[channel.id]:
                 asm.add(channel.topic, message.log_time, message.data)
             else:
-                asm.other_messages += 1
+                asm.other_messages += 1  # not decoded
         except BagError as exc:
             deferred = exc
     if deferred is not None:
@@ -86,11 +88,10 @@ def read_bag_mcap(
     return asm.finish(options, custom)
 
 
-def _register(asm: BagAssembler, vm: VerifiedMcap, channel) -> bool:  # noqa: ANN001 - mcap Channel
+def _register(asm: BagAssembler, vm: VerifiedMcap, channel: Channel) -> bool:
     schema = vm.schema_of(channel)
     if channel.topic not in asm.topics.roles():
-        asm.other_topics.add(channel.topic)
-        return False
+        return asm.connection(channel.topic, schema.name if schema else "")  # counted as another topic
     if schema is None:
         raise BagError(f"{asm.label}: topic {channel.topic} has no schema; expected a ros2msg or ros2idl schema naming its type")
     fmt = _SCHEMA_FORMATS.get(schema.encoding)

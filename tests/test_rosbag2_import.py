@@ -181,3 +181,34 @@ def test_not_a_bag(tmp_path: Path) -> None:
     cut.write_bytes(data[:9] + b"\x01" + data[10:])  # the Header's opcode byte stays, its length is garbage
     with pytest.raises(BagError, match=r"cut.mcap: byte offset 8: a Header record"):
         import_rosbag2(cut, BagTopics(landmarks="/lm"))
+
+
+def test_mutated_cdr_decodes_or_is_a_bag_error() -> None:
+    """Any byte string on a mapped topic is a message or a BagError naming it, never another exception."""
+    from hypothesis import given, settings, strategies as st
+
+    from _rosbag2_data import ts
+    from service.rosbag2_log import BagAssembler
+
+    good = {
+        "/odom": bytes(ts().serialize_cdr(odom_msg(T0, 1.0, 2.0, 0.5, VAR), ODOM)),
+        "/lm": bytes(ts().serialize_cdr(rb_msg(T0, [3.0, 4.0], [0.5, -0.5], [1, 2], COV * 2), RBA)),
+    }
+
+    @settings(max_examples=150, deadline=None)
+    @given(topic=st.sampled_from(sorted(good)), cuts=st.lists(st.tuples(st.integers(0, 800), st.integers(0, 255)), max_size=4),
+           trim=st.integers(0, 40), extra=st.binary(max_size=16))
+    def check(topic: str, cuts: list[tuple[int, int]], trim: int, extra: bytes) -> None:
+        data = bytearray(good[topic])
+        for at, value in cuts:
+            data[at % len(data)] = value
+        data = data[: max(0, len(data) - trim)] + extra
+        asm = BagAssembler(BagTopics(landmarks="/lm"), "fuzz")
+        asm.connection("/odom", ODOM)
+        asm.connection("/lm", RBA)
+        try:
+            asm.add(topic, 0, bytes(data))
+        except BagError as exc:
+            assert f"message 1 on {topic}" in str(exc) and "expected" in str(exc)
+
+    check()
