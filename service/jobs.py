@@ -60,11 +60,14 @@ from .jobs_worker import (
     start_parent_watchdog,
     without_paths,
 )
+from .jobs_backend import JobsBackend, make_runner
 from .storage import Job, JobStore, new_job_id
 
 __all__ = [
+    "JobsBackend",
     "JobsConfig",
     "JobRunner",
+    "make_runner",
     "JobCancelled",
     "run_job",
     "json_safe",
@@ -90,6 +93,7 @@ class JobsConfig:
     cancel_grace_s: float = 5.0
     stop_grace_s: float = 5.0
     max_attempts: int = 3
+    backend: JobsBackend = field(default_factory=JobsBackend)
 
     def __post_init__(self) -> None:
         if self.max_jobs < 1:
@@ -281,13 +285,17 @@ class JobRunner:
             if not (d / "input.mcap").is_file():
                 self.store.mark_failed(job.id, f"input log {d / 'input.mcap'} is missing; expected the uploaded MCAP file")
                 continue
-            if self._pool is None:
-                self._pool = self._new_pool()
-            fut = self._pool.submit(run_job, str(d), job.options, self.config.score_fn)
+            fut = self._submit(job.id, d, job.options)
             fut.add_done_callback(lambda _f: self._wake.set())
             self._running[job.id] = _Running(future=fut, submitted=time.monotonic())
             self.stats.started += 1
             log.info("job %s running (attempt %d)", job.id, job.attempts)
+
+    def _submit(self, jid: str, d: Path, options: dict[str, Any]) -> cf.Future:
+        """Start one job's worker (this backend: the process pool); its outcome comes as the future's result."""
+        if self._pool is None:
+            self._pool = self._new_pool()
+        return self._pool.submit(run_job, str(d), options, self.config.score_fn)
 
     def _read_state(self, jid: str) -> dict[str, Any] | None:
         try:
@@ -307,9 +315,12 @@ class JobRunner:
             if rj.cancel_seen is None:
                 rj.cancel_seen = now
             elif not rj.killed and now - rj.cancel_seen > self.config.cancel_grace_s:
-                pid = None if st is None else st.get("pid")
-                log.warning("job %s ignored cancellation for %.1f s; killing its worker %s", jid, now - rj.cancel_seen, pid)
-                rj.killed = self._kill_worker(pid)
+                log.warning("job %s ignored cancellation for %.1f s; killing its worker", jid, now - rj.cancel_seen)
+                rj.killed = self._kill_job(jid, st)
+
+    def _kill_job(self, jid: str, st: dict[str, Any] | None) -> bool:
+        """End the worker of a job that ignores its cancellation (this backend: SIGKILL to its pid)."""
+        return self._kill_worker(None if st is None else st.get("pid"))
 
     def _worker_pids(self) -> set[int]:
         alive = {p.pid for p in multiprocessing.active_children()}
@@ -399,3 +410,4 @@ class JobRunner:
             (self.job_dir(jid) / "stop").unlink(missing_ok=True)
         for f in self._pid_dir.iterdir():
             f.unlink(missing_ok=True)
+
