@@ -32,7 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     bag = p.add_argument_group("--rosbag2")
     bag.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
-    bag.add_argument("--inputs-only", action="store_true", help="no estimates: only /odom, /tf, /landmarks, /truth")
+    bag.add_argument(
+        "--estimates", choices=("auto", "filter", "recording", "none"), default="auto",
+        help="the estimates in the bag: a filter run (--estimator, --particles, --seed), a service recording's own "
+        "(/slam/estimate, /slam/map), none (inputs only); auto (default): the recording's when the log has them",
+    )
     bag.add_argument("--map-frame", default="map", help="map frame id (default map)")
     bag.add_argument("--odom-frame", default="odom", help="odometry frame id (default odom)")
     bag.add_argument("--base-frame", default="base_link", help="robot frame id (default base_link)")
@@ -62,13 +66,19 @@ def trajectory(seq, which: str, estimator: str, particles: int, seed: int) -> tu
 
 
 def run_rosbag2(args: argparse.Namespace) -> int:
-    from clients.rosbag2_export import Frames, filter_estimates, write_bag
+    from clients.rosbag2_export import Frames, filter_estimates, recorded_estimates, write_bag
     from service.mcaplog import read_log, sequence_from_log
 
     lg = read_log(args.log)
     seq = sequence_from_log(lg)
     assert lg.config is not None  # sequence_from_log raised otherwise
-    est = None if args.inputs_only else filter_estimates(seq, args.estimator, args.particles, args.seed)
+    est = None
+    if args.estimates in ("auto", "recording"):
+        est = recorded_estimates(args.log)
+        if est is None and args.estimates == "recording":
+            raise ValueError(f"{args.log}: no /slam/estimate messages; expected a service recording (or --estimates filter)")
+    if est is None and args.estimates in ("auto", "filter"):
+        est = filter_estimates(seq, args.estimator, args.particles, args.seed)
     frames = Frames(map=args.map_frame, odom=args.odom_frame, base=args.base_frame)
     counts = write_bag(args.rosbag2, lg.config, seq, est, storage=args.storage, frames=frames)
     print(f"wrote {args.rosbag2} ({args.storage}): " + ", ".join(f"{t} {n}" for t, n in counts.items()))

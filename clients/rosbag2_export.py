@@ -35,7 +35,7 @@ from service.rosbag2_log import CUSTOM_KEY, TRUE_MAP_KEY
 
 from . import rosbag2_messages as rm
 
-__all__ = ["Frames", "Estimates", "filter_estimates", "increment_variances", "write_bag"]
+__all__ = ["Frames", "Estimates", "filter_estimates", "recorded_estimates", "increment_variances", "write_bag"]
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,41 @@ def filter_estimates(seq: Sequence, estimator: str, particles: int, seed: int) -
         landmark_ids=np.asarray(final.landmark_ids, dtype=np.int64),
         landmarks=np.asarray(final.landmarks, dtype=np.float64).reshape(-1, 2),
         landmark_covs=np.asarray(final.landmark_covs, dtype=np.float64).reshape(-1, 2, 2),
+    )
+
+
+def recorded_estimates(path: str | Path) -> Estimates | None:
+    """The estimates a service recording holds (``/slam/estimate``, the last ``/slam/map``), or None without them."""
+    from mcap.reader import make_reader
+
+    from service.messages_out import MapEstimate, PoseEstimate
+
+    epochs: list[tuple[int, list[float], Any]] = []
+    controls: list[tuple[int, list[float]]] = []
+    last_map: MapEstimate | None = None
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=["/slam/estimate", "/slam/map"], log_time_order=True):
+            if channel.topic == "/slam/map":
+                last_map = MapEstimate.from_json(message.data)
+                continue
+            pe = PoseEstimate.from_json(message.data)
+            if pe.trigger == "observations":
+                epochs.append((pe.stamp_ns, [pe.x, pe.y, pe.theta], pe.covariance))
+            elif pe.trigger == "control":
+                controls.append((pe.stamp_ns, [pe.x, pe.y, pe.theta]))
+    if not epochs and not controls:
+        return None
+    lms = last_map.landmarks if last_map is not None else []
+    return Estimates(
+        name="recording",
+        epoch_stamps_ns=np.array([t for t, _, _ in epochs], dtype=np.int64),
+        epoch_means=np.array([m for _, m, _ in epochs], dtype=np.float64).reshape(-1, 3),
+        epoch_covs=np.array([np.full(9, np.nan) if c is None else c for _, _, c in epochs], dtype=np.float64).reshape(-1, 3, 3),
+        control_stamps_ns=np.array([t for t, _ in controls], dtype=np.int64),
+        control_means=np.array([m for _, m in controls], dtype=np.float64).reshape(-1, 3),
+        landmark_ids=np.array([lm.id for lm in lms], dtype=np.int64),
+        landmarks=np.array([[lm.x, lm.y] for lm in lms], dtype=np.float64).reshape(-1, 2),
+        landmark_covs=np.array([lm.covariance for lm in lms], dtype=np.float64).reshape(-1, 2, 2),
     )
 
 
@@ -147,7 +182,7 @@ def _messages(config: RunConfig, seq: Sequence, est: Estimates | None, frames: F
             t, z, ids if seq.has_ids else None, seq.sigma_range_m, seq.sigma_bearing_rad, frame_id=frames.base)))
     if est is None:
         return out
-    ctrl_idx = seq.epoch_control_index()
+    ctrl_idx = np.searchsorted(seq.control_stamps_ns, est.epoch_stamps_ns, side="right")  # controls before each
     for e, t in enumerate(est.epoch_stamps_ns.tolist()):
         mean = est.epoch_means[e]
         if not np.all(np.isfinite(mean)):
@@ -157,7 +192,8 @@ def _messages(config: RunConfig, seq: Sequence, est: Estimates | None, frames: F
         out.append((t, 5, "/tf", rm.tf_message(t, frames.map, frames.odom, map_to_odom)))
     end = int(max(stamps[-1], seq.epoch_stamps_ns[-1] if seq.n_epochs else stamps[-1]))
     ok = np.all(np.isfinite(est.control_means), axis=1)
-    out.append((end, 6, "/slam/path", rm.path(end, est.control_stamps_ns[ok], est.control_means[ok], frames.map)))
+    if np.any(ok):
+        out.append((end, 6, "/slam/path", rm.path(end, est.control_stamps_ns[ok], est.control_means[ok], frames.map)))
     out.append((end, 7, "/slam/landmarks", rm.landmark_markers(end, est.landmark_ids, est.landmarks, est.landmark_covs, frame_id=frames.map)))
     return out
 

@@ -197,12 +197,12 @@ def test_export_cli_writes_a_bag_and_refuses_an_existing_folder(tmp_path: Path, 
 
     cfg, seq = odometry_run()
     write_sequence(tmp_path / "run.mcap", cfg, seq)
-    assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "bag"), "--inputs-only",
+    assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "bag"), "--estimates", "none",
                  "--storage", "sqlite3"]) == 0
     assert "/landmarks" in capsys.readouterr().out
     assert sorted(p.suffix for p in (tmp_path / "bag").iterdir()) == [".db3", ".yaml"]
     assert_same_run(seq, import_rosbag2(tmp_path / "bag", BagTopics(truth="/truth")).sequence)
-    assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "bag"), "--inputs-only"]) == 2
+    assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "bag"), "--estimates", "none"]) == 2
     assert "already exists" in capsys.readouterr().err
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary folder left
 
@@ -225,3 +225,46 @@ def test_import_rosbag2_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFi
                  "-o", str(tmp_path / "x.mcap")]) == 2
     assert "no topic /nope; expected odom on it" in capsys.readouterr().err
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_a_recording_s_own_estimates_are_exported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A log with /slam/estimate and /slam/map (as the service records them): those estimates go into the bag."""
+    from rosbags.highlevel import AnyReader
+
+    from service.mcaplog import LogWriter, messages_from_sequence
+    from service.messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, schema_bytes
+    from service.messages_out import LandmarkEstimate
+
+    cfg, seq = odometry_run(n_controls=40)
+    rec = tmp_path / "rec.mcap"
+    cov = [0.04, 0.0, 0.0, 0.0, 0.09, 0.0, 0.0, 0.0, 0.01]  # row-major, as the service records it
+    with LogWriter(rec) as w:
+        for msg in messages_from_sequence(cfg, seq):
+            w.write(msg)
+        w.add_channel("/slam/estimate", SCHEMA_NAMES[PoseEstimate], schema_bytes(PoseEstimate))
+        w.add_channel("/slam/map", SCHEMA_NAMES[MapEstimate], schema_bytes(MapEstimate))
+        for i, t in enumerate(seq.control_stamps_ns.tolist()):
+            pe = PoseEstimate(robot_id="bagbot", stamp_ns=t, update_index=i, trigger="control", x=float(i), y=1.0, theta=0.0)
+            w.write_raw("/slam/estimate", t, pe.model_dump_json().encode())
+        for i, t in enumerate(seq.epoch_stamps_ns.tolist()):
+            pe = PoseEstimate(robot_id="bagbot", stamp_ns=t, update_index=1000 + i, trigger="observations",
+                              x=float(i), y=2.0, theta=0.1, covariance=cov, covariance_stamp_ns=t)
+            w.write_raw("/slam/estimate", t, pe.model_dump_json().encode())
+        lm = [LandmarkEstimate(id=100, x=3.0, y=4.0, covariance=[0.25, 0.0, 0.0, 0.16])]
+        me = MapEstimate(robot_id="bagbot", stamp_ns=int(seq.epoch_stamps_ns[-1]), update_index=2000, x=0.0, y=0.0,
+                         theta=0.0, covariance=cov, n_eff=50.0, particles=100, landmarks=lm)
+        w.write_raw("/slam/map", int(seq.epoch_stamps_ns[-1]), me.model_dump_json().encode())
+    from clients.cli import main
+
+    assert main(["export", str(rec), "--rosbag2", str(tmp_path / "bag")]) == 0  # auto: the recording's estimates
+    with AnyReader([tmp_path / "bag"]) as reader:
+        poses = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/slam/pose"]
+        (path,) = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/slam/path"]
+        (marks,) = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages() if c.topic == "/slam/landmarks"]
+    assert [(p.pose.pose.position.x, p.pose.pose.position.y) for p in poses] == [(float(i), 2.0) for i in range(seq.n_epochs)]
+    assert poses[0].pose.covariance[7] == 0.09
+    assert [p.pose.position.x for p in path.poses] == [float(i) for i in range(seq.n_controls)]
+    assert [(m.ns, m.id) for m in marks.markers[1:]] == [("landmarks", 100), ("landmark_ellipses", 100)]
+    write_sequence(tmp_path / "run.mcap", cfg, seq)  # a log without estimates
+    assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "b2"), "--estimates", "recording"]) == 2
+    assert "no /slam/estimate messages; expected a service recording" in capsys.readouterr().err
