@@ -19,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="--tum: truth: the log's ground truth (a NaN heading is written as 0); filter: the estimator's "
         "weighted mean after every control; smoother: the GTSAM batch smoother at every control stamp; "
         "causal: the iSAM2 estimate of each keyframe right after its data; dead-reckoning: the controls integrated. "
-        "--rosbag2: the inputs (/odom, /landmarks, /truth) and the filter's estimates (/slam/pose, /slam/path, "
+        "--rosbag2: the inputs (/odom, /landmarks, /truth) and estimates (/slam/pose, /slam/path, "
         "/slam/landmarks, /tf) as a ROS 2 bag folder for ros2 bag play, RViz and Foxglove (docs/rosbag2.md).",
     )
     p.add_argument("log", help="MCAP log")
