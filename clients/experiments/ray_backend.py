@@ -97,12 +97,14 @@ class RayBackend:
     ``address``: None / ``"local"`` for a new local instance on loopback (``num_cpus`` CPUs, default
     all cores), else a cluster's address (``auto``, ``HOST:PORT``). ``logs_dir``: logs by path on
     shared storage instead of as Ray objects. ``max_retries``: Ray's retries of a task whose worker died.
+    ``share_logs=False``: every task simulates its own log, as a local pool's worker does (the same work
+    as the pool: docs/results/ray_overhead.py measures Ray's own overhead with it).
     """
 
     name = "ray"
 
     def __init__(self, address: str | None = None, *, num_cpus: int | None = None, logs_dir: str | Path | None = None,
-                 max_in_flight: int | None = None, max_retries: int = 3) -> None:  # fmt: skip
+                 max_in_flight: int | None = None, max_retries: int = 3, share_logs: bool = True) -> None:  # fmt: skip
         if max_in_flight is not None and max_in_flight < 1:
             raise ValueError(f"max_in_flight must be >= 1, got {max_in_flight}")
         if max_retries < 0:
@@ -112,6 +114,9 @@ class RayBackend:
         self.logs_dir = str(Path(logs_dir).resolve()) if logs_dir is not None else None
         self.max_in_flight = max_in_flight
         self.max_retries = int(max_retries)
+        self.share_logs = bool(share_logs)
+        if not share_logs and logs_dir is not None:
+            raise ValueError("share_logs=False simulates each log in its task: expected no logs_dir")
         self.connection: RayConnection | None = None
 
     def connect(self) -> RayConnection:
@@ -127,7 +132,8 @@ class RayBackend:
     def describe(self) -> dict[str, Any]:
         """For the sweep's metadata: the cluster, how logs travel, the bound in flight."""
         conn = self.connect()
-        return {"backend": self.name, **conn.describe(), "logs": self.logs_dir or "ray objects",
+        logs = self.logs_dir or ("ray objects" if self.share_logs else "simulated in each task")
+        return {"backend": self.name, **conn.describe(), "logs": logs,
                 "max_in_flight": self._bound(conn), "max_retries": self.max_retries}  # fmt: skip
 
     def _bound(self, conn: RayConnection) -> int:
@@ -157,6 +163,9 @@ class RayBackend:
                     t = next(it, None)
                     if t is None:
                         break
+                    if not self.share_logs:
+                        pending[run.remote(t, None)] = t
+                        continue
                     sc = t.scenario if isinstance(t, ReferenceTask) else t.setting.scenario
                     if sc.map_path not in worlds:
                         worlds[sc.map_path] = ray.put(_load_world(sc.map_path))
