@@ -268,3 +268,28 @@ def test_a_recording_s_own_estimates_are_exported(tmp_path: Path, capsys: pytest
     write_sequence(tmp_path / "run.mcap", cfg, seq)  # a log without estimates
     assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "b2"), "--estimates", "recording"]) == 2
     assert "no /slam/estimate messages; expected a service recording" in capsys.readouterr().err
+
+
+def test_the_bag_decodes_with_foxglove_s_ros2_decoder(tmp_path: Path) -> None:
+    """mcap-ros2-support (the MCAP project's own ros2msg parser and CDR decoder) reads every message."""
+    decoder = pytest.importorskip("mcap_ros2.decoder", reason="mcap-ros2-support is not installed")
+    from mcap.reader import make_reader
+
+    cfg, seq = odometry_run()
+    est = _estimates(seq)
+    write_bag(tmp_path / "bag", cfg, seq, est)
+    counts: dict[str, int] = {}
+    odom = []
+    with open(mcap_of(tmp_path / "bag"), "rb") as f:
+        for _, channel, _, msg in make_reader(f, decoder_factories=[decoder.DecoderFactory()]).iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/odom":
+                odom.append((msg.pose.pose.position.x, msg.pose.pose.position.y))
+            elif channel.topic == "/landmarks" and counts["/landmarks"] == 1:
+                z, ids = seq.epoch(0)
+                assert list(msg.ranges) == z[:, 0].tolist() and list(msg.ids) == ids.tolist()
+    n, e = seq.n_controls, seq.n_epochs
+    assert counts == {"/odom": n + 1, "/tf": n + 1 + e, "/truth": n, "/landmarks": e,
+                      "/slam/pose": e, "/slam/path": 1, "/slam/landmarks": 1}
+    dr = dead_reckoning(seq.initial_pose, control_increments(seq))
+    np.testing.assert_array_equal(np.array(odom), dr[:, :2])
