@@ -136,7 +136,7 @@ def test_page_and_assets_are_served_from_the_package(tmp_path: Path) -> None:
         page = c.get("/")
         assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
         assets = re.findall(r'(?:src|href)="(/static/[^"]+)"', page.text)
-        assert sorted(assets) == ["/static/dashboard.css", "/static/dashboard.js"]
+        assert sorted(assets) == ["/static/dashboard.css", "/static/dashboard.js", "/static/evaluations.js"]
         for a in assets:
             assert c.get(a).status_code == 200
         assert c.get("/static/nope.js").status_code == 404
@@ -274,6 +274,8 @@ def test_dashboard_in_chromium(demo_service, tmp_path: Path) -> None:
                 timeout=COLD_START_S * 1000,
             )
             assert page.locator("#report-summary tbody tr").count() > 5
+            assert page.locator("#report-vs tbody tr").count() == 2  # the log has no truth: no #report-truth
+            assert page.locator("#report-truth").count() == 0
             assert page.inner_text("#upload-error") == ""
             if LIVE_CROSSCHECK:  # the demo robot's GTSAM cross-check arrives and is shown with its figures
                 page.wait_for_selector('#robots tr[data-robot="sim"] [data-col="crosscheck"][data-verdict]:not([data-verdict=""])',

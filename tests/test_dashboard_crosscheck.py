@@ -226,3 +226,54 @@ def test_page_renders_the_verdict_and_figures(static_page: str, tmp_path: Path) 
             page.screenshot(path=str(tmp_path / "crosscheck-failure.png"), full_page=True)
             print(f"screenshot: {tmp_path / 'crosscheck-failure.png'}")
             raise
+
+
+@pytest.mark.skipif(BROWSER is None, reason="no Chromium installed (Debian: apt-get install -y chromium)")
+@pytest.mark.skipif(not PLAYWRIGHT, reason="Playwright for Python is not installed (pip install playwright)")
+def test_page_summarises_a_real_report(static_page: str, tmp_path: Path) -> None:
+    """A job's report as `sofastslam evaluate` summarises it: the estimates against truth (headings in
+    degrees) and the filter against the references, each cell the report's number to 4 figures."""
+    from service.mcaplog import write_sequence
+    from service.scoring import score_log
+
+    cfg, seq = scenario("r1", n_controls=240, particles=10)
+    log = tmp_path / "truth.mcap"
+    write_sequence(log, cfg, seq)
+    rep = json.loads(json.dumps(score_log(log, "sofastslam", 10, 1)))
+    with chromium_page(BROWSER) as page:
+        try:
+            page.goto(static_page + "/")
+            page.wait_for_function("() => typeof reportSummary === 'function'")
+            page.evaluate("rep => document.getElementById('report-tables').replaceChildren(...reportSummary(rep))", rep)
+
+            def cells(table: str) -> dict[str, list[str]]:
+                rows = page.locator(f"#{table} tbody tr")
+                out = {}
+                for i in range(rows.count()):
+                    tds = [t.strip() for t in rows.nth(i).locator("td").all_inner_texts()]
+                    out[tds[0]] = tds[1:]
+                return out
+
+            def close(text: str, value: float | None) -> bool:
+                if value is None:
+                    return text == "–"
+                return math.isclose(float(text), value, rel_tol=5e-4, abs_tol=1e-12)
+
+            truth = cells("report-truth")
+            assert list(truth) == ["filter", "batch smoother (GTSAM)", "causal iSAM2 (GTSAM)", "dead reckoning"]
+            for label, key in [("filter", "filter_vs_truth"), ("batch smoother (GTSAM)", "reference_vs_truth"),
+                               ("causal iSAM2 (GTSAM)", "causal_reference_vs_truth"), ("dead reckoning", "dead_reckoning_vs_truth")]:
+                f = rep[key]
+                want = [f.get("position_rmse_m"), None if f.get("heading_rmse_rad") is None else math.degrees(f["heading_rmse_rad"]),
+                        f.get("final_position_error_m"), f.get("ate_aligned_rmse_m"), f.get("landmark_rmse_m"),
+                        f.get("nees_pose_mean")]
+                assert all(close(t, w) for t, w in zip(truth[label], want)), (label, truth[label], want)
+            vs = cells("report-vs")
+            fr = rep["filter_vs_reference"]
+            assert close(vs["filter vs batch smoother"][0], fr["path_rmse_m"])
+            assert close(vs["filter vs batch smoother"][2], abs(math.degrees(fr["final_pose_difference"]["dtheta_rad"])))
+            assert close(vs["filter vs causal iSAM2"][0], rep["filter_vs_causal_reference"]["position_rmse_m"])
+            assert f"M = 10 particles, seed 1; {seq.n_controls} controls" in page.inner_text("#report-tables .report-head")
+        except BaseException:
+            page.screenshot(path=str(tmp_path / "report-failure.png"), full_page=True)
+            raise
