@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit
 
 from . import kernels as kn
+from ._small_tria import tria24, tria35
 from ._sofastslam_predict import predict_kernel
 
 __all__ = ["predict_kernel", "update_kernel", "epoch_known_kernel", "gain2"]
@@ -169,10 +170,13 @@ def _particle_update(i, poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr
         px += pv[0]
         py += pv[1]
         pt = kn.wrap(pt + pv[2])
-        kn.tria_inplace(a3, 3)
+        t = tria35(
+            a3[0, 0], a3[0, 1], a3[0, 2], a3[0, 3], a3[0, 4], a3[1, 0], a3[1, 1], a3[1, 2], a3[1, 3], a3[1, 4],
+            a3[2, 0], a3[2, 1], a3[2, 2], a3[2, 3], a3[2, 4],
+        )
         for r in range(3):
             for c in range(3):
-                sx[i, r, c] = a3[r, c]
+                sx[i, r, c] = t[3 * r + c]
     if sample:
         n0 = normals[i, 0]
         n1 = normals[i, 1]
@@ -249,11 +253,11 @@ def _landmark_update(i, s, px, py, pt, zr, zb, lm_mean, lm_sqrt, sr, sb, h, b2, 
         a2[r, 3] = k1 * lg11
     lm_mean[i, s, 0] = mx + pv[0]
     lm_mean[i, s, 1] = my + pv[1]
-    kn.tria_inplace(a2, 2)
-    lm_sqrt[i, s, 0, 0] = a2[0, 0]
+    t00, t10, t11 = tria24(a2[0, 0], a2[0, 1], a2[0, 2], a2[0, 3], a2[1, 0], a2[1, 1], a2[1, 2], a2[1, 3])
+    lm_sqrt[i, s, 0, 0] = t00
     lm_sqrt[i, s, 0, 1] = 0.0
-    lm_sqrt[i, s, 1, 0] = a2[1, 0]
-    lm_sqrt[i, s, 1, 1] = a2[1, 1]
+    lm_sqrt[i, s, 1, 0] = t10
+    lm_sqrt[i, s, 1, 1] = t11
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -303,7 +307,7 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
     outputs ``loglik`` (M,) (eq. 27 summed over known landmarks) and ``nis`` (M, k).
     """
     b = np.empty((2, 12))
-    a3 = np.empty((3, 5))  # [S_x - K S_yx1 (3), K L_G (2)]
+    a3 = np.empty((3, 5))  # [S_x - K S_yx1 (3), K L_G (2)], triangularised by _small_tria.tria35
     b2 = np.empty((2, 6))
     a2 = np.empty((2, 4))
     pv = np.empty(3)

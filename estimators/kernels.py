@@ -92,8 +92,12 @@ def motion_params(name: str, params: Mapping[str, float] | None) -> np.ndarray:
 
 @njit(cache=True, nogil=True, inline="always")
 def wrap(a: float) -> float:
-    """Wrap to [-pi, pi): ``a - 2 pi floor((a + pi) / 2 pi)`` (bit-identical to ``estimators.angles.wrap``)."""
-    return a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
+    """Wrap to [-pi, pi): ``a - 2 pi floor((a + pi) / 2 pi)`` (bit-identical to ``estimators.angles.wrap``).
+
+    ``np.floor`` stays in floating point (``math.floor`` returns an integer: two conversions more on
+    every call, ~5 % of SOFastSLAM's observation step); equal for every finite angle below 2^53.
+    """
+    return a - TWO_PI * np.floor((a + math.pi) / TWO_PI)
 
 
 @njit(cache=True, nogil=True)

@@ -131,3 +131,30 @@ def test_weighted_mean_pose_circular_across_pi() -> None:
     np.testing.assert_allclose(out[:2], w @ poses[:, :2], atol=1e-12)
     assert abs(wrap(out[2] - circular_mean(poses[:, 2], w))) < 1e-12
     assert abs(wrap(out[2] - math.pi)) < 0.05  # an arithmetic mean would give ~0
+
+
+def test_unrolled_trias_equal_tria_inplace_bit_for_bit() -> None:
+    """``_small_tria.tria35`` / ``tria24`` are ``tria_inplace`` unrolled: the same bits, degenerate inputs too."""
+    from estimators._small_tria import tria24, tria35
+
+    rng = np.random.default_rng(8)
+    for n, m, fn, full in ((3, 5, tria35, True), (2, 4, tria24, False)):
+        for trial in range(3000):
+            a = rng.normal(size=(n, m)) * 10.0 ** rng.integers(-8, 4)
+            kind = trial % 6
+            if kind == 1:
+                a[rng.integers(n)] = 0.0  # a zero row
+            elif kind == 2:
+                a[:, rng.integers(m)] = 0.0  # a zero column
+            elif kind == 3:
+                a[0, 1:] = 0.0  # already triangular in the first row
+            elif kind == 4:
+                a[np.tril_indices(n, 0, m)] *= -1.0  # negative diagonal
+            elif kind == 5:
+                a[:] = 0.0
+                a[n - 1, n - 1] = 3.0
+            ref = a.copy()
+            kn.tria_inplace(ref, n)
+            got = fn(*a.ravel().tolist())
+            want = [ref[r, c] for r in range(n) for c in range(n if full else r + 1)]
+            assert np.array_equal(np.array(got), np.array(want)), (n, trial, a)
