@@ -10,7 +10,7 @@ sensor model as covariances), ``/truth`` (``geometry_msgs/PoseStamped`` in ``map
 without heading has the all-zero quaternion); outputs (with estimates): ``/slam/pose``
 (``geometry_msgs/PoseWithCovarianceStamped`` per epoch), ``/slam/path`` (``nav_msgs/Path`` of the
 pose after every control, once at the end), ``/slam/landmarks`` (``visualization_msgs/MarkerArray``:
-the final map with 2-sigma ellipses), ``/tf`` (``odom -> base_link`` per odometry message,
+the final map, 95 % ellipses and ids), ``/tf`` (``odom -> base_link`` per odometry message,
 ``map -> odom`` per epoch). The run config and the true map go into the bag's ``custom_data``
 (``sofastslam.run_config``, ``sofastslam.true_map``), so ``import rosbag2`` gives the run back.
 """
@@ -29,7 +29,8 @@ from numpy.typing import NDArray
 
 from estimators.sequence import Sequence
 from service.messages import RunConfig, TrueLandmark, TrueMap
-from service.ros2_types import MARKER_ARRAY, ODOMETRY, PATH, POSE_STAMPED, POSE_WITH_COVARIANCE_STAMPED
+from service import ros2_out_msgs as out_msgs
+from service.ros2_types import DEFAULT_DISTRO, MARKER_ARRAY, ODOMETRY, PATH, POSE_STAMPED, POSE_WITH_COVARIANCE_STAMPED
 from service.ros2_types import RANGE_BEARING_ARRAY, TF_MESSAGE, serialize, typestore
 from service.rosbag2_log import CUSTOM_KEY, TRUE_MAP_KEY
 
@@ -144,20 +145,11 @@ def increment_variances(seq: Sequence, increments: NDArray[np.float64]) -> NDArr
     return out
 
 
-def _compose(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    th = a[2] + b[2]
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], np.arctan2(np.sin(th), np.cos(th))])
-
-
-def _inverse(p: NDArray[np.float64]) -> NDArray[np.float64]:
-    c, s = np.cos(p[2]), np.sin(p[2])
-    return np.array([-c * p[0] - s * p[1], s * p[0] - c * p[1], -p[2]])
-
-
 def _messages(config: RunConfig, seq: Sequence, est: Estimates | None, frames: Frames) -> list[tuple[int, int, str, Any]]:
     """Every message as ``(stamp, order, topic, object)``; order: odometry, tf, truth, landmarks, estimates."""
     from reference.keyframes import control_increments, dead_reckoning
+
+    ot = out_msgs.types(DEFAULT_DISTRO)  # the live ROS 2 output's builders (docs/ros2.md): the same messages
 
     inc = control_increments(seq)
     odom = dead_reckoning(seq.initial_pose, inc)  # (N + 1, 3)
@@ -172,7 +164,7 @@ def _messages(config: RunConfig, seq: Sequence, est: Estimates | None, frames: F
         twist = inc[k - 1] / dts[k - 1] if k else np.zeros(3)
         tvar = var[k - 1] / dts[k - 1] ** 2 if k else None
         out.append((t, 0, "/odom", rm.odometry(t, odom[k], twist, tvar, frame_id=frames.odom, child_frame_id=frames.base)))
-        out.append((t, 1, "/tf", rm.tf_message(t, frames.odom, frames.base, odom[k])))
+        out.append((t, 1, "/tf", out_msgs.tf_msg(ot, t, frames.odom, frames.base, odom[k])))
     if seq.truth_stamps_ns is not None and seq.truth_poses is not None:
         for t, p in zip(seq.truth_stamps_ns.tolist(), seq.truth_poses):
             out.append((t, 2, "/truth", rm.pose_stamped(t, p, frames.map)))
@@ -187,15 +179,28 @@ def _messages(config: RunConfig, seq: Sequence, est: Estimates | None, frames: F
         mean = est.epoch_means[e]
         if not np.all(np.isfinite(mean)):
             continue
-        out.append((t, 4, "/slam/pose", rm.pose_with_covariance(t, mean, est.epoch_covs[e], frames.map)))
-        map_to_odom = _compose(mean, _inverse(odom[min(int(ctrl_idx[e]), odom.shape[0] - 1)]))
-        out.append((t, 5, "/tf", rm.tf_message(t, frames.map, frames.odom, map_to_odom)))
+        cov = est.epoch_covs[e]
+        out.append((t, 4, "/slam/pose", out_msgs.pose_with_covariance(
+            ot, t, frames.map, *mean, cov if np.all(np.isfinite(cov)) else None)))
+        map_to_odom = out_msgs.compose(mean, out_msgs.inverse(odom[min(int(ctrl_idx[e]), odom.shape[0] - 1)]))
+        out.append((t, 5, "/tf", out_msgs.tf_msg(ot, t, frames.map, frames.odom, map_to_odom)))
     end = int(max(stamps[-1], seq.epoch_stamps_ns[-1] if seq.n_epochs else stamps[-1]))
     ok = np.all(np.isfinite(est.control_means), axis=1)
     if np.any(ok):
-        out.append((end, 6, "/slam/path", rm.path(end, est.control_stamps_ns[ok], est.control_means[ok], frames.map)))
-    out.append((end, 7, "/slam/landmarks", rm.landmark_markers(end, est.landmark_ids, est.landmarks, est.landmark_covs, frame_id=frames.map)))
+        out.append((end, 6, "/slam/path", out_msgs.path_msg(
+            ot, end, frames.map, est.control_means[ok], est.control_stamps_ns[ok].tolist())))
+    lms = [_Landmark(int(i), float(x), float(y), c.reshape(4).tolist())
+           for i, (x, y), c in zip(est.landmark_ids, est.landmarks, est.landmark_covs)]
+    out.append((end, 7, "/slam/landmarks", out_msgs.markers_msg(ot, end, frames.map, lms)))
     return out
+
+
+@dataclass(frozen=True)
+class _Landmark:
+    id: int
+    x: float
+    y: float
+    covariance: list[float]  # 2x2 row-major
 
 
 TOPIC_TYPES: dict[str, str] = {

@@ -1,9 +1,9 @@
-"""ROS 2 messages of a planar run, built as rosbags message objects (docs/rosbag2.md).
+"""ROS 2 input messages of a planar run (odometry, landmarks, truth), built as rosbags objects (docs/rosbag2.md).
 
-Every builder returns an instance of the type store's class (``service.ros2_types.msg_class``),
-serialised by rosbags' CDR (``service.ros2_types.serialize``). Poses are planar: z = 0, the
-heading is a rotation about z. Covariances of (x, y, yaw) go into the 6x6 ROS layout
-(x, y, z, roll, pitch, yaw) at rows/columns 0, 1, 5.
+The outputs (pose, path, landmark markers, /tf) are built by the live ROS 2 output's builders
+(``service/ros2_out_msgs.py``), so an exported bag shows what a live ROS 2 peer sees. Every builder
+returns an instance of the type store's class (``service.ros2_types.msg_class``), serialised by
+rosbags' CDR. Poses are planar: z = 0, the heading a rotation about z.
 """
 
 from __future__ import annotations
@@ -15,32 +15,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from service.foxglove import ellipse_points
-from service.ros2_types import (
-    MARKER_ARRAY,
-    ODOMETRY,
-    PATH,
-    POSE_STAMPED,
-    POSE_WITH_COVARIANCE_STAMPED,
-    RANGE_BEARING_ARRAY,
-    TF_MESSAGE,
-    msg_class,
-)
+from service.ros2_types import ODOMETRY, POSE_STAMPED, RANGE_BEARING_ARRAY, msg_class
 
-__all__ = [
-    "header",
-    "quaternion",
-    "odometry",
-    "range_bearing_array",
-    "pose_stamped",
-    "pose_with_covariance",
-    "path",
-    "landmark_markers",
-    "tf_message",
-    "planar_cov6",
-]
-
-_POSE_INDEX = (0, 1, 5)  # x, y, yaw in the 6x6 (x, y, z, rot x, rot y, rot z) layout
+__all__ = ["header", "quaternion", "odometry", "range_bearing_array", "pose_stamped"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -66,13 +43,6 @@ def _vec(x: float = 0.0, y: float = 0.0, z: float = 0.0, kind: str = "Vector3") 
 
 def _pose(x: float, y: float, yaw: float) -> Any:
     return _m("geometry_msgs/msg/Pose")(position=_vec(x, y, 0.0, "Point"), orientation=quaternion(yaw))
-
-
-def planar_cov6(cov3: NDArray[np.float64]) -> NDArray[np.float64]:
-    """A (x, y, yaw) 3x3 covariance in the row-major 6x6 ROS layout (36,)."""
-    out = np.zeros((6, 6))
-    out[np.ix_(_POSE_INDEX, _POSE_INDEX)] = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
-    return out.reshape(36)
 
 
 def odometry(
@@ -119,94 +89,3 @@ def range_bearing_array(
 
 def pose_stamped(stamp_ns: int, pose: NDArray[np.float64], frame_id: str = "map") -> Any:
     return _m(POSE_STAMPED)(header=header(stamp_ns, frame_id), pose=_pose(*pose))
-
-
-def pose_with_covariance(stamp_ns: int, pose: NDArray[np.float64], cov3: NDArray[np.float64], frame_id: str = "map") -> Any:
-    """``geometry_msgs/PoseWithCovarianceStamped`` (a non-finite covariance is written as zeros: unknown)."""
-    cov = np.asarray(cov3, dtype=np.float64)
-    c6 = planar_cov6(cov) if np.all(np.isfinite(cov)) else np.zeros(36)
-    return _m(POSE_WITH_COVARIANCE_STAMPED)(
-        header=header(stamp_ns, frame_id),
-        pose=_m("geometry_msgs/msg/PoseWithCovariance")(pose=_pose(*pose), covariance=c6),
-    )
-
-
-def path(stamp_ns: int, stamps_ns: NDArray[np.int64], poses: NDArray[np.float64], frame_id: str = "map") -> Any:
-    """``nav_msgs/Path`` of ``poses`` (P, 3) at ``stamps_ns`` (P,)."""
-    return _m(PATH)(
-        header=header(stamp_ns, frame_id),
-        poses=[pose_stamped(int(t), p, frame_id) for t, p in zip(stamps_ns.tolist(), poses)],
-    )
-
-
-def _color(r: float, g: float, b: float, a: float = 1.0) -> Any:
-    return _m("std_msgs/msg/ColorRGBA")(r=r, g=g, b=b, a=a)
-
-
-def _marker(stamp_ns: int, frame_id: str, ns: str, mid: int, mtype: int, action: int = 0, **kw: Any) -> Any:
-    m = _m("visualization_msgs/msg/Marker")
-    fields = {
-        "header": header(stamp_ns, frame_id),
-        "ns": ns,
-        "id": int(mid),
-        "type": mtype,
-        "action": action,
-        "pose": _pose(0.0, 0.0, 0.0),
-        "scale": _vec(1.0, 1.0, 1.0),
-        "color": _color(1.0, 1.0, 1.0),
-        "lifetime": _m("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),
-        "frame_locked": False,
-        "points": [],
-        "colors": [],
-        "texture_resource": "",
-        "texture": _m("sensor_msgs/msg/CompressedImage")(
-            header=header(0, ""), format="", data=np.zeros(0, dtype=np.uint8)
-        ),
-        "uv_coordinates": [],
-        "text": "",
-        "mesh_resource": "",
-        "mesh_file": _m("visualization_msgs/msg/MeshFile")(filename="", data=np.zeros(0, dtype=np.uint8)),
-        "mesh_use_embedded_materials": False,
-    }
-    fields.update(kw)
-    return m(**fields)
-
-
-def landmark_markers(
-    stamp_ns: int,
-    ids: NDArray[np.int64],
-    means: NDArray[np.float64],
-    covs: NDArray[np.float64],
-    *,
-    frame_id: str = "map",
-    n_sigma: float = 2.0,
-    sphere_m: float = 0.5,
-) -> Any:
-    """``visualization_msgs/MarkerArray``: DELETEALL, then a sphere and a closed ``n_sigma`` ellipse per landmark."""
-    m = _m("visualization_msgs/msg/Marker")
-    markers = [_marker(stamp_ns, frame_id, "", 0, 0, action=m.DELETEALL)]
-    means = np.asarray(means, dtype=np.float64).reshape(-1, 2)
-    if means.shape[0]:
-        rings = ellipse_points(means, np.asarray(covs, dtype=np.float64).reshape(-1, 2, 2), n_sigma)
-        for lid, (mx, my), ring in zip(np.asarray(ids).tolist(), means.tolist(), rings):
-            markers.append(
-                _marker(stamp_ns, frame_id, "landmarks", lid, m.SPHERE, pose=_pose(mx, my, 0.0),
-                        scale=_vec(sphere_m, sphere_m, sphere_m), color=_color(0.1, 0.6, 1.0))
-            )
-            pts = [_vec(px, py, 0.0, "Point") for px, py in ring.tolist()]
-            markers.append(
-                _marker(stamp_ns, frame_id, "landmark_ellipses", lid, m.LINE_STRIP, scale=_vec(0.05, 0.0, 0.0),
-                        color=_color(0.1, 0.6, 1.0, 0.8), points=pts + pts[:1])
-            )
-    return _m(MARKER_ARRAY)(markers=markers)
-
-
-def tf_message(stamp_ns: int, parent: str, child: str, pose: NDArray[np.float64]) -> Any:
-    """``tf2_msgs/TFMessage`` with one transform ``parent -> child`` (the child's pose in the parent frame)."""
-    x, y, yaw = (float(v) for v in pose)
-    t = _m("geometry_msgs/msg/TransformStamped")(
-        header=header(stamp_ns, parent),
-        child_frame_id=child,
-        transform=_m("geometry_msgs/msg/Transform")(translation=_vec(x, y, 0.0), rotation=quaternion(yaw)),
-    )
-    return _m(TF_MESSAGE)(transforms=[t])

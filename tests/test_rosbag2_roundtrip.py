@@ -161,9 +161,14 @@ def test_the_bag_opens_with_rosbags_and_the_mcap_library(tmp_path: Path) -> None
     assert (p.x, p.y) == (est.epoch_means[-1, 0], est.epoch_means[-1, 1])
     assert last_pose.pose.covariance[0] == 0.04 and last_pose.pose.covariance[35] == 0.01  # x and yaw variances
     assert len(path.poses) == n and path.header.frame_id == "map"
-    # DELETEALL, then a sphere and an ellipse per landmark
+    # DELETEALL, then per landmark its 95 % ellipse (a flat cylinder) and its id (the live output's markers)
     assert len(markers.markers) == 1 + 2 * len(est.landmark_ids)
-    assert {m.ns for m in markers.markers[1:]} == {"landmarks", "landmark_ellipses"}
+    assert {m.ns for m in markers.markers[1:]} == {"landmarks", "landmark_ids"}
+    first = markers.markers[1]
+    assert (first.pose.position.x, first.pose.position.y) == tuple(est.landmarks[0])
+    # diameters 2 sqrt(chi2(2, 0.95) lambda) of the covariance diag(0.25, 0.16)
+    assert first.scale.x == pytest.approx(2 * np.sqrt(5.991464547107979 * 0.25))
+    assert first.scale.y == pytest.approx(2 * np.sqrt(5.991464547107979 * 0.16))
     with open(mcap_of(tmp_path / "bag"), "rb") as f:
         r = make_reader(f)
         header = r.get_header()
@@ -264,7 +269,7 @@ def test_a_recording_s_own_estimates_are_exported(tmp_path: Path, capsys: pytest
     assert [(p.pose.pose.position.x, p.pose.pose.position.y) for p in poses] == [(float(i), 2.0) for i in range(seq.n_epochs)]
     assert poses[0].pose.covariance[7] == 0.09
     assert [p.pose.position.x for p in path.poses] == [float(i) for i in range(seq.n_controls)]
-    assert [(m.ns, m.id) for m in marks.markers[1:]] == [("landmarks", 100), ("landmark_ellipses", 100)]
+    assert [(m.ns, m.id) for m in marks.markers[1:]] == [("landmarks", 100), ("landmark_ids", 100)]
     write_sequence(tmp_path / "run.mcap", cfg, seq)  # a log without estimates
     assert main(["export", str(tmp_path / "run.mcap"), "--rosbag2", str(tmp_path / "b2"), "--estimates", "recording"]) == 2
     assert "no /slam/estimate messages; expected a service recording" in capsys.readouterr().err
