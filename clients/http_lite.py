@@ -142,6 +142,8 @@ def get_json(url: str, path: str, *, token: str | None = None, timeout_s: float 
     import urllib.error
     import urllib.request
 
+    if not url.startswith(("http://", "https://")):
+        raise ValueError(f"--url {url!r}: expected http://HOST:PORT or https://HOST:PORT (e.g. {DEFAULT_URL})")
     full = url.rstrip("/") + path
     headers = {"Accept": "application/json"}
     if token:

@@ -138,6 +138,13 @@ def test_service_errors_are_one_line(capsys, url: str) -> None:
     assert len(err) == 2 and "the answer is not JSON" in err[1]
 
 
+def test_a_url_without_scheme_is_refused_naming_the_form(capsys) -> None:
+    assert main(["pose", "--url", "127.0.0.1:8000"]) == 2
+    err = capsys.readouterr().err
+    assert err == ("sofastslam pose: error: --url '127.0.0.1:8000': expected http://HOST:PORT or https://HOST:PORT "
+                   "(e.g. http://127.0.0.1:8000)\n")
+
+
 def test_unreachable_service_is_one_line(capsys) -> None:
     with socket_closed_port() as port:
         assert main(["map", "--url", f"http://127.0.0.1:{port}"]) == 1
