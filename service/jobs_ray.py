@@ -136,9 +136,9 @@ class RayJobRunner(JobRunner):
 
     def start(self) -> None:
         """Start or reach Ray (in the calling thread: the service's main thread), then the runner."""
+        self.connection = connect(self.backend.ray_address, what="--jobs ray")  # before Ray is imported
         import ray
 
-        self.connection = connect(self.backend.ray_address, what="--jobs ray")
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_score_remote)
         if self.backend.ray_logs == "object":
             name = f"sofastslam-jobs-{uuid.uuid4().hex[:12]}"

@@ -7,7 +7,8 @@ is missing. :func:`connect` returns a :class:`RayConnection`:
   (``127.0.0.1``), no dashboard, its startup messages at WARNING. Ray resolves ``127.0.0.1`` to the
   machine's public address unless its ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER`` switch is off (a
   single-node instance: ``ray._private.services.get_node_ip_address`` then answers loopback), so
-  that switch is set to ``0`` in this process before Ray is imported. Probed with Ray 2.61: the GCS,
+  that switch is set to ``0`` in this process before Ray is imported (and Ray's constant with it, if
+  it was imported already). An instance that still comes up elsewhere is refused. Probed with Ray 2.61: the GCS,
   the raylet, the workers and the runtime-env agent then listen on 127.0.0.1 only.
 - any other ``address`` (``auto``, ``HOST:PORT``, ``ray://HOST:PORT``): that cluster
   (``ray start --head`` / ``ray start --address``), left running when this process ends.
@@ -51,14 +52,23 @@ def is_local(address: str | None) -> bool:
     return address is None or address == "local"
 
 
-def require_ray(what: str = "--ray") -> ModuleType:
-    """The ``ray`` module; :class:`RayUnavailable` naming the extra when it is not installed."""
-    if "ray" not in sys.modules:
-        os.environ.setdefault(_SINGLE_NODE_SWITCH, "0")  # read once, when Ray is imported (see the module doc)
+def require_ray(what: str = "--ray", local: bool = False) -> ModuleType:
+    """The ``ray`` module; :class:`RayUnavailable` naming the extra when it is not installed.
+
+    ``local``: a local instance will be started, so Ray's single-node switch is turned on first (it is
+    read when Ray is imported; where Ray was imported already, its constant is set as well). Never for a
+    cluster: the driver would then advertise 127.0.0.1 to the other nodes."""
+    if local:
+        os.environ[_SINGLE_NODE_SWITCH] = "0"
     try:
         import ray
     except ImportError as exc:
         raise RayUnavailable(f"{what} needs the ray package, an optional extra: {RAY_EXTRA} ({exc})") from None
+    if local:
+        constants = sys.modules.get("ray._private.ray_constants")
+        if constants is not None and getattr(constants, "ENABLE_RAY_CLUSTER", False):
+            # imported before the switch was set: services.get_node_ip_address reads this at call time
+            constants.ENABLE_RAY_CLUSTER = False
     return ray
 
 
@@ -95,21 +105,24 @@ class RayConnection:
         ray.shutdown()
 
 
+def _initialized() -> bool:
+    mod = sys.modules.get("ray")
+    return bool(mod is not None and getattr(mod, "is_initialized", lambda: False)())
+
+
 def connect(address: str | None = None, *, num_cpus: int | None = None, what: str = "--ray") -> RayConnection:
     """Ray for this process: a local instance on loopback (``address`` None / ``"local"``) or a cluster.
 
     ``num_cpus``: the CPUs of a new local instance (default: the machine's cores); ignored for a
     cluster. :class:`RayUnavailable` when Ray is missing or the cluster cannot be reached.
     """
-    ray = require_ray(what)
+    ray = require_ray(what, local=is_local(address) and not _initialized())
     if ray.is_initialized():
         ctx = ray.get_runtime_context()
         log.info("ray: reusing this process's connection (%s)", ctx.gcs_address)
         return RayConnection(address=str(ctx.gcs_address), local=is_local(address), owned=False)
     kw: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING, "include_dashboard": False}
     if is_local(address):
-        if os.environ.get(_SINGLE_NODE_SWITCH) != "0":
-            log.warning("ray was imported before %s=0 was set: its servers may listen beyond loopback", _SINGLE_NODE_SWITCH)
         kw.update(address="local", _node_ip_address=_LOOPBACK)
         if num_cpus is not None:
             if num_cpus < 1:
@@ -129,6 +142,8 @@ def connect(address: str | None = None, *, num_cpus: int | None = None, what: st
             signal.signal(signal.SIGTERM, old_term)
     gcs = str(ray.get_runtime_context().gcs_address)
     if is_local(address) and not gcs.startswith(_LOOPBACK + ":"):
-        log.warning("ray: the local instance's GCS is at %s, not on loopback", gcs)
+        ray.shutdown()
+        raise RayUnavailable(f"{what}: the local Ray instance came up at {gcs}, not on loopback; refusing it "
+                             f"(is {_SINGLE_NODE_SWITCH} set to something else in the environment?)")
     log.info("ray: %s at %s", "started a local instance" if is_local(address) else "connected to", gcs)
     return RayConnection(address=gcs, local=is_local(address), owned=True)

@@ -147,9 +147,9 @@ class RayBackend:
             self.connection = None
 
     def run(self, tasks: Iterable[Task]) -> Generator[tuple[Task, Row], None, None]:
+        conn = self.connect()  # before Ray is imported here: a local instance needs its switch first
         import ray
 
-        conn = self.connect()
         bound = self._bound(conn)
         sim = ray.remote(num_cpus=1, max_retries=self.max_retries)(_simulate)
         run = ray.remote(num_cpus=1, max_retries=self.max_retries)(_execute)
