@@ -20,7 +20,7 @@ keep their (large) errors in the statistics, failed runs (no number) are counted
 
 One module per job: :mod:`.plan` (settings, experiments, tasks), :mod:`.tasks` (what a task
 computes), :mod:`.backends` (where tasks run: this process or a process pool, behind one
-interface), :mod:`.runner` (a sweep through a backend), :mod:`.partial` (finished tasks on disk,
+interface; :mod:`.ray_backend` on Ray, docs/ray.md), :mod:`.runner` (a sweep through a backend), :mod:`.partial` (finished tasks on disk,
 for ``--resume``), :mod:`.stats` (pure statistics), :mod:`.progress`, :mod:`.provenance`,
 :mod:`.rows_io` (the CSV), :mod:`.report` (markdown and every output file), :mod:`.plots`
 (docs/experiments.md).
@@ -40,12 +40,14 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
              "make_experiment", "build_tasks", "is_diverged", "plan_of"),
     "tasks": ("execute", "lost_row"),
     "backends": ("Backend", "InProcessBackend", "ProcessPoolBackend", "make_backend"),
+    "ray_backend": ("RayBackend",),
     "runner": ("run_experiment", "join_rows"),
     "partial": ("PartialResults", "PARTIAL_NAME"),
     "stats": ("Interval", "PairedDifference", "HOLDS", "CONTRADICTED", "INCONCLUSIVE", "COMPARISONS", "mean_ci",
               "paired_difference", "claim_verdict", "combine_verdicts", "trend_verdict", "summarize"),
     "progress": ("Progress",),
-    "provenance": ("software_version", "git_revision", "source_fingerprint", "machine_info", "experiment_meta"),
+    "provenance": ("software_version", "git_revision", "git_state", "dirty_error", "source_fingerprint", "machine_info",
+                   "experiment_meta"),
     "rows_io": ("write_csv", "read_rows", "jsonable"),
     "report": ("markdown_tables", "claims_text", "markdown_report", "write_outputs"),
 }  # fmt: skip
