@@ -34,11 +34,14 @@ def test_a_clean_checkout_is_its_commit(repo: Path) -> None:
     assert st["describe"] == st["commit"][:12]
 
 
-def test_changed_and_untracked_files_make_it_dirty_but_the_output_folder_does_not(repo: Path) -> None:
+def test_changed_and_untracked_files_make_it_dirty_but_the_output_folder_and_docs_do_not(repo: Path) -> None:
     (repo / "out").mkdir()
     (repo / "out" / "runs.partial.jsonl").write_text("{}\n")
     assert provenance.git_state(repo, exclude=repo / "out")["dirty"] is False
     assert provenance.git_state(repo)["changed"] == ["out/runs.partial.jsonl"]  # not excluded: it counts
+    (repo / "docs" / "results").mkdir(parents=True)
+    (repo / "docs" / "results" / "runs.csv").write_text("a\n")  # another sweep's published results: not code
+    assert provenance.git_state(repo, exclude=repo / "out")["dirty"] is False
     (repo / "a.py").write_text("x = 2\n")
     (repo / "b.py").write_text("y = 1\n")
     st = provenance.git_state(repo, exclude=repo / "out", allow_dirty=True)

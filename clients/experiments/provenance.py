@@ -1,7 +1,7 @@
 """Provenance of a sweep: software, sources, machine, the commit, and the command lines that reproduce it.
 
 :func:`git_state` is the commit of the source tree and whether it is dirty (tracked files changed, or
-files git does not ignore left untracked, outside the sweep's own output folder); ``sofastslam
+files git does not ignore left untracked, outside ``docs/`` and the sweep's own output folder); ``sofastslam
 experiment`` refuses a dirty tree unless ``--allow-dirty``, which is then written into ``meta.json``
 and ``results.md`` (docs/experiments.md, "Provenance")."""
 
@@ -49,12 +49,18 @@ def _git(args: list[str], cwd: Path) -> str | None:
     return res.stdout if res.returncode == 0 else None
 
 
+#: Folders of the checkout that no sweep imports or reads (documentation and the published results, which
+#: regenerating them rewrites): their changes do not make a tree dirty.
+NOT_CODE: tuple[str, ...] = ("docs/",)
+
+
 def git_state(root: Path | None = None, exclude: Path | None = None, allow_dirty: bool = False) -> dict[str, Any]:
     """The commit of the git checkout holding ``root`` (default: this package's source tree) and its changes.
 
     ``{"commit": full hash or "", "describe": git describe, "dirty": bool, "changed": [paths],
     "allow_dirty": allow_dirty}``; ``changed`` lists ``git status --porcelain`` paths (tracked changes and
-    untracked files git does not ignore), those under ``exclude`` (the sweep's output folder) left out.
+    untracked files git does not ignore), those under ``exclude`` (the sweep's output folder) and under
+    :data:`NOT_CODE` (``docs/``) left out.
     ``commit`` is "" (and ``dirty`` False) outside a git checkout, e.g. an installed package.
     """
     base = (root or Path(__file__).resolve().parents[2]).resolve()
@@ -72,7 +78,7 @@ def git_state(root: Path | None = None, exclude: Path | None = None, allow_dirty
     changed: list[str] = []
     for line in (_git(["status", "--porcelain", "--untracked-files=all"], top_path) or "").splitlines():
         path = line[3:].split(" -> ")[-1].strip().strip('"')
-        if not path:
+        if not path or path.startswith(NOT_CODE):
             continue
         if skip is not None and (Path(path) == skip or skip in Path(path).parents):
             continue
