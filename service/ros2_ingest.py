@@ -26,7 +26,7 @@ control (dropped as a duplicate downstream); an older one is rejected
 (``ros2_odometry_out_of_order``: an increment cannot be taken against a message already used).
 Rejected before decoding, and counted by reason (``GET /v1/ingest``, or the robot's status):
 ``ros2_unknown_topic``, ``ros2_wrong_type``, ``ros2_type_hash``, ``ros2_bad_attachment``,
-``too_large``, ``ros2_malformed_cdr``, ``ros2_bad_stamp``, ``ros2_shape``. docs/ros2.md.
+``too_large``, ``ros2_malformed_cdr``, ``ros2_bad_stamp``, ``ros2_bad_orientation``, ``ros2_shape``. docs/ros2.md.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .ingest import Ingest
+from .ros2_geometry import header_stamp_ns, planar_yaw
 from .ros2_graph import AttachmentError, decode_attachment, parse_topic_key
 from .ros2_mapping import Ros2Mapping, topic_name
 from .ros2_types import (
@@ -48,7 +49,7 @@ from .ros2_types import (
 )
 from .session import KEY_PREFIX
 
-__all__ = ["Ros2Ingest", "Route", "yaw_of", "stamp_ns_of", "body_increment", "ODOM_HISTORY"]
+__all__ = ["Ros2Ingest", "Route", "body_increment", "ODOM_HISTORY"]
 
 log = logging.getLogger(__name__)
 
@@ -76,20 +77,6 @@ class _Robot:
     odom_poses: deque[tuple[float, float, float]] = field(default_factory=lambda: deque(maxlen=ODOM_HISTORY))
 
 
-def yaw_of(q: Any) -> float:
-    """The yaw [rad] of a ``geometry_msgs/Quaternion`` (rotation about z; NaN stays NaN)."""
-    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def stamp_ns_of(header: Any) -> int:
-    """``header.stamp`` in integer nanoseconds; ValueError when nanosec is not in 0 .. 999999999."""
-    sec, nsec = int(header.stamp.sec), int(header.stamp.nanosec)
-    if not 0 <= nsec < 1_000_000_000:
-        raise ValueError(f"header.stamp.nanosec = {nsec}; expected 0 .. 999999999")
-    return sec * 1_000_000_000 + nsec
-
-
 def body_increment(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
     """The pose ``b`` seen from ``a``: (dx, dy) in a's body frame and the wrapped heading change."""
     c, s = math.cos(a[2]), math.sin(a[2])
@@ -98,8 +85,16 @@ def body_increment(a: tuple[float, float, float], b: tuple[float, float, float])
     return (c * dx + s * dy, -s * dx + c * dy, dth)
 
 
+class _BadOrientation(ValueError):
+    """A pose whose orientation is not a unit quaternion (rejected as ``ros2_bad_orientation``)."""
+
+
 def _pose2(pose: Any) -> tuple[float, float, float]:
-    return (float(pose.position.x), float(pose.position.y), yaw_of(pose.orientation))
+    try:
+        yaw = planar_yaw(pose.orientation)
+    except ValueError as exc:
+        raise _BadOrientation(str(exc)) from None
+    return (float(pose.position.x), float(pose.position.y), yaw)
 
 
 class Ros2Ingest:
@@ -213,12 +208,15 @@ class Ros2Ingest:
         try:
             msg = deserialize(payload.to_bytes() if hasattr(payload, "to_bytes") else payload, route.typename,
                               self.mapping.distro)
-            stamp = stamp_ns_of(msg.header)
+            stamp = header_stamp_ns(msg.header)
         except Ros2TypeError as exc:
             return self._reject(rid, "ros2_malformed_cdr", f"/{tk.topic}: {exc}")
         except ValueError as exc:
             return self._reject(rid, "ros2_bad_stamp", f"/{tk.topic}: {exc}")
-        return getattr(self, f"_{route.role}")(rid, msg, stamp, seq)
+        try:
+            return getattr(self, f"_{route.role}")(rid, msg, stamp, seq)
+        except _BadOrientation as exc:
+            return self._reject(rid, "ros2_bad_orientation", f"/{tk.topic}: {exc}")
 
     def _reject(self, robot_id: str | None, reason: str, text: str) -> bool:
         self.ingest.reject(robot_id, reason, text)

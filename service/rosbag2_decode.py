@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from .ros2_geometry import header_stamp_ns, planar_yaw
 from .ros2_types import ODOMETRY, POSE_STAMPED, RANGE_BEARING_ARRAY, typestore
 
 __all__ = [
@@ -50,8 +51,6 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "landmarks": (RANGE_BEARING,),
     "truth": (ODOMETRY, POSE_STAMPED),
 }
-
-QUATERNION_NORM_TOL = 1e-3
 
 
 class BagError(ValueError):
@@ -139,26 +138,20 @@ def check_connection(
 
 
 def stamp_ns(header: Any, where: str) -> int:
-    """``header.stamp`` as nanoseconds (non-negative)."""
-    sec, nsec = int(header.stamp.sec), int(header.stamp.nanosec)
-    if sec < 0 or not 0 <= nsec < 1_000_000_000:
-        raise BagError(f"{where}: header.stamp {sec} s {nsec} ns; expected sec >= 0 and 0 <= nanosec < 1e9")
-    return sec * 1_000_000_000 + nsec
+    """``header.stamp`` as nanoseconds (non-negative; service/ros2_geometry.py)."""
+    try:
+        return header_stamp_ns(header)
+    except ValueError as exc:
+        raise BagError(f"{where}: {exc}") from None
 
 
 def yaw_of(q: Any, where: str, *, unknown_ok: bool = False) -> float:
-    """Yaw (rotation about z) of a geometry_msgs/Quaternion, which must be finite and of unit norm.
-
-    With ``unknown_ok`` the all-zero quaternion means "no heading" (NaN), as the exporter writes a
-    truth pose without one.
-    """
-    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
-    if unknown_ok and x == y == z == w == 0.0:
-        return math.nan
-    norm = math.sqrt(x * x + y * y + z * z + w * w)
-    if not math.isfinite(norm) or abs(norm - 1.0) > QUATERNION_NORM_TOL:
-        raise BagError(f"{where}: orientation ({x}, {y}, {z}, {w}) has norm {norm}; expected a unit quaternion")
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    """Yaw of a geometry_msgs/Quaternion, which must be finite and of unit norm (service/ros2_geometry.py);
+    with ``unknown_ok`` the all-zero quaternion means "no heading" (NaN)."""
+    try:
+        return planar_yaw(q, unknown_ok=unknown_ok)
+    except ValueError as exc:
+        raise BagError(f"{where}: {exc}") from None
 
 
 def _xy(p: Any, where: str) -> tuple[float, float]:

@@ -88,6 +88,9 @@ def test_odometry_increments_duplicates_order_and_bad_samples(live):
     msg.header.stamp.nanosec = 1_000_000_000
     assert not dec.handle(key, bytes(r.ts.serialize_cdr(msg, "nav_msgs/msg/Odometry")), _att(5))  # ros2_bad_stamp
     assert not dec.handle(key, r.odometry(T0_NS + 3 * 10**8, float("nan"), 0.0, 0.0), _att(6))   # non_finite
+    msg = r.ts.deserialize_cdr(r.odometry(T0_NS + 3 * 10**8, 2.0, 3.0, 0.9), "nav_msgs/msg/Odometry")
+    msg.pose.pose.orientation.z = msg.pose.pose.orientation.w = 0.0  # the zero quaternion: no heading
+    assert not dec.handle(key, bytes(r.ts.serialize_cdr(msg, "nav_msgs/msg/Odometry")), _att(6))  # ros2_bad_orientation
     big = live.manager.options.max_payload_bytes + 1
     assert not dec.handle(key, b"\x00\x01\x00\x00" + bytes(big), _att(7))                          # too_large
     lm_key = r.key("landmarks", "sofastslam_msgs/msg/RangeBearingArray")
@@ -99,7 +102,7 @@ def test_odometry_increments_duplicates_order_and_bad_samples(live):
     st = wait_for(lambda: (s := _status(live, "od")) is not None and s.controls_processed == 3 and s.pending == 0 and s,
                   COLD, "three increments")
     assert st.rejected == {"ros2_odometry_out_of_order": 1, "ros2_bad_stamp": 1, "non_finite": 1, "too_large": 1,
-                           "ros2_shape": 1}
+                           "ros2_shape": 1, "ros2_bad_orientation": 1}
     assert st.dropped == {"duplicate": 1}
     assert st.seq_gaps.get("control", 0) >= 1
     # the increments the session got are the poses' body-frame differences
