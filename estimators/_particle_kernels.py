@@ -78,39 +78,70 @@ def gather_sorted_rows(a: np.ndarray, idx: np.ndarray, width: int) -> None:
                 a[i, c] = a[p, c]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _copy_particle(i, p, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids, extra):
+    for c in range(poses.shape[1]):
+        poses[i, c] = poses[p, c]
+    n_lm[i] = n_lm[p]
+    parent[i] = parent[p]
+    for s in range(n):
+        lm_mean[i, s, 0] = lm_mean[p, s, 0]
+        lm_mean[i, s, 1] = lm_mean[p, s, 1]
+        lm_sqrt[i, s, 0, 0] = lm_sqrt[p, s, 0, 0]
+        lm_sqrt[i, s, 0, 1] = lm_sqrt[p, s, 0, 1]
+        lm_sqrt[i, s, 1, 0] = lm_sqrt[p, s, 1, 0]
+        lm_sqrt[i, s, 1, 1] = lm_sqrt[p, s, 1, 1]
+        lm_count[i, s] = lm_count[p, s]
+        lm_misses[i, s] = lm_misses[p, s]
+        lm_ids[i, s] = lm_ids[p, s]
+    for r in range(extra.shape[1]):
+        for c in range(extra.shape[2]):
+            extra[i, r, c] = extra[p, r, c]
+
+
 @njit(cache=True, nogil=True)
-def _gather_particles(idx, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids):
-    """:func:`gather_sorted_rows` of the standard particle arrays (2-D row views) in one call."""
-    gather_sorted_rows(poses, idx, poses.shape[1])
-    gather_sorted_rows(n_lm, idx, 1)
-    gather_sorted_rows(parent, idx, 1)
-    gather_sorted_rows(lm_mean, idx, 2 * n)
-    gather_sorted_rows(lm_sqrt, idx, 4 * n)
-    gather_sorted_rows(lm_count, idx, n)
-    gather_sorted_rows(lm_misses, idx, n)
-    gather_sorted_rows(lm_ids, idx, n)
+def _gather_particles(idx, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids, extra):
+    """The two passes of :func:`gather_sorted_rows` over the standard particle arrays and one (M, a, b)
+    extra array at once; ``False`` (nothing touched) unless ``idx`` is :func:`sorted_in_range`."""
+    m = poses.shape[0]
+    if not sorted_in_range(idx, m) or extra.shape[0] != m:
+        return False
+    for i in range(m):
+        p = idx[i]
+        if p > i:
+            _copy_particle(i, p, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids, extra)
+    for i in range(m - 1, -1, -1):
+        p = idx[i]
+        if p < i:
+            _copy_particle(i, p, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids, extra)
+    return True
 
 
 def resample_in_place(ps: ParticleSet, idx: np.ndarray) -> bool:
-    """``particles.resample`` in place when ``idx`` is sorted and every array C-contiguous; whether it ran.
+    """``particles.resample`` in place when ``idx`` is :func:`sorted_in_range`; whether it ran.
 
     Of the landmark arrays only the first ``max_landmarks`` slots are gathered: the slots from
     ``n_lm[i]`` on are free (id -1, zeros) in every particle ``i``, so those beyond the largest
-    ``n_lm`` are free in every source and every destination row alike.
+    ``n_lm`` are free in every source and every destination row alike. One compiled call when the
+    estimator carries at most one extra (M, a, b) array (every estimator here), else one more per extra.
     """
     m = ps.m
+    if idx.ndim != 1 or idx.shape[0] != m:
+        return False
     extra = list(ps.extra.values())
-    std = [ps.poses, ps.n_lm, ps.pending_parent, ps.lm_mean, ps.lm_sqrt, ps.lm_count, ps.lm_misses, ps.lm_ids]
-    if idx.ndim != 1 or not sorted_in_range(idx, m):
+    one = extra[0] if len(extra) == 1 and extra[0].ndim == 3 else np.empty((m, 0, 0))
+    rest = [] if len(extra) == 1 and extra[0].ndim == 3 else extra
+    if any(a.shape[0] != m or a.dtype.kind not in "fiub" for a in rest):
         return False
-    if not all(a.flags.c_contiguous and a.shape[0] == m and a.dtype.kind in "fiub" for a in std + extra):
+    if not _gather_particles(
+        idx, ps.max_landmarks, ps.poses, ps.n_lm, ps.pending_parent, ps.lm_mean, ps.lm_sqrt, ps.lm_count,
+        ps.lm_misses, ps.lm_ids, one,
+    ):  # fmt: skip
         return False
-    if ps.lm_sqrt.shape[2:] != (2, 2) or ps.lm_mean.shape[2:] != (2,) or ps.poses.ndim != 2:
-        return False
-    rows = [a.reshape(m, -1) for a in std]  # views (C-contiguous)
-    _gather_particles(idx, ps.max_landmarks, *rows)
-    for a in extra:
-        r = a.reshape(m, -1)
+    for a in rest:
+        r = a.reshape(m, -1)  # a view when C-contiguous; otherwise write back the gathered copy
         gather_sorted_rows(r, idx, r.shape[1])
+        if not np.shares_memory(r, a):
+            a[...] = r.reshape(a.shape)
     ps.log_weights = np.full(m, -np.log(m))
     return True
