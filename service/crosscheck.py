@@ -25,7 +25,6 @@ from scipy.stats import chi2
 from estimators.base import Estimate
 from estimators.sequence import Sequence
 from reference import metrics as M
-from reference.errors import MetricInputError
 from reference.smoother import CausalResult, SmootherResult
 
 from .crosscheck_inputs import FilterTrack, prefix_sequence, read_recording, stream_model, track_from_messages
@@ -110,7 +109,9 @@ def _figures(section: dict[str, Any] | None) -> CrosscheckFigures | None:
     )
 
 
-def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float] | None = None) -> tuple[str, list[str]]:
+def verdict(
+    figures: Mapping[str, float | None], thresholds: Mapping[str, float] | None = None
+) -> tuple[str, list[str]]:
     """``(verdict, reasons)`` of the deciding figures (docs/crosscheck.md, "Verdict").
 
     ``figures``: ``position_m``, ``heading_rad`` and ``poses`` (the filter against the smoother over the recent
@@ -123,7 +124,8 @@ def verdict(figures: Mapping[str, float | None], thresholds: Mapping[str, float]
     t = {**DEFAULT_THRESHOLDS, **(thresholds or {})}
     poses = figures.get("poses") or 0
     if poses < t["min_poses"]:
-        return "consistent", [f"only {int(poses)} poses in the recent window (fewer than {int(t['min_poses'])}): not judged"]
+        least = int(t["min_poses"])
+        return "consistent", [f"only {int(poses)} poses in the recent window (fewer than {least}): not judged"]
     extent = figures.get("map_extent_m")
     rules: list[tuple[str, str, str, float, float, str]] = [
         ("heading_rad", "heading RMSE against the smoother", " rad", t["heading_drifting_rad"],
@@ -245,7 +247,9 @@ def check_prefix(
     r = stamps > recent_from
     recent = _pose_figures(poses[r], sm_at[r])
     rm = track.moment_stamps_ns > recent_from
-    nees_recent = mean_nees(track.moment_poses[rm], _smoother_at(seq, sm, track.moment_stamps_ns[rm]), track.moment_covs[rm])
+    nees_recent = mean_nees(
+        track.moment_poses[rm], _smoother_at(seq, sm, track.moment_stamps_ns[rm]), track.moment_covs[rm]
+    )
     ratio, dof = _chi2(seq, sm, refs.association)
     extent = _map_extent(sm)
     decide = {"nees": nees_recent[0], "position_m": recent.get("position_rmse_m"),

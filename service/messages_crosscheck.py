@@ -106,7 +106,7 @@ class CrosscheckReport(Msg):
     thresholds: dict[str, Finite] = Field(default_factory=dict)
     smoother_final_error: NonNeg | None = Field(default=None, description="final graph error of the chosen start")
     smoother_chi2_ratio: NonNeg | None = Field(
-        default=None, description="2 * final error / degrees of freedom of the smoother's graph (about 1 if the noise models fit)"
+        default=None, description="2 * final error / dof of the smoother's graph (about 1 when the noise models fit)"
     )
     smoother_dof: Count = Field(default=0, description="degrees of freedom of the smoother's graph")
     smoother_start_used: str | None = Field(default=None, description="initial guess the smoother kept")

@@ -41,7 +41,6 @@ from a worker process. GTSAM holds the GIL: call these from a worker process in 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path

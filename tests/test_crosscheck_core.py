@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 from scipy.stats import chi2
 
@@ -159,3 +158,23 @@ def test_verdict_follows_the_thresholds_and_says_which_decided() -> None:
     v, reasons = verdict({**ok, "chi2_ratio": bound * 1.001})
     assert v == "drifting" and "dof 5000" in reasons[0]
     assert verdict({**ok, "chi2_ratio": None})[0] == "consistent"  # not judged (Huber loss)
+
+
+def test_messages_are_strict_and_symmetric() -> None:
+    from service.messages import MessageError
+    from service.messages_crosscheck import CROSSCHECK_SCHEMA_NAMES, CrosscheckFigures, ReferencePose
+
+    pose = ReferencePose(robot_id="r1", stamp_ns=5, x=1.0, y=2.0, theta=0.1, covariance=[0.0] * 9, keyframes=2,
+                         controls=3)
+    assert ReferencePose.from_json(pose.to_json()) == pose
+    with pytest.raises(MessageError) as err:
+        ReferencePose.from_json(pose.to_json().replace(b'"x":1.0', b'"x":NaN'))
+    assert err.value.reason in ("non_finite", "malformed_json")
+    with pytest.raises(MessageError, match="Extra inputs"):
+        CrosscheckFigures.from_json(b'{"poses": 1, "rmse": 2.0}')
+    with pytest.raises(MessageError):
+        ReferencePose.from_json(pose.to_json().replace(b'"keyframes":2', b'"keyframes":-1'))
+    schema = CrosscheckReport.json_schema()
+    assert {"verdict", "reasons", "filter_vs_smoother", "thresholds"} <= set(schema["properties"])
+    assert set(schema_bytes(m) and n for m, n in CROSSCHECK_SCHEMA_NAMES.items()) == {
+        "sofastslam.ReferencePose", "sofastslam.CrosscheckReport"}
