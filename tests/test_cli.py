@@ -1,8 +1,9 @@
 """The command line: start-up imports, human output (units, significant figures), ``--json`` round trips.
 
-The REST commands run against an ``httpx.MockTransport`` serving the service's own models (the
-service's answers are tested in tests/test_api.py); the evaluation report is a real ``score_log``
-report of a small log.
+``evaluate`` runs against an ``httpx.MockTransport`` serving the service's own models (the service's
+answers are tested in tests/test_api.py); its report is a real ``score_log`` report of a small log.
+The robot commands (``pose``, ``map``, ``status``) are tested against a real loopback HTTP server in
+tests/test_cli_rest.py, which imports the fixtures defined here.
 """
 
 from __future__ import annotations
