@@ -66,7 +66,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("import", help="import a real dataset (MRCLAM, Victoria Park, GTSAM graph) as an MCAP log")
+    p = sub.add_parser("import", help="import a real dataset (MRCLAM, Victoria Park, GTSAM graph) or a ROS 2 bag as an MCAP log")
     kinds = p.add_subparsers(dest="kind", metavar="KIND")
     kinds.required = True
 
@@ -106,6 +106,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--odometry-sigma", type=_floats(3, "dx m, dy m, dtheta rad"), default=None, metavar="DX,DY,DTH", help="control noise std (default: from the file)")
     _common(g)
     g.set_defaults(func=run_gtsam)
+
+    from clients.import_rosbag2_args import add_rosbag2_parser  # argparse only; rosbags loads when it runs
+
+    add_rosbag2_parser(kinds)
 
 
 def _finish(result: ImportResult, args: argparse.Namespace, started: float) -> int:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from _rosbag2_data import mcap_of, odometry_run
-from clients.cmd_import_rosbag2 import add_rosbag2_parser
+from clients.import_rosbag2_args import add_rosbag2_parser
 from clients.importers.rosbag2 import import_rosbag2
 from clients.rosbag2_export import Estimates, write_bag
 from estimators.sequence import Sequence

@@ -13,13 +13,7 @@ import json
 import math
 import time
 
-__all__ = ["add_rosbag2_parser", "register", "run_rosbag2"]
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    """No top-level command: ``clients/cli.py`` discovers every ``cmd_*`` module by its ``register``;
-    this one adds a kind to ``import`` instead (:func:`add_rosbag2_parser`, called by ``clients/cmd_import.py``)."""
-    del sub
+__all__ = ["add_rosbag2_parser", "run_rosbag2"]
 
 
 def _triple(what: str, nonnegative: bool):  # noqa: ANN202 - argparse type factory
