@@ -85,7 +85,7 @@ class StreamModel:
             control_noise=tuple(float(v) for v in np.asarray(seq.control_noise, dtype=np.float64)),
             sigma_range_m=float(seq.sigma_range_m),
             sigma_bearing_rad=float(seq.sigma_bearing_rad),
-            initial_pose=tuple(float(v) for v in np.asarray(seq.initial_pose, dtype=np.float64)),  # type: ignore[arg-type]
+            initial_pose=tuple(float(v) for v in np.asarray(seq.initial_pose, dtype=np.float64)),  # type: ignore
             start_stamp_ns=int(seq.start_stamp_ns),
             **options,  # type: ignore[arg-type]
         )
@@ -133,8 +133,11 @@ class IsamStream:
         ip.setRelinearizeThreshold(model.relinearize_threshold)
         ip.relinearizeSkip = 1
         self._isam = gtsam.ISAM2(ip)
-        self._builder = GraphBuilder(None, model.initial_pose, model.sigma_range_m, model.sigma_bearing_rad,  # type: ignore[arg-type]
-                                     model.prior_sigmas, model.huber_k)  # noise models and the prior only
+        # the offline pass's noise models and prior; its per-keyframe factors need a whole run's GraphData
+        self._builder = GraphBuilder(
+            None, model.initial_pose, model.sigma_range_m, model.sigma_bearing_rad,  # type: ignore[arg-type]
+            model.prior_sigmas, model.huber_k,
+        )
         self._kf = _Keyframes()
         self._epoch_keyframe: list[int] = []
         self._known: set[int] = set()
@@ -224,7 +227,9 @@ class IsamStream:
             raise ReferenceInputError(f"landmark ids must be integers, got dtype {ii.dtype}")
         ii = ii.astype(np.int64).reshape(-1) if ii.size else np.zeros(0, dtype=np.int64)
         if ii.shape != (zz.shape[0],):
-            raise ReferenceInputError(f"an epoch needs one id per observation: {zz.shape[0]} observations, {ii.shape[0]} ids")
+            raise ReferenceInputError(
+                f"an epoch needs one id per observation: {zz.shape[0]} observations, {ii.shape[0]} ids"
+            )
         if not np.all(np.isfinite(zz)):
             raise ReferenceInputError("observations must be finite (range, bearing)")
         if ii.size and ii.max() > MAX_LANDMARK_ID:
@@ -297,7 +302,8 @@ class IsamStream:
         stamp = int(stamp_ns)
         if stamp < self._last_stamp:
             raise ReferenceInputError(
-                f"{what} at {stamp} ns is older than the last input ({self._last_stamp} ns); feed inputs in stream order"
+                f"{what} at {stamp} ns is older than the last input ({self._last_stamp} ns); "
+                "feed inputs in stream order"
             )
         return stamp
 
