@@ -249,16 +249,19 @@ class EquivariantTimeUpdate:
 
     @property
     def ps(self) -> pc.ParticleSet:
-        iv = self.__dict__.get("_iv")
+        d = self.__dict__
+        d["_sums"] = None  # the reader may edit the arrays: the epoch sums of mean_pose are void
+        iv = d.get("_iv")
         if iv is not None and iv.stale:
             self._materialise(iv)
-        return self.__dict__["_ps"]
+        return d["_ps"]
 
     @ps.setter
     def ps(self, value: pc.ParticleSet) -> None:
         self.__dict__["_ps"] = value
         self.__dict__["_iv"] = None
         self.__dict__["_pending"] = True
+        self.__dict__["_sums"] = None
 
     def _eq_numba(self) -> bool:
         return str(self.config.options.get("backend", "numba")) == "numba"
@@ -299,6 +302,8 @@ class EquivariantTimeUpdate:
     def _begin(self) -> None:
         d = self.__dict__
         d["_pending"] = False
+        sums = d.get("_sums")
+        d["_sums"] = None
         stats = self._eq_counts()
         if "_blocker" not in d:  # the configuration is fixed: ask once
             d["_blocker"] = self._equivariance_blocker()
@@ -315,7 +320,7 @@ class EquivariantTimeUpdate:
             stats["fallbacks"][reason] = stats["fallbacks"].get(reason, 0) + 1
             return
         stats["equivariant_intervals"] += 1
-        wx, wy, ss, sc, sw = kn.weighted_pose_sums(ps.poses, ps.log_weights)
+        wx, wy, ss, sc, sw = sums if sums is not None else kn.weighted_pose_sums(ps.poses, ps.log_weights)
         d["_iv"] = Interval(anchors=ps.poses.copy(), sums=(wx, wy, sc / sw, ss / sw), mean=np.zeros((1, 3)), spread=np.zeros((1, 3, 3)))
 
     def _time_update(self, control: Array, dt: float) -> None:
@@ -341,11 +346,17 @@ class EquivariantTimeUpdate:
             self.__dict__["_pending"] = True
 
     def mean_pose(self) -> Array:
-        """Weighted mean pose (eq. 39): O(1) inside an equivariant interval, else over the particles."""
-        iv = self.__dict__.get("_iv")
+        """Weighted mean pose (eq. 39): O(1) inside an equivariant interval, else over the particles (after an
+        epoch that pass also gives the next interval's epoch sums, kept until ``ps`` is read or set)."""
+        d = self.__dict__
+        iv = d.get("_iv")
         if iv is not None:
             return iv.mean_pose()
-        return pc.mean_pose(self.__dict__["_ps"])
+        ps = d["_ps"]
+        sums = kn.weighted_pose_sums(ps.poses, ps.log_weights)  # == pc.mean_pose's pass
+        if d["_pending"]:
+            d["_sums"] = sums  # the next interval starts from these particles: its epoch sums
+        return np.array([sums[0], sums[1], math.atan2(sums[2], sums[3])])
 
     def time_update_info(self) -> dict[str, Any]:
         """The time update asked for and what ran: interval counts and the fallback reasons (run metadata)."""

@@ -314,3 +314,26 @@ def test_map_kernels_equal_their_numpy_references() -> None:
         cov = np.empty((n, 3, 3))
         eqv.map_cov(anchors, mc, pcov, poses, cov)
         np.testing.assert_allclose(cov, eqv.map_cov_numpy(anchors, mc, pcov)[1], rtol=0, atol=1e-12)
+
+
+def test_epoch_sums_of_mean_pose_are_void_after_an_edit(one_loop) -> None:
+    """mean_pose after an epoch keeps its pass as the next interval's sums; reading ``ps`` (to edit it)
+    voids them, so an edit between the epoch and the next control is honoured."""
+    from estimators import particles as pc
+
+    seq = one_loop[1]
+    est = SOFastSLAM(FilterConfig.from_sequence(seq, particles=20), np.random.default_rng(4))
+    ctrl_idx = seq.epoch_control_index()
+    i = 0
+    for e in range(30):
+        while i < int(ctrl_idx[e]):
+            est.predict(seq.controls[i], seq.dts()[i])
+            i += 1
+        est.update(*seq.epoch(e))
+        before = est.mean_pose()
+        np.testing.assert_array_equal(before, pc.mean_pose(est.ps))
+        if e % 3 == 0:
+            est.ps.poses[:, 0] += 5.0  # an edit between the epoch and the next control
+        est.predict(seq.controls[i], seq.dts()[i])
+        i += 1
+        np.testing.assert_allclose(est.mean_pose(), pc.mean_pose(est.ps), rtol=0, atol=1e-9)
