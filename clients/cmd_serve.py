@@ -40,6 +40,7 @@ from clients.serve_flags import (
     session_options_from_args,
     zenoh_security_from_args,
 )
+from clients.serve_ros2 import add_ros2_arguments, ros2_extras_from_args
 
 if TYPE_CHECKING:  # the service stack is imported when `serve` runs, not for every CLI command
     from service.api import ServiceConfig, Services
@@ -108,6 +109,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "($SOFASTSLAM_FOXGLOVE, default off; docs/foxglove-live.md)")
     add_limit_arguments(p)
     add_crosscheck_arguments(p)
+    add_ros2_arguments(p)
     add_security_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
                    choices=["debug", "info", "warning", "error"], help="($SOFASTSLAM_LOG_LEVEL, default %(default)s)")
@@ -290,6 +292,7 @@ def _peer_log(services: Services) -> Iterator[None]:
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
+    ros2 = ros2_extras_from_args(args)  # the mapping is checked before anything starts
     logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
     security = config.zenoh_security
@@ -301,6 +304,7 @@ def run(args: argparse.Namespace) -> int:
     fox = start_foxglove(getattr(args, "foxglove", None), config.token)  # before any session: they all feed it
     if fox is not None:
         extras.append(lambda services: contextlib.closing(fox))  # stopped before the sessions close
+    extras.extend(ros2)
     try:
         return main(config, extras=extras, log_level=args.log_level)
     finally:

@@ -11,7 +11,13 @@ from pathlib import Path
 import pytest
 
 from clients.cli import build_parser
-from clients.serve_flags import LIMITS, demo_security, session_options_from_args, zenoh_security_from_args
+from clients.serve_flags import (
+    LIMITS,
+    SERVE_CROSSCHECK_EVERY_S,
+    demo_security,
+    session_options_from_args,
+    zenoh_security_from_args,
+)
 from service.options import SessionOptions
 from service.zenoh_config import ZenohExposureError, make_config
 from service.zenoh_security import ZenohSecurity
@@ -197,10 +203,12 @@ def test_config_from_args_carries_the_security_and_limits(tmp_path: Path) -> Non
     from clients.cmd_serve import config_from_args
 
     cfg = config_from_args(_args())
-    assert cfg.zenoh_security is None and cfg.insecure_zenoh is False and cfg.session_options == SessionOptions()
+    assert cfg.zenoh_security is None and cfg.insecure_zenoh is False
+    assert cfg.session_options == SessionOptions(crosscheck_every_s=SERVE_CROSSCHECK_EVERY_S)
     cfg = config_from_args(_args("--token", "tok", "--queue-mb", "8", "--keep-recordings", "2"))
     assert cfg.zenoh_security == zenoh_security_from_args(_args("--token", "tok"))[0]
     assert cfg.zenoh_security is not None and cfg.zenoh_security.users == (("sofastslam", "tok"),)
-    assert cfg.session_options == SessionOptions(queue_bytes=8 * MIB, keep_recordings=2)
+    assert cfg.session_options == SessionOptions(queue_bytes=8 * MIB, keep_recordings=2,
+                                                 crosscheck_every_s=SERVE_CROSSCHECK_EVERY_S)
     cfg = config_from_args(_args("--zenoh-listen", "tcp/0.0.0.0:7447", "--insecure-zenoh"))
     assert cfg.insecure_zenoh is True and cfg.zenoh_security is None
