@@ -29,7 +29,7 @@ PARTS = ("mrclam", "victoria", "gtsam", "mrclam6")
 DEFAULTS = {"datasets": None, "estimators": "sofastslam,fastslam2", "particles": 100, "seed": 0,
             "robots": "1,2,3,4,5", "parts": "mrclam,victoria,gtsam,mrclam6",
             "dataset6_estimators": "sofastslam,fastslam2,ufastslam,fastslam1", "seeds": 10,
-            "variants": ",".join(VARIANTS), "jobs": 1}
+            "variants": "files,default", "jobs": 1}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -82,6 +82,9 @@ def run(args: argparse.Namespace) -> int:
         )
         res6["environment"] = env
         res6["wall_time_s"] = time.perf_counter() - t0
+        for v in res6["variants"].values():
+            v["environment"], v["wall_time_s"] = env, res6["wall_time_s"]
+        res6 = _merge_previous(res6, out / "real-data-dataset6.json")
         (out / "real-data-dataset6.json").write_text(json.dumps(res6, indent=2, sort_keys=True, allow_nan=False) + "\n")
         print(f"wrote {out / 'real-data-dataset6.json'} ({res6['wall_time_s']:.0f} s)")
     if others:
@@ -97,6 +100,29 @@ def run(args: argparse.Namespace) -> int:
         replace_section(page, dataset6_section(res6, command, res6["environment"]))
         print(f"wrote the Dataset 6 section of {page}")
     return 0
+
+
+def _merge_previous(res6: dict, path: Path) -> dict:
+    """Keep the variants of an earlier run in ``path`` that this run did not compute, when it used
+    the same robots, estimators, particles and seeds (``--variants files`` then ``--variants default``
+    builds one table; each variant keeps its own commit and date)."""
+    if not path.is_file():
+        return res6
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return res6
+    same = all(old.get(k) == res6.get(k) for k in ("particles", "seeds"))
+    robots = lambda r: sorted(next(iter(r["variants"].values()))["robots"]) if r.get("variants") else []  # noqa: E731
+    if not same or robots(old) != robots(res6):
+        return res6
+    merged = dict(res6)
+    merged["variants"] = {**{k: v for k, v in old["variants"].items() if k not in res6["variants"]}, **res6["variants"]}
+    order = [k for k in VARIANTS if k in merged["variants"]]
+    merged["variants"] = {k: merged["variants"][k] for k in order}
+    merged["wall_time_s"] = sum(float(v.get("wall_time_s") or 0.0) for v in merged["variants"].values())
+    merged["estimators"] = sorted({e for v in merged["variants"].values() for r in v["robots"].values() for e in r["filters"]})
+    return merged
 
 
 def _command(args: argparse.Namespace) -> str:

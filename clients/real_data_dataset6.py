@@ -38,6 +38,7 @@ from service.score_types import EpochRecorder, ScoreRun
 from service.scoring import build_report, estimator_rng, reference_starts
 
 from .importers import import_mrclam
+from .real_data_noise import noise_validation
 
 __all__ = ["VARIANTS", "HUBER_K", "evaluate_dataset6", "score_seed", "references", "METRICS"]
 
@@ -47,8 +48,12 @@ HUBER_K = 1.345
 
 #: Import variants compared on the page: name -> (description, ``import_mrclam`` keyword arguments).
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "files": ("commands at their logged stamps, the importer's default noise before the fix", {"command_delay_s": 0.0}),
-    "default": ("the importer's defaults (command delay and noise, clients/importers/mrclam.py)", {}),
+    "files": ("before the fix: each command at its logged stamp, control noise (0.1 m/s, 0.3 rad/s), the previous defaults",
+              {"command_delay_s": 0.0, "control_noise": (0.1, 0.3)}),
+    "default": ("the importer's defaults: commands delayed by DEFAULT_COMMAND_DELAY_S, DEFAULT_CONTROL_NOISE "
+                "(clients/importers/mrclam.py)", {}),
+    "estimated": ("--estimate-noise: all four sigmas estimated from the robot's own Vicon truth, default delay",
+                  {"estimate_noise_from_truth": True}),
 }
 
 #: (key, report path) of each number in the table.
@@ -84,7 +89,7 @@ def score_seed(seq: Sequence, estimator: str, particles: int, seed: int, ca: Any
     rec = EpochRecorder(seq.n_epochs)
     run = run_sequence(est, seq, on_epoch=rec)
     sr = ScoreRun(seq, run, rec.pose_covs, rec.pose_means, max(run.wall_time_s - rec.spent_s, 0.0), None,
-                  ms.result, ca, HUBER_K, ms)
+                  ms.result, ca, HUBER_K, ms, rec.nis_sums, rec.nis_counts)
     rep = build_report(sr, estimator, particles, seed)
     out: dict[str, Any] = {"seed": int(seed), **{k: _get(rep, p) for k, p in METRICS.items()}}
     out["wall_time_s"] = sr.filter_wall_time_s
@@ -161,6 +166,7 @@ def _robot(root: str, robot: int, variant: str, estimators: list[str], particles
         "skipped": dict(imp.skipped),
         "references": refs,
         "filters": filters,
+        "noise_validation": noise_validation(seq),
     }
 
 

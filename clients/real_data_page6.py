@@ -80,6 +80,11 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
               f"noise ({r0['control_noise'][0]:.3g} m/s, {r0['control_noise'][1]:.3g} rad/s) per command; import "
               f"arguments `{var['import'] or 'none'}`.")
             a("")
+        env = var.get("environment")
+        if env:
+            a(f"Computed at commit `{env.get('commit')}`, {env.get('date_utc')} (1-min load average "
+              f"{env.get('load_average_1min_at_start')} at the start of the run), {_n(var.get('wall_time_s'), '{:.0f}')} s.")
+            a("")
         a("| robot | estimator | position RMSE [m] | heading RMSE [rad] | landmarks aligned [m] | pose NEES | diverged seeds | filter wall [s] |")
         a("|---|---|---|---|---|---|---|---|")
         for robot, rec in rob.items():
@@ -106,8 +111,34 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
                 a(f"- robot {robot}: {text}")
             a(f"- met on {met} of {len(rob)} robots.")
             a("")
+    _noise_table(res, a)
     L.append(END)
     return L
+
+
+def _noise_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
+    """The declared noise against the Vicon truth (clients/real_data_noise.py), per variant and robot."""
+    a("### Declared noise against the Vicon truth")
+    a("")
+    a("Sensor: share of the detections whose error against the Vicon pose and landmark is within 2 declared sigmas "
+      "(95.4 % for a Gaussian that fits). Controls: measured robust std of the command error over windows of T "
+      "seconds, divided by what the declared per-command noise predicts for them (1 = fits at that time scale; "
+      "clients/real_data_noise.py).")
+    a("")
+    a("| import | robot | declared (v, omega) | range within 2 sigma | bearing within 2 sigma | "
+      "v ratio T = 1 / 5 / 20 / 60 s | omega ratio T = 1 / 5 / 20 / 60 s |")
+    a("|---|---|---|---|---|---|---|")
+    for vname, var in res["variants"].items():
+        for robot, rec in var["robots"].items():
+            nv = rec.get("noise_validation")
+            if not nv:
+                continue
+            d, cw = nv["declared"], nv["controls_by_window_s"]
+            rv = " / ".join(_n(cw[w]["ratio_v"], "{:.2f}") for w in cw)
+            rw = " / ".join(_n(cw[w]["ratio_omega"], "{:.2f}") for w in cw)
+            a(f"| {vname} | {robot} | ({d['sigma_v_mps']:.3g}, {d['sigma_omega_radps']:.3g}) | "
+              f"{100 * nv['range']['within_2_sigma']:.1f} % | {100 * nv['bearing']['within_2_sigma']:.1f} % | {rv} | {rw} |")
+    a("")
 
 
 def replace_section(page: Path, lines: list[str]) -> None:

@@ -6,6 +6,7 @@ importers): e.g. Robot1_Measurement.dat holds 29 rows, 12 of them barcode 14 (ro
 
 from __future__ import annotations
 
+import argparse
 import math
 import shutil
 from pathlib import Path
@@ -51,7 +52,7 @@ def test_stamps_are_exact_nanoseconds() -> None:
 
 
 def test_mrclam_counts_ids_units_stamps() -> None:
-    r = import_mrclam(MRCLAM, 1)
+    r = import_mrclam(MRCLAM, 1, command_delay_s=0.0)
     seq, cfg = r.sequence, r.config
     # 400 odometry rows, distinct stamps: 399 controls, row i's command at row i+1's stamp.
     assert seq.n_controls == 399
@@ -81,6 +82,31 @@ def test_mrclam_counts_ids_units_stamps() -> None:
     assert any("no Robot1_Groundtruth.dat" in n for n in r.notes)
 
 
+def test_mrclam_command_delay_shifts_every_command_exactly(tmp_path: Path) -> None:
+    """The default delay (robots move ~0.22 s after their commands, docs/real-data.md) moves the
+    commands and the start by exactly that many nanoseconds; observations keep their stamps."""
+    from clients.importers.mrclam import DEFAULT_COMMAND_DELAY_S
+
+    raw = import_mrclam(MRCLAM, 1, command_delay_s=0.0).sequence
+    d = import_mrclam(MRCLAM, 1).sequence
+    shift = round(DEFAULT_COMMAND_DELAY_S * 1e9)
+    assert shift == 220_000_000
+    assert d.start_stamp_ns == raw.start_stamp_ns + shift
+    np.testing.assert_array_equal(d.control_stamps_ns, raw.control_stamps_ns + shift)
+    np.testing.assert_array_equal(d.controls, raw.controls)
+    kept = raw.epoch_stamps_ns >= d.start_stamp_ns  # detections before the delayed start are left out
+    np.testing.assert_array_equal(d.epoch_stamps_ns, raw.epoch_stamps_ns[kept])
+    e = import_mrclam(MRCLAM, 1, command_delay_s=0.5).sequence
+    assert e.start_stamp_ns == raw.start_stamp_ns + 500_000_000
+    with pytest.raises(ValueError, match=r"--command-delay: expected seconds in \[0, 2\]"):
+        import_mrclam(MRCLAM, 1, command_delay_s=-0.1)
+    out = tmp_path / "d.mcap"
+    assert main(["import", "mrclam", str(MRCLAM), "--robot", "1", "--command-delay", "0", "-o", str(out)]) == 0
+    assert sequence_from_log(read_log(out)).start_stamp_ns == raw.start_stamp_ns
+    with pytest.raises((SystemExit, argparse.ArgumentError), match="seconds >= 0|2"):
+        main(["import", "mrclam", str(MRCLAM), "--robot", "1", "--command-delay", "-1", "-o", str(out)])
+
+
 def test_mrclam_crlf_and_comment_headers(tmp_path: Path) -> None:
     """The originals have CRLF endings and 4 '#' lines; an LF copy without headers gives the same run."""
     for name in ("Robot1_Odometry.dat", "Robot1_Measurement.dat"):
@@ -101,7 +127,7 @@ def test_mrclam_crlf_and_comment_headers(tmp_path: Path) -> None:
 
 
 def test_mrclam_spurious_barcode_43_and_robot_sightings_dropped() -> None:
-    r = import_mrclam(MRCLAM, 3)
+    r = import_mrclam(MRCLAM, 3, command_delay_s=0.0)
     # 18 rows: 2 x barcode 43 (in no Barcodes.dat), 1 x 45 (subject 18), 15 x 63 (subject 20).
     assert r.skipped["unknown barcodes (43)"] == 2
     assert r.details["unknown_barcodes"] == [43]
@@ -169,10 +195,10 @@ def _synthetic_mrclam(folder: Path, sigma_v: float, sigma_w: float, sigma_r: flo
 
 def test_mrclam_ground_truth_and_estimate_noise(tmp_path: Path) -> None:
     _synthetic_mrclam(tmp_path, sigma_v=0.05, sigma_w=0.1, sigma_r=0.1, sigma_b=0.02)
-    r = import_mrclam(tmp_path, 1, estimate_noise_from_truth=True)
+    r = import_mrclam(tmp_path, 1, estimate_noise_from_truth=True, command_delay_s=0.0)  # synthetic: no delay
     seq = r.sequence
     assert seq.truth_poses is not None and seq.truth_stamps_ns[0] == seq.start_stamp_ns
-    assert r.skipped["ground-truth rows before the first odometry row"] == 1
+    assert r.skipped["ground-truth rows before the run starts"] == 1
     np.testing.assert_allclose(seq.initial_pose, [2.0, 0.0, 0.3])  # Vicon pose at the first odometry stamp
     est = r.details["noise_estimate"]
     assert est["sigma_range_m"] == pytest.approx(0.1, rel=0.2)
@@ -182,7 +208,7 @@ def test_mrclam_ground_truth_and_estimate_noise(tmp_path: Path) -> None:
     assert r.config.sensor.sigma_range_m == est["sigma_range_m"]
     assert r.config.control_noise == [est["sigma_v_mps"], est["sigma_omega_radps"]]
     # explicit sigmas win over the estimate
-    r2 = import_mrclam(tmp_path, 1, estimate_noise_from_truth=True, sigma_range_m=0.3)
+    r2 = import_mrclam(tmp_path, 1, estimate_noise_from_truth=True, sigma_range_m=0.3, command_delay_s=0.0)
     assert r2.config.sensor.sigma_range_m == 0.3
 
 

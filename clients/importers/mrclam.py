@@ -1,6 +1,6 @@
 """UTIAS MRCLAM (Leung et al., IJRR 2011) to a sofastslam run: one robot of one dataset.
 
-Files (``shared/datasets/utias_mrclam_dataset1/README.md``): ``Barcodes.dat`` (subject, barcode),
+Files (docs/real-data.md): ``Barcodes.dat`` (subject, barcode),
 ``Landmark_Groundtruth.dat`` (subject, x, y, x_std, y_std), ``RobotN_Odometry.dat`` (time, v, omega),
 ``RobotN_Measurement.dat`` (time, barcode, range, bearing) and, when present,
 ``RobotN_Groundtruth.dat`` (time, x, y, theta; Vicon). CRLF endings and ``#`` headers are accepted.
@@ -8,8 +8,10 @@ Files (``shared/datasets/utias_mrclam_dataset1/README.md``): ``Barcodes.dat`` (s
 Mapping:
 
 - odometry rows are velocity commands held until the next row: ``unicycle`` controls, row i's
-  (v, omega) at stamp t_{i+1} (rows with a repeated stamp act for no time and are skipped);
-  the run starts at the first odometry stamp;
+  (v, omega) at stamp t_{i+1} + delay (rows with a repeated stamp act for no time and are
+  skipped); the run starts at the first odometry stamp + delay. The robots move about 0.22 s
+  after their commands (``DEFAULT_COMMAND_DELAY_S``, measured against Dataset 6's Vicon truth,
+  docs/real-data.md; ``command_delay_s=0`` keeps the logged stamps);
 - measurement barcodes map to subjects with the same dataset's ``Barcodes.dat``; a landmark
   subject (6-20) becomes the observation's landmark id (the subject number, as in
   ``Landmark_Groundtruth.dat``); robot subjects (1-5: robot-to-robot sightings) and barcodes that are
@@ -29,6 +31,7 @@ import logging
 import math
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,12 +67,18 @@ log = logging.getLogger(__name__)
 #: Subjects 1-5 are the robots in every MRCLAM dataset (README, Barcodes.dat).
 ROBOT_SUBJECTS = frozenset(range(1, 6))
 
-#: Default noise (std). Chosen from the GTSAM batch smoother's residuals on Dataset 1 robots 1-5
-#: (docs/results/real-data.md, "noise defaults"): range and bearing residual spread of the
-#: camera detections, and the spread of the command-vs-smoothed-motion residual per control.
+#: Default sensor noise (std), from the GTSAM batch smoother's residuals on Dataset 1 robots 1-5
+#: (docs/results/real-data.md, "noise settings"), confirmed against Dataset 6's Vicon truth
+#: (docs/real-data.md, "Noise": 90 % of the ranges, 99 % of the bearings within 2 sigma).
 DEFAULT_SIGMA_RANGE_M = 0.15
 DEFAULT_SIGMA_BEARING_RAD = 0.02
-DEFAULT_CONTROL_NOISE = (0.1, 0.3)  # (v [m/s], omega [rad/s]) per control (~67 Hz)
+#: Default control noise (v [m/s], omega [rad/s]) per command (~67 Hz). Dataset 6 against Vicon
+#: (docs/real-data.md, "Noise"): --estimate-noise's 1 s-window estimate with the command delay is
+#: (0.03-0.06, 0.05-0.10), median (0.051, 0.082); of (0.03-0.1, 0.07-0.3) tried with SOFastSLAM,
+#: (0.05, 0.1) gave the lowest median and worst-seed position RMSE over 4 seeds x 5 robots (the
+#: previous (0.1, 0.3), from the smoother's residuals on Dataset 1, 1.5-2x larger). Tuned on
+#: Dataset 6: docs/results/real-data.md gives the numbers and Dataset 1 as the held-out check.
+DEFAULT_CONTROL_NOISE = (0.05, 0.1)
 
 #: Sensor limits from the README's measurement extent (ranges 1-8.4 m, bearings -0.59..+0.49 rad).
 MAX_RANGE_M = 8.5
@@ -77,7 +86,7 @@ FOV_RAD = 1.3
 
 #: The robots move about 0.2 s after their logged velocity commands (Dataset 6 against Vicon,
 #: docs/results/real-data.md "command delay"): each command acts from its stamp plus this delay.
-DEFAULT_COMMAND_DELAY_S = 0.0
+DEFAULT_COMMAND_DELAY_S = 0.22
 MAX_COMMAND_DELAY_S = 2.0
 
 #: Window (s) over which --estimate-noise compares the commands with the ground-truth motion.
@@ -146,7 +155,8 @@ def estimate_noise(
     landmark_ids: NDArray[np.int64],
     landmarks: NDArray[np.float64],
     window_s: float = NOISE_WINDOW_S,
-) -> dict[str, float]:
+    return_errors: bool = False,
+) -> dict[str, Any]:
     """Noise std from the data and the robot ground truth (robust: 1.4826 x median absolute error).
 
     Sensor: the range/bearing error of every detection within ``TRUTH_PAIR_NS`` of a truth stamp
@@ -155,6 +165,8 @@ def estimate_noise(
     displacement along the heading and the heading change from the truth are compared with those
     integrated from the commands; the model perturbs each control independently, so a window's
     error has std ``sigma * sqrt(sum dt_i^2)`` and ``sigma = err / sqrt(sum dt_i^2)``.
+    ``return_errors`` adds ``_errors`` {range, bearing, v, omega}: the per-detection and per-window
+    (normalised) errors behind the numbers (clients/real_data_noise.py).
     """
     lm = {int(i): p for i, p in zip(landmark_ids, landmarks)}
     keep = np.array([int(i) in lm for i in z_ids], dtype=bool) & _near_truth(truth_stamps_ns, z_stamps_ns)
@@ -192,7 +204,7 @@ def estimate_noise(
         a = np.asarray(e, dtype=np.float64)
         return float(1.4826 * np.median(np.abs(a))) if a.size else float("nan")
 
-    return {
+    out: dict[str, Any] = {
         "sigma_range_m": robust(er),
         "sigma_bearing_rad": robust(eb),
         "sigma_v_mps": robust(ev),
@@ -202,6 +214,9 @@ def estimate_noise(
         "detections_used": int(er.size),
         "windows_used": len(ev),
     }
+    if return_errors:
+        out["_errors"] = {"range": er, "bearing": eb, "v": np.asarray(ev), "omega": np.asarray(ew)}
+    return out
 
 
 def import_mrclam(
@@ -280,7 +295,7 @@ def import_mrclam(
     if np.any(unknown):
         listed = ", ".join(str(c) for c in sorted(set(codes[unknown].astype(int).tolist())))
         skipped[f"unknown barcodes ({listed})"] += int(np.count_nonzero(unknown))
-    skipped["landmark detections before the first odometry row"] += int(np.count_nonzero(before & ~unknown & ~robots))
+    skipped["landmark detections before the run starts (first odometry row + command delay)"] += int(np.count_nonzero(before & ~unknown & ~robots))
     if np.any(no_truth):
         log.warning("%d detections of landmark subjects with no entry in Landmark_Groundtruth.dat", int(no_truth.sum()))
 
@@ -296,7 +311,7 @@ def import_mrclam(
             )
         initial = _interp_poses(t_stamps, t_poses, np.array([start], dtype=np.int64))[0]
         early = t_stamps < start
-        skipped["ground-truth rows before the first odometry row"] += int(np.count_nonzero(early))
+        skipped["ground-truth rows before the run starts"] += int(np.count_nonzero(early))
         t_stamps, t_poses = t_stamps[~early], t_poses[~early]
     else:
         initial = np.zeros(3)
