@@ -41,7 +41,7 @@ from numba import njit
 
 from . import kernels as kn
 
-__all__ = ["associate_ml_epoch", "find_slots_kernel", "PREGATE_MARGIN"]
+__all__ = ["associate_ml_epoch", "find_slots_kernel", "associate_allocate_known", "PREGATE_MARGIN"]
 
 OUTLIER = 0
 KNOWN = 1
@@ -280,3 +280,60 @@ def find_slots_kernel(lm_ids: np.ndarray, n: int, ids: np.ndarray, out: np.ndarr
                     break
         for j in range(k):
             out[i, j] = out[i, first[ids[j]]]
+
+
+@njit(cache=True, nogil=True)
+def associate_allocate_known(ids, n_used, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, kind, slot):
+    """Known ids ``ids`` (k,) >= 0 for every particle, in place: ``association.associate_known`` (slot lookup
+    over the first ``n_used`` slots as :func:`find_slots_kernel`, repeated new ids after the first ->
+    outlier), new ids of a particle holding ``max_landmarks`` or more -> outlier, then the new slots as
+    ``association.allocate_new`` (in observation order; count 1, zeros; the caller guarantees the capacity).
+    """
+    m = lm_ids.shape[0]
+    k = ids.shape[0]
+    top = 0
+    for j in range(k):
+        top = max(top, ids[j])
+    first = np.full(top + 1, -1, dtype=np.int64)  # id -> first observation with that id
+    uniq = 0
+    for j in range(k):
+        if first[ids[j]] < 0:
+            first[ids[j]] = j
+            uniq += 1
+    for i in range(m):
+        for j in range(k):
+            slot[i, j] = -1
+        found = 0
+        for s in range(n_used):
+            v = lm_ids[i, s]
+            if v < 0 or v > top:
+                continue
+            j = first[v]
+            if j >= 0 and slot[i, j] < 0:
+                slot[i, j] = s
+                found += 1
+                if found == uniq:
+                    break
+        full = n_lm[i] >= max_landmarks
+        for j in range(k):
+            s = slot[i, first[ids[j]]]
+            slot[i, j] = s
+            if s >= 0:
+                kind[i, j] = 1
+            elif first[ids[j]] != j or full:
+                kind[i, j] = 0
+            else:
+                kind[i, j] = 2
+        for j in range(k):
+            if kind[i, j] == 2:
+                s = n_lm[i]
+                n_lm[i] = s + 1
+                lm_mean[i, s, 0] = 0.0
+                lm_mean[i, s, 1] = 0.0
+                for r in range(2):
+                    for c in range(2):
+                        lm_sqrt[i, s, r, c] = 0.0
+                lm_count[i, s] = 1
+                lm_misses[i, s] = 0
+                lm_ids[i, s] = ids[j]
+                slot[i, j] = s
