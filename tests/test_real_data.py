@@ -45,7 +45,7 @@ def first_minutes():
 
 def test_sofastslam_map_within_bounds_of_vicon_and_smoother(first_minutes) -> None:
     seq = first_minutes
-    assert seq.n_observations == 450 and np.unique(seq.obs_ids).size == 11
+    assert seq.n_observations == 451 and np.unique(seq.obs_ids).size == 11  # 180 s from the delayed start (450 without the delay)
     est = make_estimator("sofastslam", FilterConfig.from_sequence(seq, particles=100), np.random.default_rng(0))
     run = run_sequence(est, seq)
     fin = run.final
