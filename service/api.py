@@ -32,7 +32,7 @@ from contextlib import AbstractContextManager, ExitStack, asynccontextmanager
 from pathlib import Path
 from typing import Any
 
-from fastapi import Depends, FastAPI
+from fastapi import Depends, FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi_offline import FastAPIOffline
 
@@ -183,6 +183,15 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+    @app.middleware("http")
+    async def docs_images_local(request: Request, call_next: Any) -> Any:
+        """ReDoc's page loads its logo from cdn.redoc.ly; on /docs and /redoc only local images are allowed."""
+        response = await call_next(request)
+        if request.url.path in ("/docs", "/redoc"):
+            response.headers["Content-Security-Policy"] = "img-src 'self' data: blob:"
+        return response
+
     auth = Depends(require_token(config.token))
     app.include_router(robot_routes(auth))
     app.include_router(crosscheck_routes(auth))

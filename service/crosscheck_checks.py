@@ -18,6 +18,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Callable
 
+from . import foxglove_live
 from .crosscheck_tap import CrosscheckTap
 from .messages_crosscheck import CrosscheckReport
 from .recorder_proc import RecorderError, WriterProcess
@@ -206,6 +207,7 @@ class CheckDispatcher:
                 rec.write_crosscheck(report.stamp_ns, data)
             except RecorderError:
                 pass
+        foxglove_live.write_crosscheck(tap.robot_id, report.stamp_ns, data)  # never raises
         self._put(f"sofastslam/slam/{tap.robot_id}/crosscheck", data)
         if report.verdict != prev:
             f = report.filter_vs_smoother

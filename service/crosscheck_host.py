@@ -33,6 +33,7 @@ from contextvars import ContextVar
 from pathlib import Path
 from typing import Any, Iterator
 
+from . import foxglove_live
 from .crosscheck_checks import PROC_COMMAND, CheckDispatcher, ChildProcess
 from .crosscheck_tap import CrosscheckState, CrosscheckTap
 from .messages_crosscheck import CrosscheckReport, ReferencePose
@@ -243,6 +244,7 @@ class CrosscheckHost(CheckDispatcher):
                     rec.write_reference(stamp, data, x, y, th)
                 except RecorderError:
                     pass  # the session's recording is closed
+            foxglove_live.write_reference(tap.robot_id, stamp, data, x, y, th)  # never raises
         tap.last_ref_stamp = fresh[-1][0]
         tap.reference = ReferencePose.model_validate_json(fresh[-1][1])
         tap.c["reference_poses"] += len(fresh)

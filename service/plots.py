@@ -64,10 +64,10 @@ def write_plots(sr: ScoreRun, out_dir: str | Path, title: str = "") -> list[Path
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"trajectories and maps, 2-sigma ellipses  {title}".strip())
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)  # beside the map, never on it
     ax.grid(True, lw=0.3)
     p = out / "trajectories.png"
-    fig.savefig(p, dpi=120)
+    fig.savefig(p, dpi=120, bbox_inches="tight")
     written.append(p)
 
     if seq.truth_poses is not None and seq.truth_stamps_ns is not None:
@@ -92,7 +92,10 @@ def write_plots(sr: ScoreRun, out_dir: str | Path, title: str = "") -> list[Path
         ax2.plot(
             ts, np.degrees(np.abs(M.heading_errors(sm.control_poses[1:], truth))), color="tab:blue", lw=0.8, label="smoother"
         )
+        ax2.plot(kts, np.degrees(np.abs(M.heading_errors(ca.poses, kf_truth))), color="tab:green", lw=0.8,
+                 label="iSAM2 (causal)")
         ax2.set_ylabel("|heading error| [deg]")
+        ax2.legend(loc="upper left", fontsize=8)
         ax2.set_xlabel("time [s]")
         ax2.grid(True, lw=0.3)
         p = out / "errors.png"

@@ -227,6 +227,8 @@ def test_openapi_and_health(client: TestClient) -> None:
         r = client.get(page)
         assert r.status_code == 200 and "openapi.json" in r.text, page
         assert "cdn." not in r.text and "unpkg" not in r.text, page
+        # ReDoc's script asks cdn.redoc.ly for its logo: the page allows local images only
+        assert r.headers["content-security-policy"] == "img-src 'self' data: blob:", page
         assets = re.findall(r'(?:src|href)="(/[^"]+)"', r.text)
         assert assets, page
         for a in assets:
