@@ -190,8 +190,10 @@ def _observation_step(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, 
     B = np.empty((m, 2, 12))
     Y = np.empty((m, 2))
     a3 = np.empty((3, 5))  # [S_x - K S_yx1 (3), K L_G (2)], triangularised by _small_tria.tria35
-    b2 = np.empty((2, 6))
+    B2 = np.empty((m, 2, 6))
+    Y2 = np.empty((m, 2))
     a2 = np.empty((2, 4))
+    ai = np.empty((2, 4))  # scratch of _landmark_init
     pv = np.empty(3)
     for i in range(m):
         ll[i] = 0.0
@@ -222,37 +224,44 @@ def _observation_step(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, 
     # landmarks given the sampled pose
     for j in range(k):
         for i in range(m):
+            if kind[i, j] == 1:
+                _landmark_evals(i, slot[i, j], poses[i, 0], poses[i, 1], poses[i, 2], lm_mean, lm_sqrt, sr, sb, h, B2, Y2)
+        for i in range(m):
             s = slot[i, j]
             if kind[i, j] == 1:
-                _landmark_update(i, s, poses[i, 0], poses[i, 1], poses[i, 2], z[j, 0], z[j, 1], lm_mean, lm_sqrt, sr, sb, h, b2, a2, pv)
+                _landmark_update(i, s, z[j, 0], z[j, 1], lm_mean, lm_sqrt, B2, Y2, a2, pv)
                 lm_count[i, s] += 1
             elif kind[i, j] == 2:
-                _landmark_init(i, s, poses[i, 0], poses[i, 1], poses[i, 2], z[j, 0], z[j, 1], lm_mean, lm_sqrt, sr, sb, h, b2)
+                _landmark_init(i, s, poses[i, 0], poses[i, 1], poses[i, 2], z[j, 0], z[j, 1], lm_mean, lm_sqrt, sr, sb, h, ai)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _landmark_update(i, s, px, py, pt, zr, zb, lm_mean, lm_sqrt, sr, sb, h, b2, a2, pv):
-    """DD2 update of landmark ``s`` of particle ``i`` seen at ``(zr, zb)`` from the sampled pose (eqs. 28-34)."""
+def _landmark_evals(i, s, px, py, pt, lm_mean, lm_sqrt, sr, sb, h, B2, Y2):
+    """The DD2 points of landmark ``s`` of particle ``i`` seen from the sampled pose (eqs. 28-31):
+    ``B2[i]`` = [S_ym1 (2), S_R (2), S_ym2 (2)], ``Y2[i]`` the predicted observation."""
     c2 = math.sqrt(h * h - 1.0) / (2.0 * h * h)
     i2h = 1.0 / (2.0 * h)
     i2h2 = 1.0 / (2.0 * h * h)
+    b2 = B2[i]
     mx = lm_mean[i, s, 0]
     my = lm_mean[i, s, 1]
-    l00 = lm_sqrt[i, s, 0, 0]
-    l10 = lm_sqrt[i, s, 1, 0]
-    l11 = lm_sqrt[i, s, 1, 1]
     g0r, g0b = kn.observe(px, py, pt, mx, my)
-    # b2 = [S_ym1 (2), S_R (2), S_ym2 (2)]
-    sumr, sumb = _lm_col(b2, 0, 4, px, py, pt, mx, my, h * l00, h * l10, g0r, g0b, i2h, c2)
-    sr_, sb_ = _lm_col(b2, 1, 5, px, py, pt, mx, my, 0.0, h * l11, g0r, g0b, i2h, c2)
+    sumr, sumb = _lm_col(b2, 0, 4, px, py, pt, mx, my, h * lm_sqrt[i, s, 0, 0], h * lm_sqrt[i, s, 1, 0], g0r, g0b, i2h, c2)
+    sr_, sb_ = _lm_col(b2, 1, 5, px, py, pt, mx, my, 0.0, h * lm_sqrt[i, s, 1, 1], g0r, g0b, i2h, c2)
     sumr += sr_
     sumb += sb_
     b2[0, 2] = sr
     b2[1, 2] = 0.0
     b2[0, 3] = 0.0
     b2[1, 3] = sb
-    yr = g0r + sumr * i2h2
-    yb = kn.wrap(g0b + sumb * i2h2)
+    Y2[i, 0] = g0r + sumr * i2h2
+    Y2[i, 1] = kn.wrap(g0b + sumb * i2h2)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _landmark_update(i, s, zr, zb, lm_mean, lm_sqrt, B2, Y2, a2, pv):
+    """The update of landmark ``s`` of particle ``i`` by ``(zr, zb)`` from :func:`_landmark_evals` (eqs. 32-34)."""
+    b2 = B2[i]
     g00 = 0.0
     g01 = 0.0
     g11 = 0.0
@@ -265,8 +274,8 @@ def _landmark_update(i, s, px, py, pt, zr, zb, lm_mean, lm_sqrt, sr, sb, h, b2, 
     f11 = g11 + b2[1, 0] * b2[1, 0] + b2[1, 1] * b2[1, 1]
     q00, q10, q11 = kn.chol2(f00, f01, f11)
     lg00, lg10, lg11 = kn.chol2(g00, g01, g11)
-    e0 = zr - yr
-    e1 = kn.wrap(zb - yb)
+    e0 = zr - Y2[i, 0]
+    e1 = kn.wrap(zb - Y2[i, 1])
     for r in range(2):
         p0 = 0.0
         p1 = 0.0
@@ -280,8 +289,8 @@ def _landmark_update(i, s, px, py, pt, zr, zb, lm_mean, lm_sqrt, sr, sb, h, b2, 
             a2[r, c] = lm_sqrt[i, s, r, c] - (k0 * b2[0, c] + k1 * b2[1, c])
         a2[r, 2] = k0 * lg00 + k1 * lg10
         a2[r, 3] = k1 * lg11
-    lm_mean[i, s, 0] = mx + pv[0]
-    lm_mean[i, s, 1] = my + pv[1]
+    lm_mean[i, s, 0] = lm_mean[i, s, 0] + pv[0]
+    lm_mean[i, s, 1] = lm_mean[i, s, 1] + pv[1]
     t00, t10, t11 = tria24(a2[0, 0], a2[0, 1], a2[0, 2], a2[0, 3], a2[1, 0], a2[1, 1], a2[1, 2], a2[1, 3])
     lm_sqrt[i, s, 0, 0] = t00
     lm_sqrt[i, s, 0, 1] = 0.0
