@@ -1,7 +1,10 @@
 """The robot routes of the REST API (``/v1/robots``): live estimates, reset and the recording.
 
 Reads (``GET /v1/robots``, ``.../pose|map|trajectory|status``) answer from the session's last
-published snapshot and never wait for its worker. ``GET .../recording`` streams a finished MCAP:
+published snapshot and never wait for its worker. In a fleet (``serve --robots``, docs/fleet.md) a
+robot another instance owns is read from its owner over Zenoh (its ``sofastslam/slam/<id>/state``
+queryable; the answer carries ``X-Sofastslam-Owner``), and ``GET /v1/robots`` lists the whole fleet
+with each robot's owner and the orphaned robots. ``GET .../recording`` streams a finished MCAP:
 the live session's recording so far, or the robot's newest recording once it has no session.
 See docs/design.md, "Service: REST API and evaluation jobs".
 """
@@ -12,14 +15,15 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import StreamingResponse
 
 from .api_deps import RobotId, Services, ServicesDep, errors, without_paths
-from .api_models import ResetRequest, RobotList, RobotSummary
+from .api_models import ResetRequest, RobotSummary
+from .fleet_models import FleetRobotList, FleetRobotSummary, OrphanedRobot
 from .manager import recording_files
 from .mcap_snapshot import SnapshotError, SnapshotStream, finished_file_stream
-from .messages import MapEstimate, PoseEstimate, SessionStatus, Trajectory
+from .messages import MapEstimate, PoseEstimate, SessionState, SessionStatus, Trajectory
 from .recorder import RecorderError, RecorderTimeout
 from .session import RobotSession
 
@@ -29,12 +33,45 @@ RESET_TIMEOUT_S = 5.0
 SNAPSHOT_TIMEOUT_S = 10.0
 
 
+OWNER_HEADER = "X-Sofastslam-Owner"
+
+
 def session_or_404(services: Services, robot_id: str) -> RobotSession:
     s = services.live.manager.get(robot_id)
     if s is None:
         known = services.live.manager.robot_ids()
+        fleet = getattr(services.live, "fleet", None)
+        owner = None if fleet is None else fleet.owner(robot_id)
+        if owner is not None:
+            raise HTTPException(404, f"robot {robot_id!r} runs on fleet instance {owner!r}, not here; ask that instance")
         raise HTTPException(404, f"robot {robot_id!r} is unknown; known robots: {known}")
     return s
+
+
+def _remote(services: Services, robot_id: str, response: Response, status_only: bool = False) -> Any:
+    """The robot's SessionState (or SessionStatus) from its fleet owner over Zenoh; 404 when no instance
+    answers (unknown, orphaned), naming what is known."""
+    fleet = getattr(services.live, "fleet", None)
+    if fleet is None:
+        session_or_404(services, robot_id)  # raises
+    owner = fleet.owner(robot_id)
+    got = fleet.remote_status(robot_id) if status_only else fleet.remote_state(robot_id)
+    if got is None:
+        if fleet.view is not None and fleet.view.is_orphaned(robot_id):
+            last = fleet.view.orphaned().get(robot_id, ("?", 0.0))[0]
+            raise HTTPException(404, f"robot {robot_id!r} is orphaned: its instance {last!r} is gone and no instance "
+                                     "has taken it over yet (at its next config message)")
+        known = sorted(set(services.live.manager.robot_ids()) | set(fleet.view.owned() if fleet.view else {}))
+        raise HTTPException(404, f"robot {robot_id!r} is unknown to the fleet; known robots: {known}")
+    response.headers[OWNER_HEADER] = owner or "unknown"
+    return got
+
+
+def _state(services: Services, robot_id: str, response: Response) -> tuple[RobotSession | None, SessionState | None]:
+    s = services.live.manager.get(robot_id)
+    if s is not None:
+        return s, None
+    return None, _remote(services, robot_id, response)
 
 
 def latest_recording(services: Services, robot_id: str) -> Path | None:
@@ -97,9 +134,11 @@ def _blocks(stream: SnapshotStream) -> Iterator[bytes]:
         stream.close()  # also when the client goes away mid-download
 
 
-def _summary(st: SessionStatus) -> RobotSummary:
+def _summary(st: SessionStatus, owner: str | None = None, local: bool = True) -> FleetRobotSummary:
     base = f"/v1/robots/{st.robot_id}"
-    return RobotSummary(
+    return FleetRobotSummary(
+        owner=owner,
+        local=local,
         id=st.robot_id,
         state=st.state,
         estimator=st.estimator,
@@ -117,9 +156,21 @@ def robot_routes(auth: Any) -> APIRouter:
     r = APIRouter(prefix="/v1/robots", tags=["robots"])
     unknown = errors(404, 422, e404="no live session of this robot", e422="the robot id does not match the pattern")
 
-    @r.get("", response_model=RobotList, summary="Robots with a session")
-    def list_robots(services: ServicesDep) -> RobotList:
-        return RobotList(robots=[_summary(s.status()) for s in services.live.manager.sessions()])
+    @r.get("", response_model=FleetRobotList, summary="Robots with a session (in a fleet: every instance's)")
+    def list_robots(services: ServicesDep) -> FleetRobotList:
+        fleet = getattr(services.live, "fleet", None)
+        me = None if fleet is None else fleet.instance
+        local = [_summary(s.status(), me) for s in services.live.manager.sessions()]
+        if fleet is None or fleet.view is None:
+            return FleetRobotList(robots=local)
+        here = {x.id for x in local}
+        owned = fleet.view.owned()
+        remote = [_summary(st, owned.get(rid), local=False)
+                  for rid, st in sorted(fleet.fleet_statuses().items()) if rid not in here]
+        orphaned = [OrphanedRobot(id=rid, last_owner=last, since_unix_s=t)
+                    for rid, (last, t) in fleet.view.orphaned().items() if rid not in here]
+        return FleetRobotList(robots=sorted(local + remote, key=lambda x: x.id), instance=me, orphaned=orphaned,
+                              instances=fleet.view.members())
 
     @r.get(
         "/{robot_id}/pose",
@@ -127,15 +178,21 @@ def robot_routes(auth: Any) -> APIRouter:
         summary="Latest pose estimate",
         responses=errors(404, 422, e404="no live session of this robot, or no input processed yet"),
     )
-    def pose(robot_id: RobotId, services: ServicesDep) -> PoseEstimate:
-        p = session_or_404(services, robot_id).pose()
+    def pose(robot_id: RobotId, services: ServicesDep, response: Response) -> PoseEstimate:
+        s, state = _state(services, robot_id, response)
+        p = s.pose() if s is not None else state.pose  # type: ignore[union-attr]
         if p is None:
             raise HTTPException(404, f"robot {robot_id!r} has no pose estimate yet (no input processed)")
         return p
 
     @r.get("/{robot_id}/map", response_model=MapEstimate, summary="Map and full pose estimate", responses=unknown)
-    def map_(robot_id: RobotId, services: ServicesDep) -> MapEstimate:
-        return session_or_404(services, robot_id).map()
+    def map_(robot_id: RobotId, services: ServicesDep, response: Response) -> MapEstimate:
+        s, state = _state(services, robot_id, response)
+        if s is not None:
+            return s.map()
+        if state is None or state.map is None:  # type: ignore[union-attr]
+            raise HTTPException(404, f"robot {robot_id!r}: its owner sent no map")
+        return state.map
 
     @r.get(
         "/{robot_id}/trajectory",
@@ -143,12 +200,24 @@ def robot_routes(auth: Any) -> APIRouter:
         summary="Smoothed path and causal mean trajectory",
         responses=unknown,
     )
-    def trajectory(robot_id: RobotId, services: ServicesDep) -> Trajectory:
-        return session_or_404(services, robot_id).trajectory()
+    def trajectory(robot_id: RobotId, services: ServicesDep, response: Response) -> Trajectory:
+        s = services.live.manager.get(robot_id)
+        fleet = getattr(services.live, "fleet", None)
+        if s is not None or fleet is None:
+            return session_or_404(services, robot_id).trajectory()
+        t = fleet.remote_trajectory(robot_id)
+        if t is None:
+            _remote(services, robot_id, response, status_only=True)  # raises the 404 naming why
+            raise HTTPException(404, f"robot {robot_id!r}: its owner did not answer with a trajectory")
+        response.headers[OWNER_HEADER] = fleet.owner(robot_id) or "unknown"
+        return t
 
     @r.get("/{robot_id}/status", response_model=SessionStatus, summary="Tracking state and counters", responses=unknown)
-    def status(robot_id: RobotId, services: ServicesDep) -> SessionStatus:
-        return session_or_404(services, robot_id).status()
+    def status(robot_id: RobotId, services: ServicesDep, response: Response) -> SessionStatus:
+        s = services.live.manager.get(robot_id)
+        if s is not None:
+            return s.status()
+        return _remote(services, robot_id, response, status_only=True)
 
     @r.post(
         "/{robot_id}/reset",

@@ -45,7 +45,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from .ingest_admin import AdminItem, AdminQueue, AdminWorker
 from .manager import SessionManager
@@ -57,7 +57,7 @@ from .options import RateLimitedLog, SessionOptions
 from .session import KEY_PREFIX
 from .zenoh_config import DEFAULT_ENDPOINT, exposure_warnings, make_config
 
-__all__ = ["Ingest", "LiveService", "CHANNELS", "combine_accounting", "main"]
+__all__ = ["Ingest", "IngestGate", "LiveService", "CHANNELS", "combine_accounting", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -101,10 +101,12 @@ class Ingest:
         # ROS 2 decoder's (service.ros2_ingest) may differ; uncontended, this lock costs ~0.1 us.
         self._take_lock = threading.Lock()
         self._admin = AdminQueue(opts.admin_queue_size, opts.admin_queue_bytes)
-        self._admin_thread = threading.Thread(
-            target=AdminWorker(self._admin, manager, self._count).run, name="ingest-admin", daemon=True
-        )
+        self._worker = AdminWorker(self._admin, manager, self._count)
+        self._admin_thread = threading.Thread(target=self._worker.run, name="ingest-admin", daemon=True)
         self._admin_thread.start()
+        #: who may take a robot without a session here (a fleet instance: service.fleet.FleetMember)
+        self._gate: IngestGate | None = None
+        self._zs = zenoh_session
         self._sub = None
         if zenoh_session is not None:
             try:
@@ -140,6 +142,28 @@ class Ingest:
     def wait_idle(self, timeout: float) -> bool:
         """Wait until the admin queue is empty and its last item handled."""
         return self._admin.wait_idle(timeout)
+
+    def set_gate(self, gate: IngestGate | None) -> None:
+        """Let ``gate`` decide which robots without a session here this instance takes (docs/fleet.md).
+
+        Data of such a robot that the gate refuses is counted ``rejected:<reason>`` on the callback
+        thread; configs and a robot's first messages are claimed through ``gate.claim`` on the admin
+        thread before any session starts. With a Zenoh session the subscription is narrowed to
+        ``gate.subscription`` (declared before the broad one is undeclared: nothing is missed; a
+        message arriving on both in that instant is seen twice and its copy counted ``duplicate``).
+        """
+        self._gate = gate
+        self._worker.gate = gate
+        if self._zs is None or gate is None or gate.subscription == f"{self._prefix}**":
+            return
+        new = self._zs.declare_subscriber(gate.subscription, self._on_sample)
+        old, self._sub = self._sub, new
+        if old is not None:
+            try:
+                old.undeclare()
+            except Exception:  # noqa: BLE001 - the zenoh session may be closed already
+                log.debug("ingest: undeclare failed", exc_info=True)
+        log.info("ingest: subscribed to %s", gate.subscription)
 
     # ------------------------------------------------------------------ callback side
     def _on_sample(self, sample: Any) -> None:
@@ -200,6 +224,8 @@ class Ingest:
             if session is not None:
                 self._routed += 1
                 return session.submit_raw(kind, model, bytes(payload), channel)
+            if self._gate is not None and self._refused_by_gate(robot_id, "rejected:{}", channel):
+                return False
             if self.manager.at_capacity():  # no session could start for it: refused here, unvalidated and uncopied
                 self._count("rejected:max_sessions")
                 self._rlog.warning(
@@ -207,7 +233,21 @@ class Ingest:
                     robot_id, self.manager.options.max_sessions, flag_text("max_sessions"),
                 )
                 return False
+        if kind == "config" and self._gate is not None and self._refused_by_gate(robot_id, "config_rejected:{}", channel):
+            return False
         return self._to_admin(AdminItem(robot_id, channel, kind, model, bytes(payload)))
+
+    def _refused_by_gate(self, robot_id: str, key: str, channel: str) -> bool:
+        """True (counted under ``key`` with the reason) when the gate keeps this instance passive for the
+        robot: not among its robots, or owned by another live instance. An orphaned robot's config goes on
+        to the admin thread, where it is claimed."""
+        assert self._gate is not None
+        reason = self._gate.passive_reason(robot_id)
+        if reason is None or (reason == "fleet_orphaned" and key.startswith("config")):
+            return False
+        self._count(key.format(reason))
+        log.debug("ingest: robot %s: %s message refused (%s)", robot_id, channel, reason)
+        return True
 
     def _to_admin(self, item: AdminItem) -> bool:
         if self._admin.put(item):
@@ -296,6 +336,18 @@ class Ingest:
         self.close()
 
 
+class IngestGate(Protocol):
+    """What :meth:`Ingest.set_gate` takes (implemented by :class:`service.fleet.FleetMember`)."""
+
+    subscription: str
+
+    def passive_reason(self, robot_id: str) -> str | None: ...
+
+    def claim(self, robot_id: str, *, config: bool) -> str | None: ...
+
+    def release(self, robot_id: str) -> None: ...
+
+
 class LiveService:
     """A Zenoh session + :class:`SessionManager` + :class:`Ingest`; close it in ``finally`` or a lifespan.
 
@@ -326,6 +378,8 @@ class LiveService:
         except BaseException:
             self.zenoh.close()
             raise
+        #: the fleet membership (service.fleet.FleetMember) while one is entered, else None
+        self.fleet: Any = None
         self._closed = False
 
     def accounting(self) -> dict[str, int]:

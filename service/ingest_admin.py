@@ -16,7 +16,7 @@ import logging
 import threading
 from collections import deque
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from .manager import ConfigRejected, SessionManager
 from .messages import MessageError, RunConfig, parse
@@ -130,6 +130,9 @@ class AdminWorker:
         self.manager = manager
         self._count = count
         self._rlog = RateLimitedLog(log)
+        #: the fleet's gate (service.ingest.IngestGate), set by Ingest.set_gate: claims a robot before its
+        #: session starts here (docs/fleet.md)
+        self.gate: Any = None
 
     def run(self) -> None:
         while True:
@@ -168,10 +171,18 @@ class AdminWorker:
                 rid, "robot_id_mismatch", f"config robot_id {msg.robot_id!r} does not match the key's robot id {rid!r}"
             )
             return
+        gate = self.gate
+        if gate is not None:
+            reason = gate.claim(rid, config=True)
+            if reason is not None:
+                self._count(f"config_rejected:{reason}")
+                return
         try:
             self.manager.configure(msg)  # notes and publishes its own rejections
         except ConfigRejected as exc:
             self._count(f"config_rejected:{exc.reason}")
+            if gate is not None:
+                gate.release(rid)
             return
         except RuntimeError:  # manager closing
             self._count("dropped:closed")
@@ -204,11 +215,19 @@ class AdminWorker:
                 f"reject:{exc.reason}", "ingest: robot %s: rejected (%s): %s: %s", rid, exc.reason, channel, exc
             )
             return
+        gate = self.gate
+        if gate is not None:
+            reason = gate.claim(rid, config=False)
+            if reason is not None:
+                self._count(f"rejected:{reason}")
+                return
         try:
             session = self.manager.get_or_create(rid)
         except ConfigRejected as exc:
             self._count(f"rejected:{exc.reason}")
             self._rlog.warning(f"no_session:{exc.reason}", "ingest: robot %s: no session: %s", rid, exc.message)
+            if gate is not None:
+                gate.release(rid)
             return
         except RuntimeError:  # manager closing
             self._count("dropped:closed")
