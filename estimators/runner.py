@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from . import particles as pc
 from .base import Estimate, Estimator
 from .sequence import Sequence
 
@@ -88,6 +89,12 @@ def warm_up(est: Estimator, seq: Sequence, epochs: int = 6) -> float:
     nc = min(max(nc, 1), seq.n_controls)
     _loop(fresh, seq, nc, ne, None)
     fresh.estimate()
+    ps = getattr(fresh, "ps", None)
+    if isinstance(ps, pc.ParticleSet):  # the resampling kernels, which a short prefix may not reach
+        rng = np.random.default_rng(0)
+        w = pc.weights(ps)
+        pc.systematic_indices(w, rng)
+        pc.resample(ps, pc.stratified_indices(w, rng))
     return time.perf_counter() - t0
 
 
