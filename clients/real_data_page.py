@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 
 from reference import metrics as M
 
+from .importers import mrclam
 from .real_data_page6 import dataset6_section
 
 __all__ = ["write_page", "write_plots", "TARGETS_S"]
@@ -185,11 +186,13 @@ def write_page(res: dict[str, Any], out: Path, command: str) -> Path:
         _graph_section(res["gtsam_graph"], a)
     a("## Noise settings")
     a("")
-    a("- MRCLAM: the importer's defaults (`clients/importers/mrclam.py`): sigma_range 0.15 m, sigma_bearing 0.02 rad, "
-      "control noise (0.1 m/s, 0.3 rad/s) per command (~67 Hz). They are about 1.5-2x the spread of the GTSAM smoother's "
-      "residuals over the first 400 s of robots 1-3 (robust std of range 0.08-0.11 m, bearing 0.010-0.012 rad; "
-      "per-command speed 0.03-0.05 m/s, yaw rate 0.12-0.22 rad/s over 1 s windows; smoothers fit tighter than the truth). "
-      "Dataset 1 has no robot ground truth here, so `--estimate-noise` (which needs it) was not used.")
+    a(f"- MRCLAM: the importer's defaults (`clients/importers/mrclam.py`): sigma_range {mrclam.DEFAULT_SIGMA_RANGE_M:g} m, "
+      f"sigma_bearing {mrclam.DEFAULT_SIGMA_BEARING_RAD:g} rad, control noise ({mrclam.DEFAULT_CONTROL_NOISE[0]:g} m/s, "
+      f"{mrclam.DEFAULT_CONTROL_NOISE[1]:g} rad/s) per command (~67 Hz), commands delayed by "
+      f"{mrclam.DEFAULT_COMMAND_DELAY_S:g} s. The sensor sigmas are about 1.5-2x the spread of the GTSAM smoother's "
+      "residuals over the first 400 s of Dataset 1's robots 1-3 (robust std of range 0.08-0.11 m, bearing 0.010-0.012 rad); "
+      "the control noise and the delay were measured against Dataset 6's Vicon truth (docs/real-data.md, 'Noise'). "
+      "Dataset 1 has no robot ground truth here, so `--estimate-noise` (which needs it) was not used on it.")
     a("- Victoria Park: the importer's defaults (`clients/importers/victoria.py`): sigma_range 1.0 m, sigma_bearing 0.03 rad, "
       "speed 0.447 m/s and steer 0.158 rad per 25 ms input (RFS-SLAM's `varuv` 0.2 and `varur` 0.025; RFS-SLAM's "
       "measurement variances, 0.025 m² and 2.5e-5 rad², are used there with a 75x inflation, i.e. 1.37 m and 0.043 rad). "

@@ -163,3 +163,34 @@ def test_live_session_state_is_lost_after_the_window_stays_above_the_band() -> N
     assert state == "lost" and "diverged" in reason and "consecutive updates" in reason
     mon.clear()
     assert _state(mon, opts)[0] == "tracking"
+
+
+def test_live_session_reports_lost_for_a_diverged_filter_and_not_for_a_consistent_one(tmp_path) -> None:
+    """End to end through a SessionManager. The same loop three times: consistent (not lost; its last
+    window may be just above the one-sided 99 % bound, ``degraded``, as a consistent stream is now
+    and then); declaring half the sensor noise the data has (mean NIS about 4x its expectation,
+    below the 5x rule: ``lost`` by the divergence rule); kidnapped (``lost``)."""
+    from _live import KIND, scenario, stream
+    from service.manager import SessionManager
+
+    m = SessionManager(None, tmp_path, SessionOptions(map_period_s=0.05))
+    try:
+        cfg, seq = scenario("good", seed=2, n_controls=1800, particles=30)
+        bad_seq, _at = _kidnapped(seq)
+        half = cfg.sensor.model_copy(update={"sigma_range_m": cfg.sensor.sigma_range_m / 2,
+                                             "sigma_bearing_rad": cfg.sensor.sigma_bearing_rad / 2})
+        for robot, s_, lost, reason in (("good", seq, False, None), ("noisy", seq, True, "diverged"),
+                                        ("kidnapped", bad_seq, True, "NIS")):
+            c = cfg.model_copy(update={"robot_id": robot, **({"sensor": half} if robot == "noisy" else {})})
+            sess = m.configure(c)
+            for msg in stream(c, s_)[1:]:
+                assert sess.submit(KIND[type(msg)], msg)
+            assert sess.wait_idle(300.0)  # a cold numba compile on a busy machine
+            st = sess.status()
+            assert (st.state == "lost") == lost, (robot, st.state, st.state_reason)
+            if reason:
+                assert reason in st.state_reason, (robot, st.state_reason)
+            else:
+                assert "diverged" not in st.state_reason
+    finally:
+        m.close()
