@@ -4,6 +4,7 @@ filter's estimates as a ROS 2 bag (``--rosbag2 DIR``, docs/rosbag2.md)."""
 from __future__ import annotations
 
 import argparse
+import json
 
 import numpy as np
 
@@ -30,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator", default="sofastslam", choices=estimator_names(), help="for --which filter (and smoother on a log without ids)")
     p.add_argument("--particles", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print what was written (path, counts) as JSON")
     bag = p.add_argument_group("--rosbag2")
     bag.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="bag storage (default mcap)")
     bag.add_argument(
@@ -81,7 +83,10 @@ def run_rosbag2(args: argparse.Namespace) -> int:
         est = filter_estimates(seq, args.estimator, args.particles, args.seed)
     frames = Frames(map=args.map_frame, odom=args.odom_frame, base=args.base_frame)
     counts = write_bag(args.rosbag2, lg.config, seq, est, storage=args.storage, frames=frames)
-    print(f"wrote {args.rosbag2} ({args.storage}): " + ", ".join(f"{t} {n}" for t, n in counts.items()))
+    if args.json:
+        print(json.dumps({"output": str(args.rosbag2), "storage": args.storage, "messages": counts}, indent=2))
+    else:
+        print(f"wrote {args.rosbag2} ({args.storage}): " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     return 0
 
 
@@ -94,5 +99,8 @@ def run(args: argparse.Namespace) -> int:
     seq = read_sequence(args.log)
     stamps, poses = trajectory(seq, args.which, args.estimator, args.particles, args.seed)
     write_tum(args.tum, stamps, poses)
-    print(f"wrote {len(stamps)} poses ({args.which}) to {args.tum}")
+    if args.json:
+        print(json.dumps({"output": str(args.tum), "which": args.which, "poses": len(stamps)}, indent=2))
+    else:
+        print(f"wrote {len(stamps)} poses ({args.which}) to {args.tum}")
     return 0

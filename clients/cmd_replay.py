@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -25,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "sofastslam/robots/<id>/..., real time by default; waits until the service has handled every message.",
     )
     p.add_argument("log", help="MCAP log (sofastslam format)")
+    p.add_argument("--json", action="store_true", help="print the publication and the service's SessionStatus as JSON")
     p.add_argument("--no-truth", action="store_true", help="do not publish the truth channels")
     add_publish_arguments(p)
     p.set_defaults(func=run)
@@ -32,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str] | None,
          zenoh_config: str | None = None, overrides: list[str] = (), include_truth: bool = True,  # type: ignore[assignment]
-         wait_timeout: float = 60.0, security: "ZenohSecurity | None" = None) -> int:
+         wait_timeout: float = 60.0, security: "ZenohSecurity | None" = None, as_json: bool = False) -> int:
     lg = read_log(path)
     if lg.config is None:
         raise ValueError(f"{path}: no /config in the log; expected a sofastslam log")
@@ -44,6 +46,10 @@ def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str]
     with open_client_session(connect, config_file=zenoh_config, overrides=overrides, security=security) as zs:
         res = publish_messages(zs, msgs, robot_id=robot, rate=rate, wait_timeout=wait_timeout)
     st = res.status
+    if as_json:
+        print(json.dumps({"robot_id": res.robot_id, "messages": res.sent_data, "wall_s": res.wall_s,
+                          "status": None if st is None else st.model_dump(mode="json")}, indent=2))
+        return 0
     print(
         f"replayed {res.sent_data} messages as robot {res.robot_id} in {res.wall_s:.2f} s"
         + (f"; service processed {st.controls_processed} controls, {st.observations_processed} observation epochs"
@@ -66,4 +72,5 @@ def run(args: argparse.Namespace) -> int:
         include_truth=not args.no_truth,
         wait_timeout=args.wait_timeout,
         security=security_from_args(args),
+        as_json=args.json,
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 
@@ -75,6 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate the paper's world and write an MCAP log")
     add_simulation_arguments(p)
     p.add_argument("-o", "--output", help="output MCAP path")
+    p.add_argument("--json", action="store_true", help="print a JSON summary (file, counts, publication) on stdout")
     p.add_argument("--publish", action="store_true",
                    help="stream the simulated run over Zenoh to a service (config first) instead of or besides -o")
     from clients.publish import add_publish_arguments
@@ -88,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.output and not args.publish:
         raise ValueError("-o/--output or --publish is required: expected a path for the MCAP log or a service to stream to")
     run_config, seq = simulate(cfg)
+    summary: dict[str, object] = {}
     if args.publish:
         from clients.publish import open_client_session, publish_messages, security_from_args
         from service.mcaplog import messages_from_sequence
@@ -100,14 +103,28 @@ def run(args: argparse.Namespace) -> int:
                 wait_timeout=args.wait_timeout,
             )
         st = res.status
-        print(
-            f"published {res.sent_data} messages as robot {res.robot_id} in {res.wall_s:.2f} s"
-            + (f"; service processed {st.controls_processed} controls, {st.observations_processed} epochs" if st else ""),
-            file=sys.stderr,
-        )
+        summary["published"] = {
+            "robot_id": res.robot_id, "messages": res.sent_data, "wall_s": res.wall_s,
+            "controls_processed": None if st is None else st.controls_processed,
+            "observations_processed": None if st is None else st.observations_processed,
+        }
+        if not args.json:
+            print(
+                f"published {res.sent_data} messages as robot {res.robot_id} in {res.wall_s:.2f} s"
+                + (f"; service processed {st.controls_processed} controls, {st.observations_processed} epochs" if st else ""),
+                file=sys.stderr,
+            )
         if not args.output:
+            if args.json:
+                print(json.dumps(summary, indent=2))
             return 0
     write_sequence(args.output, run_config, seq)
+    if args.json:
+        summary.update(output=str(args.output), controls=seq.n_controls, epochs=seq.n_epochs,
+                       observations=seq.n_observations, landmarks_seen=len(set(seq.obs_true_ids.tolist())),
+                       duration_s=seq.duration_s())
+        print(json.dumps(summary, indent=2))
+        return 0
     print(
         f"wrote {args.output}: {seq.n_controls} controls, {seq.n_epochs} observation epochs, "
         f"{seq.n_observations} observations of {len(set(seq.obs_true_ids.tolist()))} landmarks, "
