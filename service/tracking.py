@@ -13,12 +13,10 @@ dt, after a time jump back, with N_eff below 10 % of the particles, or without i
 
 from __future__ import annotations
 
-import math
 import time
 from functools import lru_cache
 from typing import Any, NamedTuple
 
-import numpy as np
 from scipy.special import chdtri  # imported with the module: a first epoch must not pay for the import
 
 from estimators.divergence import DivergenceRule, DivergenceTracker
