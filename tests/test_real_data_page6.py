@@ -1,0 +1,77 @@
+"""The Dataset 6 section of docs/results/real-data.md from a result dict (no dataset needed).
+
+The dict has the shape :func:`clients.real_data_dataset6.evaluate_dataset6` returns; the numbers
+are made up here, the page must show them, the target verdict must follow from them, and the
+section must replace itself in a page without touching the rest.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from clients.cmd_real_data import _merge_previous
+from clients.real_data_page6 import BEGIN, END, dataset6_section, replace_section
+
+
+def _summary(values: list[float]) -> dict[str, float]:
+    return {"median": sorted(values)[len(values) // 2], "worst": max(values)}
+
+
+def _robot(pos: list[float], head: list[float], sm_pos: float) -> dict:
+    seeds = [{"seed": i, "position_rmse_m": p, "heading_rmse_rad": h, "landmark_aligned_rmse_m": 0.1,
+              "nees_pose_mean": 5.0, "wall_time_s": 1.0, "divergence": {"diverged": h > 0.3}} for i, (p, h) in enumerate(zip(pos, head))]
+    fr = {"seeds": seeds, "position_rmse_m": _summary(pos), "heading_rmse_rad": _summary(head),
+          "landmark_aligned_rmse_m": _summary([0.1] * len(pos)), "nees_pose_mean": _summary([5.0] * len(pos)),
+          "diverged_seeds": sum(h > 0.3 for h in head), "wall_time_s": _summary([1.0] * len(pos))}
+    ref = {"position_rmse_m": sm_pos, "heading_rmse_rad": 0.07, "landmark_aligned_rmse_m": 0.1, "nees_pose_mean": 9.0}
+    return {"sigma_range_m": 0.15, "sigma_bearing_rad": 0.02, "control_noise": [0.05, 0.1],
+            "references": {"smoother": ref, "isam2": dict(ref, position_rmse_m=2 * sm_pos)},
+            "filters": {"sofastslam": fr}}
+
+
+def _result(variant: str = "default") -> dict:
+    return {
+        "particles": 100, "seeds": [0, 1, 2], "estimators": ["sofastslam"], "huber_k": 1.345, "wall_time_s": 12.0,
+        "variants": {variant: {"description": "test", "import": {}, "robots": {
+            "1": _robot([0.30, 0.40, 0.45], [0.05, 0.06, 0.08], 0.25),  # worst 0.45 <= 2 x 0.25, heading < 0.1: met
+            "2": _robot([0.30, 0.40, 1.35], [0.05, 0.06, 0.50], 0.25),  # missed
+        }}},
+    }
+
+
+def test_section_shows_the_numbers_and_the_target_verdict() -> None:
+    text = "\n".join(dataset6_section(_result(), "sofastslam real-data --parts mrclam6"))
+    assert text.startswith(BEGIN) and text.endswith(END)
+    assert "| 1 | SOFastSLAM | 0.400 (0.450) | 0.060 (0.080) |" in text
+    assert "| 2 | GTSAM smoother | 0.250 | 0.070 |" in text and "| 2 | causal iSAM2 | 0.500 |" in text
+    assert "- robot 1: met: worst position 0.450 m = 1.80x the smoother's 0.250 m" in text
+    assert "- robot 2: **missed**: worst position 1.350 m = 5.40x" in text and "worst heading 0.500 rad" in text
+    assert "- met on 1 of 2 robots." in text
+    assert "| 2 | SOFastSLAM |" in text and "| 1/3 |" in text  # diverged seeds
+
+
+def test_section_replaces_itself_and_leaves_the_rest(tmp_path: Path) -> None:
+    page = tmp_path / "real-data.md"
+    page.write_text("# Real data\n\n## MRCLAM Dataset 1\n\nold text\n\n## Victoria Park\n\nvictoria\n")
+    replace_section(page, dataset6_section(_result(), "cmd"))
+    first = page.read_text()
+    assert first.index("## MRCLAM Dataset 1") < first.index(BEGIN) < first.index("## Victoria Park")
+    other = _result()
+    other["variants"]["default"]["robots"]["1"]["filters"]["sofastslam"]["position_rmse_m"]["median"] = 0.123
+    replace_section(page, dataset6_section(other, "cmd"))
+    second = page.read_text()
+    assert second.count(BEGIN) == 1 and second.count(END) == 1 and "0.123 (0.450)" in second
+    assert second.replace(second[second.index(BEGIN):second.index(END)], "") == first.replace(
+        first[first.index(BEGIN):first.index(END)], "")
+
+
+def test_variants_of_an_earlier_run_are_kept_when_compatible(tmp_path: Path) -> None:
+    path = tmp_path / "real-data-dataset6.json"
+    path.write_text(json.dumps(_result("files")))
+    merged = _merge_previous(_result("default"), path)
+    assert list(merged["variants"]) == ["files", "default"]  # in VARIANTS order
+    other = _result("files")
+    other["seeds"] = [0]  # different seeds: the earlier run is not merged
+    path.write_text(json.dumps(other))
+    assert list(_merge_previous(_result("default"), path)["variants"]) == ["default"]
