@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         res6["environment"] = env
         res6["wall_time_s"] = time.perf_counter() - t0
         for v in res6["variants"].values():
-            v["environment"], v["wall_time_s"] = env, res6["wall_time_s"]
+            v["environment"], v["wall_time_s"], v["command"] = env, res6["wall_time_s"], command
         res6 = _merge_previous(res6, out / "real-data-dataset6.json")
         (out / "real-data-dataset6.json").write_text(json.dumps(res6, indent=2, sort_keys=True, allow_nan=False) + "\n")
         print(f"wrote {out / 'real-data-dataset6.json'} ({res6['wall_time_s']:.0f} s)")

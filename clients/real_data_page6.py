@@ -58,7 +58,8 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
         gen += (f" (commit `{env.get('commit')}`, {env.get('date_utc')}; {env.get('cpu')}, {env.get('cpus')} CPUs shared with other "
                 f"jobs, 1-min load average {env.get('load_average_1min_at_start')} at the start)")
     a(gen + f"; {len(seeds)} estimator seeds ({seeds[0]}-{seeds[-1]}) per estimator, M = {res['particles']}, "
-      f"total {_n(res.get('wall_time_s'), '{:.0f}')} s.")
+      f"total {_n(res.get('wall_time_s'), '{:.0f}')} s. Each import variant below names the command that computed it "
+      "(`--variants` runs add to the variants already in real-data-dataset6.json).")
     a("")
     a("Every robot's Vicon pose is the truth (robot 1's ends 128 s before its odometry: only estimates within 10 ms of a "
       "truth stamp are scored). The run starts at the Vicon pose, so estimates are in the Vicon frame. Numbers are "
@@ -82,7 +83,8 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
             a("")
         env = var.get("environment")
         if env:
-            a(f"Computed at commit `{env.get('commit')}`, {env.get('date_utc')} (1-min load average "
+            by = f"Computed by `{var['command']}` " if var.get("command") else "Computed "
+            a(f"{by}at commit `{env.get('commit')}`, {env.get('date_utc')} (1-min load average "
               f"{env.get('load_average_1min_at_start')} at the start of the run), {_n(var.get('wall_time_s'), '{:.0f}')} s.")
             a("")
         a("| robot | estimator | position RMSE [m] | heading RMSE [rad] | landmarks aligned [m] | pose NEES | diverged seeds | filter wall [s] |")
