@@ -17,6 +17,7 @@ beyond ``max_abs_control`` or a range beyond ``max_range_m`` is rejected ``out_o
 from __future__ import annotations
 
 import threading
+import time
 from collections import Counter, deque
 from typing import Any
 
@@ -36,6 +37,11 @@ STOP: Any = object()
 NOMINAL_ITEM_BYTES = 1024
 #: items the worker takes per batch (one lock hold)
 BATCH = 64
+#: at most this long a control or truth message waits for a worker that will wake by itself (s)
+DEFER_MAX_S = 0.025
+#: bytes a queue takes from the shared budget at a time (its lock is then taken once per chunk,
+#: not per message); what a queue holds beyond its use goes back when it empties
+BUDGET_CHUNK = 64 * 1024
 
 
 class InputQueue:
@@ -56,6 +62,11 @@ class InputQueue:
         self.queue: deque[Any] = deque()
         self.wake = threading.Event()
         self.sleeping = False
+        #: monotonic time by which the sleeping worker wakes by itself (set by it before sleeping)
+        self.wake_by = 0.0
+        #: a control or truth message does not wake a worker that wakes within this (observations always do)
+        self.defer_s = min(float(options.reorder_window_s), DEFER_MAX_S)
+        self._reserved = 0  # bytes taken from the shared budget (>= self.bytes)
         self.lock = threading.Lock()  # the counters below; never held while processing
         self.received = 0  # data messages routed to the session (configs never)
         self.rejected: Counter[str] = Counter()
@@ -75,28 +86,29 @@ class InputQueue:
             with self.lock:
                 self.received += 1
             return False
-        return self._enqueue(item, NOMINAL_ITEM_BYTES if raw is None else len(raw))
+        return self._enqueue(item, NOMINAL_ITEM_BYTES if raw is None else len(raw), kind == "observations")
 
     def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
         if kind not in _INPUT_KIND_SET:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
-        return self._enqueue((kind, None, payload, (model, channel or kind)), len(payload))
+        return self._enqueue((kind, None, payload, (model, channel or kind)), len(payload), kind == "observations")
 
-    def _enqueue(self, item: tuple[str, Any, Any, Any], n: int) -> bool:
+    def _enqueue(self, item: tuple[str, Any, Any, Any], n: int, urgent: bool) -> bool:
         opts = self.options
         with self.lock:
             self.received += 1
+            used = self.bytes + n
             if self.closed:
                 reason = "session_closed"
             elif len(self.queue) >= opts.queue_size:
                 reason = "queue_full"
-            elif self.bytes + n > opts.queue_bytes:
+            elif used > opts.queue_bytes:
                 reason = "queue_bytes"
-            elif self._budget is not None and not self._budget.try_acquire(n):
+            elif used > self._reserved and not self._reserve(used):
                 reason = "total_queue_bytes"
             else:
                 self.queue.append(item)
-                self.bytes += n
+                self.bytes = used
                 reason = None
             if reason is not None:
                 self.dropped[reason] += 1
@@ -107,9 +119,27 @@ class InputQueue:
                     self.robot_id, reason, len(self.queue), self.bytes,
                 )
             return False
-        if self.sleeping:
+        # A control or truth message need not wake a worker that wakes by itself soon (it polls
+        # every defer_s while a stream is active): one wake per period instead of one per message.
+        if self.sleeping and (urgent or self.wake_by > time.monotonic() + self.defer_s):
             self.wake.set()
         return True
+
+    def _reserve(self, used: int) -> bool:
+        """Hold at least ``used`` bytes of the shared budget (under :attr:`lock`): a chunk more if it
+        fits, else exactly what is needed; False when even that does not fit."""
+        budget = self._budget
+        if budget is None:
+            self._reserved = 1 << 62
+            return True
+        need = used - self._reserved
+        if budget.try_acquire(need + BUDGET_CHUNK):
+            self._reserved += need + BUDGET_CHUNK
+            return True
+        if budget.try_acquire(need):
+            self._reserved += need
+            return True
+        return False
 
     def count_rejected(self, reason: str) -> None:
         with self.lock:
@@ -200,11 +230,19 @@ class InputQueue:
 
     def done(self, nbytes: int) -> None:
         """The popped batch is processed: no longer pending; its bytes are free."""
+        budget = self._budget
         with self.lock:
             self.inflight = 0
             self.bytes -= nbytes
-        if nbytes and self._budget is not None:
-            self._budget.release(nbytes)
+            if budget is None:
+                return
+            # an empty queue gives back all it holds; a busy one what it holds beyond a chunk's slack
+            keep = 0 if self.bytes == 0 else self.bytes + BUDGET_CHUNK
+            surplus = self._reserved - keep
+            if surplus <= 0 or (keep and surplus < BUDGET_CHUNK):
+                return
+            self._reserved = keep
+        budget.release(surplus)
 
     def counts(self) -> tuple[int, dict[str, int], dict[str, int], int, int, int, str | None, bool]:
         """(received, rejected, dropped, pending in the queue, bytes, config errors, last config error, closed)."""

@@ -39,6 +39,7 @@ log = logging.getLogger("service.session")
 _INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
 _GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator kind counts as warmed up
 _IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
+_ACTIVE_S = 1.0  # a stream with a batch this recent counts as active (the worker polls it)
 
 
 class SessionWorker(SessionEstimates):
@@ -84,6 +85,9 @@ class SessionWorker(SessionEstimates):
         self._next_checkpoint = now
         self._restores = 0  # restores since the last finite map check
         self._reset_pose: tuple[float, float, float] | None = None
+        # the NIS window's summary, recomputed only when the window changes (track, clear): it is
+        # read with every batch's counters and every 8th pose (about 5 us a call)
+        self._nis_summary = self._nis.summary()
         # the session's taps (service/session_taps.py: live Foxglove, cross-check, ROS 2); RobotSession sets them
         self._taps: tuple[Any, ...] = ()
 
@@ -103,10 +107,12 @@ class SessionWorker(SessionEstimates):
         while not stop:
             try:
                 if not q and not self._commands:
+                    timeout = self._next_timeout()
+                    inq.wake_by = math.inf if timeout is None else time.monotonic() + timeout
                     inq.sleeping = True
                     ev.clear()
                     if not q and not self._commands:  # re-check after clear: no lost wake-up
-                        ev.wait(self._next_timeout())
+                        ev.wait(timeout)
                     inq.sleeping = False
                 batch, nbytes = inq.pop_batch()
                 try:
@@ -183,11 +189,18 @@ class SessionWorker(SessionEstimates):
             self._obs_before_control, self._diverged, len(o.heap), dropped, dict(o.late), dict(o.gaps),
             dict(o.rejected), o.last_control_stamp_seen, o.last_obs_stamp_seen, o.last_truth_stamp,
             o.last_processed_stamp, o.max_seq["control"], o.max_seq["observations"], o.jump_stamp,
-            self._nis.summary(), self._nonfinite, self._last_cap_wall, self._last_processed_wall,
+            self._nis_summary, self._nonfinite, self._last_cap_wall, self._last_processed_wall,
             self._internal_errors,
         )
 
     def _next_timeout(self) -> float | None:
+        """Seconds until the worker has something to do by itself (None: nothing until woken).
+
+        While a stream is active (a batch in the last ``_ACTIVE_S``) the worker also wakes every
+        ``defer_s``: producers then do not wake it for controls and truth
+        (:meth:`~service.session_inputs.InputQueue.submit_raw`), so at real time a robot costs one
+        wake per period instead of one per message; observations always wake it at once.
+        """
         t = self._order.next_deadline()
         ui = self._update_index
         if ui != self._pub_map_index:
@@ -195,7 +208,11 @@ class SessionWorker(SessionEstimates):
         if ui != self._map_index:
             ti = self._last_batch_wall + self._idle_s
             t = ti if t is None else min(t, ti)
-        return None if t is None else max(0.0, t - time.monotonic())
+        now = time.monotonic()
+        if now - self._last_batch_wall < _ACTIVE_S:
+            tp = now + self._in.defer_s
+            t = tp if t is None else min(t, tp)
+        return None if t is None else max(0.0, t - now)
 
     def _run_commands(self) -> None:
         while self._commands:
@@ -212,6 +229,7 @@ class SessionWorker(SessionEstimates):
     def _do_reset(self, pose: tuple[float, float, float] | None) -> None:
         self._order.clear(None)  # counts the buffered entries as dropped "reset"
         self._nis.clear()
+        self._nis_summary = self._nis.summary()
         self._last_control_stamp = None
         self._controls_since_reset = 0
         self._update_stamps, self._update_stamps_start = array("q"), 0
@@ -301,6 +319,7 @@ class SessionWorker(SessionEstimates):
                 self._obs_before_control += 1
             self._epochs += 1
             self._nis.track(est, len(data[1]))
+            self._nis_summary = self._nis.summary()
             if self._epochs == _GC_FREEZE_EPOCHS and not gc_frozen(self.config.estimator):
                 freeze_gc_once(self.config.estimator)
         self._last_processed_wall = time.monotonic()
@@ -325,7 +344,7 @@ class SessionWorker(SessionEstimates):
         if (ui & 7) == 0 or view.pose_json is None:
             o = self._order
             self._state = tracking_state(
-                self._nis.summary(), self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
+                self._nis_summary, self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
                 jump_stamp=o.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
                 last_processed_wall=self._last_processed_wall,
             )[0]
