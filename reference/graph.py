@@ -109,18 +109,22 @@ def first_sightings(data: GraphData, keyframe_poses: ArrayLike) -> dict[int, NDA
 
 
 class GraphBuilder:
-    """Builds the factors of one :class:`GraphData` (noise models are created once)."""
+    """Builds the factors of one :class:`GraphData` (noise models are created once).
+
+    ``data`` may be None for a builder of explicit factors only (:meth:`between_factor`,
+    :meth:`observation_factors`: the live iSAM2 stream, which has no whole-run data).
+    """
 
     def __init__(
         self,
-        data: GraphData,
+        data: GraphData | None,
         initial_pose: ArrayLike,
         sigma_range_m: float,
         sigma_bearing_rad: float,
         prior_sigmas: ArrayLike = (1e-4, 1e-4, 1e-4),
         huber_k: float | None = None,
     ) -> None:
-        self.data = data
+        self._data = data
         self.initial_pose = np.asarray(initial_pose, dtype=np.float64)
         self.prior_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior_sigmas, dtype=np.float64))
         br = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_bearing_rad, sigma_range_m], dtype=np.float64))
@@ -130,25 +134,40 @@ class GraphBuilder:
             br = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(huber_k)), br)
         self.br_noise = br
 
+    @property
+    def data(self) -> GraphData:
+        if self._data is None:
+            raise ReferenceInputError("this GraphBuilder has no GraphData: build factors from explicit data")
+        return self._data
+
     def prior(self) -> gtsam.PriorFactorPose2:
         return gtsam.PriorFactorPose2(X(0), pose2(self.initial_pose), self.prior_noise)
 
+    @staticmethod
+    def between_factor(k: int, rel_pose: ArrayLike, rel_cov: ArrayLike) -> gtsam.BetweenFactorPose2:
+        """Factor from keyframe ``k`` to ``k + 1``: relative pose and its (3, 3) covariance."""
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(rel_cov, dtype=np.float64))
+        return gtsam.BetweenFactorPose2(X(k), X(k + 1), pose2(rel_pose), noise)
+
+    def observation_factors(
+        self, k: int, landmark_ids: NDArray[np.int64], z: NDArray[np.float64]
+    ) -> list[gtsam.BearingRangeFactor2D]:
+        """Bearing-range factors on keyframe ``k``: one per (landmark id, (range, bearing))."""
+        return [
+            gtsam.BearingRangeFactor2D(X(k), L(lid), gtsam.Rot2(b), r, self.br_noise)
+            for lid, (r, b) in zip(np.asarray(landmark_ids).tolist(), np.asarray(z, dtype=np.float64).reshape(-1, 2).tolist())
+        ]
+
     def between(self, k: int) -> gtsam.BetweenFactorPose2:
-        """Factor from keyframe ``k`` to ``k + 1``."""
+        """Factor from keyframe ``k`` to ``k + 1`` of the data."""
         kf = self.data.keyframes
-        noise = gtsam.noiseModel.Gaussian.Covariance(kf.rel_covs[k])
-        return gtsam.BetweenFactorPose2(X(k), X(k + 1), pose2(kf.rel_poses[k]), noise)
+        return self.between_factor(k, kf.rel_poses[k], kf.rel_covs[k])
 
     def observations(self, k: int) -> list[gtsam.BearingRangeFactor2D]:
         """Bearing-range factors of the observations attached to keyframe ``k``."""
         d = self.data
         a, b = int(d.kf_obs_offsets[k]), int(d.kf_obs_offsets[k + 1])
-        return [
-            gtsam.BearingRangeFactor2D(
-                X(k), L(int(d.obs_landmark[i])), gtsam.Rot2(float(d.obs_z[i, 1])), float(d.obs_z[i, 0]), self.br_noise
-            )
-            for i in range(a, b)
-        ]
+        return self.observation_factors(k, d.obs_landmark[a:b], d.obs_z[a:b])
 
     def full_graph(self) -> gtsam.NonlinearFactorGraph:
         """Every factor of the sequence."""

@@ -30,7 +30,16 @@ from estimators.sequence import Sequence
 from . import se2
 from .errors import ReferenceInputError
 
-__all__ = ["Keyframes", "select_keyframes", "dead_reckoning", "preintegrate", "control_increments"]
+__all__ = [
+    "Keyframes",
+    "select_keyframes",
+    "DeadReckoning",
+    "dead_reckoning",
+    "preintegrate",
+    "control_increments",
+    "check_equivariance",
+    "interval_covariances",
+]
 
 Array = NDArray[np.float64]
 
@@ -84,7 +93,7 @@ def control_increments(seq: Sequence) -> Array:
     return inc
 
 
-def _check_equivariance(seq: Sequence, increments: Array) -> None:
+def check_equivariance(seq: Sequence, increments: Array) -> None:
     """Raise unless ``f(p, u) == p * f(0, u)`` on a few controls from arbitrary poses."""
     n = min(seq.n_controls, 8)
     if n == 0:
@@ -101,15 +110,43 @@ def _check_equivariance(seq: Sequence, increments: Array) -> None:
         )
 
 
+class DeadReckoning:
+    """The dead reckoning of a run fed its increments a piece at a time (the live iSAM2 stream's intervals).
+
+    :meth:`advance` carries running sums of the heading and position increments from the first
+    control, so pieces give the bits :func:`dead_reckoning` gives on the whole run (the same
+    additions in the same order): iSAM2 amplifies a last-bit difference in a relative pose.
+    """
+
+    def __init__(self, initial_pose: ArrayLike) -> None:
+        self.initial_pose = np.asarray(initial_pose, dtype=np.float64).reshape(3)
+        self._theta_sum: float | None = None  # None before the first increment
+        self._xy_sum = np.zeros(2)
+
+    def advance(self, increments: ArrayLike) -> Array:
+        """Poses ``(n + 1, 3)`` before and after each of the next ``n`` increments."""
+        p0 = self.initial_pose
+        inc = np.asarray(increments, dtype=np.float64).reshape(-1, 3)
+        if self._theta_sum is None:
+            th = np.concatenate(([0.0], np.cumsum(inc[:, 2])))
+        else:
+            th = np.cumsum(np.concatenate(([self._theta_sum], inc[:, 2])))
+        theta = p0[2] + th
+        c, s = np.cos(theta[:-1]), np.sin(theta[:-1])
+        dxy = np.column_stack([c * inc[:, 0] - s * inc[:, 1], s * inc[:, 0] + c * inc[:, 1]])
+        if self._theta_sum is None:
+            xy = np.vstack([np.zeros((1, 2)), np.cumsum(dxy, axis=0)])
+        else:
+            xy = np.cumsum(np.vstack([self._xy_sum[None], dxy]), axis=0)
+        if inc.shape[0]:
+            self._theta_sum = float(th[-1])
+            self._xy_sum = xy[-1].copy()
+        return np.column_stack([p0[:2] + xy, wrap(theta)])
+
+
 def dead_reckoning(initial_pose: ArrayLike, increments: ArrayLike) -> Array:
     """Poses ``(N + 1, 3)`` after 0..N increments: ``p_c = p_0 * delta_1 * ... * delta_c``."""
-    p0 = np.asarray(initial_pose, dtype=np.float64)
-    inc = np.asarray(increments, dtype=np.float64)
-    theta = p0[2] + np.concatenate(([0.0], np.cumsum(inc[:, 2])))
-    c, s = np.cos(theta[:-1]), np.sin(theta[:-1])
-    dxy = np.column_stack([c * inc[:, 0] - s * inc[:, 1], s * inc[:, 0] + c * inc[:, 1]])
-    xy = p0[:2] + np.vstack([np.zeros((1, 2)), np.cumsum(dxy, axis=0)])
-    return np.column_stack([xy, wrap(theta)])
+    return DeadReckoning(initial_pose).advance(increments)
 
 
 def _noise_jacobians(seq: Sequence, increments: Array) -> Array:
@@ -129,6 +166,40 @@ def _noise_jacobians(seq: Sequence, increments: Array) -> Array:
     return out
 
 
+def interval_covariances(
+    seq: Sequence, increments: Array, dead_reckoning: Array, bounds: ArrayLike, floor_sigma: float
+) -> Array:
+    """Covariances ``(K - 1, 3, 3)`` of the relative poses between the control indices ``bounds`` (K, sorted, unique).
+
+    ``Sigma = sum_i Ad(S_i^-1) D_i Q D_i^T Ad(S_i^-1)^T`` over the controls of each interval (the
+    module doc), symmetrised, eigenvalues floored at ``floor_sigma^2``. ``dead_reckoning[c]`` is the
+    pose after ``c`` controls of ``seq`` (any origin: only relative poses enter). The offline pass
+    calls it on the whole run, the live stream (``reference.isam_stream``) on one interval with the
+    run's dead reckoning: the same operations on the same numbers, so the same bits.
+    """
+    kf_ci = np.asarray(bounds, dtype=np.int64)
+    n = seq.n_controls
+    k_count = kf_ci.shape[0]
+    covs = np.zeros((max(k_count - 1, 0), 3, 3))
+    if n > 0 and k_count > 1:
+        q = np.diag(np.asarray(seq.control_noise, dtype=np.float64) ** 2)
+        d = _noise_jacobians(seq, increments)
+        # control i (0-based) moves pose i -> i + 1; its interval ends at the next keyframe index >= i + 1
+        # (every interval holds at least one control because keyframe indices are unique)
+        interval = np.searchsorted(kf_ci, np.arange(1, n + 1), side="left") - 1
+        end = kf_ci[interval + 1]
+        s_inv = se2.between(dead_reckoning[end], dead_reckoning[1:])  # S_i^-1 = (dr_{i+1}^-1 dr_end)^-1
+        a = se2.adjoint(s_inv) @ d
+        contrib = a @ q @ np.swapaxes(a, -1, -2)
+        covs = np.add.reduceat(contrib, kf_ci[:-1], axis=0)
+    covs = 0.5 * (covs + np.swapaxes(covs, -1, -2))
+    if covs.shape[0]:
+        lam, vec = np.linalg.eigh(covs)
+        lam = np.maximum(lam, floor_sigma**2)
+        covs = (vec * lam[..., None, :]) @ np.swapaxes(vec, -1, -2)
+    return covs
+
+
 def preintegrate(seq: Sequence, max_gap: int = 50, floor_sigma: float = 1e-3) -> Keyframes:
     """Select keyframes and integrate the controls between them with propagated covariance."""
     if seq.controls.shape[1] != np.asarray(seq.control_noise).shape[0]:
@@ -138,31 +209,10 @@ def preintegrate(seq: Sequence, max_gap: int = 50, floor_sigma: float = 1e-3) ->
     epoch_ci = seq.epoch_control_index()
     kf_ci = select_keyframes(seq.n_controls, epoch_ci, max_gap)
     inc = control_increments(seq)
-    _check_equivariance(seq, inc)
+    check_equivariance(seq, inc)
     dr = dead_reckoning(seq.initial_pose, inc)
-
     rel = se2.between(dr[kf_ci[:-1]], dr[kf_ci[1:]])
-
-    # Covariance: sum over the controls of each interval of Ad(S_i^-1) D_i Q D_i^T Ad(S_i^-1)^T.
-    n = seq.n_controls
-    k_count = kf_ci.shape[0]
-    covs = np.zeros((max(k_count - 1, 0), 3, 3))
-    if n > 0 and k_count > 1:
-        q = np.diag(np.asarray(seq.control_noise, dtype=np.float64) ** 2)
-        d = _noise_jacobians(seq, inc)
-        # control i (0-based) moves pose i -> i + 1; its interval ends at the next keyframe index >= i + 1
-        # (every interval holds at least one control because keyframe indices are unique)
-        interval = np.searchsorted(kf_ci, np.arange(1, n + 1), side="left") - 1
-        end = kf_ci[interval + 1]
-        s_inv = se2.between(dr[end], dr[1:])  # S_i^-1 = (dr_{i+1}^-1 dr_end)^-1
-        a = se2.adjoint(s_inv) @ d
-        contrib = a @ q @ np.swapaxes(a, -1, -2)
-        covs = np.add.reduceat(contrib, kf_ci[:-1], axis=0)
-    covs = 0.5 * (covs + np.swapaxes(covs, -1, -2))
-    if covs.shape[0]:
-        lam, vec = np.linalg.eigh(covs)
-        lam = np.maximum(lam, floor_sigma**2)
-        covs = (vec * lam[..., None, :]) @ np.swapaxes(vec, -1, -2)
+    covs = interval_covariances(seq, inc, dr, kf_ci, floor_sigma)
 
     # Stamps: the first epoch's stamp for epoch keyframes, otherwise the last integrated control's stamp.
     ctrl_stamps = np.concatenate(([seq.start_stamp_ns], seq.control_stamps_ns)).astype(np.int64)

@@ -4,13 +4,13 @@
   graph of ``reference.graph``, from the dead reckoning (or a given guess), with marginal
   covariances of the final pose and of every landmark (pose covariances converted from GTSAM's
   body frame to the world frame, ``J Sigma J^T`` with ``J = blockdiag(R(theta), 1)``).
-- :func:`causal_reference` answers "the best estimate a filter could have had online": the same
-  graph fed keyframe by keyframe to iSAM2, recording each keyframe's estimate (and marginal) right
-  after its data arrived.
+- :func:`causal_reference` (``reference.causal``, re-exported here) answers "the best estimate a
+  filter could have had online": the same graph fed keyframe by keyframe to iSAM2, recording each
+  keyframe's estimate (and marginal) right after its data arrived.
 - :func:`smooth_multistart` runs the batch solve from several initial guesses (dead reckoning,
-  the iSAM2 pass via :func:`causal_start`, a filter's path via :func:`path_start`) and keeps the
-  lowest final graph error: from dead reckoning alone LM stops in local minima on long real runs
-  (MRCLAM robot 1, Victoria Park).
+  the iSAM2 pass via :func:`causal_start`, a filter's path via :func:`path_start`; these are in
+  ``reference.starts``, re-exported here) and keeps the lowest final graph error: from dead
+  reckoning alone LM stops in local minima on long real runs (MRCLAM robot 1, Victoria Park).
 
 GTSAM holds the GIL while it optimises: run these in a worker process inside a service.
 """
@@ -27,13 +27,13 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from estimators.models import observe_inverse
 from estimators.sequence import Sequence
 
 from . import se2
+from .causal import CausalResult, causal_reference
 from .errors import ReferenceInputError, ReferenceSolveError
 from .graph import GraphBuilder, GraphData, L, X, first_sightings, pose2, pose_array, prepare
-from .keyframes import control_increments, dead_reckoning
+from .starts import Start, causal_start, densify, path_start
 
 __all__ = [
     "SmootherResult",
@@ -82,25 +82,6 @@ class SmootherResult:
     initial_error: float
     final_error: float
     n_factors: int
-    timings: dict[str, float]
-
-
-@dataclass(frozen=True)
-class CausalResult:
-    """iSAM2 pass: ``poses[k]`` / ``pose_covs[k]`` are keyframe ``k``'s estimate right after its data.
-
-    The landmarks are the online map after the last keyframe (world-frame covariances).
-    """
-
-    keyframe_stamps_ns: NDArray[np.int64]
-    keyframe_control_index: NDArray[np.int64]
-    epoch_keyframe: NDArray[np.int64]
-    poses: Array
-    pose_covs: Array
-    landmark_ids: NDArray[np.int64]
-    landmarks: Array
-    landmark_covs: Array
-    final_pose_cov: Array
     timings: dict[str, float]
 
 
@@ -316,19 +297,6 @@ def smooth(
 
 
 @dataclass(frozen=True)
-class Start:
-    """An initial guess for :func:`smooth_multistart`.
-
-    ``poses``: the pose after each control, (N, 3) or (N + 1, 3) with the initial pose first;
-    None = dead reckoning. ``landmarks``: ``(ids, xy)`` guesses; landmarks missing from it (or
-    None) start at the inverse observation of their first sighting from the start's poses.
-    """
-
-    poses: ArrayLike | None = None
-    landmarks: tuple[ArrayLike, ArrayLike] | None = None
-
-
-@dataclass(frozen=True)
 class StartOutcome:
     """What one start gave: errors and LM iterations, or why it was skipped (``error``).
 
@@ -426,154 +394,3 @@ def smooth_multistart(
     e1, name, result, iterations, e0 = best
     sm = problem.finish(result, iterations, e0, e1, pose_cov_count, t0, problem.build_s, optimize_s)
     return MultiStartResult(sm, name, outcomes)
-
-
-def densify(seq: Sequence, anchor_control_index: ArrayLike, anchor_poses: ArrayLike) -> Array:
-    """Pose after every number of controls (N + 1, 3) from poses known after some numbers of controls.
-
-    Each control's pose is the latest anchor at or before it (the last of equal indices) composed
-    with the dead-reckoned motion since; before the first anchor, the initial pose.
-    """
-    ci = np.asarray(anchor_control_index, dtype=np.int64)
-    ap = np.asarray(anchor_poses, dtype=np.float64).reshape(-1, 3)
-    if ci.shape != (ap.shape[0],):
-        raise ReferenceInputError(f"anchors: {ci.shape[0]} control indices for {ap.shape[0]} poses")
-    n = seq.n_controls
-    if ci.size and (ci.min() < 0 or ci.max() > n):
-        raise ReferenceInputError(f"anchor control indices must lie in [0, {n}]")
-    order = np.argsort(ci, kind="stable")
-    ci = np.concatenate(([0], ci[order]))
-    ap = np.vstack([np.asarray(seq.initial_pose, dtype=np.float64)[None], ap[order]])
-    dr = dead_reckoning(seq.initial_pose, control_increments(seq))
-    c = np.arange(n + 1)
-    k = np.searchsorted(ci, c, side="right") - 1
-    return se2.compose(ap[k], se2.between(dr[ci[k]], dr[c]))
-
-
-def causal_start(seq: Sequence, causal: CausalResult) -> Start:
-    """Start from the iSAM2 pass: its keyframe poses densified with the dead-reckoned motion, its final map."""
-    return Start(densify(seq, causal.keyframe_control_index, causal.poses), (causal.landmark_ids, causal.landmarks))
-
-
-def path_start(
-    seq: Sequence,
-    path: ArrayLike,
-    path_epoch_index: ArrayLike,
-    landmark_ids: ArrayLike | None = None,
-    landmarks: ArrayLike | None = None,
-) -> Start:
-    """Start from a filter's path (pose after epoch ``path_epoch_index[i]``, e.g. its best particle's) and map.
-
-    Keyframes between epochs follow the dead-reckoned motion; landmarks without a guess start at
-    their first sighting from these poses.
-    """
-    p = np.asarray(path, dtype=np.float64).reshape(-1, 3)
-    e = np.asarray(path_epoch_index, dtype=np.int64)
-    if e.shape != (p.shape[0],):
-        raise ReferenceInputError(f"path: {p.shape[0]} poses for {e.shape[0]} epoch indices")
-    ok = (e >= 0) & (e < seq.n_epochs) & np.isfinite(p).all(axis=1)
-    if not ok.any():
-        raise ReferenceInputError("the path has no finite pose at an epoch of the sequence")
-    poses = densify(seq, seq.epoch_control_index()[e[ok]], p[ok])
-    lm = None
-    if landmark_ids is not None and landmarks is not None:
-        lm = (np.asarray(landmark_ids, dtype=np.int64), np.asarray(landmarks, dtype=np.float64).reshape(-1, 2))
-    return Start(poses, lm)
-
-
-def causal_reference(
-    seq: Sequence,
-    association: ArrayLike | None = None,
-    max_gap: int = 50,
-    floor_sigma: float = 1e-3,
-    prior_sigmas: ArrayLike = (1e-4, 1e-4, 1e-4),
-    huber_k: float | None = None,
-    relinearize_threshold: float = 0.1,
-    pose_covs: bool = True,
-    progress: Progress | None = None,
-    progress_every: int = 100,
-) -> CausalResult:
-    """Feed the reference graph to iSAM2 keyframe by keyframe; record each keyframe's estimate at once.
-
-    A new keyframe is initialised at the previous keyframe's online estimate composed with the
-    pre-integrated motion; a new landmark at the inverse observation from that guess.
-    ``pose_covs``: also record each keyframe's marginal right after its update (about 0.3 ms each).
-    ``floor_sigma``: iSAM2 has no damping; below about 0.3 mm / 0.3 mrad it raised
-    IndeterminantLinearSystem on the paper's scenario (9-step bicycle intervals have a
-    covariance eigenvalue near 1.6e-8), so the default is 1 mm / 1 mrad.
-    """
-    t0 = time.perf_counter()
-    data = prepare(seq, association, max_gap=max_gap, floor_sigma=floor_sigma)
-    builder = GraphBuilder(data, seq.initial_pose, seq.sigma_range_m, seq.sigma_bearing_rad, prior_sigmas, huber_k)
-    kf = data.keyframes
-    n_kf = kf.n_keyframes
-    ip = gtsam.ISAM2Params()
-    ip.setRelinearizeThreshold(relinearize_threshold)
-    ip.relinearizeSkip = 1
-    isam = gtsam.ISAM2(ip)
-    poses = np.empty((n_kf, 3))
-    covs = np.full((n_kf, 3, 3), np.nan)
-    known: set[int] = set()
-    update_times = np.empty(n_kf)
-    prev = pose2(seq.initial_pose)
-    for k in range(n_kf):
-        tk = time.perf_counter()
-        g = gtsam.NonlinearFactorGraph()
-        v = gtsam.Values()
-        if k == 0:
-            g.add(builder.prior())
-            guess = pose2(seq.initial_pose)
-        else:
-            g.add(builder.between(k - 1))
-            guess = prev.compose(pose2(kf.rel_poses[k - 1]))
-        v.insert(X(k), guess)
-        a, b = int(data.kf_obs_offsets[k]), int(data.kf_obs_offsets[k + 1])
-        if b > a:
-            guess_xyt = pose_array(guess)
-            for i in range(a, b):
-                lid = int(data.obs_landmark[i])
-                if lid not in known:
-                    known.add(lid)
-                    v.insert(L(lid), observe_inverse(guess_xyt, data.obs_z[i]))
-            for f in builder.observations(k):
-                g.add(f)
-        try:
-            isam.update(g, v)
-            prev = isam.calculateEstimatePose2(X(k))
-            poses[k] = pose_array(prev)
-            if pose_covs:
-                covs[k] = se2.world_cov_from_body(poses[k], isam.marginalCovariance(X(k)))
-        except RuntimeError as exc:
-            raise ReferenceSolveError(f"iSAM2 failed at keyframe {k} of {n_kf}: {str(exc).strip()}") from exc
-        update_times[k] = time.perf_counter() - tk
-        if progress is not None and (k % progress_every == 0 or k == n_kf - 1):
-            progress((k + 1) / n_kf, f"iSAM2 keyframe {k + 1}/{n_kf}")
-    est = isam.calculateEstimate()
-    lm_ids = data.landmark_ids
-    lms = np.array([est.atPoint2(L(int(i))) for i in lm_ids]).reshape(-1, 2)
-    try:
-        lm_covs = np.array([isam.marginalCovariance(L(int(i))) for i in lm_ids]).reshape(-1, 2, 2)
-        final_pose = pose_array(est.atPose2(X(n_kf - 1)))
-        final_cov = se2.world_cov_from_body(final_pose, isam.marginalCovariance(X(n_kf - 1)))
-    except RuntimeError as exc:
-        log.warning("iSAM2 marginals undefined (%s); reporting NaN", str(exc).strip())
-        lm_covs = np.full((lm_ids.shape[0], 2, 2), np.nan)
-        final_cov = np.full((3, 3), np.nan)
-    total = time.perf_counter() - t0
-    log.info("causal iSAM2: %d keyframes, %.3f s (max update %.1f ms)", n_kf, total, 1e3 * update_times.max())
-    return CausalResult(
-        keyframe_stamps_ns=kf.stamps_ns,
-        keyframe_control_index=kf.control_index,
-        epoch_keyframe=kf.epoch_keyframe,
-        poses=poses,
-        pose_covs=covs,
-        landmark_ids=lm_ids,
-        landmarks=lms,
-        landmark_covs=lm_covs,
-        final_pose_cov=final_cov,
-        timings={
-            "total_s": total,
-            "mean_update_s": float(update_times.mean()),
-            "max_update_s": float(update_times.max()),
-        },
-    )

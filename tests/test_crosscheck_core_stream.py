@@ -3,6 +3,7 @@ pass (reference.smoother.causal_reference) over every epoch-ended prefix (docs/c
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 
 import numpy as np
@@ -16,14 +17,13 @@ from reference.isam_stream import IsamStream, StreamModel
 from reference.smoother import CausalResult, causal_reference
 from service.crosscheck import prefix_sequence, stream_model
 
-TOL = 1e-9
-
-
-def _assert_same(a: CausalResult, b: CausalResult, tol: float = TOL) -> None:
-    for name in ("keyframe_stamps_ns", "keyframe_control_index", "epoch_keyframe", "landmark_ids"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-    for name in ("poses", "pose_covs", "landmarks", "landmark_covs", "final_pose_cov"):
-        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=tol, err_msg=name)
+def _assert_same(a: CausalResult, b: CausalResult) -> None:
+    """Bit for bit: both passes feed one reference.causal.KeyframeIsam the same factors."""
+    for name in ("keyframe_stamps_ns", "keyframe_control_index", "epoch_keyframe", "landmark_ids",
+                 "poses", "pose_covs", "landmarks", "landmark_covs", "final_pose_cov"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype, name
+        np.testing.assert_array_equal(x, y, err_msg=name, strict=True)
 
 
 @pytest.fixture(scope="module")
@@ -106,3 +106,33 @@ def test_the_model_is_plain_data_and_matches_the_session_config() -> None:
     assert pickle.loads(pickle.dumps(m)) == m
     dataset = stream_model(cfg.model_copy(update={"source": "dataset:mrclam"}))
     assert dataset.huber_k == pytest.approx(1.345)  # score's default on real logs
+
+
+def test_two_epochs_without_a_control_between_share_a_keyframe() -> None:
+    """Offline they enter one update; the stream updates the keyframe again: the same graph, iterates within 1e-6."""
+    seq = make_sequence(2, n_controls=300)
+    off = seq.obs_offsets
+    stamps, offsets, z, ids = [], [0], [], []
+    for e in range(seq.n_epochs):  # every 5th epoch split into two epochs at the same stamp
+        a, b = int(off[e]), int(off[e + 1])
+        parts = [(a, (a + b) // 2), ((a + b) // 2, b)] if e % 5 == 0 and b - a > 1 else [(a, b)]
+        for a2, b2 in parts:
+            stamps.append(seq.epoch_stamps_ns[e])
+            z.append(seq.obs_z[a2:b2])
+            ids.append(seq.obs_ids[a2:b2])
+            offsets.append(offsets[-1] + b2 - a2)
+    split = dataclasses.replace(seq, epoch_stamps_ns=np.array(stamps, dtype=np.int64),
+                                obs_offsets=np.array(offsets, dtype=np.int64), obs_z=np.vstack(z),
+                                obs_ids=np.concatenate(ids))
+    assert split.n_epochs > seq.n_epochs
+    off_split = causal_reference(split)
+    whole = causal_reference(seq)
+    for name in ("keyframe_control_index", "poses", "pose_covs", "landmarks"):  # offline: one update, whatever the split
+        np.testing.assert_array_equal(getattr(off_split, name), getattr(whole, name), err_msg=name, strict=True)
+    stream = IsamStream(StreamModel.from_sequence(split))
+    feed(stream, split)
+    got = stream.finish()
+    for name in ("keyframe_stamps_ns", "keyframe_control_index", "epoch_keyframe", "landmark_ids"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(off_split, name), err_msg=name)
+    assert 0 < np.abs(got.poses - off_split.poses).max() < 1e-6
+    assert np.abs(got.landmarks - off_split.landmarks).max() < 1e-6

@@ -12,7 +12,14 @@ from estimators.models import bicycle
 from reference import metrics as M
 from reference import se2
 from reference.errors import ReferenceInputError
-from reference.keyframes import preintegrate, select_keyframes
+from reference.keyframes import (
+    DeadReckoning,
+    control_increments,
+    dead_reckoning,
+    interval_covariances,
+    preintegrate,
+    select_keyframes,
+)
 from reference.smoother import causal_reference, smooth
 
 
@@ -50,6 +57,27 @@ def test_preintegrated_covariance_matches_monte_carlo() -> None:
     # the floor lifts the smallest eigenvalue
     floored = preintegrate(seq, floor_sigma=1e-3)
     assert np.linalg.eigvalsh(floored.rel_covs).min() >= 1e-6 * (1 - 1e-9)
+
+
+def test_interval_helpers_in_pieces_give_the_whole_runs_bits() -> None:
+    """The live stream's pre-integration (piecewise dead reckoning, one interval's covariance) is preintegrate's."""
+    seq = make_sequence(4, n_controls=300, observe_every=7)
+    kf = preintegrate(seq, max_gap=20)
+    inc = control_increments(seq)
+    whole = dead_reckoning(seq.initial_pose, inc)
+    assert np.array_equal(whole, kf.dead_reckoning)
+    dr = DeadReckoning(seq.initial_pose)
+    ci = kf.control_index
+    for k in range(ci.shape[0] - 1):
+        a, b = int(ci[k]), int(ci[k + 1])
+        piece = dr.advance(inc[a:b])
+        assert np.array_equal(piece, whole[a : b + 1])
+        assert np.array_equal(se2.between(piece[0], piece[-1]), kf.rel_poses[k])
+        sub = dataclasses.replace(seq, controls=seq.controls[a:b], control_stamps_ns=seq.control_stamps_ns[a:b],
+                                  start_stamp_ns=int(np.r_[seq.start_stamp_ns, seq.control_stamps_ns][a]))
+        cov = interval_covariances(sub, inc[a:b], piece, np.array([0, b - a]), 1e-3)
+        assert cov.shape == (1, 3, 3) and np.array_equal(cov[0], kf.rel_covs[k])
+    assert dr.advance(np.zeros((0, 3))).shape == (1, 3)
 
 
 def test_zero_noise_trajectory_and_map_are_recovered_exactly() -> None:
