@@ -19,7 +19,7 @@ from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import StreamingResponse
 
 from .api_deps import RobotId, Services, ServicesDep, errors, without_paths
-from .api_models import ResetRequest, RobotSummary
+from .api_models import ResetRequest
 from .fleet_models import FleetRobotList, FleetRobotSummary, OrphanedRobot
 from .manager import recording_files
 from .mcap_snapshot import SnapshotError, SnapshotStream, finished_file_stream
