@@ -16,8 +16,8 @@ Both run :func:`_observation_step`: stage by stage over the particles (the propo
 of every particle, :func:`_proposal_evals`, then every pose update, :func:`_proposal_update`, then
 the samples, then the landmarks), so that independent work of many particles overlaps in the CPU;
 each particle sees the same operations in the same order as a particle-by-particle loop. The
-DD2 columns of one perturbation pair are :func:`_col` (deviations from the centre evaluation,
-bearings wrapped).
+DD2 columns of one perturbation pair are :func:`_pair` (deviations from the centre evaluation;
+the bearing's as the angle between the two lines of sight).
 """
 
 from __future__ import annotations
@@ -46,13 +46,20 @@ def gain2(q00, q10, q11, p0, p1):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _col(b, c1, c2c, g0r, g0b, gpr, gpb, gmr, gmb, i2h, c2):
-    """Stirling columns of one perturbation pair: ``b[:, c1]`` first order, ``b[:, c2c]`` second order
-    (eqs. 11, 12, 15, 16 / 28-31); returns the pair's sums of deviations (for the mean)."""
-    dpr = gpr - g0r
-    dpb = kn.wrap(gpb - g0b)
-    dmr = gmr - g0r
-    dmb = kn.wrap(gmb - g0b)
+def _pair(dx0, dy0, g0r, dxp, dyp, dxm, dym, atp, b, c1, c2c, i2h, c2):
+    """The Stirling columns of one perturbation pair (eqs. 11, 12, 15, 16 / 28-31): ``b[:, c1]`` first
+    order, ``b[:, c2c]`` second order; returns the pair's sums of deviations (for the mean).
+
+    ``v0 = (dx0, dy0)`` is the landmark seen from the centre (range ``g0r``), ``v+- = (dxp, dyp)``,
+    ``(dxm, dym)`` from the perturbed points, whose headings move by ``+-atp``. The bearing deviation is
+    the angle from ``v0`` to ``v``, ``atan2(v0 x v, v0 . v)``, minus the heading change: the difference
+    of the two bearings mod 2 pi without forming either (a small angle, libm's fast path: ~10 % of the
+    step; it differs from the difference of the wrapped bearings only in rounding, and has none of
+    its cancellation)."""
+    dpr = math.sqrt(dxp * dxp + dyp * dyp) - g0r
+    dmr = math.sqrt(dxm * dxm + dym * dym) - g0r
+    dpb = kn.wrap(math.atan2(dx0 * dyp - dy0 * dxp, dx0 * dxp + dy0 * dyp) - atp)
+    dmb = kn.wrap(math.atan2(dx0 * dym - dy0 * dxm, dx0 * dxm + dy0 * dym) + atp)
     b[0, c1] = (dpr - dmr) * i2h
     b[1, c1] = (dpb - dmb) * i2h
     b[0, c2c] = c2 * (dpr + dmr)
@@ -62,10 +69,8 @@ def _col(b, c1, c2c, g0r, g0b, gpr, gpb, gmr, gmb, i2h, c2):
 
 @njit(cache=True, nogil=True, inline="always")
 def _lm_col(b, c1, c2c, px, py, pt, mx, my, ex, ey, g0r, g0b, i2h, c2):
-    """:func:`_col` of the landmark perturbation ``m +- (ex, ey)`` seen from pose ``(px, py, pt)``."""
-    gpr, gpb = kn.observe(px, py, pt, mx + ex, my + ey)
-    gmr, gmb = kn.observe(px, py, pt, mx - ex, my - ey)
-    return _col(b, c1, c2c, g0r, g0b, gpr, gpb, gmr, gmb, i2h, c2)
+    """:func:`_pair` of the landmark perturbation ``m +- (ex, ey)`` seen from pose ``(px, py, pt)``."""
+    return _pair(mx - px, my - py, g0r, (mx + ex) - px, (my + ey) - py, (mx - ex) - px, (my - ey) - py, 0.0, b, c1, c2c, i2h, c2)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -104,9 +109,9 @@ def _proposal_evals(i, j, poses, sx, lm_mean, lm_sqrt, slot, h, B, Y):
             sumr += dpr + dmr
             sumb += dpb + dmb
         else:
-            gpr, gpb = kn.observe(px + ax, py + ay, pt + at, mx, my)
-            gmr, gmb = kn.observe(px - ax, py - ay, pt - at, mx, my)
-            sr_, sb_ = _col(b, c, 7 + c, g0r, g0b, gpr, gpb, gmr, gmb, i2h, c2)
+            sr_, sb_ = _pair(
+                mx - px, my - py, g0r, mx - (px + ax), my - (py + ay), mx - (px - ax), my - (py - ay), at, b, c, 7 + c, i2h, c2
+            )
             sumr += sr_
             sumb += sb_
     # landmark perturbations (non-additive noise), the columns of its lower square root
