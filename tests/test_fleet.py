@@ -105,6 +105,10 @@ def test_two_instances_answer_for_the_whole_fleet_and_a_standby_takes_over(fleet
         assert listing["instances"] == {"a": ["fa-$*"], "b": ["fb-$*"]}
     # the subscription is narrowed: b never saw fa-1's messages
     assert b.get("/v1/ingest").json()["accounting"]["handled"] == len(fb)
+    # another decoder's message (the ROS 2 bridge hands them to ingest.handle) of a robot outside the filter
+    assert b.app.state.services.live.ingest.handle("sofastslam/robots/fa-9/control", fb[1].to_json()) is False
+    assert b.get("/v1/ingest").json()["rejected"] == {"fleet_not_owned": 1}
+    assert b.app.state.services.live.manager.robot_ids() == ["fb-1"]
     assert b.get("/v1/robots/nope/pose").status_code == 404
 
     # a standby for fa-*: passive while a owns fa-1 (its configs and data refused, counted)
@@ -116,6 +120,8 @@ def test_two_instances_answer_for_the_whole_fleet_and_a_standby_takes_over(fleet
     assert set(ing["config_rejected"]) == {"fleet_owned_elsewhere"}  # the config (resent until a showed it)
     assert ing["received"] == ing["config_rejected"]["fleet_owned_elsewhere"] + len(more) - 1
     assert set(ing["rejected"]) == {"fleet_owned_elsewhere"} and c.app.state.services.live.manager.robot_ids() == []
+    acc = ing["accounting"]  # every refused message is accounted for (docs/limits.md, "Accounting")
+    assert acc["handled"] == ing["received"] == sum(v for k, v in acc.items() if k != "handled")
     assert c.get("/v1/robots/fa-1/pose").headers["x-sofastslam-owner"] == "a"
 
     # a leaves: fa-1 is orphaned, c takes it over at its next config
