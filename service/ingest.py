@@ -28,6 +28,10 @@ default-config session
 (:meth:`~service.manager.SessionManager.get_or_create`). Payloads are JSON, validated with
 pydantic exactly once and never re-serialised. Robot ids: :func:`service.messages.is_robot_id`.
 
+In a fleet (docs/fleet.md) :meth:`Ingest.set_gate` narrows the subscription to the instance's
+robots and lets the gate (:class:`service.fleet.FleetMember`) refuse a robot without a session
+here (``rejected:fleet_*``, ``config_rejected:fleet_*``) or claim it before its session starts.
+
 Every message is counted exactly once: on its robot's session (``routed``, then in the
 session's accounting) or in :meth:`Ingest.stats`; :meth:`LiveService.accounting` sums both
 (docs/limits.md, "Accounting"). :class:`LiveService` bundles a Zenoh session, a
