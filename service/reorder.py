@@ -4,8 +4,9 @@ One :class:`ReorderBuffer` per :class:`~service.session.RobotSession`, used by i
 only (no locking). Documented in docs/design.md, "Service internals":
 
 - entries are ordered by (stamp, control before observations, seq); one is released once its
-  stamp is <= min(latest control stamp, latest observations stamp) seen, after
-  ``reorder_window_s`` wall seconds in the buffer, or when the buffer holds ``reorder_max``;
+  stamp is <= min(latest control stamp, latest observations stamp) seen, once
+  ``reorder_window_s`` wall seconds have passed since it arrived (in the session's input queue),
+  or when the buffer holds ``reorder_max``;
 - dropped and counted: a seq among the last 4096 seen on the channel (``dropped["duplicate"]``),
   older than the last processed stamp or a control at the stamp of a processed epoch
   (``late[channel]``), more than ``time_jump_back_s`` behind (``dropped["time_jump_back"]``,
@@ -81,9 +82,10 @@ class ReorderBuffer:
         return len(self.heap)
 
     # -- acceptance
-    def accept(self, kind: str, msg: Any, raw: Any, data: Any, now: float) -> bool:
-        """Take one valid control, observations or truth message; False when it is dropped or
-        rejected (counted). A truth message is never buffered: True means the caller records it."""
+    def accept(self, kind: str, msg: Any, raw: Any, data: Any, arrived: float) -> bool:
+        """Take one valid control, observations or truth message that arrived at monotonic time
+        ``arrived``; False when it is dropped or rejected (counted). A truth message is never
+        buffered: True means the caller records it."""
         seq = msg.seq
         seen = self._seen[kind]
         if seq in seen:
@@ -130,7 +132,7 @@ class ReorderBuffer:
             if w is None or stamp > w:
                 self.last_obs_stamp_seen = stamp
             rank = 1
-        entry = [stamp, rank, seq, self._counter, now, kind, msg, True, raw, data]
+        entry = [stamp, rank, seq, self._counter, arrived, kind, msg, True, raw, data]
         self._counter += 1
         heapq.heappush(self.heap, entry)
         self.arrivals.append(entry)

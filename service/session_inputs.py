@@ -86,14 +86,18 @@ class InputQueue:
             with self.lock:
                 self.received += 1
             return False
-        return self._enqueue(item, NOMINAL_ITEM_BYTES if raw is None else len(raw), kind == "observations")
+        return self._enqueue(item + (time.monotonic(),), NOMINAL_ITEM_BYTES if raw is None else len(raw),
+                             kind == "observations")
 
     def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
         if kind not in _INPUT_KIND_SET:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
-        return self._enqueue((kind, None, payload, (model, channel or kind)), len(payload), kind == "observations")
+        return self._enqueue((kind, None, payload, (model, channel or kind), time.monotonic()), len(payload),
+                             kind == "observations")
 
-    def _enqueue(self, item: tuple[str, Any, Any, Any], n: int, urgent: bool) -> bool:
+    def _enqueue(self, item: tuple[str, Any, Any, Any, float], n: int, urgent: bool) -> bool:
+        """Queue ``item`` (kind, msg or None, raw, data, arrival time) of ``n`` bytes; ``urgent``
+        wakes a sleeping worker whenever (observations)."""
         opts = self.options
         with self.lock:
             self.received += 1
@@ -198,9 +202,9 @@ class InputQueue:
             )
         return kind, msg, raw, None
 
-    def validate(self, item: tuple[str, Any, Any, Any]) -> tuple[str, Any, Any, Any] | None:
+    def validate(self, item: tuple[str, Any, Any, Any, float]) -> tuple[str, Any, Any, Any] | None:
         """Worker side of :meth:`submit_raw`: parse the payload; None when it is rejected (counted)."""
-        kind, _none, payload, (model, channel) = item
+        kind, _none, payload, (model, channel), _t = item
         try:
             # The one validation of the message (no re-serialisation): what parse() does, minus
             # two Python frames. A failure is re-run through parse() for its reason and text.

@@ -39,7 +39,6 @@ log = logging.getLogger("service.session")
 _INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
 _GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator kind counts as warmed up
 _IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
-_ACTIVE_S = 1.0  # a stream with a batch this recent counts as active (the worker polls it)
 
 
 class SessionWorker(SessionEstimates):
@@ -152,17 +151,18 @@ class SessionWorker(SessionEstimates):
         stop = False
         inq, order, process = self._in, self._order, self._process
         with self._lock:
-            accept, validate, now = self._accept, inq.validate, time.monotonic()
+            accept, validate = self._accept, inq.validate
             for item in batch:
                 if item is STOP:
                     stop = True
                     break
                 try:
+                    arrived = item[4]  # its reorder window counts from its arrival in the queue
                     if item[1] is None:  # from submit_raw: validate here
                         item = validate(item)
                         if item is None:
                             continue
-                    accept(item, now)
+                    accept(item, arrived)
                 except Exception:  # noqa: BLE001 - a bug's victim is counted, the rest goes on
                     self._wdropped["internal_error"] += 1
                     self._rlog.warning(f"internal:{self.robot_id}", "robot %s: input handling failed", self.robot_id)
@@ -196,23 +196,23 @@ class SessionWorker(SessionEstimates):
     def _next_timeout(self) -> float | None:
         """Seconds until the worker has something to do by itself (None: nothing until woken).
 
-        While a stream is active (a batch in the last ``_ACTIVE_S``) the worker also wakes every
-        ``defer_s``: producers then do not wake it for controls and truth
-        (:meth:`~service.session_inputs.InputQueue.submit_raw`), so at real time a robot costs one
-        wake per period instead of one per message; observations always wake it at once.
+        A buffered entry's reorder window is waited for with ``defer_s`` of slack, so at real
+        time the next message's arrival usually releases it (one wake per control period instead
+        of two); producers do not wake a worker that wakes within ``defer_s`` for a control or
+        truth message (:meth:`~service.session_inputs.InputQueue.submit_raw`); observations wake
+        it at once. A control is so released at most ``reorder_window_s + 2 defer_s`` after it
+        arrived (at most 70 ms with the defaults), an observation epoch as before.
         """
         t = self._order.next_deadline()
+        if t is not None:
+            t += self._in.defer_s
         ui = self._update_index
         if ui != self._pub_map_index:
             t = self._next_map if t is None else min(t, self._next_map)
         if ui != self._map_index:
             ti = self._last_batch_wall + self._idle_s
             t = ti if t is None else min(t, ti)
-        now = time.monotonic()
-        if now - self._last_batch_wall < _ACTIVE_S:
-            tp = now + self._in.defer_s
-            t = tp if t is None else min(t, tp)
-        return None if t is None else max(0.0, t - now)
+        return None if t is None else max(0.0, t - time.monotonic())
 
     def _run_commands(self) -> None:
         while self._commands:
@@ -247,11 +247,12 @@ class SessionWorker(SessionEstimates):
 
     # ------------------------------------------------------------------ inputs (the hot path)
     # _accept -> ReorderBuffer -> _process -> _emit_pose, for every input message.
-    def _accept(self, item: tuple[str, Any, bytes | None, Any], now: float) -> None:
-        kind, msg, raw, data = item
+    def _accept(self, item: tuple[str, Any, bytes | None, Any] | tuple[str, Any, bytes | None, Any, float],
+                arrived: float) -> None:
+        kind, msg, raw, data = item[0], item[1], item[2], item[3]
         if kind == "truth_map":
             self._truth_maps += 1
-        elif not (self._order.accept(kind, msg, raw, data, now) and kind == "truth"):
+        elif not (self._order.accept(kind, msg, raw, data, arrived) and kind == "truth"):
             return
         if self._recorder is not None:
             self._recorder.write_input(msg, raw)
