@@ -11,8 +11,10 @@ A log holds:
 All channels are ``json`` with ``jsonschema`` schemas named ``sofastslam.<Type>``;
 ``log_time = publish_time = stamp_ns``.
 
-Reading is safe by default: CRCs validated, a cap on record and chunk sizes, and a linear
-recovery pass for files whose writer died before ``finish()`` (see ``docs/design.md``).
+Reading goes through the bounded reader of uploads (``service/mcap_guard.py``, docs/uploads.md):
+every declared CRC checked, a cap on record and chunk sizes and on all decompressed content, a
+corrupt file refused with the byte offset of the bad record, and a file whose writer died before
+``finish()`` read up to its last complete chunk (see ``docs/design.md``).
 """
 
 from __future__ import annotations
@@ -27,9 +29,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message
 from mcap.writer import CompressionType, Writer
 
 from estimators.sequence import Sequence
@@ -72,7 +72,8 @@ TOPICS: dict[str, type] = {
 }
 _TOPIC_OF = {v: k for k, v in TOPICS.items()}
 
-DEFAULT_MAX_RECORD_BYTES = 64 * 1024 * 1024
+DEFAULT_MAX_RECORD_BYTES = 64 * 1024 * 1024  # any record, and any chunk's uncompressed content
+DEFAULT_MAX_DECOMPRESSED_BYTES = 2 * 1024**3  # all chunks' uncompressed content (a decompression bomb's bound)
 LIBRARY = "sofastslam"
 
 
@@ -217,56 +218,33 @@ class Log:
             self.true_map = msg
 
 
-def _iter_raw(
-    path: Path, *, validate_crcs: bool, max_record_bytes: int, recover: bool
-) -> tuple[Iterator[tuple[Channel, Message]], dict[str, dict[str, str]], list[bool]]:
-    """Messages in log-time order via the indexed reader, or in file order via recovery."""
-    recovered = [False]
-    metadata: dict[str, dict[str, str]] = {}
-    with open(path, "rb") as f:
-        try:
-            reader = SeekingReader(f, validate_crcs=validate_crcs, record_size_limit=max_record_bytes)
-            summary = reader.get_summary()
-            if summary is None:
-                raise LogError("no summary")
-            for ci in summary.chunk_indexes:
-                if ci.uncompressed_size > max_record_bytes:
-                    raise LogError(
-                        f"{path}: chunk declares {ci.uncompressed_size} uncompressed bytes; "
-                        f"expected at most {max_record_bytes}"
-                    )
-            items = [(ch, msg) for _s, ch, msg in reader.iter_messages()]
-            for md in reader.iter_metadata():
-                metadata[md.name] = dict(md.metadata)
-            return iter(items), metadata, recovered
-        except LogError as exc:
-            if "uncompressed" in str(exc):
-                raise
-            first_error: Exception = exc
-        except Exception as exc:  # noqa: BLE001 - mcap raises many unrelated types on bad files
-            first_error = exc
-    if not recover:
-        raise LogError(f"{path}: not a finished MCAP file ({type(first_error).__name__}: {first_error})")
-    recovered[0] = True
-    channels: dict[int, Channel] = {}
-    items = []
-    with open(path, "rb") as f:
-        try:
-            for rec in StreamReader(f, skip_magic=False, validate_crcs=validate_crcs, record_size_limit=max_record_bytes).records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message) and rec.channel_id in channels:
-                    items.append((channels[rec.channel_id], rec))
-                elif isinstance(rec, Schema):
-                    continue
-                elif type(rec).__name__ == "Metadata":
-                    metadata[rec.name] = dict(rec.metadata)  # type: ignore[attr-defined]
-        except Exception as exc:  # noqa: BLE001 - truncation ends with one of many exception types
-            log.info("recovered %d messages from unfinished log %s (%s)", len(items), path, type(exc).__name__)
-    if not items and not channels:
-        raise LogError(f"{path}: expected an MCAP file; could not read any record ({type(first_error).__name__}: {first_error})")
-    items.sort(key=lambda cm: cm[1].log_time)
-    return iter(items), metadata, recovered
+def _verified_items(
+    path: Path, *, max_record_bytes: int, max_decompressed_bytes: int, recover: bool
+) -> tuple[list[tuple[Channel, Message]], dict[str, dict[str, str]], bool]:
+    """Every message of ``path`` in log-time order (file order on ties) from one bounded, CRC-checked pass.
+
+    The reader is the uploads' (``service/mcap_guard.py``): a damaged or hostile file raises
+    :class:`LogError` naming the byte offset; a clean truncation (writer killed) is kept as recovered.
+    """
+    # imported here: service.mcap_guard_records imports LogError from this module
+    from .mcap_guard import GuardLimits, McapCorrupt, VerifiedMcap
+
+    vm = VerifiedMcap(path, GuardLimits(max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes))
+    try:
+        items = list(vm.messages())  # fully verified before anything is decoded
+    except McapCorrupt as exc:
+        raise LogError(f"{path}: {exc}") from None
+    facts = vm.facts
+    if facts.recovered:
+        where = f"inside the record at byte offset {facts.cut_at}" if facts.cut_at is not None else "at a record boundary"
+        if not recover:
+            raise LogError(
+                f"{path}: not a finished MCAP file (no footer; it ends {where}); expected a finished file "
+                "(or read it with recover=True)"
+            )
+        log.info("recovered %d messages from unfinished log %s (it ends %s)", len(items), path, where)
+    items.sort(key=lambda cm: cm[1].log_time)  # stable: file order on equal stamps, as the indexed reader
+    return items, facts.metadata, facts.recovered
 
 
 def read_log(
@@ -274,19 +252,27 @@ def read_log(
     *,
     validate_crcs: bool = True,
     max_record_bytes: int = DEFAULT_MAX_RECORD_BYTES,
+    max_decompressed_bytes: int = DEFAULT_MAX_DECOMPRESSED_BYTES,
     recover: bool = True,
     strict: bool = True,
 ) -> Log:
-    """Read and validate a sofastslam log.
+    """Read and validate a sofastslam log through the bounded reader of uploads (``service/mcap_guard.py``).
 
-    ``recover`` reads an unfinished file (writer killed) up to its last complete chunk.
-    ``strict`` raises :class:`LogError` on the first invalid message; otherwise invalid
-    messages are skipped and counted in ``Log.rejected``.
+    Every CRC the file declares is checked (``validate_crcs`` cannot be switched off); a record or a
+    chunk's content above ``max_record_bytes``, or all chunks' content above ``max_decompressed_bytes``,
+    is refused before it is read or decompressed; a corrupt file raises :class:`LogError` naming the
+    byte offset, as an upload is refused (docs/uploads.md). ``recover`` reads an unfinished file
+    (writer killed) up to its last complete chunk. ``strict`` raises :class:`LogError` on the first
+    invalid message; otherwise invalid messages are skipped and counted in ``Log.rejected``.
     """
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such file; expected an MCAP log")
-    items, metadata, recovered = _iter_raw(p, validate_crcs=validate_crcs, max_record_bytes=max_record_bytes, recover=recover)
+    if not validate_crcs:
+        raise LogError(f"{p}: validate_crcs=False: a local log is read with its CRCs checked, as an upload")
+    items, metadata, recovered = _verified_items(
+        p, max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes, recover=recover
+    )
     out = Log(config=None, metadata=metadata)
     counts: Counter[str] = Counter()
     rejected: Counter[str] = Counter()
@@ -306,7 +292,7 @@ def read_log(
     if out.config is None and "sofastslam" in metadata and "run_config" in metadata["sofastslam"]:
         out.config = RunConfig.from_json(metadata["sofastslam"]["run_config"])
     out.topic_counts = dict(counts)
-    out.recovered = recovered[0]
+    out.recovered = recovered
     out.rejected = dict(rejected)
     return out
 
