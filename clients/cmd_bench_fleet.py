@@ -2,7 +2,7 @@
 a Zenoh router, loaded with N robots at real time (docs/fleet.md).
 
 Starts, on loopback, ``sofastslam router`` and K ``serve --robots`` instances (``python -m
-clients.serve_fleet``, each a whole service: REST, jobs, recording to a temporary data dir), every
+clients.cli serve --robots``, each a whole service: REST, jobs, recording to a temporary data dir), every
 Zenoh session a client of the router. Instance ``k`` takes the robots ``b<k>-*``; robot ``i`` of a
 fleet of N is ``b<i mod K>-n<N>-<i>``. One load generator in this process (the pre-encoded, merged
 schedule of clients/bench_fleet.py, one publishing thread) streams seeded scenarios; every pose
@@ -192,7 +192,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             urls = []
             for j in range(k):
                 port = free_port()
-                p = _spawn(["-m", "clients.serve_fleet", "--http", f"127.0.0.1:{port}", "--data-dir", str(work / f"i{j}"),
+                p = _spawn(["-m", "clients.cli", "serve", "--http", f"127.0.0.1:{port}", "--data-dir", str(work / f"i{j}"),
                             "--zenoh-connect", ep, "--robots", f"b{j}-*", "--instance", f"bench-{j}",
                             "--log-level", "warning"], work / f"i{j}.log")
                 procs.append(p)

@@ -40,6 +40,7 @@ from clients.serve_flags import (
     session_options_from_args,
     zenoh_security_from_args,
 )
+from clients.serve_fleet import add_fleet_arguments, fleet_extras_from_args, fleet_service_config
 from clients.serve_ros2 import add_ros2_arguments, ros2_extras_from_args
 
 if TYPE_CHECKING:  # the service stack is imported when `serve` runs, not for every CLI command
@@ -110,6 +111,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_limit_arguments(p)
     add_crosscheck_arguments(p)
     add_ros2_arguments(p)
+    add_fleet_arguments(p)
     add_security_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
                    choices=["debug", "info", "warning", "error"], help="($SOFASTSLAM_LOG_LEVEL, default %(default)s)")
@@ -291,13 +293,14 @@ def _peer_log(services: Services) -> Iterator[None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+    config = fleet_service_config(args, config_from_args(args))
     ros2 = ros2_extras_from_args(args)  # the mapping is checked before anything starts
+    fleet = fleet_extras_from_args(args)
     logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
     security = config.zenoh_security
     log.info("zenoh security: %s", security.describe() if security is not None else "none")
-    extras: list[Any] = [_peer_log]
+    extras: list[Any] = [_peer_log, *fleet]  # the fleet's gate first, before any robot can start a session
     if args.demo:
         rate, keep = args.demo_rate, args.demo_keep
         extras.append(lambda services: DemoRobot(services, rate, keep=keep))

@@ -11,8 +11,7 @@ Off by default: without ``--robots`` the service takes every robot, as before. W
 ``--zenoh-connect`` to a router (``sofastslam router``), the service's Zenoh session runs in
 ``client`` mode and listens nowhere unless ``--zenoh-listen`` is given (two Zenoh *peers* that
 both connect to a router exchange nothing unless they find each other directly; clients are
-routed by the router). ``python -m clients.serve_fleet [serve flags] [fleet flags]`` runs a fleet
-instance until the flags are wired into ``serve``.
+routed by the router).
 """
 
 from __future__ import annotations
@@ -20,10 +19,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 from typing import Any, Callable
 
-__all__ = ["add_fleet_arguments", "fleet_enabled", "fleet_extras_from_args", "fleet_service_config", "main"]
+__all__ = ["add_fleet_arguments", "fleet_enabled", "fleet_extras_from_args", "fleet_service_config"]
 
 
 def add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
@@ -98,29 +96,3 @@ def fleet_extras_from_args(args: argparse.Namespace) -> list[Callable[[Any], Any
         return FleetMember(services.live, robots, instance, settle_s=settle)
 
     return [extra]
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m clients.serve_fleet [serve flags] [fleet flags]``: ``serve`` with the fleet flags."""
-    import logging
-
-    from clients import cmd_serve
-
-    top = argparse.ArgumentParser(prog="python -m clients.serve_fleet")
-    sub = top.add_subparsers(dest="command")
-    cmd_serve.register(sub)
-    add_fleet_arguments(sub.choices["serve"])
-    args = top.parse_args(["serve", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        config = fleet_service_config(args, cmd_serve.config_from_args(args))
-        extras = fleet_extras_from_args(args)
-    except ValueError as exc:
-        print(f"serve: error: {exc}", file=sys.stderr)
-        return 2
-    logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
-    return cmd_serve.main(config, extras=extras, log_level=args.log_level)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

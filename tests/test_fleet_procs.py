@@ -1,5 +1,5 @@
 """The fleet as processes (issue 15): ``sofastslam router`` and three ``serve --robots`` instances
-(``python -m clients.serve_fleet``) on loopback, every Zenoh session a client of the router.
+(``sofastslam serve --robots``) on loopback, every Zenoh session a client of the router.
 
 ``a`` owns ``fa-*``, ``b`` owns ``fb-*``, ``c`` is a standby for ``fa-*``. Two robots stream; both
 robots' poses are read from each instance's REST and equal the owner's; ``a`` is killed with SIGKILL:
@@ -36,7 +36,7 @@ def _spawn(args: list[str], log: Path) -> subprocess.Popen:
 
 def _instance(tmp: Path, name: str, robots: str, router: str) -> tuple[subprocess.Popen, str]:
     port = free_port()
-    proc = _spawn(["-m", "clients.serve_fleet", "--http", f"127.0.0.1:{port}", "--data-dir", str(tmp / name),
+    proc = _spawn(["-m", "clients.cli", "serve", "--http", f"127.0.0.1:{port}", "--data-dir", str(tmp / name),
                    "--zenoh-connect", router, "--robots", robots, "--instance", name, "--log-level", "warning"],
                   tmp / f"{name}.log")
     return proc, f"http://127.0.0.1:{port}"
