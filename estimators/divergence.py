@@ -11,7 +11,12 @@ innovations, is distributed as ``chi2(2Q) / Q``; its band at probability ``p`` i
   filter believes: an overconfident or lost filter), *below* when under the lower end
   (declared noise too large), else *inside*;
 - the filter is **diverged** while the window has been above the band for ``persist``
-  consecutive updates (a single large innovation or a short burst of outliers does not count).
+  consecutive updates (a single large innovation or a short burst of outliers does not count);
+- each NIS value is first clipped at ``clip`` (default the chi2(2) 99.9 % quantile,
+  ``-2 ln(0.001)`` = 13.8): one gross measurement outlier (a range metres off gives a NIS of
+  hundreds) must not hold a window of 20 updates above its band, while a lost filter, whose
+  innovations are large one after the other, still is. Clipping lowers a consistent filter's
+  mean NIS by ``2 * 0.001`` (from 2 to 1.998), well inside the band.
 
 Everything here is pure: :func:`nis_band` and :func:`classify` are functions of numbers,
 :class:`DivergenceTracker` keeps the window, :func:`divergence_series` replays a whole run's
@@ -42,9 +47,23 @@ __all__ = [
     "BELOW",
     "INSIDE",
     "EMPTY",
+    "CLIP_NIS",
+    "clipped_total",
 ]
 
 ABOVE, BELOW, INSIDE, EMPTY = "above", "below", "inside", "empty"
+
+#: The chi2(2) 99.9 % quantile, -2 ln(0.001): each NIS value is clipped here (module doc).
+CLIP_NIS = -2.0 * math.log(0.001)
+
+
+def clipped_total(values: ArrayLike, clip: float | None = CLIP_NIS) -> tuple[float, int]:
+    """(sum, count) of the finite NIS values, each clipped at ``clip`` (None: not clipped)."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    v = v[np.isfinite(v)]
+    if clip is not None:
+        v = np.minimum(v, clip)
+    return float(v.sum()), int(v.size)
 
 
 @lru_cache(maxsize=8192)
@@ -81,12 +100,15 @@ class DivergenceRule:
     window: int = 20
     p: float = 0.99
     persist: int = 20
+    clip: float | None = CLIP_NIS
 
     def __post_init__(self) -> None:
         if self.window < 1 or self.persist < 1:
             raise ValueError(f"DivergenceRule: expected window >= 1 and persist >= 1, got {self.window}, {self.persist}")
         if not 0.0 < self.p < 1.0:
             raise ValueError(f"DivergenceRule: expected 0 < p < 1, got {self.p}")
+        if self.clip is not None and not self.clip > 0.0:
+            raise ValueError(f"DivergenceRule: expected clip > 0 or None, got {self.clip}")
 
 
 class WindowVerdict(NamedTuple):
@@ -120,11 +142,12 @@ class DivergenceTracker:
         if values is None:
             return False
         vals = [v for v in np.asarray(values, dtype=np.float64).reshape(-1).tolist() if math.isfinite(v)]
-        return self.add_total(sum(vals), len(vals))
+        c = self.rule.clip
+        return self.add_total(sum(vals) if c is None else sum(min(v, c) for v in vals), len(vals))
 
     def add_total(self, nis_sum: float, count: int) -> bool:
-        """Take one update's NIS total over ``count`` finite values; False (nothing changes) when
-        ``count`` is 0 or the total is not finite."""
+        """Take one update's NIS total over ``count`` finite values (already clipped: :meth:`add`
+        clips, a total cannot be); False (nothing changes) when ``count`` is 0 or the total is not finite."""
         if count <= 0 or not math.isfinite(nis_sum):
             return False
         self._sums.append(float(nis_sum))
@@ -153,7 +176,8 @@ def divergence_series(
     nis_sums: ArrayLike, nis_counts: ArrayLike, rule: DivergenceRule | None = None
 ) -> dict[str, NDArray[Any]]:
     """Replay per-update NIS totals and counts (one entry per update; count 0 = no innovation)
-    through :class:`DivergenceTracker`. Returns arrays per update: ``mean``, ``low``, ``high``
+    through :class:`DivergenceTracker`. The totals are taken as given: a recorder clips each value
+    at the rule's ``clip`` before summing (``service.score_types.EpochRecorder`` does). Returns arrays per update: ``mean``, ``low``, ``high``
     (NaN while the window is empty), ``above``, ``below``, ``diverged`` (bool)."""
     s = np.asarray(nis_sums, dtype=np.float64).reshape(-1)
     n = np.asarray(nis_counts, dtype=np.int64).reshape(-1)
@@ -209,7 +233,7 @@ def divergence_report(
     ok = (n > 0) & np.isfinite(s)
     total_q = int(n[ok].sum())
     return {
-        "rule": {"window": r.window, "p": r.p, "persist": r.persist},
+        "rule": {"window": r.window, "p": r.p, "persist": r.persist, "clip": r.clip},
         "updates_with_innovations": int(ok.sum()),
         "innovations": total_q,
         "mean_nis": float(s[ok].sum() / total_q) if total_q else None,

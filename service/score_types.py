@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from estimators import particles as pc
 from estimators.base import Estimator, ParticleEstimator
+from estimators.divergence import CLIP_NIS, clipped_total
 from estimators.runner import RunResult
 from estimators.sequence import Sequence
 from reference import metrics as M
@@ -63,12 +64,14 @@ def truth_at(seq: Sequence, stamps_ns: NDArray[np.int64], tolerance_ns: int = ST
 
 class EpochRecorder:
     """An ``on_epoch`` hook of :func:`estimators.runner.run_sequence`: after each epoch, the weighted
-    particle pose mean and covariance (for the NEES) and the NIS total and count of the update's
-    finite known-landmark innovations (``last_nis``, for the divergence signal, docs/real-data.md).
+    particle pose mean and covariance (for the NEES) and the NIS total (each value clipped at
+    ``clip``) and count of the update's finite known-landmark innovations (``last_nis``, for the
+    divergence signal, docs/real-data.md).
 
     ``spent_s``: time spent in the hook (to subtract from the run's wall time)."""
 
-    def __init__(self, n_epochs: int) -> None:
+    def __init__(self, n_epochs: int, clip: float | None = CLIP_NIS) -> None:
+        self.clip = clip  #: each NIS value is clipped here before summing (estimators.divergence)
         self.pose_means = np.full((n_epochs, 3), np.nan)
         self.pose_covs = np.full((n_epochs, 3, 3), np.nan)
         self.nis_sums = np.zeros(n_epochs)
@@ -84,8 +87,5 @@ class EpochRecorder:
             self.pose_means[e], self.pose_covs[e] = snap.pose, snap.pose_cov
         nis = getattr(est, "last_nis", None)
         if nis is not None:
-            v = np.asarray(nis, dtype=np.float64).reshape(-1)
-            v = v[np.isfinite(v)]
-            self.nis_sums[e] = float(v.sum())
-            self.nis_counts[e] = int(v.size)
+            self.nis_sums[e], self.nis_counts[e] = clipped_total(nis, self.clip)
         self.spent_s += time.perf_counter() - t0

@@ -194,3 +194,26 @@ def test_live_session_reports_lost_for_a_diverged_filter_and_not_for_a_consisten
                 assert "diverged" not in st.state_reason
     finally:
         m.close()
+
+
+def test_sparse_gross_outliers_do_not_make_a_consistent_filter_diverged() -> None:
+    """1 % of the innovations with a NIS of 400 (a range metres off): with the clip at the chi2(2)
+    99.9 % quantile the window stays in its band; without it, those outliers alone flag it."""
+    from estimators.divergence import CLIP_NIS, clipped_total
+
+    assert CLIP_NIS == pytest.approx(chi2.ppf(0.999, 2), rel=1e-12)
+    rng = np.random.default_rng(11)
+    values = [rng.chisquare(2, 2) for _ in range(3000)]
+    for i in range(0, 3000, 50):
+        values[i][0] = 400.0
+    stamps = np.arange(3000) * 500_000_000
+    clipped = [clipped_total(v) for v in values]
+    raw = [clipped_total(v, None) for v in values]
+    rep = divergence_report([s for s, _ in clipped], [n for _, n in clipped], stamps, 0)
+    assert not rep["diverged"] and rep["rule"]["clip"] == CLIP_NIS
+    rep_raw = divergence_report([s for s, _ in raw], [n for _, n in raw], stamps, 0, DivergenceRule(clip=None))
+    assert rep_raw["diverged"]
+    tr = DivergenceTracker()  # the live tracker clips the same way
+    for v in values:
+        tr.add(v)
+    assert tr.nis_sum == pytest.approx(sum(s for s, _ in clipped[-20:]))
