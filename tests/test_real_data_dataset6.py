@@ -68,7 +68,9 @@ def test_dataset6_counts_and_truth(robot: int) -> None:
 
 
 def test_dataset6_robot1_truth_ends_early_and_is_scored_only_where_it_exists() -> None:
-    seq = import_mrclam(MRCLAM6, 1).sequence
+    r = import_mrclam(MRCLAM6, 1)
+    seq = r.sequence
+    assert any("ground truth ends 128." in n and "not scored" in n for n in r.notes), r.notes
     gap = (int(seq.control_stamps_ns[-1]) - int(seq.truth_stamps_ns[-1])) * 1e-9
     assert 125.0 < gap < 131.0  # README: truth ends about 128 s before the odometry
     paired = truth_at(seq, seq.control_stamps_ns)

@@ -292,6 +292,11 @@ def import_mrclam(
         )
     else:
         notes.append("robot ground truth present: initial pose from Vicon, estimate in the Vicon frame")
+        if t_stamps is not None and len(t_stamps) and len(c_stamps):
+            short = (int(c_stamps[-1]) - int(t_stamps[-1])) * 1e-9
+            if short > 1.0:  # Dataset 6's robot 1: its Vicon file ends 128 s before the odometry
+                notes.append(f"the ground truth ends {short:.1f} s before the last control: that stretch has no "
+                             "reference and is not scored (score pairs estimates with truth within 10 ms)")
     notes.append(
         f"commands act {delay:g} s after their stamps (--command-delay; the robots lag their commands, docs/real-data.md)"
         if delay else "commands act at their logged stamps (--command-delay 0)"
