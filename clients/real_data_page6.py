@@ -38,6 +38,15 @@ def _mw(s: dict[str, Any], fmt: str = "{:.3f}") -> str:
     return f"{_n(s.get('median'), fmt)} ({_n(s.get('worst'), fmt)})"
 
 
+def _div_share(fr: dict[str, Any]) -> str:
+    """' (12 %)': the median share of the updates the seeds spent diverged."""
+    v = [s.get("divergence", {}).get("diverged_fraction") for s in fr.get("seeds", [])]
+    v = [x for x in v if isinstance(x, (int, float))]
+    if not v:
+        return ""
+    return f" ({100 * sorted(v)[len(v) // 2]:.0f} %)"
+
+
 def _target(sof: dict[str, Any], sm: dict[str, Any]) -> tuple[str, bool]:
     wp, wh, sp = sof["position_rmse_m"]["worst"], sof["heading_rmse_rad"]["worst"], sm.get("position_rmse_m")
     if wp is None or wh is None or sp is None:
@@ -68,8 +77,9 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
       "at the observation epochs (3 for a consistent filter). Each cell: median over the seeds (worst seed). "
       "References over the same log, once per log: the GTSAM batch smoother (Huber k = "
       f"{res['huber_k']}, Levenberg-Marquardt from dead reckoning and from the iSAM2 pass, lower final error kept) and "
-      "the causal iSAM2 pass. 'diverged': seeds whose NIS window stayed above its 99 % chi2 band for 20 updates "
-      "(docs/real-data.md, 'Divergence signal').")
+      "the causal iSAM2 pass. 'diverged': seeds whose NIS window (each NIS clipped at the chi2(2) 99.9 % quantile) "
+      "stayed above its two-sided 99 % chi2 band for 20 consecutive updates, and the median share of the updates "
+      "they spent diverged (docs/real-data.md, 'Divergence signal').")
     a("")
     for vname, var in res["variants"].items():
         a(f"### Import: {vname} ({var['description']})")
@@ -99,7 +109,7 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
                 nees = fr["nees_pose_mean"]
                 a(f"| {robot} | {NAMES.get(est, est)} | {_mw(fr['position_rmse_m'])} | {_mw(fr['heading_rmse_rad'])} | "
                   f"{_mw(fr['landmark_aligned_rmse_m'])} | {_nees(nees['median'])} ({_nees(nees['worst'])}) | "
-                  f"{fr['diverged_seeds']}/{len(fr['seeds'])} | {_mw(fr['wall_time_s'], '{:.2f}')} |")
+                  f"{fr['diverged_seeds']}/{len(fr['seeds'])}{_div_share(fr)} | {_mw(fr['wall_time_s'], '{:.2f}')} |")
         a("")
         if any("sofastslam" in rec["filters"] for rec in rob.values()):
             a(f"Target (issue 13), SOFastSLAM's worst of {len(seeds)} seeds, import '{vname}':")

@@ -48,7 +48,7 @@ def test_section_shows_the_numbers_and_the_target_verdict() -> None:
     assert "- robot 1: met: worst position 0.450 m = 1.80x the smoother's 0.250 m" in text
     assert "- robot 2: **missed**: worst position 1.350 m = 5.40x" in text and "worst heading 0.500 rad" in text
     assert "- met on 1 of 2 robots." in text
-    assert "| 2 | SOFastSLAM |" in text and "| 1/3 |" in text  # diverged seeds
+    assert "| 2 | SOFastSLAM |" in text and "| 1/3 |" in text  # diverged seeds (the made-up seeds carry no share)
 
 
 def test_section_replaces_itself_and_leaves_the_rest(tmp_path: Path) -> None:
