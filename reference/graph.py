@@ -153,10 +153,10 @@ class GraphBuilder:
         self, k: int, landmark_ids: NDArray[np.int64], z: NDArray[np.float64]
     ) -> list[gtsam.BearingRangeFactor2D]:
         """Bearing-range factors on keyframe ``k``: one per (landmark id, (range, bearing))."""
-        return [
-            gtsam.BearingRangeFactor2D(X(k), L(lid), gtsam.Rot2(b), r, self.br_noise)
-            for lid, (r, b) in zip(np.asarray(landmark_ids).tolist(), np.asarray(z, dtype=np.float64).reshape(-1, 2).tolist())
-        ]
+        ids = np.asarray(landmark_ids).tolist()
+        rb = np.asarray(z, dtype=np.float64).reshape(-1, 2).tolist()
+        noise = self.br_noise
+        return [gtsam.BearingRangeFactor2D(X(k), L(lid), gtsam.Rot2(b), r, noise) for lid, (r, b) in zip(ids, rb)]
 
     def between(self, k: int) -> gtsam.BetweenFactorPose2:
         """Factor from keyframe ``k`` to ``k + 1`` of the data."""

@@ -1,5 +1,7 @@
 """The MCAP log format: one reader and one writer for the project's exchange format.
 
+The writer (:class:`LogWriter`, :data:`TOPICS`, :class:`LogError`) is in ``service.mcaplog_writer``, re-exported here.
+
 A log holds:
 
 - metadata record ``sofastslam`` (``run_config`` JSON, ``seed``, ``software_version``);
@@ -20,22 +22,20 @@ corrupt file refused with the byte offset of the bad record, and a file whose wr
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from mcap.records import Channel, Message
-from mcap.writer import CompressionType, Writer
 
 from estimators.sequence import Sequence
 
+from .mcaplog_writer import TOPICS, LogError, LogWriter
 from .messages import (
-    SCHEMA_NAMES,
     Control,
     GroundTruth,
     MessageError,
@@ -44,7 +44,6 @@ from .messages import (
     RunConfig,
     TrueLandmark,
     TrueMap,
-    schema_bytes,
 )
 
 __all__ = [
@@ -63,130 +62,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TOPICS: dict[str, type] = {
-    "/config": RunConfig,
-    "/control": Control,
-    "/observations": Observations,
-    "/truth": GroundTruth,
-    "/truth/map": TrueMap,
-}
-_TOPIC_OF = {v: k for k, v in TOPICS.items()}
-
 DEFAULT_MAX_RECORD_BYTES = 64 * 1024 * 1024  # any record, and any chunk's uncompressed content
 DEFAULT_MAX_DECOMPRESSED_BYTES = 2 * 1024**3  # all chunks' uncompressed content (a decompression bomb's bound)
-LIBRARY = "sofastslam"
-
-
-class LogError(ValueError):
-    """The file is not a readable sofastslam MCAP log; the text says what was expected."""
-
-
-class LogWriter:
-    """Write a sofastslam MCAP log.
-
-    ``chunk_size`` bounds what a crash loses (the open chunk lives in memory until it fills
-    or :meth:`flush` runs). Use as a context manager; :meth:`close` finishes the file.
-    """
-
-    def __init__(
-        self,
-        target: str | Path | IO[bytes],
-        *,
-        chunk_size: int = 256 * 1024,
-        compression: CompressionType = CompressionType.ZSTD,
-    ) -> None:
-        if isinstance(target, (str, Path)):
-            self._file: IO[bytes] = open(target, "wb")
-            self._owns = True
-        else:
-            self._file = target
-            self._owns = False
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
-        self._writer.start(profile="", library=LIBRARY)
-        self._channels: dict[str, int] = {}
-        self._schemas: dict[str, int] = {}
-        self._seq: Counter[str] = Counter()
-        self._closed = False
-
-    # -- channels -------------------------------------------------------------------
-    def add_channel(
-        self, topic: str, schema_name: str, schema: dict[str, Any] | bytes, metadata: dict[str, str] | None = None
-    ) -> int:
-        """Register a JSON channel with a jsonschema schema (idempotent per topic)."""
-        if topic in self._channels:
-            return self._channels[topic]
-        if schema_name not in self._schemas:
-            data = schema if isinstance(schema, bytes) else json.dumps(schema, sort_keys=True).encode()
-            self._schemas[schema_name] = self._writer.register_schema(
-                name=schema_name, encoding="jsonschema", data=data
-            )
-        cid = self._writer.register_channel(
-            topic=topic, message_encoding="json", schema_id=self._schemas[schema_name], metadata=metadata or {}
-        )
-        self._channels[topic] = cid
-        return cid
-
-    def _channel_for(self, msg_type: type) -> int:
-        topic = _TOPIC_OF[msg_type]
-        if topic not in self._channels:
-            self.add_channel(topic, SCHEMA_NAMES[msg_type], schema_bytes(msg_type))
-        return self._channels[topic]
-
-    # -- messages -------------------------------------------------------------------
-    def write_raw(self, topic: str, stamp_ns: int, data: bytes) -> None:
-        """Write pre-encoded JSON ``data`` on a registered ``topic``."""
-        cid = self._channels[topic]
-        self._writer.add_message(
-            channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data, sequence=self._seq[topic]
-        )
-        self._seq[topic] += 1
-
-    def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
-        """Write one schema message on its topic."""
-        cid = self._channel_for(type(msg))
-        topic = _TOPIC_OF[type(msg)]
-        if stamp_ns is None:
-            stamp_ns = getattr(msg, "stamp_ns", None)
-            if stamp_ns is None:  # RunConfig
-                stamp_ns = msg.start_stamp_ns  # type: ignore[union-attr]
-        self._writer.add_message(
-            channel_id=cid,
-            log_time=int(stamp_ns),
-            publish_time=int(stamp_ns),
-            data=msg.to_json(),
-            sequence=self._seq[topic],
-        )
-        self._seq[topic] += 1
-        if isinstance(msg, RunConfig):
-            self._writer.add_metadata(
-                "sofastslam",
-                {
-                    "run_config": msg.model_dump_json(),
-                    "seed": "" if msg.seed is None else str(msg.seed),
-                    "software_version": msg.software_version,
-                },
-            )
-
-    def flush(self) -> None:
-        """End the open chunk and flush it to the OS (bounds what a crash loses)."""
-        self._writer.flush()
-        self._file.flush()
-
-    def close(self) -> None:
-        """Finish the file (summary, footer). Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._writer.finish()
-        self._file.flush()
-        if self._owns:
-            self._file.close()
-
-    def __enter__(self) -> "LogWriter":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 @dataclass
@@ -229,14 +106,16 @@ def _verified_items(
     # imported here: service.mcap_guard_records imports LogError from this module
     from .mcap_guard import GuardLimits, McapCorrupt, VerifiedMcap
 
-    vm = VerifiedMcap(path, GuardLimits(max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes))
+    limits = GuardLimits(max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes)
+    vm = VerifiedMcap(path, limits)
     try:
         items = list(vm.messages())  # fully verified before anything is decoded
     except McapCorrupt as exc:
         raise LogError(f"{path}: {exc}") from None
     facts = vm.facts
     if facts.recovered:
-        where = f"inside the record at byte offset {facts.cut_at}" if facts.cut_at is not None else "at a record boundary"
+        cut = facts.cut_at
+        where = "at a record boundary" if cut is None else f"inside the record at byte offset {cut}"
         if not recover:
             raise LogError(
                 f"{path}: not a finished MCAP file (no footer; it ends {where}); expected a finished file "

@@ -127,7 +127,7 @@ def test_two_epochs_without_a_control_between_share_a_keyframe() -> None:
     assert split.n_epochs > seq.n_epochs
     off_split = causal_reference(split)
     whole = causal_reference(seq)
-    for name in ("keyframe_control_index", "poses", "pose_covs", "landmarks"):  # offline: one update, whatever the split
+    for name in ("keyframe_control_index", "poses", "pose_covs", "landmarks"):  # offline: one update, any split
         np.testing.assert_array_equal(getattr(off_split, name), getattr(whole, name), err_msg=name, strict=True)
     stream = IsamStream(StreamModel.from_sequence(split))
     feed(stream, split)

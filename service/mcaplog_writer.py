@@ -1,0 +1,143 @@
+"""The writer of the project's MCAP log format (``service.mcaplog``, which re-exports everything here).
+
+Channels are ``json`` with ``jsonschema`` schemas named ``sofastslam.<Type>``, one topic per message
+type (:data:`TOPICS`); ``log_time = publish_time = stamp_ns``; the run config also goes into the
+metadata record ``sofastslam``. The reader, the format's doc and the sequence conversions are in
+``service.mcaplog``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from .messages import SCHEMA_NAMES, Control, GroundTruth, Observations, RunConfig, TrueMap, schema_bytes
+
+__all__ = ["TOPICS", "LIBRARY", "LogError", "LogWriter"]
+
+TOPICS: dict[str, type] = {
+    "/config": RunConfig,
+    "/control": Control,
+    "/observations": Observations,
+    "/truth": GroundTruth,
+    "/truth/map": TrueMap,
+}
+_TOPIC_OF = {v: k for k, v in TOPICS.items()}
+
+LIBRARY = "sofastslam"
+
+
+class LogError(ValueError):
+    """The file is not a readable sofastslam MCAP log; the text says what was expected."""
+
+
+class LogWriter:
+    """Write a sofastslam MCAP log.
+
+    ``chunk_size`` bounds what a crash loses (the open chunk lives in memory until it fills
+    or :meth:`flush` runs). Use as a context manager; :meth:`close` finishes the file.
+    """
+
+    def __init__(
+        self,
+        target: str | Path | IO[bytes],
+        *,
+        chunk_size: int = 256 * 1024,
+        compression: CompressionType = CompressionType.ZSTD,
+    ) -> None:
+        if isinstance(target, (str, Path)):
+            self._file: IO[bytes] = open(target, "wb")
+            self._owns = True
+        else:
+            self._file = target
+            self._owns = False
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=compression)
+        self._writer.start(profile="", library=LIBRARY)
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._seq: Counter[str] = Counter()
+        self._closed = False
+
+    # -- channels -------------------------------------------------------------------
+    def add_channel(
+        self, topic: str, schema_name: str, schema: dict[str, Any] | bytes, metadata: dict[str, str] | None = None
+    ) -> int:
+        """Register a JSON channel with a jsonschema schema (idempotent per topic)."""
+        if topic in self._channels:
+            return self._channels[topic]
+        if schema_name not in self._schemas:
+            data = schema if isinstance(schema, bytes) else json.dumps(schema, sort_keys=True).encode()
+            self._schemas[schema_name] = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema", data=data
+            )
+        cid = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=self._schemas[schema_name], metadata=metadata or {}
+        )
+        self._channels[topic] = cid
+        return cid
+
+    def _channel_for(self, msg_type: type) -> int:
+        topic = _TOPIC_OF[msg_type]
+        if topic not in self._channels:
+            self.add_channel(topic, SCHEMA_NAMES[msg_type], schema_bytes(msg_type))
+        return self._channels[topic]
+
+    # -- messages -------------------------------------------------------------------
+    def write_raw(self, topic: str, stamp_ns: int, data: bytes) -> None:
+        """Write pre-encoded JSON ``data`` on a registered ``topic``."""
+        cid = self._channels[topic]
+        self._writer.add_message(
+            channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data, sequence=self._seq[topic]
+        )
+        self._seq[topic] += 1
+
+    def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
+        """Write one schema message on its topic."""
+        cid = self._channel_for(type(msg))
+        topic = _TOPIC_OF[type(msg)]
+        if stamp_ns is None:
+            stamp_ns = getattr(msg, "stamp_ns", None)
+            if stamp_ns is None:  # RunConfig
+                stamp_ns = msg.start_stamp_ns  # type: ignore[union-attr]
+        self._writer.add_message(
+            channel_id=cid,
+            log_time=int(stamp_ns),
+            publish_time=int(stamp_ns),
+            data=msg.to_json(),
+            sequence=self._seq[topic],
+        )
+        self._seq[topic] += 1
+        if isinstance(msg, RunConfig):
+            self._writer.add_metadata(
+                "sofastslam",
+                {
+                    "run_config": msg.model_dump_json(),
+                    "seed": "" if msg.seed is None else str(msg.seed),
+                    "software_version": msg.software_version,
+                },
+            )
+
+    def flush(self) -> None:
+        """End the open chunk and flush it to the OS (bounds what a crash loses)."""
+        self._writer.flush()
+        self._file.flush()
+
+    def close(self) -> None:
+        """Finish the file (summary, footer). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.finish()
+        self._file.flush()
+        if self._owns:
+            self._file.close()
+
+    def __enter__(self) -> "LogWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
