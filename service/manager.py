@@ -37,6 +37,7 @@ from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .recorder import RecorderHealth, RecorderHost
 from .messages_crosscheck import CrosscheckReport
 from .session import RobotSession, config_digest, default_config_for
+from .session_pool import WorkerPool
 from .session_taps import register_tap_factory
 
 __all__ = ["SessionManager", "ConfigRejected", "recording_files", "recorded_robots"]
@@ -100,6 +101,8 @@ class SessionManager:
         self._keep: dict[str, int] = {}  # per-robot keep_recordings overrides
         self._rlog = RateLimitedLog(log)
         self._closed = False
+        #: the worker threads every session's passes run on (None: a thread per session)
+        self.pool = WorkerPool(options.worker_threads) if options.worker_threads > 0 else None
         self._host: RecorderHost | None = None
         if self.data_dir is not None and options.record:
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
@@ -222,6 +225,7 @@ class SessionManager:
                     recorder_host=self._host,
                     events=self.events,
                     budget=self.budget,
+                    pool=self.pool,
                 )
         except Exception as exc:  # noqa: BLE001 - estimator, RNG or recorder: reported, never fatal
             if self._records:
@@ -388,6 +392,8 @@ class SessionManager:
             t.start()
         for t in threads + closers:
             t.join(timeout + 5.0)
+        if self.pool is not None:
+            self.pool.close(timeout)
         if self.crosscheck is not None:  # before the recorder: its last outputs go into the recordings
             self.crosscheck.close()
         if self._host is not None:

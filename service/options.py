@@ -74,6 +74,8 @@ class SessionOptions:
     crosscheck_every_s: float = 0.0
     #: CPU of the check worker, a fraction of one core (its duty cycle; it also runs at low OS priority)
     crosscheck_cpu: float = 0.5
+    #: threads that run the workers of a manager's sessions (service/session_pool.py); 0: a thread per session
+    worker_threads: int = 2
 
     def __post_init__(self) -> None:
         if self.queue_size < 1 or self.reorder_max < 1:
@@ -90,6 +92,8 @@ class SessionOptions:
                 raise ValueError(f"{name}: expected a positive number of seconds, got {getattr(self, name)}")
         if self.path_history_max < 0 or self.path_history_max == 1:
             raise ValueError(f"path_history_max: expected 0 (all) or at least 2, got {self.path_history_max}")
+        if self.worker_threads < 0:
+            raise ValueError(f"worker_threads: expected a count >= 0 (0: a thread per session), got {self.worker_threads}")
         if self.keep_recordings < 0:
             raise ValueError(f"keep_recordings: expected a count >= 0 (0 keeps all), got {self.keep_recordings}")
         if not (self.crosscheck_every_s >= 0 and self.crosscheck_every_s < float("inf")):

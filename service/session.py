@@ -1,8 +1,9 @@
 """Online estimation sessions: one :class:`RobotSession` per robot, managed by :class:`service.manager.SessionManager`.
 
-A session owns a worker thread fed by a bounded queue (:class:`~service.session_inputs.InputQueue`:
-:meth:`RobotSession.submit` never blocks), so a slow robot never stalls another robot, the Zenoh
-callbacks or the HTTP server. The worker orders the stream (:class:`~service.reorder.ReorderBuffer`),
+A session's worker (its own thread, or passes on the manager's small pool of worker threads:
+:mod:`service.session_pool`) is fed by a bounded queue (:class:`~service.session_inputs.InputQueue`:
+:meth:`RobotSession.submit` never blocks), so the Zenoh callbacks and the HTTP server never wait
+for a robot (on a pool, a slow robot's pass delays the others on its thread by one batch). The worker orders the stream (:class:`~service.reorder.ReorderBuffer`),
 runs the config's estimator (default ``sofastslam``), publishes ``sofastslam/slam/<id>/pose``
 after every processed input and ``.../map`` throttled, answers the queryable
 ``sofastslam/slam/<id>/state``, and feeds the session's :class:`~service.recorder.Recorder`.
@@ -54,6 +55,7 @@ from .recorder import Recorder, RecorderError, RecorderHost
 from .reorder import ReorderBuffer
 from .session_config import config_digest, default_config_for, filter_config_for, path_history_epochs, utc_name
 from .session_inputs import INPUT_KINDS, InputQueue
+from .session_pool import WorkerPool
 from .session_view import SessionView
 from .session_worker import SessionWorker
 from .tracking import TrackingMonitor, tracking_state
@@ -87,6 +89,7 @@ class RobotSession(SessionWorker):
         recorder_host: RecorderHost | None = None,
         events: EventPublisher | None = None,
         budget: ByteBudget | None = None,
+        pool: WorkerPool | None = None,
     ) -> None:
         if config.seed is None:
             config = config.model_copy(update={"seed": secrets.randbits(32)})
@@ -104,6 +107,7 @@ class RobotSession(SessionWorker):
         self._commands: list[tuple[str, Any, threading.Event]] = []
         self._started_unix = time.time()
         self._closing = threading.Event()
+        self._worker_done = threading.Event()  # set when the worker has finished (thread or pool)
 
         fcfg = replace(filter_config_for(config), path_history_max=path_history_epochs(options, config.particles))
         self._est = make_estimator(config.estimator, fcfg, np.random.default_rng(config.seed))
@@ -137,8 +141,11 @@ class RobotSession(SessionWorker):
                 attach(self)
         if self._taps:
             self._tap("write_input", config)
-        self._thread = threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True)
-        self._thread.start()
+        self._pool = pool
+        if pool is not None:  # the manager's worker threads (service/session_pool.py)
+            pool.add(self)
+        else:
+            threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True).start()
 
     # ------------------------------------------------------------------ zenoh outputs
     def _declare_outputs(self) -> None:
@@ -378,11 +385,11 @@ class RobotSession(SessionWorker):
     def close(self, timeout: float = 10.0) -> None:
         """Process what is queued (bounded by ``timeout``), publish a final map, finish the recording."""
         self._in.close()
-        self._thread.join(timeout)
-        if self._thread.is_alive():
+        if not self._worker_done.wait(timeout):
             log.error("robot %s: worker did not finish within %.0f s; abandoning the rest", self.robot_id, timeout)
             self._closing.set()
-            self._thread.join(timeout)
+            self._in.wake.set()
+            self._worker_done.wait(timeout)
         self.detach()
         if self._recorder is not None:
             try:

@@ -99,52 +99,69 @@ class SessionWorker(SessionEstimates):
         ui = self._update_index
         return not (queued or self._commands or c.buffered) and c.update_index == ui and self._map_index == ui
 
+    def _has_work(self) -> bool:
+        return bool(self._in.queue) or bool(self._commands)
+
     def _run(self) -> None:
+        """The session's own thread (``worker_threads = 0``); a pool runs :meth:`_step` instead
+        (service/session_pool.py)."""
         inq = self._in
         q, ev = inq.queue, inq.wake
-        stop = False
-        while not stop:
-            try:
-                if not q and not self._commands:
-                    timeout = self._next_timeout()
-                    inq.wake_by = math.inf if timeout is None else time.monotonic() + timeout
-                    inq.sleeping = True
-                    ev.clear()
-                    if not q and not self._commands:  # re-check after clear: no lost wake-up
-                        ev.wait(timeout)
-                    inq.sleeping = False
-                batch, nbytes = inq.pop_batch()
-                try:
-                    if self._commands:
-                        self._run_commands()
-                    if self._closing.is_set():
-                        break
-                    if batch or self._order.heap:
-                        stop = self._process_batch(batch)
-                finally:
-                    inq.done(nbytes)
-                now = time.monotonic()
-                if batch:
-                    self._last_batch_wall = now
-                ui = self._update_index
-                if ui != self._pub_map_index and (now >= self._next_map or stop):
-                    with self._lock:
-                        self._refresh_map(publish=True)
-                        if self._view.counters.update_index != self._update_index:  # restored
-                            self._publish_counters()
-                    self._next_map = now + self.options.map_period_s
-                elif ui != self._map_index and not q and now - self._last_batch_wall >= self._idle_s:
-                    with self._lock:
-                        self._refresh_map(publish=False)
-                        if self._view.counters.update_index != self._update_index:
-                            self._publish_counters()
-            except Exception:  # noqa: BLE001 - never end the session: log, count, go on
-                self._internal_errors += 1
-                self._rlog.warning(f"worker:{self.robot_id}", "robot %s: session worker error (continuing)", self.robot_id)
-                log.debug("worker error", exc_info=True)
-                time.sleep(0.01)
+        while True:
+            if not q and not self._commands:
+                timeout = self._next_timeout()
+                inq.wake_by = math.inf if timeout is None else time.monotonic() + timeout
+                inq.sleeping = True
+                ev.clear()
+                if not q and not self._commands:  # re-check after clear: no lost wake-up
+                    ev.wait(timeout)
+                inq.sleeping = False
+            if self._step():
+                break
+        self._finish_worker()
+
+    def _finish_worker(self) -> None:
         while self._commands:  # release the waiters of commands that will never run
             self._commands.pop(0)[2].set()
+        self._worker_done.set()
+
+    def _step(self) -> bool:
+        """One pass of the worker: a batch of at most 64 inputs, commands, the map when due;
+        True when the worker is finished (end of stream, or abandoned by close)."""
+        inq = self._in
+        stop = False
+        try:
+            batch, nbytes = inq.pop_batch()
+            try:
+                if self._commands:
+                    self._run_commands()
+                if self._closing.is_set():
+                    return True
+                if batch or self._order.heap:
+                    stop = self._process_batch(batch)
+            finally:
+                inq.done(nbytes)
+            now = time.monotonic()
+            if batch:
+                self._last_batch_wall = now
+            ui = self._update_index
+            if ui != self._pub_map_index and (now >= self._next_map or stop):
+                with self._lock:
+                    self._refresh_map(publish=True)
+                    if self._view.counters.update_index != self._update_index:  # restored
+                        self._publish_counters()
+                self._next_map = now + self.options.map_period_s
+            elif ui != self._map_index and not inq.queue and now - self._last_batch_wall >= self._idle_s:
+                with self._lock:
+                    self._refresh_map(publish=False)
+                    if self._view.counters.update_index != self._update_index:
+                        self._publish_counters()
+        except Exception:  # noqa: BLE001 - never end the session: log, count, go on
+            self._internal_errors += 1
+            self._rlog.warning(f"worker:{self.robot_id}", "robot %s: session worker error (continuing)", self.robot_id)
+            log.debug("worker error", exc_info=True)
+            time.sleep(0.01)
+        return stop
 
     def _process_batch(self, batch: list[Any]) -> bool:
         """Accept the batch, release what is due, publish the counters; True at the end of the stream."""

@@ -21,6 +21,7 @@ from service.events import EventPublisher
 from service.messages import Control, GroundTruth, Observation, Observations, TrueMap
 from service.options import ByteBudget, SessionOptions
 from service.session import RobotSession
+from service.session_pool import WorkerPool
 
 WAIT = 300.0  # generous: a cold numba compile on a busy machine
 
@@ -30,14 +31,17 @@ def events():
     return EventPublisher(None)
 
 
-@pytest.fixture
-def make(tmp_path, events):
+@pytest.fixture(params=["thread", "pool"])
+def make(request, tmp_path, events):
+    """Sessions with a worker thread each, or on a pool of two worker threads (service/session_pool.py):
+    every guarantee below holds for both."""
     made: list[RobotSession] = []
+    pool = WorkerPool(2) if request.param == "pool" else None
 
     def _make(cfg, record: bool = False, **opts):
         s = RobotSession(
             cfg, options=SessionOptions(map_period_s=0.05, record=record, **opts),
-            recordings_dir=tmp_path if record else None, events=events,
+            recordings_dir=tmp_path if record else None, events=events, pool=pool,
         )
         made.append(s)
         return s
@@ -45,6 +49,8 @@ def make(tmp_path, events):
     yield _make
     for s in made:
         s.close()
+    if pool is not None:
+        pool.close()
 
 
 def feed_raw(s: RobotSession, msgs) -> None:
