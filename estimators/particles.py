@@ -27,8 +27,10 @@ How an estimator uses it:
    ``add_landmarks(ps, rows, means, sqrts, ids)`` (it grows the capacity geometrically,
    so re-read ``ps.lm_mean`` etc. after calling it; never cache the arrays across calls);
    finish with ``record_history(ps)``.
-4. Resampling (``resample(ps, idx)``) gathers every array by index with fancy indexing,
-   which copies: particles never share landmark storage.
+4. Resampling (``resample(ps, idx)``) gathers every array by index; sorted indices (what the
+   resamplers return) in place, others by fancy indexing into new arrays. Either way every row
+   is a copy: particles never share landmark storage. Slots from ``n_lm[i]`` on are free in
+   particle ``i`` (id -1, zeros), which lets the in-place gather skip the unused capacity.
 
 Ancestry: ``record_history`` stores the poses after each update in ``hist_poses (H, M, 3)``
 and, for each particle, the index of its ancestor in the previous row (``hist_parent``);
@@ -50,29 +52,10 @@ from . import kernels as kn
 from .angles import circular_mean, wrap
 
 __all__ = [
-    "ParticleSet",
-    "make_particles",
-    "ensure_capacity",
-    "add_landmarks",
-    "find_slots",
-    "delete_landmarks",
-    "active_mask",
-    "normalise",
-    "weights",
-    "n_eff",
-    "stratified_indices",
-    "systematic_indices",
-    "resample",
-    "maybe_resample",
-    "record_history",
-    "best_index",
-    "best_path",
-    "mean_pose",
-    "pose_mean_cov",
-    "particle_map",
-    "sqrt_psd",
-    "logsumexp",
-    "wrap",
+    "ParticleSet", "make_particles", "ensure_capacity", "add_landmarks", "find_slots", "delete_landmarks",
+    "active_mask", "normalise", "weights", "n_eff", "stratified_indices", "systematic_indices", "resample",
+    "maybe_resample", "record_history", "best_index", "best_path", "mean_pose", "pose_mean_cov",
+    "particle_map", "sqrt_psd", "logsumexp", "wrap",
 ]
 
 Array = NDArray[np.float64]
