@@ -19,7 +19,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
 from mcap.records import Chunk, Message
 
-from .mcaplog import LogError
+from .mcaplog_writer import LogError
 
 __all__ = ["MCAP_MAGIC", "RECORD_HEAD", "McapCorrupt", "Exact", "parse", "read_message", "decompress_chunk"]
 

@@ -34,6 +34,7 @@ from mcap.records import Channel, Message
 
 from estimators.sequence import Sequence
 
+from .mcap_guard import GuardLimits, McapCorrupt, VerifiedMcap
 from .mcaplog_writer import TOPICS, LogError, LogWriter
 from .messages import (
     Control,
@@ -103,9 +104,6 @@ def _verified_items(
     The reader is the uploads' (``service/mcap_guard.py``): a damaged or hostile file raises
     :class:`LogError` naming the byte offset; a clean truncation (writer killed) is kept as recovered.
     """
-    # imported here: service.mcap_guard_records imports LogError from this module
-    from .mcap_guard import GuardLimits, McapCorrupt, VerifiedMcap
-
     limits = GuardLimits(max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes)
     vm = VerifiedMcap(path, limits)
     try:

@@ -288,7 +288,8 @@ def test_data_section_crc_is_checked(tmp_path: Path, small: bytes) -> None:
     bad = _write(tmp_path, "md.mcap", _flip(with_crc, at, 0x01))
     text = _rejected(bad)
     assert f"byte offset {_first(small, DATA_END)[0]}: data section CRC mismatch" in text
-    assert read_log(bad).config is not None  # the library's reader took it as valid
+    with pytest.raises(LogError, match=f"byte offset {_first(small, DATA_END)[0]}: data section CRC mismatch"):
+        read_log(bad)  # local reads use the same bounded reader
 
 
 def test_summary_crc_and_closing_magic(tmp_path: Path, small: bytes) -> None:
