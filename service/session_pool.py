@@ -164,6 +164,7 @@ class WorkerPool:
                             self._cond.notify()
                     return
                 inq.sleeping = False
+            # more work: back to the end of the ready queue, taken next by this thread (no other
+            # thread is woken for it: two threads trading one busy session would trade the GIL)
             slot.state = _READY
             self._ready.append(job)
-            self._cond.notify()
