@@ -283,7 +283,9 @@ def find_slots_kernel(lm_ids: np.ndarray, n: int, ids: np.ndarray, out: np.ndarr
 
 
 @njit(cache=True, nogil=True)
-def associate_allocate_known(ids, n_used, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, kind, slot):
+def associate_allocate_known(
+    ids, n_used, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, kind, slot
+):
     """Known ids ``ids`` (k,) >= 0 for every particle, in place: ``association.associate_known`` (slot lookup
     over the first ``n_used`` slots as :func:`find_slots_kernel`, repeated new ids after the first ->
     outlier), new ids of a particle holding ``max_landmarks`` or more -> outlier, then the new slots as

@@ -70,7 +70,10 @@ def _pair(dx0, dy0, g0r, dxp, dyp, dxm, dym, atp, b, c1, c2c, i2h, c2):
 @njit(cache=True, nogil=True, inline="always")
 def _lm_col(b, c1, c2c, px, py, pt, mx, my, ex, ey, g0r, g0b, i2h, c2):
     """:func:`_pair` of the landmark perturbation ``m +- (ex, ey)`` seen from pose ``(px, py, pt)``."""
-    return _pair(mx - px, my - py, g0r, (mx + ex) - px, (my + ey) - py, (mx - ex) - px, (my - ey) - py, 0.0, b, c1, c2c, i2h, c2)
+    dx0 = mx - px
+    dy0 = my - py
+    dxp, dyp, dxm, dym = (mx + ex) - px, (my + ey) - py, (mx - ex) - px, (my - ey) - py
+    return _pair(dx0, dy0, g0r, dxp, dyp, dxm, dym, 0.0, b, c1, c2c, i2h, c2)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -110,12 +113,15 @@ def _proposal_evals(i, j, poses, sx, lm_mean, lm_sqrt, slot, h, B, Y):
             sumb += dpb + dmb
         else:
             sr_, sb_ = _pair(
-                mx - px, my - py, g0r, mx - (px + ax), my - (py + ay), mx - (px - ax), my - (py - ay), at, b, c, 7 + c, i2h, c2
-            )
+                mx - px, my - py, g0r, mx - (px + ax), my - (py + ay), mx - (px - ax), my - (py - ay),
+                at, b, c, 7 + c, i2h, c2,
+            )  # fmt: skip
             sumr += sr_
             sumb += sb_
     # landmark perturbations (non-additive noise), the columns of its lower square root
-    sr_, sb_ = _lm_col(b, 3, 10, px, py, pt, mx, my, h * lm_sqrt[i, s, 0, 0], h * lm_sqrt[i, s, 1, 0], g0r, g0b, i2h, c2)
+    e00 = h * lm_sqrt[i, s, 0, 0]
+    e10 = h * lm_sqrt[i, s, 1, 0]
+    sr_, sb_ = _lm_col(b, 3, 10, px, py, pt, mx, my, e00, e10, g0r, g0b, i2h, c2)
     sumr += sr_
     sumb += sb_
     sr_, sb_ = _lm_col(b, 4, 11, px, py, pt, mx, my, 0.0, h * lm_sqrt[i, s, 1, 1], g0r, g0b, i2h, c2)
@@ -230,14 +236,16 @@ def _observation_step(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, 
     for j in range(k):
         for i in range(m):
             if kind[i, j] == 1:
-                _landmark_evals(i, slot[i, j], poses[i, 0], poses[i, 1], poses[i, 2], lm_mean, lm_sqrt, sr, sb, h, B2, Y2)
+                px, py, pt = poses[i, 0], poses[i, 1], poses[i, 2]
+                _landmark_evals(i, slot[i, j], px, py, pt, lm_mean, lm_sqrt, sr, sb, h, B2, Y2)
         for i in range(m):
             s = slot[i, j]
             if kind[i, j] == 1:
                 _landmark_update(i, s, z[j, 0], z[j, 1], lm_mean, lm_sqrt, B2, Y2, a2, pv)
                 lm_count[i, s] += 1
             elif kind[i, j] == 2:
-                _landmark_init(i, s, poses[i, 0], poses[i, 1], poses[i, 2], z[j, 0], z[j, 1], lm_mean, lm_sqrt, sr, sb, h, ai)
+                px, py, pt = poses[i, 0], poses[i, 1], poses[i, 2]
+                _landmark_init(i, s, px, py, pt, z[j, 0], z[j, 1], lm_mean, lm_sqrt, sr, sb, h, ai)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -251,7 +259,9 @@ def _landmark_evals(i, s, px, py, pt, lm_mean, lm_sqrt, sr, sb, h, B2, Y2):
     mx = lm_mean[i, s, 0]
     my = lm_mean[i, s, 1]
     g0r, g0b = kn.observe(px, py, pt, mx, my)
-    sumr, sumb = _lm_col(b2, 0, 4, px, py, pt, mx, my, h * lm_sqrt[i, s, 0, 0], h * lm_sqrt[i, s, 1, 0], g0r, g0b, i2h, c2)
+    e00 = h * lm_sqrt[i, s, 0, 0]
+    e10 = h * lm_sqrt[i, s, 1, 0]
+    sumr, sumb = _lm_col(b2, 0, 4, px, py, pt, mx, my, e00, e10, g0r, g0b, i2h, c2)
     sr_, sb_ = _lm_col(b2, 1, 5, px, py, pt, mx, my, 0.0, h * lm_sqrt[i, s, 1, 1], g0r, g0b, i2h, c2)
     sumr += sr_
     sumb += sb_
@@ -369,7 +379,9 @@ def epoch_known_kernel(
     for i in range(1, m):
         if log_weights[i] > log_weights[best]:
             best = i
-    ak.associate_allocate_known(ids, n_used, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, kind, slot)
+    ak.associate_allocate_known(
+        ids, n_used, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, kind, slot
+    )
     ll = np.empty(m)
     _observation_step(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, normals, h, nis, ll)
     for i in range(m):

@@ -321,7 +321,9 @@ class EquivariantTimeUpdate:
             return
         stats["equivariant_intervals"] += 1
         wx, wy, ss, sc, sw = sums if sums is not None else kn.weighted_pose_sums(ps.poses, ps.log_weights)
-        d["_iv"] = Interval(anchors=ps.poses.copy(), sums=(wx, wy, sc / sw, ss / sw), mean=np.zeros((1, 3)), spread=np.zeros((1, 3, 3)))
+        d["_iv"] = Interval(
+            anchors=ps.poses.copy(), sums=(wx, wy, sc / sw, ss / sw), mean=np.zeros((1, 3)), spread=np.zeros((1, 3, 3))
+        )
 
     def _time_update(self, control: Array, dt: float) -> None:
         """One control: the canonical particle if an interval is open (or can open), else every particle."""

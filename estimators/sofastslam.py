@@ -251,7 +251,9 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
         ps.log_weights += loglik
         self._finish(ps, kind, slot, nis, best)
 
-    def _finish(self, ps: pc.ParticleSet, kind: NDArray[np.int8], slot: NDArray[np.int64], nis: Array, best: int) -> None:
+    def _finish(
+        self, ps: pc.ParticleSet, kind: NDArray[np.int8], slot: NDArray[np.int64], nis: Array, best: int
+    ) -> None:
         """After the weights: normalise, the NIS of ``best``, pruning, resampling, the path row."""
         c = self.config
         pc.normalise(ps)

@@ -25,7 +25,8 @@ def one_loop() -> Sequence:
 
 def _state(est: SOFastSLAM) -> dict[str, np.ndarray]:
     ps = est.ps
-    out = {k: getattr(ps, k) for k in ("poses", "log_weights", "lm_mean", "lm_sqrt", "lm_count", "lm_misses", "lm_ids", "n_lm")}
+    names = ("poses", "log_weights", "lm_mean", "lm_sqrt", "lm_count", "lm_misses", "lm_ids", "n_lm")
+    out = {k: getattr(ps, k) for k in names}
     out["pose_sqrt"] = ps.extra["pose_sqrt"]
     out["parents"] = ps.hist_parent[: ps.n_hist]
     out["nis"] = est.last_nis

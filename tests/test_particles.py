@@ -214,7 +214,8 @@ def test_in_place_resample_equals_the_gather(sorted_idx: bool) -> None:
         idx = rng.integers(0, m, m)
         if sorted_idx:
             idx = np.sort(idx)
-        ref = {k: getattr(ps, k)[idx].copy() for k in ("poses", "lm_mean", "lm_sqrt", "lm_count", "lm_misses", "lm_ids", "n_lm", "pending_parent")}
+        names = ("poses", "lm_mean", "lm_sqrt", "lm_count", "lm_misses", "lm_ids", "n_lm", "pending_parent")
+        ref = {k: getattr(ps, k)[idx].copy() for k in names}
         ref_extra = ps.extra["pose_sqrt"][idx].copy()
         pc.resample(ps, idx)
         for k, v in ref.items():
