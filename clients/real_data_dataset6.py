@@ -38,7 +38,7 @@ from service.score_types import EpochRecorder, ScoreRun
 from service.scoring import build_report, estimator_rng, reference_starts
 
 from .importers import import_mrclam
-from .real_data_noise import noise_validation
+from .real_data_noise import command_delay_scan, noise_validation
 
 __all__ = ["VARIANTS", "HUBER_K", "evaluate_dataset6", "score_seed", "references", "METRICS"]
 
@@ -167,6 +167,7 @@ def _robot(root: str, robot: int, variant: str, estimators: list[str], particles
         "references": refs,
         "filters": filters,
         "noise_validation": noise_validation(seq),
+        "command_delay_scan": command_delay_scan(seq),
     }
 
 

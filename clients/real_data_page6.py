@@ -137,9 +137,13 @@ def _noise_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
       "seconds, divided by what the declared per-command noise predicts for them (1 = fits at that time scale; "
       "clients/real_data_noise.py).")
     a("")
+    a("Extra delay: the further shift of the commands that best matches their integrated yaw rate with the Vicon "
+      "heading change over 1 s windows, and the mean squared 1 s heading error at no shift and at that one "
+      "(0 s: the log's own command delay fits).")
+    a("")
     a("| import | robot | declared (v, omega) | range within 2 sigma | bearing within 2 sigma | "
-      "v ratio T = 1 / 5 / 20 / 60 s | omega ratio T = 1 / 5 / 20 / 60 s |")
-    a("|---|---|---|---|---|---|---|")
+      "v ratio T = 1 / 5 / 20 / 60 s | omega ratio T = 1 / 5 / 20 / 60 s | extra delay (1 s MSE, rad², at 0 / there) |")
+    a("|---|---|---|---|---|---|---|---|")
     for vname, var in res["variants"].items():
         for robot, rec in var["robots"].items():
             nv = rec.get("noise_validation")
@@ -148,8 +152,11 @@ def _noise_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
             d, cw = nv["declared"], nv["controls_by_window_s"]
             rv = " / ".join(_n(cw[w]["ratio_v"], "{:.2f}") for w in cw)
             rw = " / ".join(_n(cw[w]["ratio_omega"], "{:.2f}") for w in cw)
+            ds = rec.get("command_delay_scan")
+            dtxt = (f"{ds['best_extra_delay_s']:.2f} s ({ds['mse_at_zero_rad2']:.5f} / {ds['mse_best_rad2']:.5f})"
+                    if ds else "–")
             a(f"| {vname} | {robot} | ({d['sigma_v_mps']:.3g}, {d['sigma_omega_radps']:.3g}) | "
-              f"{100 * nv['range']['within_2_sigma']:.1f} % | {100 * nv['bearing']['within_2_sigma']:.1f} % | {rv} | {rw} |")
+              f"{100 * nv['range']['within_2_sigma']:.1f} % | {100 * nv['bearing']['within_2_sigma']:.1f} % | {rv} | {rw} | {dtxt} |")
     a("")
 
 

@@ -87,3 +87,20 @@ def test_dataset6_estimate_noise_uses_detections_with_truth_only() -> None:
     # the estimate against Vicon: camera range about 0.1 m, bearing about 0.01 rad (README: camera detections)
     assert 0.05 < est["sigma_range_m"] < 0.3 and 0.003 < est["sigma_bearing_rad"] < 0.03
     assert all(math.isfinite(v) for v in est.values())
+
+
+def test_dataset6_commands_lead_the_motion_and_the_default_delay_takes_it_out() -> None:
+    """The evidence for DEFAULT_COMMAND_DELAY_S: on the logged stamps the commands match the Vicon
+    heading best shifted by about 0.2 s (half the 1 s heading error); after the default delay no
+    further shift helps."""
+    from clients.real_data_noise import command_delay_scan, noise_validation
+
+    raw = command_delay_scan(import_mrclam(MRCLAM6, 3, command_delay_s=0.0).sequence)
+    assert 0.16 <= raw["best_extra_delay_s"] <= 0.3 and raw["mse_best_rad2"] < 0.6 * raw["mse_at_zero_rad2"]
+    seq = import_mrclam(MRCLAM6, 3).sequence
+    assert command_delay_scan(seq)["best_extra_delay_s"] <= 0.04
+    nv = noise_validation(seq)
+    assert nv["bearing"]["within_2_sigma"] > 0.95 and nv["range"]["within_2_sigma"] > 0.85
+    # the per-command model fits one time scale: the measured spread grows with the window
+    w = nv["controls_by_window_s"]
+    assert w["1"]["sigma_omega_radps"] < w["20"]["sigma_omega_radps"]
