@@ -72,7 +72,7 @@ def add_rosbag2_parser(kinds: argparse._SubParsersAction) -> argparse.ArgumentPa
     p.add_argument("-o", "--output", required=True, help="output MCAP log")
     p.add_argument(
         "--control-noise", type=_triple("dx m, dy m, dtheta rad", nonnegative=True), default=None, metavar="DX,DY,DTH",
-        help="std of each control (default: the twist covariance x dt, median; or the bag's sofastslam run config)",
+        help="std of each control (default: the twist covariance x dt, median; or the bag's sofastslam run config when it used the odometry model)",
     )
     p.add_argument("--sigma-range", type=_positive, default=None, help="range noise std, m (default: the messages' covariances)")
     p.add_argument("--sigma-bearing", type=_positive, default=None, help="bearing noise std, rad (default: the messages' covariances)")

@@ -280,7 +280,10 @@ class BagAssembler:
                 "expected --control-noise DX,DY,DTH (std per control: m, m, rad)"
             )
         noise = tuple(float(v) for v in np.median(rows, axis=0))
-        notes.append(f"control noise from the twist covariance (std x time since the previous message, median): {noise}")
+        notes.append(
+            "control noise from the twist covariance (std x time since the previous message, median): "
+            f"dx {noise[0]:.4g} m, dy {noise[1]:.4g} m, dtheta {math.degrees(noise[2]):.4g} deg per control"
+        )
         return noise  # type: ignore[return-value]
 
     def _sensor(

@@ -212,3 +212,9 @@ def test_mutated_cdr_decodes_or_is_a_bag_error() -> None:
             assert f"message 1 on {topic}" in str(exc) and "expected" in str(exc)
 
     check()
+
+
+def test_the_noise_note_gives_units(tmp_path: Path) -> None:
+    res = import_rosbag2(_foreign(tmp_path), TOPICS)
+    note = next(n for n in res.notes if n.startswith("control noise from the twist covariance"))
+    assert note.endswith(f"dx 0.1 m, dy 0.05 m, dtheta {math.degrees(0.01):.4g} deg per control")
