@@ -129,9 +129,17 @@ def odometry_increments(poses: NDArray[np.float64]) -> NDArray[np.float64]:
 class BagAssembler:
     """Collects the mapped topics of one bag; :meth:`finish` makes the run. ``label`` names the bag in errors."""
 
-    def __init__(self, topics: BagTopics, label: str, *, stamps: Literal["header", "log"] = "header") -> None:
+    def __init__(
+        self,
+        topics: BagTopics,
+        label: str,
+        *,
+        stamps: Literal["header", "log"] = "header",
+        mapping_hint: str = "--odom/--landmarks/--truth",
+    ) -> None:
         self.topics = topics
         self.label = label
+        self.mapping_hint = mapping_hint  # how the user maps topics, named in the missing-topic error
         self.stamps = stamps
         self._roles = topics.roles()
         self._types: dict[str, str] = {}
@@ -185,7 +193,7 @@ class BagAssembler:
                 found = sorted(self.other_topics | set(self._types))
                 raise BagError(
                     f"{self.label}: no topic {topic}; expected {role} on it (topics in the bag: {', '.join(found) or 'none'}; "
-                    "map them with --odom/--landmarks/--truth)"
+                    f"map them with {self.mapping_hint})"
                 )
         if self.topics.truth and self.topics.truth not in self._types and not self.topics.truth_optional:
             raise BagError(f"{self.label}: no topic {self.topics.truth}; expected the truth on it")

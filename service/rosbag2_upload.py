@@ -59,10 +59,15 @@ def read_bag_mcap(
     limits: GuardLimits | None = None,
     *,
     label: str = "bag",
+    mapping_hint: str = "--odom/--landmarks/--truth",
 ) -> BagConversion:
-    """The run of one ROS 2 MCAP file; :class:`BagError` (bad bag) or :class:`McapCorrupt` (bad file)."""
+    """The run of one ROS 2 MCAP file; :class:`BagError` (bad bag) or :class:`McapCorrupt` (bad file).
+
+    ``mapping_hint`` names how the caller's user maps topics (flags, or an upload's form fields).
+    A bag error of a truncated file says where the file was cut.
+    """
     vm = VerifiedMcap(path, limits)
-    asm = BagAssembler(topics, label, stamps=options.stamps)
+    asm = BagAssembler(topics, label, stamps=options.stamps, mapping_hint=mapping_hint)
     registered: set[int] = set()
     mapped: dict[int, bool] = {}
     deferred: BagError | None = None
@@ -85,7 +90,16 @@ def read_bag_mcap(
         log.info("%s: MCAP profile %r, read as a ROS 2 bag", label, vm.facts.profile)
     serialized = vm.facts.metadata.get("rosbag2", {}).get("serialized_metadata")
     custom = custom_data_from_yaml(serialized) if serialized else {}
-    return asm.finish(options, custom)
+    try:
+        return asm.finish(options, custom)
+    except BagError as exc:
+        if not vm.facts.recovered:
+            raise
+        cut = f"inside the record at byte offset {vm.facts.cut_at}" if vm.facts.cut_at is not None else "between records"
+        raise BagError(
+            f"{exc} (the file is truncated: no footer, cut {cut} of {vm.facts.file_bytes} bytes; "
+            f"only the {vm.facts.chunks} complete chunk(s) before the cut were read)"
+        ) from None
 
 
 def _register(asm: BagAssembler, vm: VerifiedMcap, channel: Channel) -> bool:
@@ -122,7 +136,7 @@ def convert_bag_upload(
     label: str = "upload",
 ) -> BagConversion:
     """Convert the uploaded bag ``path`` into the sofastslam log ``dest``; raises :class:`BagError`."""
-    conv = read_bag_mcap(path, topics, options, limits, label=label)
+    conv = read_bag_mcap(path, topics, options, limits, label=label, mapping_hint="the form fields odom, landmarks, truth")
     try:
         write_sequence(dest, conv.config, conv.sequence)
     except MessageError as exc:

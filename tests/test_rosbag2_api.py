@@ -153,3 +153,21 @@ def test_the_converted_log_is_scored(tmp_path: Path) -> None:
         assert done["status"] == "succeeded", done
         report = json.loads(c.get(f"/v1/evaluations/{r.json()['id']}/report.json").content)
         assert (report["controls"], report["observations"]) == (n, e)
+
+
+def test_an_upload_s_missing_topic_names_the_form_fields(client: TestClient, tmp_path: Path) -> None:
+    r = client.post("/v1/evaluations", content=_renamed(tmp_path), headers=OCTET)
+    detail = r.json()["detail"]
+    assert r.status_code == 422 and "no topic /odom" in detail
+    assert "map them with the form fields odom, landmarks, truth" in detail and "--odom" not in detail
+
+
+def test_a_truncated_bag_missing_its_topics_says_it_was_cut(client: TestClient, tmp_path: Path, data_dir: Path) -> None:
+    body, *_ = _exported(tmp_path)
+    cut = body[: len(body) // 3]
+    r = client.post("/v1/evaluations", content=cut, headers=OCTET)
+    detail = r.json()["detail"]
+    assert r.status_code == 422 and "no topic /odom" in detail, detail
+    assert "the file is truncated: no footer, cut inside the record at byte offset" in detail
+    assert f"of {len(cut)} bytes; only the 0 complete chunk(s) before the cut were read" in detail
+    assert _uploads_left(data_dir) == []
