@@ -76,7 +76,6 @@ class FleetView:
                 owners = self._owners.setdefault(name, set())
                 if alive and instance not in owners:
                     owners.add(instance)
-                    self._last_owner[name] = instance
                     self._orphaned_at.pop(name, None)
                     changed = True
                 elif not alive and instance in owners:
@@ -84,7 +83,11 @@ class FleetView:
                     changed = True
                     if not owners:
                         self._orphaned_at[name] = time.time()
-                if not owners:
+                if owners:
+                    # the owner by the claim's tie-break, not the last token seen: when two claims
+                    # race, the loser's token may arrive after the winner's and is then withdrawn
+                    self._last_owner[name] = min(owners)
+                else:
                     self._owners.pop(name, None)
         if changed:
             log.info("fleet: %s %s %s %s", instance, kind, name, "up" if alive else "gone")
