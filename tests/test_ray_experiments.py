@@ -134,3 +134,21 @@ def test_a_stopped_ray_sweep_resumes_from_its_partial_file(ray_local, pool_rows,
     assert main([*SWEEP, "--map", short_map, "--runs", "1", "--ray", "--out", str(out), "--resume"]) == 0
     assert _same(_rows(out / "runs.csv"), [r for r in pool_rows if r["seed"] == 1])
     assert json.loads((out / "meta.json").read_text())["resumed"]["tasks_finished_before"] == 2
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_a_ray_sweep_in_a_terminal_and_leaves_no_process(tmp_path, short_map):
+    """SIGINT (Ctrl-C) to the command while its own local instance runs: exit 130 with the resume hint, every
+    finished task kept, and none of its child processes (Ray's GCS, raylet and agents) left. Slow: a second
+    Ray start (the command's own) and a subprocess's cold imports. Measured by hand: 2-3 s from the signal
+    to the exit, a SIGINT to the whole process group behaves the same (Ray's processes block SIGINT)."""
+    import signal
+
+    from _experiment_data import all_exit, stop_sweep
+
+    out = tmp_path / "out"
+    argv = [*SWEEP, "--map", short_map, "--ray", "--jobs", "2", "--out", str(out)]
+    rc, stopped_s, text, children = stop_sweep(argv, out / "runs.partial.jsonl", signal.SIGINT, tmp_path / "err.txt")
+    assert rc == 130 and "Traceback" not in text and "--resume" in text and "--ray" in text, text
+    assert children and all_exit(children, within_s=10.0)
+    assert len((out / "runs.partial.jsonl").read_text().splitlines()) >= 2
