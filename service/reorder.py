@@ -5,8 +5,9 @@ only (no locking). Documented in docs/design.md, "Service internals":
 
 - entries are ordered by (stamp, control before observations, seq); one is released once its
   stamp is <= min(latest control stamp, latest observations stamp) seen, once
-  ``reorder_window_s`` wall seconds have passed since it arrived (in the session's input queue),
-  or when the buffer holds ``reorder_max``;
+  ``reorder_window_s`` wall seconds have passed since it arrived (in the session's input queue)
+  and nothing that arrived after it is still waiting in that queue (a backlog never shortens the
+  window), or when the buffer holds ``reorder_max``;
 - dropped and counted: a seq among the last 4096 seen on the channel (``dropped["duplicate"]``),
   older than the last processed stamp or a control at the stamp of a processed epoch
   (``late[channel]``), more than ``time_jump_back_s`` behind (``dropped["time_jump_back"]``,
@@ -159,8 +160,9 @@ class ReorderBuffer:
         )
 
     # -- release
-    def release_ready(self, process: Process) -> None:
-        """Release (to ``process``) every entry that is due (see the module docstring)."""
+    def release_ready(self, process: Process, windowed: bool = True) -> None:
+        """Release (to ``process``) every entry that is due (see the module docstring); with
+        ``windowed`` False (messages still queued behind the accepted ones) none by its window."""
         opts = self.options
         heap = self.heap
         release = self.release_one
@@ -172,7 +174,7 @@ class ReorderBuffer:
             while heap and heap[0][0] <= wm:
                 release(process)
         arrivals = self.arrivals
-        if not arrivals:
+        if not arrivals or not windowed:
             return
         now = time.monotonic()
         window = opts.reorder_window_s

@@ -32,6 +32,8 @@ __all__ = ["WorkerPool", "PoolWake"]
 log = logging.getLogger(__name__)
 
 _PARKED, _READY, _RUNNING, _AGAIN, _DONE = range(5)
+#: ready sessions per running thread beyond which another thread is woken
+_BACKLOG_PER_THREAD = 4
 
 
 class PoolWake:
@@ -68,6 +70,8 @@ class WorkerPool:
         self._timers: list[tuple[float, int, int, Any]] = []  # (due, order, token, job)
         self._order = itertools.count()
         self._closed = False
+        self._running = 0  # threads running a pass
+        self._timer_waiter = False  # an idle thread waits for the first timer; the others until notified
         self._threads = [threading.Thread(target=self._loop, name=f"{name}:{i}", daemon=True) for i in range(threads)]
         for t in self._threads:
             t.start()
@@ -94,7 +98,10 @@ class WorkerPool:
                 slot.state = _READY
                 job._in.sleeping = False
                 self._ready.append(job)
-                self._cond.notify()
+                # a busy thread takes it after its pass: another is woken only when none runs or
+                # the ready queue grows (a slow pass), so a wake costs one thread switch at most
+                if self._running == 0 or len(self._ready) > _BACKLOG_PER_THREAD * self._running:
+                    self._cond.notify()
             elif slot.state == _RUNNING:
                 slot.state = _AGAIN
 
@@ -123,10 +130,18 @@ class WorkerPool:
                 if self._ready:
                     job = self._ready.popleft()
                     job._pool_slot.state = _RUNNING
+                    self._running += 1
                     return job
                 if self._closed:
                     return None
-                self._cond.wait(None if not timers else timers[0][0] - now)
+                if timers and not self._timer_waiter:  # this thread keeps the timers
+                    self._timer_waiter = True
+                    try:
+                        self._cond.wait(timers[0][0] - now)
+                    finally:
+                        self._timer_waiter = False
+                else:
+                    self._cond.wait()
 
     def _loop(self) -> None:
         while True:
@@ -140,6 +155,7 @@ class WorkerPool:
                 finished = False
             if finished:
                 with self._cond:
+                    self._running -= 1
                     job._pool_slot.state = _DONE
                 job._finish_worker()
                 continue
@@ -149,6 +165,7 @@ class WorkerPool:
     def _park(self, job: Any, timeout: float | None) -> None:
         slot, inq = job._pool_slot, job._in
         with self._cond:
+            self._running -= 1
             if slot.state != _AGAIN and not job._has_work():
                 slot.state = _PARKED
                 slot.token += 1
@@ -160,8 +177,8 @@ class WorkerPool:
                     if timeout is not None:
                         first = not self._timers or due < self._timers[0][0]
                         heapq.heappush(self._timers, (due, next(self._order), slot.token, job))
-                        if first:  # a thread waiting for a later timer must look again
-                            self._cond.notify()
+                        if first and self._timer_waiter:  # it waits for a later timer: look again
+                            self._cond.notify_all()
                     return
                 inq.sleeping = False
             # more work: back to the end of the ready queue, taken next by this thread (no other

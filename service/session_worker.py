@@ -187,8 +187,8 @@ class SessionWorker(SessionEstimates):
             try:
                 if stop:
                     order.release_all(process)
-                else:
-                    order.release_ready(process)
+                else:  # with a backlog in the queue, entries wait for it (their windows count from arrival)
+                    order.release_ready(process, not inq.queue)
             except Exception:  # noqa: BLE001 - the entry being released is lost: counted
                 self._wdropped["internal_error"] += 1
                 self._rlog.warning(f"internal:{self.robot_id}", "robot %s: release failed", self.robot_id)

@@ -67,6 +67,29 @@ def test_a_pooled_session_restarted_by_a_new_config_finishes_the_old_one(tmp_pat
         assert_identity(old.accounting())
 
 
+@pytest.mark.parametrize("threads", [0, 2])
+def test_a_backlog_does_not_shorten_the_reorder_window(tmp_path, threads):
+    """Windows count from arrival; entries whose window passed while later messages still waited
+    in the queue are not released before those are accepted: a reordered stream fed while the
+    worker is held (a backlog far older than the window) still equals the offline run."""
+    cfg, seq = scenario("bl", seed=4)
+    body = stream(cfg, seq)[1:]
+    for i in range(len(body) - 1):  # every observation after the control that follows it
+        if isinstance(body[i], Observations) and isinstance(body[i + 1], Control):
+            body[i], body[i + 1] = body[i + 1], body[i]
+    with SessionManager(None, tmp_path, SessionOptions(worker_threads=threads)) as m:
+        s = m.configure(cfg)
+        assert s.wait_idle(WAIT)
+        with s._lock:  # the worker cannot process while we hold its lock
+            for msg in body:
+                assert s.submit(KIND[type(msg)], msg)
+            time.sleep(5 * m.options.reorder_window_s)
+        assert s.wait_idle(WAIT)
+        st = s.status()
+        assert not st.late and not st.dropped
+        assert_same_estimate(s.estimate(), offline(cfg, seq))
+
+
 def _queue(options: SessionOptions, budget: ByteBudget | None = None) -> InputQueue:
     cfg, _ = scenario("w")
     return InputQueue(cfg, options, RateLimitedLog(__import__("logging").getLogger("test")), budget)
