@@ -36,15 +36,27 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def router_config(args: argparse.Namespace) -> Any:
-    """The router's zenoh.Config (ValueError naming the flag for a bad endpoint or override)."""
-    from service.zenoh_config import make_config
+    """The router's zenoh.Config (ValueError naming the flag for a bad endpoint or override).
+
+    An endpoint beyond loopback with no authentication in the config is refused with the router's
+    own remedies (its ``--zenoh-config`` file, not ``serve``'s ``--zenoh-auth``/``--token`` flags).
+    """
+    from service.zenoh_config import make_config, unprotected_endpoints
 
     for ep in [*args.listen, *args.connect]:
         proto, sep, addr = ep.partition("/")
         if not sep or not proto or not addr:
             raise ValueError(f"router: endpoint {ep!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
     cfg = make_config(mode="router", listen=args.listen, connect=args.connect, config_file=args.zenoh_config,
-                      overrides=[*args.cfg, 'mode:"router"'], insecure=args.insecure_zenoh)
+                      overrides=[*args.cfg, 'mode:"router"'], insecure=True)
+    open_eps = unprotected_endpoints(cfg)
+    if open_eps and not args.insecure_zenoh:
+        raise ValueError(
+            f"router: listening on {', '.join(open_eps)}, beyond loopback, with no authentication configured; "
+            "expected --zenoh-config FILE with user/password authentication (transport/auth/usrpwd) or mutual "
+            "TLS on tls/ endpoints (docs/security.md), a loopback endpoint such as tcp/127.0.0.1:7447, or "
+            "--insecure-zenoh to accept an open Zenoh port"
+        )
     return cfg
 
 
