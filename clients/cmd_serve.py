@@ -41,6 +41,7 @@ from clients.serve_flags import (
     zenoh_security_from_args,
 )
 from clients.serve_fleet import add_fleet_arguments, fleet_extras_from_args, fleet_service_config
+from clients.serve_jobs import add_jobs_arguments, jobs_backend_from_args
 from clients.serve_ros2 import add_ros2_arguments, ros2_extras_from_args
 
 if TYPE_CHECKING:  # the service stack is imported when `serve` runs, not for every CLI command
@@ -113,6 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_ros2_arguments(p)
     add_fleet_arguments(p)
     add_security_arguments(p)
+    add_jobs_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
                    choices=["debug", "info", "warning", "error"], help="($SOFASTSLAM_LOG_LEVEL, default %(default)s)")
     p.set_defaults(func=run)
@@ -161,6 +163,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         session_options=options,
         zenoh_security=security,
         insecure_zenoh=insecure,
+        jobs_backend=jobs_backend_from_args(args),
     )
 
 

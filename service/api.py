@@ -43,7 +43,8 @@ from .api_models import Evaluation, EvaluationOptions, Health, IngestStats, Reco
 from .api_robots import latest_recording, robot_routes
 from .dashboard import DashboardFeed, mount_dashboard
 from .ingest import LiveService
-from .jobs import JobRunner, JobsConfig
+from .jobs import JobsConfig
+from .jobs_backend import make_runner
 from .messages import software_version
 from .storage import JobStore
 from .zenoh_config import make_config
@@ -132,7 +133,9 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
         with ExitStack() as stack:
             store = JobStore(data_dir / "jobs.sqlite3")
             stack.callback(store.close)
-            runner = JobRunner(store, JobsConfig(data_dir=data_dir, max_jobs=config.max_jobs, score_fn=config.score_fn))
+            jobs = JobsConfig(data_dir=data_dir, max_jobs=config.max_jobs, score_fn=config.score_fn,
+                              backend=config.jobs_backend)
+            runner = make_runner(store, jobs)  # worker processes, or Ray tasks (docs/ray.md)
             runner.start()
             stack.callback(runner.close)
             zcfg = make_config(

@@ -22,6 +22,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from .api_models import ErrorBody, ValidationErrorBody
 from .ingest import LiveService
 from .jobs import DEFAULT_SCORE_FN, JobRunner
+from .jobs_backend import JobsBackend
 from .messages import ROBOT_ID_PATTERN
 from .options import SessionOptions
 from .storage import JobStore
@@ -70,6 +71,8 @@ class ServiceConfig:
     zenoh_security: ZenohSecurity | None = None
     #: allow Zenoh to listen beyond loopback without authentication (``--insecure-zenoh``)
     insecure_zenoh: bool = False
+    #: where evaluation jobs run: worker processes (default) or Ray tasks (``serve --jobs ray``; docs/ray.md)
+    jobs_backend: JobsBackend = field(default_factory=JobsBackend)
 
     def __post_init__(self) -> None:
         if self.max_upload_bytes < 1:
