@@ -50,6 +50,8 @@ def _enabled(args: argparse.Namespace) -> bool:
 
 def ros2_mapping_from_args(args: argparse.Namespace) -> Any:
     """The :class:`~service.ros2_mapping.Ros2Mapping` of the flags (ValueError naming the flag otherwise)."""
+    from pydantic import ValidationError
+
     from service.ros2_mapping import MappingError, Ros2Mapping, load_mapping
 
     path = args.ros2_map or os.environ.get("SOFASTSLAM_ROS2_MAP") or None
@@ -62,7 +64,8 @@ def ros2_mapping_from_args(args: argparse.Namespace) -> Any:
     try:
         base = load_mapping(path, domain=domain, distro=args.ros2_distro)
     except MappingError as exc:
-        raise ValueError(f"--ros2-map: {exc}") from None
+        flag = "--ros2-map" if path else "--ros2-domain/--ros2-distro (or ROS_DOMAIN_ID)"
+        raise ValueError(f"{flag}: {exc}") from None
     robots = dict(base.robots)
     for spec in args.ros2_robot:
         rid, _, ns = spec.partition(":")
@@ -75,13 +78,32 @@ def ros2_mapping_from_args(args: argparse.Namespace) -> Any:
         return Ros2Mapping.model_validate({**base.model_dump(), "robots": {
             k: (v.model_dump() if hasattr(v, "model_dump") else v) for k, v in robots.items()
         }})
-    except Exception as exc:  # pydantic's ValidationError: name the flag
-        raise ValueError(f"--ros2-robot: {exc}") from None
+    except ValidationError as exc:  # one line per error, naming the flag and the key
+        errs = "; ".join(
+            ": ".join(x for x in (".".join(str(p) for p in e["loc"]), e["msg"].removeprefix("Value error, ")) if x)
+            for e in exc.errors()
+        )
+        raise ValueError(f"--ros2-robot {' '.join(args.ros2_robot)}: {errs}") from None
 
 
 def ros2_extras_from_args(args: argparse.Namespace) -> list[Callable[[Any], Any]]:
-    """``[]`` without ``--ros2``; else one ``extras`` entry for :func:`service.app.serve` (a Ros2Bridge)."""
+    """``[]`` without ``--ros2``; else one ``extras`` entry for :func:`service.app.serve` (a Ros2Bridge).
+
+    A ``--ros2-*`` flag without ``--ros2`` (or ``SOFASTSLAM_ROS2=1``) is a ValueError naming it, not
+    silently ignored (the environment variables ROS_DOMAIN_ID and SOFASTSLAM_ROS2_MAP are, as a ROS
+    shell sets them for other programs too).
+    """
     if not _enabled(args):
+        given = [flag for flag, on in (
+            ("--ros2-robot", bool(getattr(args, "ros2_robot", None))),
+            ("--ros2-map", getattr(args, "ros2_map", None) is not None),
+            ("--ros2-domain", getattr(args, "ros2_domain", None) is not None),
+            ("--ros2-distro", getattr(args, "ros2_distro", None) is not None),
+            ("--ros2-no-outputs", bool(getattr(args, "ros2_no_outputs", False))),
+        ) if on]
+        if given:
+            raise ValueError(f"{', '.join(given)} given without --ros2; expected --ros2 (or SOFASTSLAM_ROS2=1) "
+                             "to turn ROS 2 in and out on")
         return []
     mapping = ros2_mapping_from_args(args)
     outputs = not getattr(args, "ros2_no_outputs", False)

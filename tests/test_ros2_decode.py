@@ -149,3 +149,17 @@ def test_flags_off_by_default_and_robots_from_flags_or_a_file(tmp_path, monkeypa
     monkeypatch.setenv("ROS_DOMAIN_ID", "x")
     with pytest.raises(ValueError, match="ROS_DOMAIN_ID"):
         ros2_mapping_from_args(_parser().parse_args(["--ros2", "--ros2-robot", "a"]))
+
+
+def test_ros2_flag_errors_name_the_flag_in_one_line(monkeypatch):
+    monkeypatch.delenv("SOFASTSLAM_ROS2", raising=False)
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
+    with pytest.raises(ValueError, match=r"^--ros2-robot, --ros2-domain given without --ros2; expected --ros2"):
+        ros2_extras_from_args(_parser().parse_args(["--ros2-robot", "r1", "--ros2-domain", "3"]))
+    with pytest.raises(ValueError) as err:
+        ros2_mapping_from_args(_parser().parse_args(["--ros2", "--ros2-robot", "bad id!"]))
+    text = str(err.value)
+    assert text.startswith("--ros2-robot bad id!: robots.bad id!: a robot id must match")
+    assert "\n" not in text and "pydantic" not in text
+    with pytest.raises(ValueError, match=r"^--ros2-domain/--ros2-distro \(or ROS_DOMAIN_ID\): .*domain: Input should be less"):
+        ros2_mapping_from_args(_parser().parse_args(["--ros2", "--ros2-domain", "300", "--ros2-robot", "a"]))
