@@ -2,7 +2,7 @@
 
 Runs the baselines over seeds of the default scenario (Bailey's simulator, two loops, M = 100,
 sigma_r = 0.1 m, sigma_b = 1 deg) and compares the position-RMSE distributions with the
-original code's runs under GNU Octave (``shared/docs/simulator.md``, "Reference figures"):
+original code's runs under GNU Octave (``docs/simulator.md``, "The original code's figures"):
 
 - FastSLAM 2.0: 4.61 +- 1.71 m, median 3.75 [3.31, 7.44];
 - FastSLAM 1.0: 8.92 +- 5.91 m, median 7.00 [3.32, 18.82] (2 of its 5 runs lost every weight to

@@ -2,7 +2,7 @@
 
 Source: the ACFR SLAM simulator by Tim Bailey and Juan Nieto (``fastslam2_sim.m``,
 ``compute_steering.m``, ``vehicle_model.m``, ``get_observations.m``; OpenSLAM
-collection). Facts restated in ``shared/docs/simulator.md``:
+collection). Facts restated in ``docs/simulator.md``:
 
 - kinematic bicycle driven by the noise-free (V, G) from a waypoint steering controller;
 - one noisy control per step, ``(V + sigma_V n1, G + sigma_G n2)``;
@@ -69,7 +69,7 @@ def load_map(path: str | Path | None = None) -> WorldMap:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Every default of Bailey's ``configfile.m`` (see shared/docs/simulator.md)."""
+    """Every default of Bailey's ``configfile.m`` (docs/simulator.md)."""
 
     speed_mps: float = 3.0
     max_steer_rad: float = math.radians(30.0)

@@ -5,7 +5,7 @@ updates them in place; random numbers are drawn by the caller from the injected 
 passed in as standard normals. The math is that of Tim Bailey's FastSLAM simulator
 (``fastslam1_sim.m`` / ``fastslam2_sim.m`` and their ``predict``, ``compute_jacobians``,
 ``compute_weight``, ``sample_proposal``, ``likelihood_given_xv``, ``feature_update``,
-``KF_cholesky_update`` and ``add_feature``; see ``shared/docs/simulator.md``), written in
+``KF_cholesky_update`` and ``add_feature``; see ``docs/simulator.md``), written in
 square-root (array) form:
 
 - landmark update: ``S = H_m P_m H_m^T + R = C C^T`` from the factor ``L`` (``A = H_m L``), whose

@@ -1,7 +1,7 @@
 """FastSLAM 1.0 as Tim Bailey's FastSLAM simulator codes it (``fastslam1_sim.m``).
 
 Source: the ACFR SLAM simulator of Tim Bailey and Juan Nieto (OpenSLAM); the facts are restated
-in ``shared/docs/simulator.md`` ("Baseline algorithms as that simulator codes them"):
+in ``docs/simulator.md`` ("The baselines as that simulator codes them"):
 
 1. **Prediction** (every control): each particle samples its own control from the control noise
    on top of the (already noisy) received control, ``u_i = u + S_Q n_i``, and moves with the motion

@@ -91,7 +91,7 @@ def transform_points(a: ArrayLike, points: ArrayLike) -> Array:
 def world_cov_from_body(poses: ArrayLike, body_covs: ArrayLike) -> Array:
     """Covariance of ``(x, y, theta)`` in the world frame from GTSAM's body-frame marginal.
 
-    ``J Sigma J^T`` with ``J = blockdiag(R(theta), 1)`` (see shared/docs/conventions.md).
+    ``J Sigma J^T`` with ``J = blockdiag(R(theta), 1)`` (GTSAM marginals are in the body frame; docs/design.md, "Units and conventions").
     """
     p = np.asarray(poses, dtype=np.float64)
     cov = np.asarray(body_covs, dtype=np.float64)

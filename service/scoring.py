@@ -27,7 +27,7 @@ filter's highest-weight particle path and map. From dead reckoning alone LM stop
 on long real runs. ``smoother_options={"multi_start": False}`` (``score --single-start``) starts
 from dead reckoning only.
 
-Which estimate is compared (``shared/docs/conventions.md``): the filter's weighted mean after every
+Which estimate is compared (docs/design.md, "Reference and scoring"): the filter's weighted mean after every
 control against the truth (paper eq. 39, the same numbers as ``estimators.runner.position_rmse``);
 the smoother's trajectory densified to every control; iSAM2 at its keyframes. Each estimate is
 paired with the nearest truth stamp within 10 ms, never interpolated across gaps (GPS truth); a

@@ -14,7 +14,7 @@ def test_reconstructed_original_runs_reproduce_the_figures() -> None:
         assert abs(runs.mean() - o["mean"]) < 0.01 and abs(runs.std(ddof=1) - o["std"]) < 0.01
         assert runs[0] == o["min"] and runs[2] == o["median"] and runs[-1] == o["max"]
         assert np.all(np.diff(runs) >= 0)
-    # FastSLAM 1.0 without its two underflow runs: 6.48 +- 2.94 (shared/docs/simulator.md).
+    # FastSLAM 1.0 without its two underflow runs: 6.48 +- 2.94 (docs/simulator.md).
     rest = ORIGINAL_RUNS["fastslam1"][[0, 2, 3]]
     assert abs(rest.mean() - 6.48) < 0.01 and abs(rest.std(ddof=1) - 2.94) < 0.02
     with pytest.raises(ValueError):

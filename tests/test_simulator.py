@@ -1,4 +1,4 @@
-"""The simulator reproduces Bailey's test bed exactly (counts from shared/docs/simulator.md)."""
+"""The simulator reproduces Bailey's test bed exactly (counts from docs/simulator.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Our FastSLAM 2.0 (and 1.0) against the original MATLAB code's figures (shared/docs/simulator.md).
+"""Our FastSLAM 2.0 (and 1.0) against the original MATLAB code's figures (docs/simulator.md).
 
 The original figures: GNU Octave 7.3, the same map, two loops, control noise (0.3 m/s, 3 deg),
 N_eff threshold 0.75 M, weighted-mean estimate, 5 seeds per setting. Ours: docs/results/noise and
