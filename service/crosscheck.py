@@ -141,6 +141,7 @@ def verdict(
                       math.inf, "chi2"))
     worst = 0
     reasons: list[str] = []
+    within: list[str] = []
     for key, what, unit, drift, diverge, name in rules:
         v = figures.get(key)
         if v is None:
@@ -151,10 +152,12 @@ def verdict(
         elif v > drift:
             worst = max(worst, 1)
             reasons.append(f"{what} {v:.3g}{unit} > {drift:.3g}{unit} ({name}: drifting)")
+        else:
+            within.append(f"{what} {v:.3g}{unit} <= {drift:.3g}{unit}")
     if not reasons:
-        vals = ", ".join(f"{k} {figures[k]:.3g}" for k in ("nees", "position_m", "heading_rad", "chi2_ratio")
-                         if figures.get(k) is not None)
-        reasons.append(f"every figure within its drifting threshold ({vals})")
+        nees = figures.get("nees")
+        shown = [*within, *([f"pose NEES {nees:.3g} (reported only)"] if nees is not None else [])]
+        reasons.append(f"every figure within its drifting threshold: {'; '.join(shown)}")
     return ("consistent", "drifting", "diverged")[worst], reasons
 
 
