@@ -21,14 +21,9 @@ most 2 % of the worker's time; always of a state checked finite), or by the
 initial (reset) pose before the first checkpoint; counted ``diverged``, and an event
 ``diverged`` is published. The input that made it non-finite is counted ``dropped["diverged"]``.
 
-Throughput (one robot as fast as possible; ``sofastslam bench-service``): the worker drains
-its queue in batches of up to 64 under one lock hold; data from Zenoh arrives unparsed
-(:meth:`RobotSession.submit_raw`) and is validated by the worker, so per message there is one
-pydantic validation, routing by one dict lookup, no lock besides the queue's, and, per update,
-one hand-built pose JSON shared by the Zenoh put and the recording (one recorder item for the
-input and its estimate). The status counters are published once per batch. The estimators'
-numba kernels release the GIL; ``gc.freeze`` once the first session of an estimator kind has
-warmed up (:func:`service.session_config.freeze_gc_once`).
+Throughput and capacity (docs/live-performance.md): payloads from Zenoh are validated once by
+the worker (:meth:`RobotSession.submit_raw`), in batches of up to 64; one hand-built pose JSON
+per update is shared by the Zenoh put and the recording; counters are published once per batch.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
-"""The worker thread of a :class:`~service.session.RobotSession`: batches, estimation, outputs, restore.
+"""The worker of a :class:`~service.session.RobotSession`: batches, estimation, outputs, restore.
 
-:class:`SessionWorker` is the part of ``RobotSession`` that runs on the session's own thread
-(the class is split in two modules by job: ``session.py`` holds construction, the producer
-and reader API and control; this module what the worker does). Per batch of up to 64 inputs
+:class:`SessionWorker` is the part of ``RobotSession`` that runs on the worker: the session's
+own thread, or passes (:meth:`SessionWorker._step`) on the manager's pool
+(:mod:`service.session_pool`); ``session.py`` holds construction, the producer and reader API
+and control. Per batch of up to 64 inputs
 (under the session lock): validate, :class:`~service.reorder.ReorderBuffer` accept and release,
 estimator predict/update, pose JSON, Zenoh put, recorder item; then the status counters are
 published (:class:`~service.session_view.Counters`). The map is built at every ``map_period_s``
