@@ -87,6 +87,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--allow-dirty", action="store_true",
                    help="run from a source tree with uncommitted changes (refused otherwise); the changed files "
                         "are written into meta.json and results.md")  # fmt: skip
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON summary on stdout when the sweep ends (output folder, runs, failures, files, "
+                        "the meta.json record); progress stays on stderr")  # fmt: skip
     p.add_argument("--from-csv", default=None, metavar="CSV",
                    help="do not run: rebuild the report and plots from an existing runs.csv (and its meta.json)")  # fmt: skip
     p.set_defaults(func=run)
@@ -272,4 +275,7 @@ def _sweep(args: argparse.Namespace, exp: ex.Experiment, jobs: int, out: Path, g
     bad = sum(r["status"] != "ok" for r in rows)
     print(f"{exp.name}: {len(rows)} runs in {meta['wall_time_s']:.0f} s ({bad} failed or diverged); wrote "
           + ", ".join(p.name for p in paths), file=sys.stderr)  # fmt: skip
+    if getattr(args, "json", False):
+        print(json.dumps({"experiment": exp.name, "out": str(out), "runs": len(rows), "failed_or_diverged": bad,
+                          "files": [str(p) for p in paths], "meta": meta}, indent=2, default=str))
     return 0

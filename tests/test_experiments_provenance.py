@@ -79,8 +79,13 @@ def test_the_command_refuses_a_dirty_tree_and_writes_allow_dirty_into_the_result
     err = capsys.readouterr().err
     assert "uncommitted changes (estimators/x.py)" in err and "--allow-dirty" in err
     assert not out.exists()  # refused before anything was written
-    assert main([*argv, "--allow-dirty"]) == 0
+    capsys.readouterr()
+    assert main([*argv, "--allow-dirty", "--json"]) == 0
     meta = json.loads((out / "meta.json").read_text())
+    summary = json.loads(capsys.readouterr().out)  # --json: the summary on stdout, the meta record in it
+    n_rows = len((out / "runs.csv").read_text().splitlines()) - 1
+    assert summary["out"] == str(out) and summary["runs"] == n_rows == 1 and summary["meta"]["commit"] == meta["commit"]
+    assert str(out / "runs.csv") in summary["files"] and all(Path(f).is_file() for f in summary["files"])
     assert meta["commit"]["dirty"] is True and meta["commit"]["allow_dirty"] is True
     assert meta["commit"]["changed"] == ["estimators/x.py"] and meta["command"].endswith("--allow-dirty")
     md = (out / "results.md").read_text()
