@@ -30,10 +30,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def robots_lines(robots: list[Mapping[str, Any]]) -> list[str]:
-    """One row per robot."""
+def robots_lines(robots: list[Mapping[str, Any]], orphaned: list[Mapping[str, Any]] | None = None) -> list[str]:
+    """One row per robot; in a fleet (docs/fleet.md) an owner column and a line per orphaned robot."""
+    fleet = any(r.get("owner") for r in robots) or bool(orphaned)
+    lost = [f"orphaned: {o.get('id')} (its owner {o.get('last_owner') or '?'} is gone; a standby takes it at its next "
+            "config message)" for o in orphaned or ()]
     if not robots:
-        return ["no robots"]
+        return ["no robots", *lost]
     rows = [
         [
             r['id'],
@@ -42,10 +45,12 @@ def robots_lines(robots: list[Mapping[str, Any]]) -> list[str]:
             r['controls_processed'],
             r['observations_processed'],
             stamp_s(r['last_processed_stamp_ns']),
+            *([f"{r.get('owner') or '-'}{' (here)' if r.get('local') else ''}"] if fleet else []),
         ]
         for r in robots
     ]
-    return table(["robot", "state", "estimator", "controls", "observations", "last stamp [s]"], rows)
+    head = ["robot", "state", "estimator", "controls", "observations", "last stamp [s]", *(["owner"] if fleet else [])]
+    return [*table(head, rows), *lost]
 
 
 def status_lines(s: Mapping[str, Any]) -> list[str]:
@@ -90,10 +95,12 @@ def status_lines(s: Mapping[str, Any]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     def body(get: Any) -> int:
         if args.robot is None:
-            robots = require(get("/v1/robots"), ("robots",), "robot list")["robots"]
+            answer = require(get("/v1/robots"), ("robots",), "robot list")
+            robots = answer["robots"]
             for r in robots:
                 require(r, ROBOT_FIELDS, "robot summary")
-            print(dumps_indented(robots) if args.json else "\n".join(robots_lines(robots)))
+            orphaned = answer.get("orphaned") or []
+            print(dumps_indented(robots) if args.json else "\n".join(robots_lines(robots, orphaned)))
             return 0
         s = require(get(f"/v1/robots/{args.robot}/status"), STATUS_FIELDS, "session status")
         print(dumps_indented(s) if args.json else "\n".join(status_lines(s)))
