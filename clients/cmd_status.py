@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from clients.format import counts, fields, num, seconds, stamp_s, table
-from clients.http_lite import add_http_arguments, dumps_indented, require, run_rest_command
+from clients.http_lite import ApiError, UnexpectedAnswer, add_http_arguments, dumps_indented, require, run_rest_command
 
 __all__ = ["register", "run", "robots_lines", "status_lines"]
 
@@ -53,8 +53,8 @@ def robots_lines(robots: list[Mapping[str, Any]], orphaned: list[Mapping[str, An
     return [*table(head, rows), *lost]
 
 
-def status_lines(s: Mapping[str, Any]) -> list[str]:
-    """The human summary of one session's status."""
+def status_lines(s: Mapping[str, Any], crosscheck_on: bool | None = None) -> list[str]:
+    """The human summary of one session's status; ``crosscheck_on`` (None: unknown) says why no report is there."""
     seed = "drawn by the service" if s['seed'] is None else str(s['seed'])
     nis = (
         "-"
@@ -85,11 +85,25 @@ def status_lines(s: Mapping[str, Any]) -> list[str]:
     if s['time_jump_back']:
         pairs.append(("time jump back", f"at stamp {stamp_s(s['time_jump_back_stamp_ns'])} s: dropping input until a reset"))
     pairs.append(("recording", s['recording'] or "off"))
-    pairs.append(("cross-check", "no report yet (off, or the first check has not finished)"
+    waiting = {None: "no report yet (off, or the first check has not finished)",
+               False: "off in this service (serve --crosscheck-every 0, or recording off)",
+               True: "on, no report yet (the first check has not finished)"}[crosscheck_on]
+    pairs.append(("cross-check", waiting
                   if s['crosscheck_verdict'] is None else
                   f"{s['crosscheck_verdict']} (latest of {s['crosscheck_checks']} checks, data to stamp "
                   f"{stamp_s(s['crosscheck_stamp_ns'])} s; GET /v1/robots/{s['robot_id']}/crosscheck for the figures)"))
     return fields(pairs)
+
+
+def _crosscheck_enabled(get: Any, robot: str) -> bool | None:
+    """Whether the robot's live cross-check is on (``GET .../crosscheck``); None when the service cannot say
+    (an older service, or a robot another fleet instance owns)."""
+    try:
+        answer = get(f"/v1/robots/{robot}/crosscheck")
+    except (ApiError, UnexpectedAnswer):
+        return None
+    on = answer.get("enabled") if isinstance(answer, Mapping) else None
+    return on if isinstance(on, bool) else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -103,7 +117,10 @@ def run(args: argparse.Namespace) -> int:
             print(dumps_indented(robots) if args.json else "\n".join(robots_lines(robots, orphaned)))
             return 0
         s = require(get(f"/v1/robots/{args.robot}/status"), STATUS_FIELDS, "session status")
-        print(dumps_indented(s) if args.json else "\n".join(status_lines(s)))
+        on = None
+        if not args.json and s['crosscheck_verdict'] is None:
+            on = _crosscheck_enabled(get, args.robot)
+        print(dumps_indented(s) if args.json else "\n".join(status_lines(s, on)))
         return 0
 
     return run_rest_command(args, body)

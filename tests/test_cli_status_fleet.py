@@ -23,3 +23,33 @@ def test_a_single_service_listing_has_no_owner_column() -> None:
     assert "owner" not in lines[0] and len(lines) == 2
     assert robots_lines([], [{"id": "x", "last_owner": "a"}]) == [
         "no robots", "orphaned: x (its owner a is gone; a standby takes it at its next config message)"]
+
+
+def _status() -> dict:
+    from clients.cmd_status import STATUS_FIELDS
+
+    s = dict.fromkeys(STATUS_FIELDS)
+    s.update(robot_id="sim", estimator="sofastslam", particles=100, default_config=False, state="tracking",
+             state_reason="", closed=False, controls_processed=1, observations_processed=0, truth_received=0,
+             pending=0, queue_bytes=0, rejected={}, dropped={}, late={}, seq_gaps={}, dt_capped=0,
+             observations_before_control=0, diverged=0, config_errors=0, time_jump_back=0, crosscheck_checks=0)
+    return s
+
+
+def test_the_cross_check_line_says_whether_it_is_off_or_waiting() -> None:
+    from clients.cmd_status import _crosscheck_enabled, status_lines
+    from clients.http_lite import ApiError
+
+    def line(on):  # noqa: ANN001, ANN202
+        return next(x for x in status_lines(_status(), on) if x.startswith("cross-check"))
+
+    assert line(False).endswith("off in this service (serve --crosscheck-every 0, or recording off)")
+    assert line(True).endswith("on, no report yet (the first check has not finished)")
+    assert line(None).endswith("no report yet (off, or the first check has not finished)")
+    assert _crosscheck_enabled(lambda path: {"enabled": False}, "sim") is False
+    assert _crosscheck_enabled(lambda path: {"enabled": True}, "sim") is True
+
+    def elsewhere(path: str) -> dict:
+        raise ApiError(404, "robot 'sim' runs on fleet instance 'a', not here", "GET", path)
+
+    assert _crosscheck_enabled(elsewhere, "sim") is None
