@@ -93,7 +93,9 @@ class SessionOptions:
         if self.path_history_max < 0 or self.path_history_max == 1:
             raise ValueError(f"path_history_max: expected 0 (all) or at least 2, got {self.path_history_max}")
         if self.worker_threads < 0:
-            raise ValueError(f"worker_threads: expected a count >= 0 (0: a thread per session), got {self.worker_threads}")
+            raise ValueError(
+                f"worker_threads: expected a count >= 0 (0: a thread per session), got {self.worker_threads}"
+            )
         if self.keep_recordings < 0:
             raise ValueError(f"keep_recordings: expected a count >= 0 (0 keeps all), got {self.keep_recordings}")
         if not (self.crosscheck_every_s >= 0 and self.crosscheck_every_s < float("inf")):
