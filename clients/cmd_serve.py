@@ -35,9 +35,11 @@ from clients.serve_flags import (
     add_crosscheck_arguments,
     add_limit_arguments,
     add_security_arguments,
+    add_worker_arguments,
     crosscheck_options_from_args,
     demo_security,
     session_options_from_args,
+    worker_options_from_args,
     zenoh_security_from_args,
 )
 from clients.serve_fleet import add_fleet_arguments, fleet_extras_from_args, fleet_service_config
@@ -111,6 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "($SOFASTSLAM_FOXGLOVE, default off; docs/foxglove-live.md)")
     add_limit_arguments(p)
     add_crosscheck_arguments(p)
+    add_worker_arguments(p)
     add_ros2_arguments(p)
     add_fleet_arguments(p)
     add_security_arguments(p)
@@ -140,7 +143,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
                          f"{args.keep_recordings} and {args.demo_keep}")
     check_foxglove(getattr(args, "foxglove", None), args.token)
     options = session_options_from_args(args, keep_recordings=args.keep_recordings,
-                                        **crosscheck_options_from_args(args))
+                                        **crosscheck_options_from_args(args), **worker_options_from_args(args))
     security, insecure = zenoh_security_from_args(args)
     if args.demo:
         demo_security(security)  # the demo robot needs the service's own credentials

@@ -28,6 +28,8 @@ __all__ = [
     "add_crosscheck_arguments",
     "crosscheck_options_from_args",
     "SERVE_CROSSCHECK_EVERY_S",
+    "add_worker_arguments",
+    "worker_options_from_args",
 ]
 
 #: ``serve``'s default period of the live cross-check (the library's SessionOptions default is 0: off)
@@ -236,3 +238,25 @@ def crosscheck_options_from_args(args: argparse.Namespace) -> dict[str, float]:
             raise ValueError(f"{flag} (${env}): expected {expected}, got {raw!r}")
         out[option] = v
     return out
+
+
+def add_worker_arguments(p: argparse.ArgumentParser) -> None:
+    """``--worker-threads`` (docs/live-performance.md); parsed by :func:`worker_options_from_args`."""
+    p.add_argument("--worker-threads", default=None, metavar="N",
+                   help="threads of the pool that runs every session's worker; 0 gives each session its own "
+                        f"thread ($SOFASTSLAM_WORKER_THREADS, default {SessionOptions().worker_threads})")
+
+
+def worker_options_from_args(args: argparse.Namespace) -> dict[str, int]:
+    """``worker_threads`` for :class:`SessionOptions` (flag, else variable, else the default); ``ValueError``
+    naming the flag and what was expected."""
+    raw = getattr(args, "worker_threads", None)
+    if raw is None:
+        raw = _env("SOFASTSLAM_WORKER_THREADS")
+    if raw is None:
+        return {"worker_threads": SessionOptions().worker_threads}
+    text = str(raw).strip()
+    if not text.isdigit():
+        raise ValueError(f"--worker-threads ($SOFASTSLAM_WORKER_THREADS): expected an integer >= 0 "
+                         f"(0: a thread per session), got {raw!r}")
+    return {"worker_threads": int(text)}

@@ -205,6 +205,9 @@ def test_config_from_args_carries_the_security_and_limits(tmp_path: Path) -> Non
     cfg = config_from_args(_args())
     assert cfg.zenoh_security is None and cfg.insecure_zenoh is False
     assert cfg.session_options == SessionOptions(crosscheck_every_s=SERVE_CROSSCHECK_EVERY_S)
+    assert config_from_args(_args("--worker-threads", "0")).session_options.worker_threads == 0
+    with pytest.raises(ValueError, match="--worker-threads"):
+        config_from_args(_args("--worker-threads", "-1"))
     cfg = config_from_args(_args("--token", "tok", "--queue-mb", "8", "--keep-recordings", "2"))
     assert cfg.zenoh_security == zenoh_security_from_args(_args("--token", "tok"))[0]
     assert cfg.zenoh_security is not None and cfg.zenoh_security.users == (("sofastslam", "tok"),)
