@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from clients.importers import import_mrclam
-from clients.importers.mrclam import read_barcodes
+from clients.importers.mrclam import DEFAULT_COMMAND_DELAY_S, read_barcodes
 from service.score_types import truth_at
 
 MRCLAM6 = Path(os.environ.get("SOFASTSLAM_MRCLAM6", Path(__file__).resolve().parents[2] / "shared" / "datasets" / "utias_mrclam_dataset6"))
@@ -48,7 +48,7 @@ def test_dataset6_counts_and_truth(robot: int) -> None:
     seq = r.sequence
     meas = _rows(f"Robot{robot}_Measurement.dat")
     codes = read_barcodes(MRCLAM6 / "Barcodes.dat")
-    start_s = float(_rows(f"Robot{robot}_Odometry.dat")[0][0])
+    start_s = float(_rows(f"Robot{robot}_Odometry.dat")[0][0]) + DEFAULT_COMMAND_DELAY_S  # the run's start
     robots = sum(int(m[1]) in ROBOT_BARCODES for m in meas)
     unknown = sum(int(m[1]) not in codes for m in meas)
     landmark = [m for m in meas if int(m[1]) in codes and codes[int(m[1])] > 5 and float(m[0]) >= start_s]
