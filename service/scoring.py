@@ -18,6 +18,8 @@ for undefined values). Keys (docs/design.md):
   filter's, the smoother's and iSAM2's maps, raw and after SE(2) alignment of the matched landmarks,
   with the transform;
 - ``timing``: ``filter_wall_time_s``, ``smoother_wall_time_s``, ``log_duration_s`` (+ more);
+- ``divergence``: the filter's NIS window against its chi2 band over the run, when the estimator
+  reports NIS (``estimators.divergence.divergence_report``; docs/real-data.md);
 - ``smoother``: iterations, errors, keyframes, factors; ``start_used`` and ``starts`` (final graph
   error per initial guess, None where a start could not be built or solved: ``starts_failed``).
 
@@ -49,8 +51,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators import particles as pc
-from estimators.base import Estimate, Estimator, FilterConfig, ParticleEstimator, make_estimator
+from estimators.base import Estimate, Estimator, FilterConfig, make_estimator
+from estimators.divergence import divergence_report
 from estimators.runner import RunResult, run_sequence
 from estimators.sequence import Sequence
 from reference import metrics as M
@@ -70,7 +72,7 @@ from reference.smoother import (
 )
 
 from .mcap_guard import GuardLimits
-from .score_types import STAMP_TOLERANCE_NS, Array, Progress, ScoreRun, truth_at
+from .score_types import STAMP_TOLERANCE_NS, Array, EpochRecorder, Progress, ScoreRun, truth_at
 from .scoring_figures import LANDMARK_MATCH_M, causal_vs_truth, map_vs_truth, smoother_vs_truth
 from .scoring_figures import json_float as _f
 from .scoring_figures import mean_nees as _mean_nees
@@ -131,6 +133,8 @@ class FilterRun:
     epoch_pose_covs: Array  # (E, 3, 3)
     wall_time_s: float  # the run's wall time less the time spent collecting the moments and reporting progress
     time_update: dict[str, Any] | None = None  # the estimator's time_update_info(), where it has one
+    nis_sums: Array | None = None  # (E,) clipped NIS total of each epoch's update (estimators.divergence)
+    nis_counts: NDArray[np.int64] | None = None  # (E,) innovations behind each total
 
 
 def run_filter_with_moments(
@@ -147,25 +151,21 @@ def run_filter_with_moments(
     cfg = FilterConfig.from_sequence(seq, particles=particles, **({"options": dict(options)} if options else {}))
     est = make_estimator(estimator, cfg, estimator_rng(seed))
     n_e = seq.n_epochs
-    covs = np.full((n_e, 3, 3), np.nan)
-    means = np.full((n_e, 3), np.nan)
+    rec = EpochRecorder(n_e)
     spent = [0.0]
     every = max(1, n_e // 100)
 
     def on_epoch(e: int, estimator_: Estimator) -> None:
-        t0 = time.perf_counter()
-        if isinstance(estimator_, ParticleEstimator):
-            means[e], covs[e] = pc.pose_mean_cov(estimator_.ps)
-        else:
-            snap = estimator_.estimate()
-            means[e], covs[e] = snap.pose, snap.pose_cov
+        rec(e, estimator_)
         if progress is not None and (e % every == 0 or e == n_e - 1):
+            t0 = time.perf_counter()
             progress((e + 1) / max(n_e, 1), f"{estimator}: epoch {e + 1}/{n_e}")
-        spent[0] += time.perf_counter() - t0
+            spent[0] += time.perf_counter() - t0
 
     run = run_sequence(est, seq, on_epoch=on_epoch)
     info = getattr(est, "time_update_info", None)
-    return FilterRun(run, means, covs, max(run.wall_time_s - spent[0], 0.0), info() if callable(info) else None)
+    return FilterRun(run, rec.pose_means, rec.pose_covs, max(run.wall_time_s - spent[0] - rec.spent_s, 0.0),
+                     info() if callable(info) else None, rec.nis_sums, rec.nis_counts)
 
 
 def run_and_score(
@@ -216,7 +216,7 @@ def run_all(
 
     refs = solve_references(seq, run.final, smoother_options, _scaled(progress, 0.5, 0.95))
     return ScoreRun(seq, run, covs, means, filter_wall, refs.association, refs.smoother, refs.causal, refs.huber_k,
-                    refs.starts)
+                    refs.starts, epoch_nis_sums=fr.nis_sums, epoch_nis_counts=fr.nis_counts)
 
 
 @dataclass(frozen=True)
@@ -436,6 +436,9 @@ def build_report(sr: ScoreRun, estimator: str, particles: int, seed: int) -> dic
         "causal_reference_wall_time_s": _f(ca.timings["total_s"]),
         "log_duration_s": _f(seq.duration_s()),
     }
+    if sr.epoch_nis_sums is not None and sr.epoch_nis_counts is not None:  # docs/real-data.md, "Divergence"
+        report["divergence"] = divergence_report(sr.epoch_nis_sums, sr.epoch_nis_counts, seq.epoch_stamps_ns,
+                                                 seq.start_stamp_ns)
     report["smoother"] = {
         "keyframes": int(sm.poses.shape[0]),
         "landmarks": int(sm.landmark_ids.size),
