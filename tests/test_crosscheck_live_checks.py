@@ -141,17 +141,13 @@ def test_sigkill_of_the_check_worker(tmp_path: Path, world: tuple[RunConfig, lis
         feed(s, msgs[:half])
         wait_for(lambda: map_recorded(s), COLD_START_S, "the last update in a recorded map")
         check_now(m, cfg.robot_id)  # the worker is up (and warm)
-        killed = None
-        for _attempt in range(5):  # kill it while it runs a check (a check may finish first: ask again)
-            assert host.request(cfg.robot_id)
-            wait_for(lambda: host.running == cfg.robot_id or not host.state(cfg.robot_id).pending, COLD_START_S,
-                     "the check to start")
-            pid = host.check.pid
-            if host.running == cfg.robot_id and pid is not None:
-                os.kill(pid, signal.SIGKILL)
-                killed = pid
-                break
-        assert killed is not None, "every check finished before it could be killed"
+        # kill it while it holds a check: stopped first (SIGSTOP), so it cannot finish the check it is handed
+        killed = host.check.pid
+        assert killed is not None
+        os.kill(killed, signal.SIGSTOP)
+        assert host.request(cfg.robot_id)
+        wait_for(lambda: host.running == cfg.robot_id, COLD_START_S, "the check handed to the stopped worker")
+        os.kill(killed, signal.SIGKILL)
         feed(s, msgs[half:])  # the session estimates and records meanwhile
         assert s.status().received == len(msgs)
         wait_for(lambda: host.state(cfg.robot_id).counters.checks_failed >= 1, COLD_START_S, "the lost check counted")
