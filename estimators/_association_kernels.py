@@ -247,6 +247,42 @@ def associate_ml_epoch(
 
 
 @njit(cache=True, nogil=True)
+def _first_observations(ids: np.ndarray) -> tuple[np.ndarray, int]:
+    """``(first, uniq)``: ``first[id]`` = the first observation with that id (-1: none; ids >= 0), and how
+    many distinct ids there are."""
+    top = 0
+    for j in range(ids.shape[0]):
+        top = max(top, ids[j])
+    first = np.full(top + 1, -1, dtype=np.int64)
+    uniq = 0
+    for j in range(ids.shape[0]):
+        if first[ids[j]] < 0:
+            first[ids[j]] = j
+            uniq += 1
+    return first, uniq
+
+
+@njit(cache=True, nogil=True)
+def _first_slots(lm_ids_row: np.ndarray, n: int, first: np.ndarray, uniq: int, out_row: np.ndarray) -> None:
+    """``out_row[j]`` = the first slot < n holding the id of observation j, for the first observation of
+    each id (:func:`_first_observations`); -1 otherwise. One pass over the slots, stopping when all are found."""
+    top = first.shape[0] - 1
+    for j in range(out_row.shape[0]):
+        out_row[j] = -1
+    found = 0
+    for s in range(n):
+        v = lm_ids_row[s]
+        if v < 0 or v > top:
+            continue
+        j = first[v]
+        if j >= 0 and out_row[j] < 0:
+            out_row[j] = s
+            found += 1
+            if found == uniq:
+                break
+
+
+@njit(cache=True, nogil=True)
 def find_slots_kernel(lm_ids: np.ndarray, n: int, ids: np.ndarray, out: np.ndarray) -> None:
     """``out[i, j]`` = first slot s < n of particle i with ``lm_ids[i, s] == ids[j]``, else -1 (``ids >= 0``).
 
@@ -255,29 +291,9 @@ def find_slots_kernel(lm_ids: np.ndarray, n: int, ids: np.ndarray, out: np.ndarr
     """
     m = lm_ids.shape[0]
     k = ids.shape[0]
-    top = 0
-    for j in range(k):
-        top = max(top, ids[j])
-    first = np.full(top + 1, -1, dtype=np.int64)  # id -> first observation with that id
-    uniq = 0
-    for j in range(k):
-        if first[ids[j]] < 0:
-            first[ids[j]] = j
-            uniq += 1
+    first, uniq = _first_observations(ids)
     for i in range(m):
-        for j in range(k):
-            out[i, j] = -1
-        found = 0
-        for s in range(n):
-            v = lm_ids[i, s]
-            if v < 0 or v > top:
-                continue
-            j = first[v]
-            if j >= 0 and out[i, j] < 0:
-                out[i, j] = s
-                found += 1
-                if found == uniq:
-                    break
+        _first_slots(lm_ids[i], n, first, uniq, out[i])
         for j in range(k):
             out[i, j] = out[i, first[ids[j]]]
 
@@ -293,29 +309,9 @@ def associate_allocate_known(
     """
     m = lm_ids.shape[0]
     k = ids.shape[0]
-    top = 0
-    for j in range(k):
-        top = max(top, ids[j])
-    first = np.full(top + 1, -1, dtype=np.int64)  # id -> first observation with that id
-    uniq = 0
-    for j in range(k):
-        if first[ids[j]] < 0:
-            first[ids[j]] = j
-            uniq += 1
+    first, uniq = _first_observations(ids)
     for i in range(m):
-        for j in range(k):
-            slot[i, j] = -1
-        found = 0
-        for s in range(n_used):
-            v = lm_ids[i, s]
-            if v < 0 or v > top:
-                continue
-            j = first[v]
-            if j >= 0 and slot[i, j] < 0:
-                slot[i, j] = s
-                found += 1
-                if found == uniq:
-                    break
+        _first_slots(lm_ids[i], n_used, first, uniq, slot[i])
         full = n_lm[i] >= max_landmarks
         for j in range(k):
             s = slot[i, first[ids[j]]]
