@@ -26,10 +26,24 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FleetResult", "LatencyProbe", "run_fleet", "held"]
+__all__ = ["FleetResult", "LatencyProbe", "run_fleet", "held", "fleet_sizes", "SCENARIOS"]
 
 #: p99 latency (ms) below which a fleet counts as held at real time (issue 17)
 P99_TARGET_MS = 50.0
+SCENARIOS = 10  #: distinct simulated worlds of a fleet run (robot i streams world i mod 10 with its own filter seed)
+
+
+def fleet_sizes(text: str) -> list[int]:
+    """``--robots N[,N...]``: positive integers separated by commas (an argparse type)."""
+    import argparse
+
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        out = []
+    if not out or any(v < 1 for v in out):
+        raise argparse.ArgumentTypeError(f"--robots {text!r}: expected positive integers separated by commas, e.g. 10,20")
+    return out
 
 
 class LatencyProbe:

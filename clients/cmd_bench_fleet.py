@@ -28,25 +28,15 @@ from typing import Any
 
 import numpy as np
 
+from clients.bench_fleet import SCENARIOS, fleet_sizes
+
 log = logging.getLogger(__name__)
-
-_SCENARIOS = 10  # distinct simulated worlds (robot i streams world i mod 10 with its own filter seed)
-
-
-def _counts(text: str) -> list[int]:
-    try:
-        out = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        out = []
-    if not out or any(v < 1 for v in out):
-        raise argparse.ArgumentTypeError(f"--robots {text!r}: expected positive integers separated by commas, e.g. 10,20")
-    return out
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-fleet", help="benchmark K service instances behind a Zenoh router with N robots at real time")
     p.add_argument("--instances", type=int, default=2, help="service instances (default %(default)s)")
-    p.add_argument("--robots", type=_counts, default=[10], help="comma-separated fleet sizes to try (default 10)")
+    p.add_argument("--robots", type=fleet_sizes, default=[10], help="comma-separated fleet sizes to try (default 10)")
     p.add_argument("--rate", type=float, default=1.0, help="x real time (default %(default)s)")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of data per robot (default %(default)s)")
     p.add_argument("--particles", type=int, default=100, help="particles (default %(default)s)")
@@ -209,7 +199,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                     base = base.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})
                     for j in range(k):  # every instance compiles (numba cache) before the clock starts
                         publish_messages(zs, _messages(base, seq, f"b{j}-warmup", False, 3.0), rate=0, wait_timeout=300)
-                    scen = [simulate(SimConfig(seed=10 + i, loops=1)) for i in range(min(max(args.robots), _SCENARIOS))]
+                    scen = [simulate(SimConfig(seed=10 + i, loops=1)) for i in range(min(max(args.robots), SCENARIOS))]
                     for n in args.robots:
                         try:
                             r = _fleet_run(zs, probe, scen, args, n, pids)

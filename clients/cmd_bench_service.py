@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from clients.bench_fleet import SCENARIOS, fleet_sizes
 from clients.bench_fleet import LatencyProbe as _LatencyProbe
 from clients.bench_procs import child_pids as _child_pids
 from clients.bench_procs import cores as _cores
@@ -46,7 +47,7 @@ log = logging.getLogger(__name__)
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench-service", help="benchmark the live service over Zenoh (throughput, latency)")
-    p.add_argument("--robots", type=_counts, default=[1, 10],
+    p.add_argument("--robots", type=fleet_sizes, default=[1, 10],
                    help="comma-separated numbers of robots streaming at once at real time (default 1,10)")
     p.add_argument("--rate", type=float, default=1.0, help="real-time test speed, x real time (default %(default)s)")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of data per robot in the real-time test (default %(default)s)")
@@ -67,19 +68,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the check worker's CPU bound with --crosscheck-every (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
-
-
-_SCENARIOS = 10  # distinct simulated worlds in the real-time test (robot i streams world i mod 10)
-
-
-def _counts(text: str) -> list[int]:
-    try:
-        out = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        out = []
-    if not out or any(v < 1 for v in out):
-        raise argparse.ArgumentTypeError(f"--robots {text!r}: expected positive integers separated by commas, e.g. 1,10")
-    return out
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -274,7 +262,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
 
     prefix = f"rt{n}x"
     scen: list[Any] = []
-    for i in range(min(n, _SCENARIOS)):  # a few distinct worlds; every robot has its own filter seed
+    for i in range(min(n, SCENARIOS)):  # a few distinct worlds; every robot has its own filter seed
         cfg, seq = simulate(SimConfig(seed=10 + i, loops=1))
         scen.append((cfg, seq))
     streams = []
