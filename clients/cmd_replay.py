@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from clients.publish import add_publish_arguments, open_client_session, publish_messages, security_from_args
+from clients.publish import DEFAULT_BATCH, add_publish_arguments, open_client_session, publish_messages, security_from_args
 from service.mcaplog import iter_messages_in_order, read_log
 
 if TYPE_CHECKING:
@@ -34,7 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str] | None,
          zenoh_config: str | None = None, overrides: list[str] = (), include_truth: bool = True,  # type: ignore[assignment]
-         wait_timeout: float = 60.0, security: "ZenohSecurity | None" = None, as_json: bool = False) -> int:
+         wait_timeout: float = 60.0, security: "ZenohSecurity | None" = None, as_json: bool = False,
+         batch: int = DEFAULT_BATCH) -> int:
     lg = read_log(path)
     if lg.config is None:
         raise ValueError(f"{path}: no /config in the log; expected a sofastslam log")
@@ -44,7 +45,7 @@ def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str]
 
         msgs = (m for m in msgs if not isinstance(m, (GroundTruth, TrueMap)))
     with open_client_session(connect, config_file=zenoh_config, overrides=overrides, security=security) as zs:
-        res = publish_messages(zs, msgs, robot_id=robot, rate=rate, wait_timeout=wait_timeout)
+        res = publish_messages(zs, msgs, robot_id=robot, rate=rate, wait_timeout=wait_timeout, batch=batch)
     st = res.status
     if as_json:
         print(json.dumps({"robot_id": res.robot_id, "messages": res.sent_data, "wall_s": res.wall_s,
@@ -73,4 +74,5 @@ def run(args: argparse.Namespace) -> int:
         wait_timeout=args.wait_timeout,
         security=security_from_args(args),
         as_json=args.json,
+        batch=getattr(args, "batch", DEFAULT_BATCH),
     )

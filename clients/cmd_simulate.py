@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         ) as zs:
             res = publish_messages(
                 zs, messages_from_sequence(run_config, seq), robot_id=args.robot, rate=args.rate,
-                wait_timeout=args.wait_timeout,
+                wait_timeout=args.wait_timeout, batch=args.batch,
             )
         st = res.status
         summary["published"] = {

@@ -8,6 +8,12 @@ stream on ``sofastslam/robots/<id>/<channel>`` with ``CongestionControl.BLOCK``:
 - a flow-control window: at most ``window`` messages in flight beyond what the session has
   handled (read from its ``state`` queryable), so an as-fast-as-possible stream never
   overflows the session's bounded queue;
+- batched samples (``batch`` > 1, the default 64): the data messages due at the same time (at
+  real time the control, truth pose and observation epoch of one control period; flat out the
+  next ``batch`` messages) go in one :class:`~service.messages_batch.Batch` on
+  ``sofastslam/robots/<id>/batch``, at most ``batch_bytes`` of JSON a sample (docs/messages.md,
+  "Batches"); ``batch=1`` (``--batch 1``) sends single messages as before. The true map is
+  always sent alone;
 - before returning, an application-level completion check: poll the state queryable until
   every message sent is handled (``received - pending``), bounded by ``wait_timeout`` —
   ``session.close()`` does not flush zenoh's queues, so closing right after the last put
@@ -42,6 +48,7 @@ from service.messages import (
     TrueMap,
     parse,
 )
+from service.messages_batch import MAX_BATCH_MESSAGES, batch_payload
 from service.session import KEY_PREFIX, config_digest
 from service.zenoh_config import DEFAULT_ENDPOINT, make_config
 from service.zenoh_security import ZenohSecurity, client_security
@@ -70,6 +77,11 @@ _CHANNEL: dict[type, str] = {
 }
 
 PutHook = Callable[[str, Any, float], None]
+
+#: data messages per sample by default (``--batch``); 1 = single messages
+DEFAULT_BATCH = 64
+#: JSON bytes per batched sample at most (the service's ``max_payload_bytes`` is 1 MiB by default)
+DEFAULT_BATCH_BYTES = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -137,7 +149,20 @@ def add_publish_arguments(p: argparse.ArgumentParser, *, robot: bool = True) -> 
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:JSON5", help="zenoh config override")
     p.add_argument("--wait-timeout", type=float, default=60.0,
                    help="seconds to wait for the service to handle the last message (default %(default)s)")
+    p.add_argument("--batch", type=_batch_size, default=DEFAULT_BATCH, metavar="N",
+                   help="at most N data messages per Zenoh sample: those due together (real time: one control "
+                        "period), or the next N flat out; 1 = single messages (default %(default)s; docs/messages.md)")
     add_zenoh_client_arguments(p)
+
+
+def _batch_size(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if not 1 <= v <= MAX_BATCH_MESSAGES:
+        raise argparse.ArgumentTypeError(f"--batch {text!r}: expected an integer 1..{MAX_BATCH_MESSAGES} (1 = single messages)")
+    return v
 
 
 def add_zenoh_client_arguments(p: argparse.ArgumentParser) -> None:
@@ -220,12 +245,16 @@ def publish_messages(
     stall_timeout: float = 10.0,
     on_put: PutHook | None = None,
     wait: bool = True,
+    batch: int = DEFAULT_BATCH,
+    batch_bytes: int = DEFAULT_BATCH_BYTES,
 ) -> PublishResult:
     """Publish ``messages`` (a RunConfig first, then data in stream order, each a schema message
     or an :class:`Encoded` one) as ``robot_id``.
 
     ``on_put(channel, msg, perf_counter_time)`` is called right after each put (latency
-    measurement). Raises :class:`PublishError` when the service does not take the config
+    measurement; for a batch, once per member after the batch's put). ``batch``: at most this many
+    messages per sample (1: single messages), at most ``batch_bytes`` of JSON unless one message is
+    larger (then it goes alone). Raises :class:`PublishError` when the service does not take the config
     within ``config_timeout``, makes no progress for ``stall_timeout`` while the window is
     full, or (with ``wait``) has not handled everything ``wait_timeout`` after the last put.
     """
@@ -235,6 +264,8 @@ def publish_messages(
         raise ValueError(f"rate must be >= 0 (0 = as fast as possible), got {rate}")
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
+    if not 1 <= batch <= MAX_BATCH_MESSAGES:
+        raise ValueError(f"batch must be 1..{MAX_BATCH_MESSAGES} (1 = single messages), got {batch}")
     it = iter(messages)
     try:
         config = next(it)
@@ -250,7 +281,7 @@ def publish_messages(
     pubs: dict[str, Any] = {}
     t_start = time.perf_counter()
     try:
-        for ch in ("config", "control", "observations", "truth", "truth/map"):
+        for ch in ("config", "control", "observations", "truth", "truth/map") + (("batch",) if batch > 1 else ()):
             pubs[ch] = zs.declare_publisher(
                 f"{base}/{ch}",
                 congestion_control=zenoh.CongestionControl.BLOCK,
@@ -263,6 +294,30 @@ def publish_messages(
         next_check = max(1, window // 4)  # the sent count at which the window is checked next
         t0_wall: float | None = None
         t0_stamp: int | None = None
+        pending: list[tuple[str, Any, bytes]] = []  # (channel, msg, payload) of the batch being filled
+        pending_bytes = 0
+
+        def flush() -> None:
+            nonlocal sent, pending_bytes, next_check
+            if not pending:
+                return
+            if len(pending) == 1:
+                ch, msg, payload = pending[0]
+                pubs[ch].put(payload)
+            else:
+                pubs["batch"].put(batch_payload([(m, p) for _c, m, p in pending]))
+            t = time.perf_counter()
+            for ch, msg, _p in pending:
+                if on_put is not None:
+                    on_put(ch, msg, t)
+                result.sent[ch] = result.sent.get(ch, 0) + 1
+            sent += len(pending)
+            pending.clear()
+            pending_bytes = 0
+            if sent >= next_check:  # every window/4 messages: block while `window` are in flight
+                _throttle(zs, rid, sent, window, stall_timeout)
+                next_check = sent + max(1, window // 4)
+
         for item in it:
             if type(item) is Encoded:
                 msg, payload = item.msg, item.payload
@@ -278,15 +333,24 @@ def publish_messages(
                 due = t0_wall + (stamp - t0_stamp) * 1e-9 / rate  # type: ignore[operator]
                 delay = due - time.perf_counter()
                 if delay > 0:
-                    time.sleep(delay)
-            pubs[ch].put(msg.to_json() if payload is None else payload)
-            if on_put is not None:
-                on_put(ch, msg, time.perf_counter())
-            result.sent[ch] = result.sent.get(ch, 0) + 1
-            sent += 1
-            if sent >= next_check:  # every window/4 messages: block while `window` are in flight
-                _throttle(zs, rid, sent, window, stall_timeout)
-                next_check = sent + max(1, window // 4)
+                    flush()  # what was due before this one goes now
+                    delay = due - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+            if payload is None:
+                payload = msg.to_json()
+            if ch == "truth/map" or batch == 1 or len(payload) > batch_bytes:
+                flush()
+                pending.append((ch, msg, payload))
+                flush()
+                continue
+            if pending_bytes + len(payload) > batch_bytes:
+                flush()
+            pending.append((ch, msg, payload))
+            pending_bytes += len(payload) + 1
+            if len(pending) >= batch:
+                flush()
+        flush()
         result.wall_s = time.perf_counter() - t_start
         if wait:
             result.status = _wait_handled(zs, rid, sent, wait_timeout)

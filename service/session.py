@@ -117,7 +117,7 @@ class RobotSession(SessionWorker):
             self._recorder = Recorder(path, host=recorder_host, flush_period_s=options.flush_period_s)
             self._recorder.write_input(config)
 
-        self._pub_pose = self._pub_map = self._queryable = None
+        self._pub_pose = self._pub_poses = self._pub_map = self._queryable = None
         if self._zs is not None and options.publish:
             self._declare_outputs()
 
@@ -151,6 +151,7 @@ class RobotSession(SessionWorker):
             try:
                 drop = zenoh.CongestionControl.DROP
                 self._pub_pose = self._zs.declare_publisher(f"{base}/pose", congestion_control=drop)
+                self._pub_poses = self._zs.declare_publisher(f"{base}/poses", congestion_control=drop)
                 self._pub_map = self._zs.declare_publisher(f"{base}/map", congestion_control=drop)
                 self._queryable = self._zs.declare_queryable(f"{base}/state", self._on_query)
             except Exception:
@@ -158,7 +159,7 @@ class RobotSession(SessionWorker):
                 raise
 
     def _undeclare_outputs(self) -> None:
-        for name in ("_queryable", "_pub_pose", "_pub_map"):
+        for name in ("_queryable", "_pub_pose", "_pub_poses", "_pub_map"):
             ent = getattr(self, name, None)
             setattr(self, name, None)
             if ent is not None:

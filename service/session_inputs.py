@@ -24,13 +24,16 @@ from typing import Any
 import numpy as np
 
 from .messages import RunConfig
+from .messages_batch import BATCH_ADAPTER, Batch
 from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .session_config import message_error
 
-__all__ = ["InputQueue", "INPUT_KINDS", "STOP", "NOMINAL_ITEM_BYTES"]
+__all__ = ["InputQueue", "INPUT_KINDS", "STOP", "NOMINAL_ITEM_BYTES", "batch_members"]
 
 INPUT_KINDS = ("control", "observations", "truth", "truth_map")
 _INPUT_KIND_SET = frozenset(INPUT_KINDS)
+#: what submit_raw and submit take: the inputs, and a batch of them (service/messages_batch.py)
+_RAW_KIND_SET = frozenset(INPUT_KINDS + ("batch",))
 #: queue item that ends the worker (never counted as received)
 STOP: Any = object()
 #: bytes counted for a queued message given parsed, without its JSON (submit() without raw)
@@ -42,6 +45,13 @@ DEFER_MAX_S = 0.025
 #: bytes a queue takes from the shared budget at a time (its lock is then taken once per chunk,
 #: not per message); what a queue holds beyond its use goes back when it empties
 BUDGET_CHUNK = 64 * 1024
+
+
+def batch_members(batch: Batch) -> list[tuple[str, Any]]:
+    """``(kind, message)`` of every member of a :class:`~service.messages_batch.Batch`: its controls,
+    observation epochs and truth poses, each list in its order (the reorder buffer orders them by stamp)."""
+    return ([("control", m) for m in batch.control] + [("observations", m) for m in batch.observations]
+            + [("truth", m) for m in batch.truth])
 
 
 class InputQueue:
@@ -79,8 +89,13 @@ class InputQueue:
 
     # -- producers
     def submit(self, kind: str, msg: Any, raw: bytes | None = None) -> bool:
+        if kind == "batch":  # a validated Batch: its members, each as if sent alone (re-encoded when recorded)
+            ok = True
+            for member_kind, member in batch_members(msg):
+                ok = self.submit(member_kind, member) and ok
+            return ok
         if kind not in _INPUT_KIND_SET:
-            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
+            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS} or 'batch'")
         item = self.prepare(kind, msg, raw)
         if item is None:
             with self.lock:
@@ -90,10 +105,12 @@ class InputQueue:
                              kind == "observations")
 
     def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
-        if kind not in _INPUT_KIND_SET:
-            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS}")
+        """Queue a payload to be validated by the worker; a batch is one item, and urgent (it may hold
+        an observation epoch, and at real time a publisher sends one per control period)."""
+        if kind not in _RAW_KIND_SET:
+            raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS} or 'batch'")
         return self._enqueue((kind, None, payload, (model, channel or kind), time.monotonic()), len(payload),
-                             kind == "observations")
+                             kind == "observations" or kind == "batch")
 
     def _enqueue(self, item: tuple[str, Any, Any, Any, float], n: int, urgent: bool) -> bool:
         """Queue ``item`` (kind, msg or None, raw, data, arrival time) of ``n`` bytes; ``urgent``
@@ -214,6 +231,32 @@ class InputQueue:
             self._reject(exc.reason, f"{channel}: {exc}")
             return None
         return self.prepare(kind, msg, payload)
+
+    def validate_batch(self, item: tuple[str, Any, Any, Any, float]) -> list[tuple[str, Any, Any, Any]]:
+        """Worker side of a ``batch`` item of :meth:`submit_raw`: the whole sample validated in one pass,
+        then its members' queue items (as :meth:`prepare` gives them, in the order controls,
+        observations, truth). A malformed batch is one reject (its reason); a valid one counts as
+        its members in ``received`` (the sample was counted once when queued), and a member beyond
+        the config's limits is rejected alone, as if sent alone. Members carry no raw JSON (they are
+        re-encoded when recorded)."""
+        _kind, _none, payload, (model, channel), _t = item
+        try:
+            batch = BATCH_ADAPTER.validate_json(payload)
+        except Exception:  # noqa: BLE001 - ValidationError, or undecodable bytes
+            exc = message_error(model, payload)
+            self._reject(exc.reason, f"{channel}: {exc}")
+            return []
+        n = len(batch)
+        if n > 1:
+            with self.lock:
+                self.received += n - 1
+        prepare = self.prepare
+        out = []
+        for kind, member in batch_members(batch):
+            it = prepare(kind, member, None)
+            if it is not None:
+                out.append(it)
+        return out
 
     # -- worker
     def pop_batch(self) -> tuple[list[Any], int]:

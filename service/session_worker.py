@@ -71,6 +71,8 @@ class SessionWorker(SessionEstimates):
         self._fox_stamp = -(1 << 62)
         self._fox_period_ns = int(opts.foxglove_pose_period_s * 1e9)
         self._pose_head = f'{{"robot_id":"{self.robot_id}","stamp_ns":'
+        self._poses_head = f'{{"robot_id":"{self.robot_id}","poses":['.encode()
+        self._poses_out: list[bytes] = []  # pose JSON of this pass, not yet published
         self._last_pose_stamp: int | None = None
         self._est_cache: tuple[int, Any] | None = None
         self._map_cache: tuple[int, Any, Any] | None = None
@@ -142,6 +144,8 @@ class SessionWorker(SessionEstimates):
                     stop = self._process_batch(batch)
             finally:
                 inq.done(nbytes)
+                if self._poses_out:
+                    self._flush_poses()
             now = time.monotonic()
             if batch:
                 self._last_batch_wall = now
@@ -169,7 +173,7 @@ class SessionWorker(SessionEstimates):
         stop = False
         inq, order, process = self._in, self._order, self._process
         with self._lock:
-            accept, validate = self._accept, inq.validate
+            accept, validate, validate_batch = self._accept, inq.validate, inq.validate_batch
             for item in batch:
                 if item is STOP:
                     stop = True
@@ -177,6 +181,10 @@ class SessionWorker(SessionEstimates):
                 try:
                     arrived = item[4]  # its reorder window counts from its arrival in the queue
                     if item[1] is None:  # from submit_raw: validate here
+                        if item[0] == "batch":  # one pass over the sample, then its members
+                            for member in validate_batch(item):
+                                accept(member, arrived)
+                            continue
                         item = validate(item)
                         if item is None:
                             continue
@@ -397,9 +405,24 @@ class SessionWorker(SessionEstimates):
                     rec.write_update(topic, stamp, raw, data, x, y, th, fox)
                 if taps:
                     self._tap("write_update", topic, stamp, raw, data, x, y, th, fox)
-        pub = self._pub_pose
-        if pub is not None:
-            try:
-                pub.put(data)
-            except Exception:  # noqa: BLE001 - zenoh session closing
-                self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
+        if self._pub_pose is not None:
+            self._poses_out.append(data)  # published per pass of the worker (_flush_poses)
+
+    def _flush_poses(self) -> None:
+        """Publish the poses of this pass: the latest on ``.../pose``, all of them in one
+        :class:`~service.messages_batch.PoseBatch` on ``.../poses`` (only while someone subscribes
+        to it). At real time a pass has one or two updates; flat out up to a batch's worth, so
+        Zenoh's cost is per pass, not per update (docs/messages.md, "Pose publication")."""
+        poses = self._poses_out
+        if not poses:
+            return
+        self._poses_out = []
+        try:
+            pub = self._pub_pose
+            if pub is not None:
+                pub.put(poses[-1])
+            many = self._pub_poses
+            if many is not None and many.matching_status.matching:
+                many.put(b"".join((self._poses_head, b",".join(poses), b"]}")))
+        except Exception:  # noqa: BLE001 - zenoh session closing
+            self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
