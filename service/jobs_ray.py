@@ -35,7 +35,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from .jobs import JobRunner, _Running
+from .jobs import JobRunner
+from .jobs_queue import _Running
 from .jobs_worker import PLOT_NAME, _write_json_atomic, run_job
 from .ray_connect import RayConnection, connect
 from .storage import JobStore
