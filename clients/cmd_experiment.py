@@ -1,4 +1,7 @@
-"""``sofastslam experiment noise|particles|timing``: the paper's experiments as paired Monte Carlo runs.
+"""``sofastslam experiment noise|particles|timing|pareto``: the paper's experiments as paired Monte Carlo runs.
+
+``pareto``: RMSE against CPU seconds of every estimator at M = 10 ... 3000, with the causal iSAM2 pass
+and the batch smoother as points, and opt-in variants (``--variants``; docs/pareto.md).
 
 See :mod:`clients.experiments`. Writes ``runs.csv``, ``results.md``, ``summary.json``,
 ``meta.json`` and PNG plots into ``--out``; while running, each finished task is appended to
@@ -59,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("name", choices=sorted(ex.EXPERIMENTS), help="which experiment")
     p.add_argument("--runs", type=int, default=None,
-                   help="seeds per setting (default: noise 30, particles 30, timing 10)")  # fmt: skip
+                   help="seeds per setting (default: noise 30, particles 30, timing 10, pareto 30)")  # fmt: skip
     p.add_argument("--seed0", type=int, default=1, help="first seed; seeds are seed0 .. seed0+runs-1 (default 1)")
     p.add_argument("--jobs", type=int, default=None,
                    help="worker processes (default: the number of cores; timing: 1, since runs sharing "
@@ -68,12 +71,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--loops", type=int, default=2, help="loops through the waypoints (default 2, the paper's)")
     p.add_argument("--map", default=None, help="map JSON (default: the paper's webmap)")
     p.add_argument("--particles", type=int, nargs="+", default=None,
-                   help="M: one value for noise (default 100), the sweep for particles/timing (default 5 10 20 50 100)")  # fmt: skip
+                   help="M: one value for noise (default 100), the sweep for particles/timing (default 5 10 20 50 100), "
+                        "pareto (default 10 30 100 300 1000 3000)")  # fmt: skip
     p.add_argument("--noise", type=_noise_pair, nargs="+", default=None, metavar="R,B",
                    help="measurement noise sigma_r [m],sigma_b [deg]: the levels for noise (default the "
-                        "paper's five), one pair for particles/timing (default 0.2,2)")  # fmt: skip
+                        "paper's five), one pair for particles/timing (default 0.2,2) and pareto (default 0.1,1)")  # fmt: skip
     p.add_argument("--estimators", nargs="+", choices=list(ex.ESTIMATORS), default=None,
                    help="estimators (default all four)")  # fmt: skip
+    p.add_argument("--variants", nargs="+", default=None, metavar="ESTIMATOR:KEY=VALUE,...",
+                   help="pareto only: estimators with options run as extra lines at every M, e.g. "
+                        "sofastslam:remedy=resample-move,lag=4 (docs/pareto.md)")  # fmt: skip
     p.add_argument("--resume", action="store_true",
                    help="continue the stopped sweep whose finished runs are in OUT/runs.partial.jsonl "
                         "(give the same flags; --jobs may differ)")  # fmt: skip
@@ -108,6 +115,14 @@ def _build(args: argparse.Namespace) -> ex.Experiment:
             raise ValueError("noise takes one --particles value")
         kw["particles"] = args.particles[0] if args.particles else None
         kw["levels"] = tuple(args.noise) if args.noise else None
+    elif args.name == "pareto" or args.variants:
+        if args.name != "pareto":
+            raise ValueError("--variants: expected the pareto experiment")
+        if args.noise is not None and len(args.noise) != 1:
+            raise ValueError("pareto takes one --noise pair")
+        kw["counts"] = tuple(args.particles) if args.particles else None
+        kw["noise"] = args.noise[0] if args.noise else None
+        kw["variants"] = tuple(args.variants) if args.variants else None
     else:
         if args.noise is not None and len(args.noise) != 1:
             raise ValueError(f"{args.name} takes one --noise pair")
@@ -126,10 +141,15 @@ def canonical_command(exp: ex.Experiment, jobs: int, out: Path, args: argparse.N
     if exp.name == "noise":
         parts += ["--particles", str(exp.settings[0].particles), "--noise"]
         parts += [f"{s.scenario.sigma_r_m:g},{s.scenario.sigma_b_deg:g}" for s in exp.settings]
+    elif exp.name == "pareto":
+        from clients.experiments.pareto import pareto_flags
+
+        parts += pareto_flags(exp)
     else:
         parts += ["--particles"] + [str(s.particles) for s in exp.settings]
         parts += ["--noise", f"{sc.sigma_r_m:g},{sc.sigma_b_deg:g}"]
-    parts += ["--estimators", *exp.estimators]
+    if exp.name != "pareto":
+        parts += ["--estimators", *exp.estimators]
     if args is not None and getattr(args, "ray", None):
         parts += ["--ray"] + ([] if args.ray == "local" else [args.ray])
         if args.ray_logs:
@@ -139,8 +159,19 @@ def canonical_command(exp: ex.Experiment, jobs: int, out: Path, args: argparse.N
     return shlex.join(parts)
 
 
+def _report_module(name: str) -> Any:
+    """The module whose ``write_outputs(out, rows, meta)`` writes this experiment's report."""
+    if name == "pareto":
+        from clients.experiments import pareto_report
+
+        return pareto_report
+    from clients.experiments import report
+
+    return report
+
+
 def _from_csv(args: argparse.Namespace) -> int:
-    from clients.experiments import provenance, report, rows_io
+    from clients.experiments import provenance, rows_io
 
     csv_path = Path(args.from_csv)
     rows = rows_io.read_rows(csv_path)
@@ -154,7 +185,7 @@ def _from_csv(args: argparse.Namespace) -> int:
                 "software_version": provenance.software_version(), "git": provenance.git_revision(),
                 "machine": provenance.machine_info(), "jobs": 0, "seeds": sorted({int(r["seed"]) for r in rows})}  # fmt: skip
     out = Path(args.out) if args.out else csv_path.parent
-    report.write_outputs(out, rows, meta)
+    _report_module(args.name).write_outputs(out, rows, meta)
     print(f"rebuilt {out} from {csv_path}", file=sys.stderr)
     return 0
 
@@ -197,7 +228,7 @@ def run(args: argparse.Namespace) -> int:
     exp = _build(args)
     if not exp.seeds:
         raise ValueError("--runs must be >= 1")
-    if any(s.particles < 1 for s in exp.settings):
+    if any(s.particles < 1 for s in exp.settings if not (exp.name == "pareto" and s.name == "references")):
         raise ValueError("--particles must be >= 1")
     if args.loops < 1:
         raise ValueError("--loops must be >= 1")
@@ -238,7 +269,7 @@ def _backend(args: argparse.Namespace, jobs: int) -> Backend:
 
 def _sweep(args: argparse.Namespace, exp: ex.Experiment, jobs: int, out: Path, git: dict[str, Any],
            backend: Backend) -> int:  # fmt: skip
-    from clients.experiments import provenance, report
+    from clients.experiments import provenance
     from clients.experiments.partial import PARTIAL_NAME
     from clients.experiments.runner import run_experiment
 
@@ -247,10 +278,14 @@ def _sweep(args: argparse.Namespace, exp: ex.Experiment, jobs: int, out: Path, g
     partial = _open_partial(out / PARTIAL_NAME, exp, command, args.resume)
     describe = getattr(backend, "describe", None)
     meta = provenance.experiment_meta(exp, command, jobs, git=git, backend=describe() if describe else None)
+    if exp.name == "pareto":
+        from clients.experiments.pareto import reproduce_one_row
+
+        meta["reproduce_one_row"] = reproduce_one_row(exp)
     if git["dirty"]:
         log.warning("running from a dirty tree (--allow-dirty): %d changed files, written into meta.json", len(git["changed"]))
     n_tasks = len(ex.build_tasks(exp))
-    n_runs = len(exp.settings) * len(exp.estimators) * len(exp.seeds)
+    n_runs = sum(not isinstance(t, ex.ReferenceTask) for t in ex.build_tasks(exp))
     where = f"{jobs} job(s)" if backend.name != "ray" else f"ray ({meta['backend']['cpus']} CPUs at {meta['backend']['address']})"
     print(f"{exp.name}: {n_runs} runs ({len(exp.settings)} settings x {len(exp.estimators)} estimators x "
           f"{len(exp.seeds)} seeds) on {where} -> {out}", file=sys.stderr)  # fmt: skip
@@ -270,7 +305,7 @@ def _sweep(args: argparse.Namespace, exp: ex.Experiment, jobs: int, out: Path, g
         return 128 + (got[0] if got else signal.SIGINT)
     meta["wall_time_s"] = time.perf_counter() - t0
     meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    paths = report.write_outputs(out, rows, meta)
+    paths = _report_module(exp.name).write_outputs(out, rows, meta)
     partial.remove()
     bad = sum(r["status"] != "ok" for r in rows)
     print(f"{exp.name}: {len(rows)} runs in {meta['wall_time_s']:.0f} s ({bad} failed or diverged); wrote "

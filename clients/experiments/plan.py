@@ -35,6 +35,7 @@ __all__ = [
     "noise_experiment",
     "particles_experiment",
     "timing_experiment",
+    "pareto_experiment",
     "make_experiment",
     "build_tasks",
     "is_diverged",
@@ -229,16 +230,24 @@ def timing_experiment(
     return particles_experiment(runs, seed0, loops, map_path, counts, noise, estimators, name="timing", references=False)
 
 
+def pareto_experiment(**kw: Any) -> Experiment:
+    """RMSE against CPU seconds (:func:`clients.experiments.pareto.pareto_experiment`; docs/pareto.md)."""
+    from clients.experiments.pareto import pareto_experiment as build
+
+    return build(**kw)
+
+
 EXPERIMENTS: dict[str, Callable[..., Experiment]] = {
     "noise": noise_experiment,
     "particles": particles_experiment,
     "timing": timing_experiment,
+    "pareto": pareto_experiment,
 }
-DEFAULT_RUNS: dict[str, int] = {"noise": 30, "particles": 30, "timing": 10}
+DEFAULT_RUNS: dict[str, int] = {"noise": 30, "particles": 30, "timing": 10, "pareto": 30}
 
 
 def make_experiment(name: str, **kw: Any) -> Experiment:
-    """``noise`` / ``particles`` / ``timing`` with keyword overrides (``None`` values are ignored)."""
+    """``noise`` / ``particles`` / ``timing`` / ``pareto`` with keyword overrides (``None`` values are ignored)."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; expected one of {sorted(EXPERIMENTS)}")
     return EXPERIMENTS[name](**{k: v for k, v in kw.items() if v is not None})
@@ -289,7 +298,13 @@ Task = ReferenceTask | RunTask
 
 
 def build_tasks(exp: Experiment) -> list[Task]:
-    """Reference tasks and run tasks, seed by seed (so partial results are complete seeds)."""
+    """Reference tasks and run tasks, seed by seed (so partial results are complete seeds).
+
+    ``pareto``: its own run tasks, reference points included (:func:`clients.experiments.pareto.pareto_tasks`)."""
+    if exp.name == "pareto":
+        from clients.experiments.pareto import pareto_tasks
+
+        return list(pareto_tasks(exp))
     tasks: list[Task] = []
     for seed in exp.seeds:
         if exp.references:
