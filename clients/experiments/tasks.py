@@ -104,7 +104,11 @@ def execute(task: Task, sequence: Any = None) -> Row:
     """Run one task; never raises for a failing estimator or solver (the row records the failure).
 
     ``sequence``: the task's simulated sequence made earlier (:func:`simulate_log`; the Ray backend sends it
-    as an object), or None to simulate it here. The row is the same either way (wall time aside)."""
+    as an object), or None to simulate it here. The row is the same either way (wall time aside).
+    A task with its own ``execute(sequence)`` (the ``pareto`` experiment's, clients/experiments/pareto.py) runs that."""
+    own = getattr(task, "execute", None)
+    if callable(own):
+        return own(sequence)
     if isinstance(task, ReferenceTask):
         try:
             return _reference_values(task, sequence)
