@@ -6,9 +6,18 @@ The resamplers (stratified, systematic) return non-decreasing indices. For those
 original), then the rows whose source lies before them in a backward pass (a monotone ``idx``
 never makes a forward row the source of a backward one: ``p < i`` with ``idx[p] > p`` would give
 ``idx[p] > p = idx[i]``). Rows with ``idx[i] == i`` are not touched.
+
+The epoch's weight bookkeeping is compiled too (one call each instead of several numpy calls,
+which dominate an epoch at M = 100): :func:`normalise_finite`, :func:`weights_neff`,
+:func:`resample_strata_in_place` (the resampler's indices and the gather in one call),
+:func:`record_row` (a path row) and :func:`back_track` (``particles.best_path``). Their sums run
+left to right where numpy sums pairwise and ``math.exp`` is libm's where numpy has its own, so
+they differ from the numpy expressions they replace in rounding only (docs/equivariant.md).
 """
 
 from __future__ import annotations
+
+import math
 
 from typing import TYPE_CHECKING
 
@@ -18,7 +27,10 @@ from numba import njit
 if TYPE_CHECKING:  # pragma: no cover
     from .particles import ParticleSet
 
-__all__ = ["strata_indices", "sorted_in_range", "gather_sorted_rows", "resample_in_place"]
+__all__ = [
+    "strata_indices", "sorted_in_range", "gather_sorted_rows", "resample_in_place", "normalise_finite",
+    "weights_neff", "resample_strata_in_place", "record_row", "back_track",
+]
 
 
 @njit(cache=True, nogil=True)
@@ -145,3 +157,92 @@ def resample_in_place(ps: ParticleSet, idx: np.ndarray) -> bool:
             a[...] = r.reshape(a.shape)
     ps.log_weights = np.full(m, -np.log(m))
     return True
+
+
+@njit(cache=True, nogil=True)
+def normalise_finite(lw: np.ndarray) -> bool:
+    """``lw -= logsumexp(lw)`` in place when the maximum of ``lw`` is finite (no NaN, no +inf, not all
+    -inf); ``False`` (nothing touched) otherwise, for ``particles.normalise``'s careful path."""
+    m = lw.shape[0]
+    if m == 0:
+        return False
+    mx = -np.inf
+    for i in range(m):
+        v = lw[i]
+        if not v <= mx:  # NaN lands here too
+            if math.isnan(v):
+                return False
+            mx = v
+    if not math.isfinite(mx):
+        return False
+    s = 0.0
+    for i in range(m):
+        s += math.exp(lw[i] - mx)
+    c = mx + math.log(s)
+    for i in range(m):
+        lw[i] = lw[i] - c
+    return True
+
+
+@njit(cache=True, nogil=True)
+def weights_neff(lw: np.ndarray, w: np.ndarray) -> float:
+    """Normalised weights ``w = exp(lw - max) / sum`` into ``w`` and the effective sample size ``1 / sum w^2``."""
+    m = lw.shape[0]
+    mx = lw[0]
+    for i in range(1, m):
+        if lw[i] > mx:
+            mx = lw[i]
+    s = 0.0
+    for i in range(m):
+        e = math.exp(lw[i] - mx)
+        w[i] = e
+        s += e
+    q = 0.0
+    for i in range(m):
+        v = w[i] / s
+        w[i] = v
+        q += v * v
+    return 1.0 / q
+
+
+@njit(cache=True, nogil=True)
+def resample_strata_in_place(
+    w, r, lw_value, lw, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids, extra
+):  # fmt: skip
+    """:func:`strata_indices` of ``w`` and ``r``, the in-place gather of :func:`_gather_particles` over the
+    first ``max(n_lm)`` slots, and ``lw[:] = lw_value``: ``particles.resample`` of the resampler's indices
+    in one call. Returns ``False`` (nothing touched) when ``extra`` is not (M, a, b)."""
+    m = poses.shape[0]
+    if extra.shape[0] != m:
+        return False
+    n = 0
+    for i in range(m):
+        if n_lm[i] > n:
+            n = n_lm[i]
+    idx = strata_indices(w, r)
+    _gather_particles(idx, n, poses, n_lm, parent, lm_mean, lm_sqrt, lm_count, lm_misses, lm_ids, extra)
+    for i in range(m):
+        lw[i] = lw_value
+    return True
+
+
+@njit(cache=True, nogil=True)
+def record_row(hist_poses, hist_parent, h, poses, pending):
+    """Path row ``h``: ``hist_poses[h] = poses``, ``hist_parent[h] = pending``, then ``pending[i] = i``."""
+    for i in range(poses.shape[0]):
+        hist_poses[h, i, 0] = poses[i, 0]
+        hist_poses[h, i, 1] = poses[i, 1]
+        hist_poses[h, i, 2] = poses[i, 2]
+        hist_parent[h, i] = pending[i]
+        pending[i] = i
+
+
+@njit(cache=True, nogil=True)
+def back_track(hist_poses, hist_parent, h, j, path):
+    """``particles.best_path``'s walk: ``path[t] = hist_poses[t, j_t]`` for ``t = h-1 .. 0``, starting at
+    ``j_{h-1} = j`` and going to each row's ancestor ``j_{t-1} = hist_parent[t, j_t]``."""
+    for t in range(h - 1, -1, -1):
+        path[t, 0] = hist_poses[t, j, 0]
+        path[t, 1] = hist_poses[t, j, 1]
+        path[t, 2] = hist_poses[t, j, 2]
+        j = hist_parent[t, j]

@@ -43,6 +43,7 @@ session) the history is bounded: when it holds ``hist_max`` rows the oldest half
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -232,9 +233,7 @@ def logsumexp(a: Array) -> float:
 def normalise(ps: ParticleSet) -> None:
     """Normalise the log weights in place with log-sum-exp (NaN/+inf count as zero weight; all zero -> uniform)."""
     lw = ps.log_weights
-    mx = float(np.max(lw))
-    if np.isfinite(mx):  # no NaN or +inf (the max would be one): logsumexp's steps without the checks
-        lw -= mx + float(np.log(np.sum(np.exp(lw - mx))))
+    if pk.normalise_finite(lw):  # the usual case, compiled: no NaN, no +inf, not all -inf
         return
     bad = ~np.isfinite(lw) & ~(lw == -np.inf)
     if bad.any():
@@ -299,23 +298,42 @@ def maybe_resample(
     ps: ParticleSet, rng: np.random.Generator, threshold: float = 0.75, method: str = "stratified"
 ) -> bool:
     """Resample when ``N_eff < threshold * M`` (the simulator's rule); return whether it did."""
-    w = weights(ps)
-    neff = 1.0 / float(np.dot(w, w))
-    if neff >= threshold * ps.m:
+    m = ps.m
+    w = np.empty(m)
+    neff = pk.weights_neff(ps.log_weights, w)  # == weights(ps), n_eff(ps) to rounding, one compiled pass
+    if neff >= threshold * m:
         return False
     if method == "stratified":
-        idx = stratified_indices(w, rng)
+        r = rng.random(m)
     elif method == "systematic":
-        idx = systematic_indices(w, rng)
+        r = np.full(1, rng.random())
     else:
         raise ValueError(f"unknown resampler {method!r}")
-    resample(ps, idx)
+    extra = list(ps.extra.values())
+    if len(extra) == 1 and extra[0].ndim == 3 and ps.log_weights.shape == (m,):
+        # the resampler's indices and resample()'s in-place gather in one compiled call
+        if pk.resample_strata_in_place(
+            w, r, _uniform_log_weight(m), ps.log_weights, ps.poses, ps.n_lm, ps.pending_parent, ps.lm_mean,
+            ps.lm_sqrt, ps.lm_count, ps.lm_misses, ps.lm_ids, extra[0],
+        ):  # fmt: skip
+            return True
+    resample(ps, pk.strata_indices(w, r))
     return True
+
+
+@lru_cache(maxsize=64)
+def _uniform_log_weight(m: int) -> float:
+    """``-np.log(m)``, the log weight after resampling (numpy's log, as ``resample`` fills it)."""
+    return float(-np.log(m))
 
 
 def record_history(ps: ParticleSet) -> None:
     """Store the current poses as a new path row with their ancestors in the previous row."""
     h = ps.n_hist
+    if h < ps.hist_poses.shape[0] and not (ps.hist_max and h >= ps.hist_max) and ps.pending_parent.shape == (ps.m,):
+        pk.record_row(ps.hist_poses, ps.hist_parent, h, ps.poses, ps.pending_parent)  # the usual case, compiled
+        ps.n_hist = h + 1
+        return
     if ps.hist_max and h >= ps.hist_max:
         # Drop the oldest rows, keeping the newest half: each kept row's ancestors are in the
         # row before it, so the kept rows back-track on their own (the first one's parents
@@ -349,10 +367,8 @@ def best_path(ps: ParticleSet, i: int | None = None) -> tuple[Array, IntArray]:
         i = best_index(ps)
     h = ps.n_hist
     path = np.empty((h, 3))
-    j = int(ps.pending_parent[i])
-    for t in range(h - 1, -1, -1):
-        path[t] = ps.hist_poses[t, j]
-        j = int(ps.hist_parent[t, j])
+    if h:
+        pk.back_track(ps.hist_poses, ps.hist_parent, h, int(ps.pending_parent[i]), path)  # compiled walk
     return path, np.arange(ps.hist_start, ps.hist_start + h, dtype=np.int64)
 
 
