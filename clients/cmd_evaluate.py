@@ -19,15 +19,16 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, get_args
 
+from clients.cli_inputs import require_file
 from clients.format import ProgressLines
-from clients.http_client import ServiceClient, add_http_arguments, run_http_command
+from clients.http_client import ApiError, ServiceClient, add_http_arguments, run_http_command
 from clients.score_report import report_lines
 from service.api_models import EvaluationOptions
 
 if TYPE_CHECKING:
     from service.api_models import Evaluation
 
-__all__ = ["register", "run", "report_urls"]
+__all__ = ["register", "run", "report_urls", "local_detail"]
 
 #: the estimators an evaluation accepts (``EvaluationOptions.estimator``: ``Literal[...] | None``)
 ESTIMATORS: tuple[str, ...] = get_args(get_args(EvaluationOptions.model_fields["estimator"].annotation)[0])
@@ -45,6 +46,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     add_http_arguments(p, robot=False, json_help="print the full report (and a 'urls' object) instead of the summary")
     p.set_defaults(func=run)
+
+
+def local_detail(detail: str, path: str | Path) -> str:
+    """The service's refusal of an upload with the local file in place of its label ``upload``."""
+    for label in ("upload:rosbag2: ", "upload: "):
+        if detail.startswith(label):
+            return f"{path}: {detail[len(label):]}"
+    return f"{path}: {detail}"
 
 
 def report_urls(base_url: str, ev: Evaluation) -> dict[str, Any]:
@@ -83,15 +92,18 @@ def _download(c: ServiceClient, final: Evaluation, raw_report: bytes, out: Path)
 def run(args: argparse.Namespace) -> int:
     if (args.log is None) == (args.from_recording is None):
         raise ValueError("expected either a log path or --from-recording ROBOT")
-    if args.log is not None and not Path(args.log).is_file():
-        raise ValueError(f"{args.log}: no such file; expected an MCAP log")
+    if args.log is not None:
+        require_file(args.log)
     if args.particles is not None and args.particles < 1:
         raise ValueError(f"--particles must be >= 1, got {args.particles}")
 
     def body(c: ServiceClient) -> int:
         opts = {"estimator": args.estimator, "particles": args.particles, "seed": args.seed}
         if args.log is not None:
-            job = c.submit_evaluation(args.log, **opts)
+            try:
+                job = c.submit_evaluation(args.log, **opts)
+            except ApiError as exc:  # the service names an upload "upload"; the user knows it by its file name
+                raise ApiError(exc.status, local_detail(exc.detail, args.log), "POST", "/v1/evaluations") from None
             log_name = Path(args.log).name
         else:
             job = c.evaluate_recording(args.from_recording, **opts)

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 
+from clients.cli_inputs import named, require_controls, require_file
 from estimators.base import estimator_names
 
 WHICH = ("truth", "filter", "smoother", "causal", "dead-reckoning")
@@ -68,17 +69,30 @@ def trajectory(seq, which: str, estimator: str, particles: int, seed: int) -> tu
 
 
 def run_rosbag2(args: argparse.Namespace) -> int:
-    from clients.rosbag2_export import Frames, filter_estimates, recorded_estimates, write_bag
-    from service.mcaplog import read_log, sequence_from_log
+    from mcap.exceptions import McapError
 
-    lg = read_log(args.log)
-    seq = sequence_from_log(lg)
+    from clients.rosbag2_export import Frames, filter_estimates, recorded_estimates, write_bag
+    from service.mcaplog import LogError, read_log, sequence_from_log
+
+    try:
+        lg = read_log(args.log)
+        seq = sequence_from_log(lg)
+    except LogError as exc:
+        raise named(args.log, exc) from None
     assert lg.config is not None  # sequence_from_log raised otherwise
+    require_controls(args.log, seq, "to export")
     est = None
-    if args.estimates in ("auto", "recording"):
-        est = recorded_estimates(args.log)
-        if est is None and args.estimates == "recording":
-            raise ValueError(f"{args.log}: no /slam/estimate messages; expected a service recording (or --estimates filter)")
+    if args.estimates in ("auto", "recording") and lg.topic_counts.get("/slam/estimate", 0):
+        try:
+            est = recorded_estimates(args.log)
+        except (McapError, ValueError) as exc:  # mcap's seeking reader: an unfinished file has no summary
+            state = "an unfinished file (no footer)" if lg.recovered else "a file mcap's reader refuses"
+            raise ValueError(
+                f"{args.log}: its recorded estimates cannot be read: {state} ({type(exc).__name__}: {exc}); "
+                "expected a finished MCAP recording, or pass --estimates filter (or none)"
+            ) from None
+    if est is None and args.estimates == "recording":
+        raise ValueError(f"{args.log}: no /slam/estimate messages; expected a service recording (or --estimates filter)")
     if est is None and args.estimates in ("auto", "filter"):
         est = filter_estimates(seq, args.estimator, args.particles, args.seed)
     frames = Frames(map=args.map_frame, odom=args.odom_frame, base=args.base_frame)
@@ -94,9 +108,17 @@ def run(args: argparse.Namespace) -> int:
     from reference.tum import write_tum
     from service.mcaplog import read_sequence
 
+    from service.mcaplog import LogError
+
+    require_file(args.log)
     if args.rosbag2 is not None:
         return run_rosbag2(args)
-    seq = read_sequence(args.log)
+    try:
+        seq = read_sequence(args.log)
+    except LogError as exc:
+        raise named(args.log, exc) from None
+    if args.which != "truth":
+        require_controls(args.log, seq, "to export")
     stamps, poses = trajectory(seq, args.which, args.estimator, args.particles, args.seed)
     write_tum(args.tum, stamps, poses)
     if args.json:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 from clients.importers import ImportResult, import_gtsam_graph, import_mrclam, import_victoria, write_result
 
@@ -172,6 +173,8 @@ def run_victoria(args: argparse.Namespace) -> int:
 
 def run_gtsam(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
+    if Path(args.file).is_dir():  # the importer names a missing file itself
+        raise ValueError(f"{args.file}: a folder; expected a GTSAM load2D text file")
     result = import_gtsam_graph(
         args.file,
         dt_s=args.dt,

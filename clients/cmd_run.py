@@ -16,6 +16,7 @@ import json
 import logging
 from typing import Any
 
+from clients.cli_inputs import named, require_controls, require_file
 from estimators.base import estimator_names
 from estimators.sequence import Sequence
 from service.scoring import estimator_rng
@@ -88,9 +89,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.mcaplog import read_sequence
+    from service.mcaplog import LogError, read_sequence
 
-    seq = read_sequence(args.log)
+    require_file(args.log)
+    try:
+        seq = read_sequence(args.log)
+    except LogError as exc:
+        raise named(args.log, exc) from None
+    require_controls(args.log, seq)
+    if seq.truth_poses is None or not len(seq.truth_poses):
+        raise ValueError(f"{args.log}: the log has no /truth messages; expected ground truth to score against "
+                         "(use 'sofastslam score' for the references)")
     res = run_and_score(seq, args.estimator, args.particles, args.seed, args.time_update)
     if args.json:
         print(json.dumps(res, sort_keys=True))

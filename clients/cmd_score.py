@@ -2,7 +2,8 @@
 
 Prints a summary with units (``clients.score_report``, docs/cli.md); ``--json`` prints the full
 report instead, ``--report FILE`` writes it. Progress goes to stderr: a rewritten line on a
-terminal, whole lines otherwise.
+terminal, whole lines otherwise. A file that is missing, not MCAP, corrupt or without controls is one
+error line naming it (``clients/cli_inputs.py``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+from clients.cli_inputs import named, require_file
 from clients.format import ProgressLines
 from clients.score_report import report_lines
 from estimators.base import estimator_names
@@ -41,19 +43,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from service.mcaplog import LogError
     from service.scoring import score_log
 
     if args.particles < 1:
         raise ValueError(f"--particles must be >= 1, got {args.particles}")
+    require_file(args.log)
     opts: dict = {}
     if args.huber is not None:
         opts["huber_k"] = args.huber
     if args.single_start:
         opts["multi_start"] = False
     progress = None if args.quiet else ProgressLines()
-    report = score_log(args.log, args.estimator, args.particles, args.seed, progress, args.plots, opts or None)
-    if progress is not None:
-        progress.end()
+    try:
+        report = score_log(args.log, args.estimator, args.particles, args.seed, progress, args.plots, opts or None)
+    except LogError as exc:  # the reader's texts name a byte offset, not always the file
+        raise named(args.log, exc) from None
+    finally:
+        if progress is not None:
+            progress.end()
     if args.report:
         with open(args.report, "w", encoding="utf-8") as f:
             json.dump(report, f, indent=2, allow_nan=False)

@@ -202,9 +202,10 @@ class VerifiedMcap:
             )
         self.facts.recovered = True
         self.facts.cut_at = start if inside else None
-        log.info(
-            "%s: no footer, truncated %s offset %d; keeping the %d chunks before it",
-            self.path.name, "inside the record at" if inside else "at", start, self.facts.chunks,
+        log.warning(  # the one damaged file that is read: say so (a CLI shows it as one line naming the file)
+            "%s: unfinished MCAP file (no footer; it ends %s byte offset %d of %d bytes): reading the %d complete "
+            "chunk(s) before the cut", self.path.name, "inside the record at" if inside else "at", start,
+            self.facts.file_bytes, self.facts.chunks,
         )
 
     def _check_footer(

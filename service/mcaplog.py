@@ -143,6 +143,8 @@ def read_log(
     invalid message; otherwise invalid messages are skipped and counted in ``Log.rejected``.
     """
     p = Path(path)
+    if p.is_dir():
+        raise LogError(f"{p}: a folder; expected an MCAP log (a file)")
     if not p.is_file():
         raise LogError(f"{p}: no such file; expected an MCAP log")
     if not validate_crcs:

@@ -146,15 +146,18 @@ def score_log(
 
     The log is read by the bounded, verifying reader (``service.mcap_guard_log.read_verified_log``,
     ``limits`` default :class:`~service.mcap_guard.GuardLimits`), so a job worker scoring an upload
-    never decompresses past the declared chunk sizes. The report names files, never server paths.
+    never decompresses past the declared chunk sizes. The report names files, never server paths. A log
+    without controls raises :class:`~service.mcaplog.LogError` naming the file.
     """
     from .mcap_guard_log import read_verified_log
-    from .mcaplog import file_sha256, sequence_from_log
+    from .mcaplog import LogError, file_sha256, sequence_from_log
 
     name = Path(path).name
     if progress is not None:
         progress(0.0, f"reading {name}")
     seq = sequence_from_log(read_verified_log(path, limits))
+    if seq.n_controls == 0:  # e.g. an unfinished file cut before its first complete chunk
+        raise LogError(f"{name}: the log has no /control messages; expected at least one control to score")
     report = score_sequence(seq, estimator, particles, seed, progress, plots_dir, smoother_options)
     report["log"] = {"path": name, "sha256": file_sha256(path)}
     return report
