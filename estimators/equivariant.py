@@ -339,6 +339,43 @@ class EquivariantTimeUpdate:
         key = self._spread_key
         ps.poses, ps.extra[key] = self._step(ps.poses, ps.extra[key], control, dt)
 
+    def _opens_interval(self, dt: float) -> bool:
+        """Whether ``predict(control, dt)`` runs :meth:`_time_update` (and so opens a pending interval)."""
+        return True
+
+    def _run_controls(self, iv: Interval, controls: Array, dts: Array, out: Array) -> bool:
+        """The subclass's compiled run of controls on the canonical particle (``_interval_kernels``), the
+        mean pose after each into ``out``; ``False`` (nothing done) when it has none for this case."""
+        return False
+
+    def predict_many(self, controls: Array, dts: Array, out: Array) -> None:
+        """``for k: predict(controls[k], dts[k]); out[k] = mean_pose()``, the same numbers; inside an equivariant
+        interval one compiled call for the whole run (docs/equivariant.md, "Controls in one call")."""
+        d = self.__dict__
+        n = len(dts)
+        k = 0
+        while k < n:
+            iv = d.get("_iv")
+            if iv is None and d["_pending"] and self._opens_interval(float(dts[k])):
+                self._begin()
+                iv = d.get("_iv")
+                if iv is None:  # the fallback: this interval runs per particle
+                    break
+            if iv is not None:
+                c = np.ascontiguousarray(controls[k:], dtype=np.float64)
+                t = np.ascontiguousarray(dts[k:], dtype=np.float64)
+                o = out[k:]
+                if o.dtype == np.float64 and o.flags.c_contiguous and self._run_controls(iv, c, t, o):
+                    iv.stale = True
+                    return
+                break
+            self.predict(controls[k], float(dts[k]))
+            out[k] = self.mean_pose()
+            k += 1
+        for j in range(k, n):
+            self.predict(controls[j], float(dts[j]))
+            out[j] = self.mean_pose()
+
     def _end_epoch(self, observed: bool) -> None:
         """After an update: an epoch with observations ends the interval (the arrays are current)."""
         if observed:

@@ -40,12 +40,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _fastslam_kernels as fk
+from . import _interval_kernels as ik
 from . import association as da
 from . import ekf
 from . import particles as pc
 from .angles import wrap
 from .base import FilterConfig
-from .equivariant import EquivariantTimeUpdate, time_update_option
+from .equivariant import EquivariantTimeUpdate, Interval, time_update_option
 from .fastslam1 import FastSLAMBase
 from .models import motion
 
@@ -158,6 +159,17 @@ class FastSLAM2(EquivariantTimeUpdate, FastSLAMBase):
             return poses, cov
         fx, fu = ekf.motion_jacobians(self._model, poses, u, dt, self._params)
         return motion(self._model, poses, u, dt, self._params), ekf.predict_pose_covariance(cov, fx, fu, self._q)
+
+    def _opens_interval(self, dt: float) -> bool:
+        return not self.opts.predict_noise
+
+    def _run_controls(self, iv: Interval, controls: Array, dts: Array, out: Array) -> bool:
+        """The canonical EKF step and the mean pose of each control in one compiled call (``_interval_kernels``)."""
+        if not self._numba or self.opts.predict_noise or controls.ndim != 2 or controls.shape[1] != self._k:
+            return False
+        ik.fastslam2_controls(iv.mean, iv.spread, controls, dts, self._q, self._no_noise, self._code, self._prm,
+                              np.array(iv.sums), out)  # fmt: skip
+        return True
 
     def predict(self, control: Array, dt: float) -> None:
         """Accumulate the EKF pose covariance and move (Bailey fastslam2 ``predict.m``): of the canonical

@@ -53,14 +53,21 @@ def _loop(
     on_epoch: Callable[[int, Estimator], None] | None,
 ) -> tuple[Array, Array]:
     ctrl_idx = seq.epoch_control_index()
-    dts = seq.dts().tolist()
+    dts_a = np.asarray(seq.dts(), dtype=np.float64)
+    dts = dts_a.tolist()
     controls = seq.controls
     mean_poses = np.zeros((n_controls, 3))
     epoch_est = np.zeros((n_epochs, 3))
     predict, update, mean_pose = est.predict, est.update, est.mean_pose
+    # the controls up to the next epoch in one call where the estimator has one (the same numbers as
+    # predict and mean_pose per control; estimators.equivariant.EquivariantTimeUpdate.predict_many)
+    many = getattr(est, "predict_many", None)
     i = 0
     for e in range(n_epochs):
         stop = min(int(ctrl_idx[e]), n_controls)
+        if many is not None and i < stop:
+            many(controls[i:stop], dts_a[i:stop], mean_poses[i:stop])
+            i = stop
         while i < stop:
             predict(controls[i], dts[i])
             mean_poses[i] = mean_pose()
@@ -73,6 +80,9 @@ def _loop(
             mean_poses[i - 1] = p
         if on_epoch is not None:
             on_epoch(e, est)
+    if many is not None and i < n_controls:
+        many(controls[i:n_controls], dts_a[i:n_controls], mean_poses[i:n_controls])
+        i = n_controls
     while i < n_controls:
         predict(controls[i], dts[i])
         mean_poses[i] = mean_pose()
@@ -95,6 +105,9 @@ def warm_up(est: Estimator, seq: Sequence, epochs: int = 6) -> float:
         w = pc.weights(ps)
         pc.systematic_indices(w, rng)
         pc.resample(ps, pc.stratified_indices(w, rng))
+        ps.log_weights[:] = np.linspace(0.0, -1.0, ps.m)
+        pc.normalise(ps)
+        pc.maybe_resample(ps, rng, 1.0, "stratified")  # the fused indices-and-gather kernel
     return time.perf_counter() - t0
 
 

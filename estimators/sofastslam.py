@@ -35,6 +35,7 @@ import logging
 import numpy as np
 from numpy.typing import NDArray
 
+from . import _interval_kernels as ik
 from . import _sofastslam_kernels as kern
 from . import association as da
 from . import dd2
@@ -42,7 +43,7 @@ from . import kernels as kn
 from . import particles as pc
 from .angles import wrap
 from .base import FilterConfig, ParticleEstimator
-from .equivariant import EquivariantTimeUpdate, time_update_option
+from .equivariant import EquivariantTimeUpdate, Interval, time_update_option
 from .models import motion as motion_np
 from .models import observe as observe_np
 from .models import observe_inverse as observe_inverse_np
@@ -203,6 +204,19 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
         if dt <= 0.0 and self.config.motion_model != "odometry":
             return
         self._time_update(control, float(dt))
+
+    def _opens_interval(self, dt: float) -> bool:
+        return not (dt <= 0.0 and self.config.motion_model != "odometry")  # predict's rule
+
+    def _run_controls(self, iv: Interval, controls: Array, dts: Array, out: Array) -> bool:
+        """The canonical DD2 step and the mean pose of each control in one compiled call (``_interval_kernels``)."""
+        if self.backend != "numba" or controls.ndim != 2 or controls.shape[1] != self._nw:
+            return False
+        ik.sofastslam_controls(
+            iv.mean, iv.spread, controls, dts, self.config.motion_model != "odometry", self._code, self._prm,
+            self._sw, self.h, self._work, np.array(iv.sums), out,
+        )  # fmt: skip
+        return True
 
     def update(self, z: Array, ids: NDArray[np.int64] | None) -> None:
         """Proposal, sampling, weight (eq. 27), landmark updates (eqs. 28-37), resampling."""

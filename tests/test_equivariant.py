@@ -104,6 +104,7 @@ def _run(est, seq: Sequence, n_controls: int, query_every: int = 0):
             est.estimate()
 
     est.predict = querying
+    est.predict_many = None  # the runner's per-control loop, so that the queries happen mid-interval
     mp, _ = _loop(est, seq, n_controls, ne, None)
     return mp
 
