@@ -34,13 +34,14 @@ from estimators.divergence import DivergenceRule, divergence_report
 from estimators.runner import run_sequence
 from estimators.sequence import Sequence
 from reference.smoother import causal_reference, smooth_multistart
-from service.score_types import EpochRecorder, ScoreRun
+from service.score_types import EpochRecorder, ScoreRun, truth_at
 from service.scoring import build_report, estimator_rng, reference_starts
 
 from .importers import import_mrclam
+from .real_data_heading import aligned_vs_truth, heading_checks
 from .real_data_noise import command_delay_scan, noise_validation
 
-__all__ = ["VARIANTS", "HUBER_K", "evaluate_dataset6", "score_seed", "references", "METRICS"]
+__all__ = ["VARIANTS", "HUBER_K", "evaluate_dataset6", "score_seed", "references", "METRICS", "ALIGNED"]
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,19 @@ METRICS: dict[str, tuple[str, ...]] = {
     "landmark_aligned_rmse_m": ("map_vs_truth", "filter", "aligned_landmark_rmse_m"),
     "nees_pose_mean": ("filter_vs_truth", "nees_pose_mean"),
 }
+
+#: The same errors after the SE(2) alignment of the pose track onto the Vicon truth
+#: (clients/real_data_heading.py, :func:`aligned_vs_truth`); the issue's target is judged on these.
+ALIGNED: dict[str, str] = {
+    "position_aligned_rmse_m": "position_rmse_m",
+    "heading_aligned_rmse_rad": "heading_rmse_rad",
+    "alignment_rotation_rad": "rotation_rad",
+}
+
+
+def _aligned(poses: Any, truth: Any) -> dict[str, Any]:
+    a = aligned_vs_truth(poses, truth)
+    return {k: (None if a is None else a[v]) for k, v in ALIGNED.items()}
 
 
 def _get(d: Any, path: tuple[str, ...]) -> Any:
@@ -92,6 +106,7 @@ def score_seed(seq: Sequence, estimator: str, particles: int, seed: int, ca: Any
                   ms.result, ca, HUBER_K, ms, rec.nis_sums, rec.nis_counts)
     rep = build_report(sr, estimator, particles, seed)
     out: dict[str, Any] = {"seed": int(seed), **{k: _get(rep, p) for k, p in METRICS.items()}}
+    out.update(_aligned(run.mean_poses, truth_at(seq, seq.control_stamps_ns)))
     out["wall_time_s"] = sr.filter_wall_time_s
     out["divergence"] = divergence_report(rec.nis_sums, rec.nis_counts, seq.epoch_stamps_ns, seq.start_stamp_ns, rule)
     out["_report"] = rep
@@ -125,7 +140,9 @@ def _robot(root: str, robot: int, variant: str, estimators: list[str], particles
                      {k: r[k] for k in METRICS})
         filters[est] = {
             "seeds": runs,
-            **{k: _summary([r[k] for r in runs]) for k in METRICS},
+            **{k: _summary([r[k] for r in runs]) for k in (*METRICS, "position_aligned_rmse_m", "heading_aligned_rmse_rad")},
+            "alignment_rotation_abs_rad": _summary([None if r["alignment_rotation_rad"] is None
+                                                    else abs(r["alignment_rotation_rad"]) for r in runs]),
             "diverged_seeds": int(sum(bool(r["divergence"]["diverged"]) for r in runs)),
             "wall_time_s": _summary([r["wall_time_s"] for r in runs]),
         }
@@ -137,12 +154,14 @@ def _robot(root: str, robot: int, variant: str, estimators: list[str], particles
             "landmark_aligned_rmse_m": _get(first, ("map_vs_truth", "reference", "aligned_landmark_rmse_m")),
             "nees_pose_mean": _get(first, ("reference_vs_truth", "nees_pose_mean")),
             "start_used": ms.start_used,
+            **_aligned(ms.result.control_poses[1:], truth_at(seq, seq.control_stamps_ns)),
         },
         "isam2": {
             "position_rmse_m": _get(first, ("causal_reference_vs_truth", "position_rmse_m")),
             "heading_rmse_rad": _get(first, ("causal_reference_vs_truth", "heading_rmse_rad")),
             "landmark_aligned_rmse_m": _get(first, ("map_vs_truth", "causal_reference", "aligned_landmark_rmse_m")),
             "nees_pose_mean": _get(first, ("causal_reference_vs_truth", "nees_pose_mean")),
+            **_aligned(ca.poses, truth_at(seq, ca.keyframe_stamps_ns)),
         },
         "dead_reckoning": {
             "position_rmse_m": _get(first, ("dead_reckoning_vs_truth", "position_rmse_m")),
@@ -168,6 +187,7 @@ def _robot(root: str, robot: int, variant: str, estimators: list[str], particles
         "filters": filters,
         "noise_validation": noise_validation(seq),
         "command_delay_scan": command_delay_scan(seq),
+        "heading_checks": heading_checks(seq),
     }
 
 

@@ -47,8 +47,10 @@ def _div_share(fr: dict[str, Any]) -> str:
     return f" ({100 * sorted(v)[len(v) // 2]:.0f} %)"
 
 
-def _target(sof: dict[str, Any], sm: dict[str, Any]) -> tuple[str, bool]:
-    wp, wh, sp = sof["position_rmse_m"]["worst"], sof["heading_rmse_rad"]["worst"], sm.get("position_rmse_m")
+def _target(sof: dict[str, Any], sm: dict[str, Any], aligned: bool = True) -> tuple[str, bool]:
+    """Issue 13's target on the SE(2)-aligned errors (``aligned``, as the issue states it) or the raw ones."""
+    kp, kh = ("position_aligned_rmse_m", "heading_aligned_rmse_rad") if aligned else ("position_rmse_m", "heading_rmse_rad")
+    wp, wh, sp = (sof.get(kp) or {}).get("worst"), (sof.get(kh) or {}).get("worst"), sm.get(kp)
     if wp is None or wh is None or sp is None:
         return "–", False
     ratio = wp / sp
@@ -74,7 +76,11 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
       "truth stamp are scored). The run starts at the Vicon pose, so estimates are in the Vicon frame. Numbers are "
       "`sofastslam score`'s: position RMSE of the weighted mean after every control (paper eq. 39), heading RMSE, the "
       "map's RMSE against `Landmark_Groundtruth.dat` after an SE(2) alignment of the matched landmarks, mean pose NEES "
-      "at the observation epochs (3 for a consistent filter). Each cell: median over the seeds (worst seed). "
+      "at the observation epochs (3 for a consistent filter). 'aligned': position and heading RMSE after the SE(2) "
+      "alignment of the pose track onto the Vicon track (2-D Umeyama on the positions; the heading after the same "
+      "transform), and |rotation| of that alignment: the whole solution's heading offset against the Vicon frame, "
+      "which the observations cannot correct (clients/real_data_heading.py, docs/real-data.md). "
+      "Each cell: median over the seeds (worst seed). "
       "References over the same log, once per log: the GTSAM batch smoother (Huber k = "
       f"{res['huber_k']}, Levenberg-Marquardt from dead reckoning and from the iSAM2 pass, lower final error kept) and "
       "the causal iSAM2 pass. 'diverged': seeds whose NIS window (each NIS clipped at the chi2(2) 99.9 % quantile) "
@@ -97,33 +103,43 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
             a(f"{by}at commit `{env.get('commit')}`, {env.get('date_utc')} (1-min load average "
               f"{env.get('load_average_1min_at_start')} at the start of the run), {_n(var.get('wall_time_s'), '{:.0f}')} s.")
             a("")
-        a("| robot | estimator | position RMSE [m] | heading RMSE [rad] | landmarks aligned [m] | pose NEES | diverged seeds | filter wall [s] |")
-        a("|---|---|---|---|---|---|---|---|")
+        has_al = any("position_aligned_rmse_m" in fr for rec in rob.values() for fr in rec["filters"].values())
+        al_h = " position aligned [m] | heading aligned [rad] | rotation [rad] |" if has_al else ""
+        a("| robot | estimator | position RMSE [m] | heading RMSE [rad] |" + al_h
+          + " landmarks aligned [m] | pose NEES | diverged seeds | filter wall [s] |")
+        a("|---|---|---|---|" + ("---|---|---|" if has_al else "") + "---|---|---|---|")
         for robot, rec in rob.items():
             refs = rec["references"]
             for key, label in (("smoother", "GTSAM smoother"), ("isam2", "causal iSAM2")):
                 r = refs[key]
-                a(f"| {robot} | {label} | {_n(r['position_rmse_m'])} | {_n(r['heading_rmse_rad'])} | "
+                al = (f" {_n(r.get('position_aligned_rmse_m'))} | {_n(r.get('heading_aligned_rmse_rad'))} | "
+                      f"{_n(r.get('alignment_rotation_rad'), '{:+.3f}')} |") if has_al else ""
+                a(f"| {robot} | {label} | {_n(r['position_rmse_m'])} | {_n(r['heading_rmse_rad'])} |{al} "
                   f"{_n(r['landmark_aligned_rmse_m'])} | {_nees(r['nees_pose_mean'])} | – | – |")
             for est, fr in rec["filters"].items():
                 nees = fr["nees_pose_mean"]
-                a(f"| {robot} | {NAMES.get(est, est)} | {_mw(fr['position_rmse_m'])} | {_mw(fr['heading_rmse_rad'])} | "
+                al = (f" {_mw(fr.get('position_aligned_rmse_m', {}))} | {_mw(fr.get('heading_aligned_rmse_rad', {}))} | "
+                      f"{_mw(fr.get('alignment_rotation_abs_rad', {}))} |") if has_al else ""
+                a(f"| {robot} | {NAMES.get(est, est)} | {_mw(fr['position_rmse_m'])} | {_mw(fr['heading_rmse_rad'])} |{al} "
                   f"{_mw(fr['landmark_aligned_rmse_m'])} | {_nees(nees['median'])} ({_nees(nees['worst'])}) | "
                   f"{fr['diverged_seeds']}/{len(fr['seeds'])}{_div_share(fr)} | {_mw(fr['wall_time_s'], '{:.2f}')} |")
         a("")
         if any("sofastslam" in rec["filters"] for rec in rob.values()):
-            a(f"Target (issue 13), SOFastSLAM's worst of {len(seeds)} seeds, import '{vname}':")
-            a("")
-            met = 0
-            for robot, rec in rob.items():
-                if "sofastslam" not in rec["filters"]:
-                    continue
-                text, ok = _target(rec["filters"]["sofastslam"], rec["references"]["smoother"])
-                met += ok
-                a(f"- robot {robot}: {text}")
-            a(f"- met on {met} of {len(rob)} robots.")
-            a("")
+            for aligned in ((True, False) if has_al else (False,)):
+                how = "after the SE(2) alignment (as the issue states it)" if aligned else "raw, in the Vicon frame"
+                a(f"Target (issue 13), SOFastSLAM's worst of {len(seeds)} seeds, import '{vname}', {how}:")
+                a("")
+                met = 0
+                for robot, rec in rob.items():
+                    if "sofastslam" not in rec["filters"]:
+                        continue
+                    text, ok = _target(rec["filters"]["sofastslam"], rec["references"]["smoother"], aligned)
+                    met += ok
+                    a(f"- robot {robot}: {text}")
+                a(f"- met on {met} of {len(rob)} robots.")
+                a("")
     _noise_table(res, a)
+    _heading_table(res, a)
     L.append(END)
     return L
 
@@ -157,6 +173,39 @@ def _noise_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
                     if ds else "–")
             a(f"| {vname} | {robot} | ({d['sigma_v_mps']:.3g}, {d['sigma_omega_radps']:.3g}) | "
               f"{100 * nv['range']['within_2_sigma']:.1f} % | {100 * nv['bearing']['within_2_sigma']:.1f} % | {rv} | {rw} | {dtxt} |")
+    a("")
+
+
+def _heading_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
+    """The heading checks against the Vicon truth (clients/real_data_heading.py), per robot of one variant."""
+    rows = []
+    for vname, var in res["variants"].items():
+        for robot, rec in var["robots"].items():
+            hc, nv = rec.get("heading_checks"), rec.get("noise_validation") or {}
+            if hc:
+                rows.append((vname, robot, hc, nv.get("bearing", {}).get("bias_rad"), rec["references"]["smoother"]))
+    if not rows:
+        return
+    a("### Heading against the Vicon truth")
+    a("")
+    a("Motion offset: median of (direction of the Vicon velocity - Vicon heading) while driving straight, robust std in "
+      "brackets (a marker frame rotated against the body would show here). Lag: the shift of the cross-correlation "
+      "maximum between the Vicon yaw rate and the imported yaw-rate command (0.05 s grid; 0 = aligned). Bearing bias: "
+      "median bearing error against the Vicon pose and the true map. Yaw-rate fit: Vicon heading change over 5 s "
+      "windows = scale x integrated command + bias x T, and the rms window error before / after the fit. Smoother "
+      "rotation: the rotation of the SE(2) alignment of the smoother's track onto Vicon, and its heading RMSE raw / "
+      "aligned.")
+    a("")
+    a("| import | robot | motion offset [rad] | lag [s] (corr.) | bearing bias [rad] | yaw-rate scale, bias [rad/s] | "
+      "5 s rms before / after [rad] | smoother rotation [rad] | smoother heading raw / aligned [rad] |")
+    a("|---|---|---|---|---|---|---|---|---|")
+    for vname, robot, hc, bb, sm in rows:
+        mo, lg, yf = hc["motion_offset"], hc["yaw_rate_lag"], hc["yaw_rate_fit"]
+        a(f"| {vname} | {robot} | {_n(mo['median_rad'], '{:+.4f}')} ({_n(mo['robust_std_rad'], '{:.4f}')}) | "
+          f"{lg['lag_s']:+.2f} ({lg['correlation']:.2f}) | {_n(bb, '{:+.4f}')} | {_n(yf['scale'], '{:.3f}')}, "
+          f"{_n(yf['bias_radps'], '{:+.4f}')} | {_n(yf['rms_before_rad'])} / {_n(yf['rms_after_rad'])} | "
+          f"{_n(sm.get('alignment_rotation_rad'), '{:+.3f}')} | {_n(sm.get('heading_rmse_rad'))} / "
+          f"{_n(sm.get('heading_aligned_rmse_rad'))} |")
     a("")
 
 

@@ -87,6 +87,10 @@ FOV_RAD = 1.3
 #: The robots move about 0.2 s after their logged velocity commands (Dataset 6 against Vicon,
 #: docs/results/real-data.md "command delay"): each command acts from its stamp plus this delay.
 DEFAULT_COMMAND_DELAY_S = 0.22
+
+#: (speed scale, yaw-rate scale, yaw-rate bias [rad/s]) applied to every command: v' = a v,
+#: omega' = b omega + c. (1, 1, 0) keeps the commands.
+DEFAULT_COMMAND_CALIBRATION = (1.0, 1.0, 0.0)
 MAX_COMMAND_DELAY_S = 2.0
 
 
@@ -128,6 +132,7 @@ def import_mrclam(
     dataset_name: str | None = None,
     swap_truth: tuple[tuple[int, int], ...] = (),
     command_delay_s: float | None = None,
+    command_calibration: tuple[float, float, float] | None = None,
 ) -> ImportResult:
     """Import robot ``robot`` (1-5) of the MRCLAM dataset in ``directory``.
 
@@ -173,6 +178,11 @@ def import_mrclam(
     odo_stamps = odo.stamps_ns + int(round(delay * 1e9))
     start = int(odo_stamps[0])
     c_stamps, controls, zero_rows, last_rows = zero_order_hold(odo_stamps, odo.values[:, 1:3])
+    cal = DEFAULT_COMMAND_CALIBRATION if command_calibration is None else tuple(float(v) for v in command_calibration)
+    if len(cal) != 3 or not all(math.isfinite(v) for v in cal) or not (0.5 <= cal[0] <= 1.5 and 0.5 <= cal[1] <= 1.5):
+        raise ValueError(f"--command-calibration: expected speed scale, yaw-rate scale (0.5-1.5) and yaw-rate bias, got {cal!r}")
+    if cal != (1.0, 1.0, 0.0):
+        controls = np.column_stack([controls[:, 0] * cal[0], controls[:, 1] * cal[1] + cal[2]])
     skipped["odometry rows with a repeated stamp (hold no time)"] += zero_rows
     skipped["last odometry row (nothing follows it)"] += last_rows
 
