@@ -4,7 +4,11 @@ One process, one Zenoh session, one publishing thread: the N robots' streams are
 the clock starts and merged into one schedule by due time (robot ``i`` starts ``i / N`` of a
 control period after robot 0, so the fleet's messages are spread like independent robots').
 The thread sleeps until each message is due and puts it (``BLOCK`` congestion control, as
-robots publish). The generator's own lateness is measured too: a run where the generator fell
+robots publish). With ``batch`` > 1 (the default) a robot's messages due at the same time (a
+control period's control, truth pose and observation epoch) go in one pre-encoded
+:class:`~service.messages_batch.Batch` sample, as ``clients/publish.py`` sends them; ``batch=1``
+puts every message alone. Poses are read from ``sofastslam/slam/<id>/poses`` (every pose of a
+worker pass, docs/messages.md). The generator's own lateness is measured too: a run where the generator fell
 behind its schedule did not test real time, and says so.
 
 A run *held* real time when every message was processed (none dropped or rejected, none
@@ -23,6 +27,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+
+from service.messages import TrueMap
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +70,11 @@ class LatencyProbe:
 
         return on_put
 
+    #: the key expression :meth:`on_pose` reads (every pose, a PoseBatch per pass of a session's worker)
+    KEY = "sofastslam/slam/*/poses"
+
     def on_pose(self, sample: Any) -> None:
+        """A ``.../poses`` sample (a PoseBatch) or a ``.../pose`` one (a PoseEstimate)."""
         t = time.perf_counter()
         payload = sample.payload.to_bytes()
         if b'"trigger":"observations"' not in payload:  # the session's compact JSON; skip control poses unparsed
@@ -73,9 +83,11 @@ class LatencyProbe:
             d = json.loads(payload)
         except ValueError:
             return
-        if d.get("trigger") == "observations":
-            with self._lock:
-                self.got.setdefault((d["robot_id"], int(d["trigger_seq"])), t)
+        poses = d.get("poses", [d]) if isinstance(d, dict) else []
+        with self._lock:
+            for p in poses:
+                if p.get("trigger") == "observations":
+                    self.got.setdefault((p["robot_id"], int(p["trigger_seq"])), t)
 
     def latencies_ms(self, prefix: str) -> tuple[list[float], int]:
         """Latencies of the robots whose id starts with ``prefix``, and the count without a pose."""
@@ -115,40 +127,57 @@ def run_fleet(
     on_put: Callable[[str, str, Any, float], None],
     cpu_of_service: Callable[[], float | None],
     wait_timeout: float = 120.0,
+    batch: int = 64,
 ) -> FleetResult:
     """Publish every robot's stream (``(robot_id, [RunConfig, data...])``) at ``rate`` x real time
-    from this thread; ``on_put(robot_id, channel, msg, perf_counter_time)`` after each put."""
+    from this thread; ``on_put(robot_id, channel, msg, perf_counter_time)`` after each put (for a
+    batch, per member). ``batch``: at most this many messages due together in one sample (1: single)."""
     import zenoh
 
     from clients.publish import KEY_PREFIX, _send_config, _wait_connected, _wait_handled, channel_of, query_status
+    from service.messages_batch import batch_payload
 
     n = len(streams)
     pubs: dict[tuple[str, str], Any] = {}
     errors: list[str] = []
     try:
         for rid, _msgs in streams:
-            for ch in ("config", "control", "observations", "truth", "truth/map"):
+            for ch in ("config", "control", "observations", "truth", "truth/map", "batch"):
                 pubs[(rid, ch)] = zs.declare_publisher(
                     f"{KEY_PREFIX}/robots/{rid}/{ch}",
                     congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE,
                 )
         _wait_connected(zs, 10.0)
-        # the schedule: (due offset s, robot index, order, publisher, payload, msg, channel), encoded now
-        schedule: list[list[tuple[float, int, int, Any, bytes, Any, str]]] = []
+        # the schedule: (due offset s, robot index, order, publisher, payload, [(msg, channel)]), encoded now
+        schedule: list[list[tuple[float, int, int, Any, bytes, list[tuple[Any, str]]]]] = []
         for i, (rid, msgs) in enumerate(streams):
             _send_config(zs, pubs[(rid, "config")], msgs[0], rid, 30.0)
             t0 = msgs[1].stamp_ns
             shift = i * control_period_s / max(1, n)
+            groups: list[tuple[float, list[Any]]] = []  # messages due together (batch > 1), in stream order
+            for m in msgs[1:]:
+                due = (getattr(m, "stamp_ns", t0) - t0) * 1e-9 / rate + shift
+                alone = batch == 1 or isinstance(m, TrueMap)
+                if groups and not alone and groups[-1][0] == due and len(groups[-1][1]) < batch \
+                        and not isinstance(groups[-1][1][0], TrueMap):
+                    groups[-1][1].append(m)
+                else:
+                    groups.append((due, [m]))
             rows = []
-            for k, m in enumerate(msgs[1:]):
-                ch = channel_of(m)
-                rows.append(((getattr(m, "stamp_ns", t0) - t0) * 1e-9 / rate + shift, i, k, pubs[(rid, ch)], m.to_json(), m, ch))
+            for k, (due, ms) in enumerate(groups):
+                if len(ms) == 1:
+                    ch = channel_of(ms[0])
+                    rows.append((due, i, k, pubs[(rid, ch)], ms[0].to_json(), [(ms[0], ch)]))
+                else:
+                    rows.append((due, i, k, pubs[(rid, "batch")], batch_payload([(m, m.to_json()) for m in ms]),
+                                 [(m, channel_of(m)) for m in ms]))
             schedule.append(rows)
         lags: list[float] = []
         sent = [0] * n
+        samples = [0] * n
         cpu0, cpu_t0 = cpu_of_service(), time.perf_counter()
         start = cpu_t0 + 0.2
-        for due, i, _k, pub, payload, msg, ch in heapq.merge(*schedule, key=lambda r: (r[0], r[1], r[2])):
+        for due, i, _k, pub, payload, members in heapq.merge(*schedule, key=lambda r: (r[0], r[1], r[2])):
             t = start + due
             now = time.perf_counter()
             if t > now:
@@ -157,8 +186,10 @@ def run_fleet(
             pub.put(payload)
             done = time.perf_counter()
             lags.append((now - t) * 1e3)
-            on_put(streams[i][0], ch, msg, done)
-            sent[i] += 1
+            for msg, ch in members:
+                on_put(streams[i][0], ch, msg, done)
+            sent[i] += len(members)
+            samples[i] += 1
         wall = time.perf_counter() - start
         statuses = []
         deadline = time.monotonic() + wait_timeout  # one deadline for the fleet, not one per robot
@@ -167,12 +198,12 @@ def run_fleet(
             try:
                 if left <= 0:  # past the fleet's deadline: one look at each remaining robot
                     st = query_status(zs, rid, timeout=2.0)
-                    if st is None or st.pending or st.received < sent[i]:
+                    if st is None or st.pending or (st.received < sent[i] and st.samples_received < samples[i]):
                         got = "no answer" if st is None else f"received {st.received}, pending {st.pending}"
                         raise RuntimeError(f"not all {sent[i]} messages handled by the fleet's deadline ({got})")
                     statuses.append(st)
                 else:
-                    statuses.append(_wait_handled(zs, rid, sent[i], left))
+                    statuses.append(_wait_handled(zs, rid, sent[i], left, samples[i]))
             except Exception as exc:  # noqa: BLE001 - reported, the other robots still count
                 errors.append(f"{rid}: {exc}")
                 statuses.append(query_status(zs, rid, timeout=2.0))

@@ -193,7 +193,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             res["topology"] = f"router {ep}; instances {urls}"
             with zenoh.open(make_config(connect=[ep], overrides=['mode:"client"'])) as zs:
                 probe = LatencyProbe()
-                sub = zs.declare_subscriber("sofastslam/slam/*/pose", probe.on_pose)
+                sub = zs.declare_subscriber(probe.KEY, probe.on_pose)
                 try:
                     base, seq = simulate(SimConfig(seed=0, loops=1))
                     base = base.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})

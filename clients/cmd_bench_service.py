@@ -66,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default 0: off; docs/crosscheck-live.md)")
     p.add_argument("--crosscheck-cpu", type=float, default=0.5, metavar="FRACTION",
                    help="the check worker's CPU bound with --crosscheck-every (default %(default)s)")
+    p.add_argument("--batch", type=int, default=64, metavar="N",
+                   help="publishers put at most N messages due together in one sample (docs/messages.md, "
+                        "'Batches'); 1 = single messages, as before batches (default %(default)s)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -131,6 +134,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     if args.crosscheck_every > 0 and args.no_record:
         raise SystemExit("bench-service: --crosscheck-every needs the recording (the checks read it); drop --no-record")
     results: dict[str, Any] = {"estimator": args.estimator, "particles": args.particles, "truth": not args.no_truth,
+                               "batch": args.batch,
                                "crosscheck_every_s": args.crosscheck_every, "crosscheck_cpu": args.crosscheck_cpu}
     with tempfile.TemporaryDirectory(prefix="sofastslam-bench-") as tmp:
         work = Path(tmp)
@@ -144,7 +148,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         try:
             with open_client_session([endpoint]) as zs:
                 probe = _LatencyProbe()
-                sub = zs.declare_subscriber("sofastslam/slam/*/pose", probe.on_pose)
+                sub = zs.declare_subscriber(probe.KEY, probe.on_pose)
                 try:
                     base_cfg, seq = simulate(SimConfig(seed=0, loops=args.loops))
                     base_cfg = base_cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})
@@ -194,7 +198,7 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
         cpu0, kid0 = _proc_cpu_s(service_pid), [_proc_cpu_s(k) for k in kids]
         me0 = time.process_time()
         t0 = time.perf_counter()
-        res = publish_messages(zs, msgs, rate=0, wait_timeout=600, on_put=probe.hook(rid))
+        res = publish_messages(zs, msgs, rate=0, wait_timeout=600, on_put=probe.hook(rid), batch=args.batch)
         wall = time.perf_counter() - t0
         me1 = time.process_time()
         cpu1, kid1 = _proc_cpu_s(service_pid), [_proc_cpu_s(k) for k in kids]
@@ -283,7 +287,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
     try:
         fr = run_fleet(zs, streams, rate=args.rate, control_period_s=period,
                        on_put=lambda rid, ch, msg, t: hooks[rid](ch, msg, t), cpu_of_service=cpu,
-                       wait_timeout=args.duration * 3 + 120)
+                       wait_timeout=args.duration * 3 + 120, batch=args.batch)
     except Exception as exc:  # noqa: BLE001 - reported as this N's error
         return {"robots": n, "duration_s": args.duration, "messages": 0, "wall_s": 0.0, "messages_per_s": 0.0,
                 "errors": [repr(exc)], "latency_ms": {"n": 0}, "poses_missing": 0, "all_processed": False,
@@ -322,7 +326,10 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
 
 
 def _print(res: dict[str, Any]) -> None:
-    print(f"bench-service: {res['estimator']}, {res['particles']} particles, truth {'on' if res['truth'] else 'off'}; "
+    nb = res.get("batch", 1)
+    batching = "single messages" if nb == 1 else f"batches of up to {nb} messages"
+    print(f"bench-service: {res['estimator']}, {res['particles']} particles, truth {'on' if res['truth'] else 'off'}, "
+          f"{batching}; "
           f"service {res['service']}; live cross-check "
           + (f"every {res['crosscheck_every_s']:g} s, cpu {res['crosscheck_cpu']:g}" if res.get("crosscheck_every_s") else "off"))
     f = res.get("fast")

@@ -297,8 +297,10 @@ def publish_messages(
         pending: list[tuple[str, Any, bytes]] = []  # (channel, msg, payload) of the batch being filled
         pending_bytes = 0
 
+        samples = 0
+
         def flush() -> None:
-            nonlocal sent, pending_bytes, next_check
+            nonlocal sent, samples, pending_bytes, next_check
             if not pending:
                 return
             if len(pending) == 1:
@@ -312,10 +314,11 @@ def publish_messages(
                     on_put(ch, msg, t)
                 result.sent[ch] = result.sent.get(ch, 0) + 1
             sent += len(pending)
+            samples += 1
             pending.clear()
             pending_bytes = 0
             if sent >= next_check:  # every window/4 messages: block while `window` are in flight
-                _throttle(zs, rid, sent, window, stall_timeout)
+                _throttle(zs, rid, sent, window, stall_timeout, samples if batch > 1 else None)
                 next_check = sent + max(1, window // 4)
 
         for item in it:
@@ -353,7 +356,7 @@ def publish_messages(
         flush()
         result.wall_s = time.perf_counter() - t_start
         if wait:
-            result.status = _wait_handled(zs, rid, sent, wait_timeout)
+            result.status = _wait_handled(zs, rid, sent, wait_timeout, samples if batch > 1 else None)
             result.completed = True
         return result
     finally:
@@ -387,8 +390,15 @@ def _handled(st: SessionStatus) -> int:
     return max(0, st.received - st.pending)
 
 
-def _throttle(zs: Any, rid: str, sent: int, window: int, stall_timeout: float) -> int:
-    """Wait until fewer than ``window`` messages are in flight; returns the handled count.
+def _all_handled(st: SessionStatus, sent: int, samples: int | None) -> bool:
+    """Everything sent is handled: nothing pending, and every message received (or, with batches,
+    every sample: a rejected batch counts as one message received, its members unknown)."""
+    return st.pending == 0 and (st.received >= sent or (samples is not None and st.samples_received >= samples))
+
+
+def _throttle(zs: Any, rid: str, sent: int, window: int, stall_timeout: float, samples: int | None = None) -> int:
+    """Wait until fewer than ``window`` messages are in flight (or all ``samples`` are handled);
+    returns the handled count.
 
     While the window is full, the next status query is timed from the service's measured
     rate (when about a quarter of the window has drained, 2-50 ms), so a saturated service
@@ -401,7 +411,7 @@ def _throttle(zs: Any, rid: str, sent: int, window: int, stall_timeout: float) -
         st = query_status(zs, rid, timeout=2.0)
         now = time.monotonic()
         h = _handled(st) if st is not None else last_handled
-        if h >= 0 and sent - h < window:
+        if h >= 0 and (sent - h < window or _all_handled(st, sent, samples)):  # type: ignore[arg-type]
             return h
         if h > last_handled:
             last_handled, last_progress = h, now
@@ -419,12 +429,13 @@ def _throttle(zs: Any, rid: str, sent: int, window: int, stall_timeout: float) -
         time.sleep(delay)
 
 
-def _wait_handled(zs: Any, rid: str, sent: int, timeout: float) -> SessionStatus:
+def _wait_handled(zs: Any, rid: str, sent: int, timeout: float, samples: int | None = None) -> SessionStatus:
+    """Wait until the session has handled the ``sent`` messages (``samples``: in that many samples)."""
     deadline = time.monotonic() + timeout
     st: SessionStatus | None = None
     while time.monotonic() < deadline:
         st = query_status(zs, rid, timeout=min(2.0, max(0.1, deadline - time.monotonic())))
-        if st is not None and st.pending == 0 and st.received >= sent:
+        if st is not None and _all_handled(st, sent, samples):
             return st
         time.sleep(0.01)
     got = "no answer" if st is None else f"received {st.received}, pending {st.pending}"

@@ -117,6 +117,10 @@ class SessionStatus(Msg):
     received: Annotated[int, Field(ge=0)] = Field(
         default=0, description="data messages routed to this session, rejected ones included (never a config)"
     )
+    samples_received: Annotated[int, Field(ge=0)] = Field(
+        default=0, description="samples routed to this session: a single message or a whole batch counts once "
+                               "(docs/messages.md, 'Batches'; what a batching publisher waits for)"
+    )
     pending: Annotated[int, Field(ge=0)] = Field(default=0, description="messages queued or in the reorder buffer")
     rejected: dict[str, int] = Field(
         default_factory=dict, description="validation failures by reason (docs/messages.md, docs/limits.md)"

@@ -215,7 +215,7 @@ class RobotSession(SessionWorker):
         """Counters (as of the worker's last batch), stamps and the tracking state."""
         c = self._view.counters
         _m, n_eff = self._view.snapshot_map()
-        received, rejected, dropped, pending, qbytes, cfg_errors, last_cfg_error, closed = self._in.counts()
+        received, rejected, dropped, pending, qbytes, cfg_errors, last_cfg_error, closed, samples = self._in.counts()
         for k, v in c.rejected.items():
             rejected[k] = rejected.get(k, 0) + v
         for k, v in c.dropped.items():
@@ -250,6 +250,7 @@ class RobotSession(SessionWorker):
             observations_processed=c.epochs,
             truth_received=c.truth,
             received=received,
+            samples_received=samples,
             pending=pending + c.buffered,
             rejected=rejected,
             dropped=dropped,

@@ -79,6 +79,7 @@ class InputQueue:
         self._reserved = 0  # bytes taken from the shared budget (>= self.bytes)
         self.lock = threading.Lock()  # the counters below; never held while processing
         self.received = 0  # data messages routed to the session (configs never)
+        self.samples = 0  # samples routed to it: a single message or a whole batch counts once
         self.rejected: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self.inflight = 0  # items popped by the worker whose batch is not processed yet
@@ -91,18 +92,22 @@ class InputQueue:
     def submit(self, kind: str, msg: Any, raw: bytes | None = None) -> bool:
         if kind == "batch":  # a validated Batch: its members, each as if sent alone (re-encoded when recorded)
             ok = True
-            for member_kind, member in batch_members(msg):
-                ok = self.submit(member_kind, member) and ok
+            for i, (member_kind, member) in enumerate(batch_members(msg)):
+                ok = self._submit(member_kind, member, None, i == 0) and ok
             return ok
         if kind not in _INPUT_KIND_SET:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS} or 'batch'")
+        return self._submit(kind, msg, raw, True)
+
+    def _submit(self, kind: str, msg: Any, raw: bytes | None, sample: bool) -> bool:
         item = self.prepare(kind, msg, raw)
         if item is None:
             with self.lock:
                 self.received += 1
+                self.samples += sample
             return False
         return self._enqueue(item + (time.monotonic(),), NOMINAL_ITEM_BYTES if raw is None else len(raw),
-                             kind == "observations")
+                             kind == "observations", sample)
 
     def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
         """Queue a payload to be validated by the worker; a batch is one item, and urgent (it may hold
@@ -112,12 +117,14 @@ class InputQueue:
         return self._enqueue((kind, None, payload, (model, channel or kind), time.monotonic()), len(payload),
                              kind == "observations" or kind == "batch")
 
-    def _enqueue(self, item: tuple[str, Any, Any, Any, float], n: int, urgent: bool) -> bool:
+    def _enqueue(self, item: tuple[str, Any, Any, Any, float], n: int, urgent: bool, sample: bool = True) -> bool:
         """Queue ``item`` (kind, msg or None, raw, data, arrival time) of ``n`` bytes; ``urgent``
-        wakes a sleeping worker whenever (observations)."""
+        wakes a sleeping worker whenever (observations); ``sample``: it counts as a sample received
+        (not the second and later members of a batch given parsed)."""
         opts = self.options
         with self.lock:
             self.received += 1
+            self.samples += sample
             used = self.bytes + n
             if self.closed:
                 reason = "session_closed"
@@ -165,6 +172,7 @@ class InputQueue:
     def count_rejected(self, reason: str) -> None:
         with self.lock:
             self.received += 1
+            self.samples += 1
             self.rejected[reason] += 1
 
     def note_config_error(self, reason: str, text: str) -> None:
@@ -291,11 +299,12 @@ class InputQueue:
             self._reserved = keep
         budget.release(surplus)
 
-    def counts(self) -> tuple[int, dict[str, int], dict[str, int], int, int, int, str | None, bool]:
-        """(received, rejected, dropped, pending in the queue, bytes, config errors, last config error, closed)."""
+    def counts(self) -> tuple[int, dict[str, int], dict[str, int], int, int, int, str | None, bool, int]:
+        """(received, rejected, dropped, pending in the queue, bytes, config errors, last config error, closed,
+        samples received)."""
         with self.lock:
             pending = len(self.queue) + self.inflight - (1 if self.closed and self.queue and self.queue[-1] is STOP else 0)
             return (
                 self.received, dict(self.rejected), dict(self.dropped), max(0, pending), self.bytes,
-                self.config_errors, self.last_config_error, self.closed,
+                self.config_errors, self.last_config_error, self.closed, self.samples,
             )

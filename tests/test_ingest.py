@@ -17,6 +17,7 @@ from _live import CHANNEL, assert_same_estimate, offline, position_error, scenar
 from clients.publish import PublishError, open_client_session, publish_messages, query_status
 from service.ingest import LiveService
 from service.messages import Control, MapEstimate, PoseEstimate, SessionState, parse
+from service.messages_batch import PoseBatch
 from service.options import SessionOptions
 from service.zenoh_config import exposure_warnings, free_endpoint, is_loopback_endpoint, make_config, parse_override
 from service.zenoh_security import ZenohExposureError
@@ -70,8 +71,10 @@ def test_publish_as_fast_as_possible_matches_offline_and_publishes_outputs(live,
     svc, _ep = live
     cfg, seq = scenario("z1")
     poses: list[bytes] = []
+    batches: list[bytes] = []
     maps: list[bytes] = []
     sub_p = client.declare_subscriber("sofastslam/slam/z1/pose", lambda s: poses.append(s.payload.to_bytes()))
+    sub_b = client.declare_subscriber("sofastslam/slam/z1/poses", lambda s: batches.append(s.payload.to_bytes()))
     sub_m = client.declare_subscriber("sofastslam/slam/z1/map", lambda s: maps.append(s.payload.to_bytes()))
     n_updates = seq.n_controls + seq.n_epochs
     try:
@@ -82,6 +85,7 @@ def test_publish_as_fast_as_possible_matches_offline_and_publishes_outputs(live,
             time.sleep(0.01)
     finally:
         sub_p.undeclare()
+        sub_b.undeclare()
         sub_m.undeclare()
     assert res.completed and res.status is not None
     st = res.status
@@ -90,10 +94,13 @@ def test_publish_as_fast_as_possible_matches_offline_and_publishes_outputs(live,
     s = svc.manager.get("z1")
     assert_same_estimate(s.estimate(), offline(cfg, seq))
     assert position_error(s.estimate(), seq) < 2.0
-    # a pose after every processed input; outputs use DROP congestion control (a slow subscriber must not stall
-    # the session), so under heavy load some may be dropped on the way: most arrive, in order, all valid
-    got = [parse(PoseEstimate, p) for p in poses]
+    # a pose after every processed input, the poses of each worker pass in one PoseBatch on .../poses and the
+    # latest on .../pose; outputs use DROP congestion control (a slow subscriber must not stall the session), so
+    # under heavy load some may be dropped on the way: most arrive, in order, all valid
+    got = [p for b in batches for p in parse(PoseBatch, b).poses]
     assert len(got) >= 0.5 * n_updates
+    latest = [parse(PoseEstimate, p) for p in poses]
+    assert latest and [p.update_index for p in latest] == sorted(set(p.update_index for p in latest))
     idx = [p.update_index for p in got]
     assert idx == sorted(set(idx)) and idx[-1] <= n_updates
     assert all(p.robot_id == "z1" for p in got)
@@ -160,9 +167,17 @@ def test_encoded_messages_are_put_as_given(live, client):
     first = next(i for i, m in enumerate(msgs) if isinstance(m, Control))
     items = [msgs[0]] + [Encoded(m, m.to_json()) for m in msgs[1:first]] + [Encoded(msgs[first], b'{"stamp_ns": 1}')]
     items += [Encoded(m, m.to_json()) for m in msgs[first + 1:]]
-    res = publish_messages(client, items, rate=0, wait_timeout=WAIT)
+    res = publish_messages(client, items, rate=0, wait_timeout=WAIT, batch=1)
     st = res.status
     assert st.rejected == {"missing_field": 1} and st.controls_processed == seq.n_controls - 1
+    # batched, the payload goes into a batch as given: the whole batch is rejected, as one message
+    cfg2 = cfg.model_copy(update={"robot_id": "enc2"})
+    items = [cfg2] + [Encoded(it.msg, it.payload) for it in items[1:]]
+    res = publish_messages(client, items, rate=0, wait_timeout=WAIT, batch=16)
+    st = res.status
+    assert st.rejected == {"missing_field": 1}
+    assert seq.n_controls - 16 <= st.controls_processed < seq.n_controls - 1
+    assert st.received == res.sent_data - 15
 
 
 def test_two_robots_streaming_at_once_are_independent_and_correct(live, tmp_path):
@@ -207,7 +222,7 @@ def test_publisher_without_service_fails_with_a_clear_error():
 def test_channel_names_match_ingest():
     from service.ingest import CHANNELS
 
-    assert set(CHANNEL.values()) | {"config"} == set(CHANNELS)
+    assert set(CHANNEL.values()) | {"config", "batch"} == set(CHANNELS)
 
 
 def test_replay_command_streams_a_log(live, tmp_path, capsys):

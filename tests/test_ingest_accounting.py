@@ -252,7 +252,9 @@ def test_many_new_robots_do_not_stall_a_valid_one_and_never_run_on_the_callback(
     st = svc.ingest.stats()
     assert len(svc.manager.robot_ids()) == limit
     assert st["rejected:max_sessions"] == n_ids - (limit - 1) >= 44
-    assert acc["handled"] == st["received"] >= 1 + res.sent_data + n_ids
+    # handled counts messages (a batch as its members), the ingest's received counts samples
+    assert acc["handled"] == st["received"] - st["routed"] + svc.manager.accounting()["received"]
+    assert acc["handled"] >= 1 + res.sent_data + n_ids
     assert_identity(acc)
     assert creators and set(creators) == {"ingest-admin"}, set(creators)
 
@@ -271,7 +273,8 @@ def test_identity_over_real_zenoh_with_hostile_messages():
     ]
     try:
         with open_client_session([ep]) as zs:
-            res = publish_messages(zs, stream(cfg, seq), rate=0, wait_timeout=WAIT, config_timeout=WAIT)
+            res = publish_messages(zs, stream(cfg, seq), rate=0, wait_timeout=WAIT, config_timeout=WAIT,
+                                   batch=1)  # single messages: max_payload_bytes is 2 KiB here
             for key, payload in hostile:
                 zs.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             expected = 1 + res.sent_data + len(hostile)
