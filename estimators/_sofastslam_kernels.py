@@ -29,6 +29,7 @@ from numba import njit
 
 from . import _association_kernels as ak
 from . import kernels as kn
+from ._small_angle import atan2_small
 from ._small_tria import tria24, tria35
 from ._sofastslam_predict import predict_kernel
 
@@ -53,13 +54,13 @@ def _pair(dx0, dy0, g0r, dxp, dyp, dxm, dym, atp, b, c1, c2c, i2h, c2):
     ``v0 = (dx0, dy0)`` is the landmark seen from the centre (range ``g0r``), ``v+- = (dxp, dyp)``,
     ``(dxm, dym)`` from the perturbed points, whose headings move by ``+-atp``. The bearing deviation is
     the angle from ``v0`` to ``v``, ``atan2(v0 x v, v0 . v)``, minus the heading change: the difference
-    of the two bearings mod 2 pi without forming either (a small angle, libm's fast path: ~10 % of the
-    step; it differs from the difference of the wrapped bearings only in rounding, and has none of
-    its cancellation)."""
+    of the two bearings mod 2 pi without forming either (a small angle: ``_small_angle.atan2_small``, a
+    series instead of libm's general ``atan2``; it differs from the difference of the wrapped bearings
+    only in rounding, and has none of its cancellation)."""
     dpr = math.sqrt(dxp * dxp + dyp * dyp) - g0r
     dmr = math.sqrt(dxm * dxm + dym * dym) - g0r
-    dpb = kn.wrap(math.atan2(dx0 * dyp - dy0 * dxp, dx0 * dxp + dy0 * dyp) - atp)
-    dmb = kn.wrap(math.atan2(dx0 * dym - dy0 * dxm, dx0 * dxm + dy0 * dym) + atp)
+    dpb = kn.wrap(atan2_small(dx0 * dyp - dy0 * dxp, dx0 * dxp + dy0 * dyp) - atp)
+    dmb = kn.wrap(atan2_small(dx0 * dym - dy0 * dxm, dx0 * dxm + dy0 * dym) + atp)
     b[0, c1] = (dpr - dmr) * i2h
     b[1, c1] = (dpb - dmb) * i2h
     b[0, c2c] = c2 * (dpr + dmr)
