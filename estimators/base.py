@@ -45,6 +45,7 @@ ESTIMATORS: dict[str, tuple[str, str]] = {
     "fastslam2": ("estimators.fastslam2", "FastSLAM2"),
     "ufastslam": ("estimators.ufastslam", "UFastSLAM"),
     "sofastslam": ("estimators.sofastslam", "SOFastSLAM"),
+    "sofastslam-rm": ("estimators.resample_move", "SOFastSLAMResampleMove"),  # opt-in remedy, docs/pareto.md
 }
 
 

@@ -55,10 +55,15 @@ def _value(text: str) -> Any:
 def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     """``"sofastslam:remedy=resample-move,lag=4"`` -> ``("sofastslam", {"remedy": "resample-move", "lag": 4})``.
 
-    A plain estimator name has no options. Raises ``ValueError`` naming the expected form."""
+    A plain estimator name has no options; a registered name beyond the four (``sofastslam-rm``) is a
+    variant with or without options. Raises ``ValueError`` naming the expected form."""
     name, _, opts = spec.partition(":")
     if name not in ESTIMATORS:
-        raise ValueError(f"variant {spec!r}: expected ESTIMATOR[:KEY=VALUE,...] with ESTIMATOR one of {list(ESTIMATORS)}")
+        from estimators.base import estimator_names  # the registry (numpy): only for a name not among the four
+
+        if name not in estimator_names():
+            raise ValueError(f"variant {spec!r}: expected ESTIMATOR[:KEY=VALUE,...] with ESTIMATOR one of "
+                             f"{estimator_names()}")  # fmt: skip
     out: dict[str, Any] = {}
     for part in filter(None, opts.split(",")):
         k, eq, v = part.partition("=")
@@ -147,8 +152,8 @@ def pareto_flags(exp: Experiment) -> list[str]:
     parts = ["--particles"] + [str(s.particles) for s in exp.settings if s.name != REFERENCE_SETTING]
     parts += ["--noise", f"{sc.sigma_r_m:g},{sc.sigma_b_deg:g}"]
     ests = [e for e in exp.estimators if e not in REFERENCE_POINTS]
-    parts += ["--estimators", *[e for e in ests if not parse_variant(e)[1]]]
-    variants = [e for e in ests if parse_variant(e)[1]]
+    parts += ["--estimators", *[e for e in ests if e in ESTIMATORS]]
+    variants = [e for e in ests if e not in ESTIMATORS]
     return parts + (["--variants", *variants] if variants else [])
 
 
