@@ -49,11 +49,13 @@ HUBER_K = 1.345
 
 #: Import variants compared on the page: name -> (description, ``import_mrclam`` keyword arguments).
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "files": ("before the fix: each command at its logged stamp, control noise (0.1 m/s, 0.3 rad/s), the previous defaults",
-              {"command_delay_s": 0.0, "control_noise": (0.1, 0.3)}),
-    "default": ("the importer's defaults: commands delayed by DEFAULT_COMMAND_DELAY_S, DEFAULT_CONTROL_NOISE "
-                "(clients/importers/mrclam.py)", {}),
-    "estimated": ("--estimate-noise: all four sigmas estimated from the robot's own Vicon truth, default delay",
+    "files": ("before the fixes: each command at its logged stamp and value, control noise (0.1 m/s, 0.3 rad/s)",
+              {"command_delay_s": 0.0, "control_noise": (0.1, 0.3), "command_calibration": (1.0, 1.0, 0.0)}),
+    "delay": ("the previous defaults: commands delayed by 0.22 s, control noise (0.05 m/s, 0.1 rad/s), commands as logged",
+              {"command_calibration": (1.0, 1.0, 0.0)}),
+    "default": ("the importer's defaults: commands delayed by DEFAULT_COMMAND_DELAY_S and calibrated by "
+                "DEFAULT_COMMAND_CALIBRATION, DEFAULT_CONTROL_NOISE (clients/importers/mrclam.py)", {}),
+    "estimated": ("--estimate-noise: all four sigmas estimated from the robot's own Vicon truth, default delay and calibration",
                   {"estimate_noise_from_truth": True}),
 }
 

@@ -13,6 +13,7 @@ by a constant or systematic amount:
 - ``yaw_rate_fit``: least squares of the Vicon heading change over 5 s windows on the integrated
   command and the time, ``dtheta = scale * int(omega) + bias * T``: a systematic error of the
   commands (a scale and a drift, the same for every seed and every estimator);
+- ``speed_fit``: the Vicon distance (chord) over 1 s windows against the integrated speed command (scale);
 - the bearing bias against the Vicon pose and the true map is in
   ``clients.real_data_noise.noise_validation``.
 
@@ -40,7 +41,7 @@ from reference.errors import MetricInputError
 
 from .importers.mrclam_noise import _interp_poses, _near_truth
 
-__all__ = ["aligned_vs_truth", "heading_checks", "motion_offset", "yaw_rate_lag", "yaw_rate_fit"]
+__all__ = ["aligned_vs_truth", "heading_checks", "motion_offset", "yaw_rate_lag", "yaw_rate_fit", "speed_fit"]
 
 GRID_NS = 50_000_000
 
@@ -146,8 +147,28 @@ def yaw_rate_fit(seq: Sequence, window_s: float = 5.0) -> dict[str, Any]:
     }
 
 
+def speed_fit(seq: Sequence, window_s: float = 1.0) -> dict[str, Any]:
+    """``distance_vicon = scale * int(|v_cmd|)`` over windows of ``window_s`` (least squares through 0).
+    The Vicon distance is the chord between the window's ends: summing the 0.05 s steps would add the
+    Vicon jitter to every step, and the chord of a 1 s arc at these speeds and yaw rates is within
+    0.2 % of its length."""
+    g, p, near = _grid(seq)
+    k = max(1, int(round(window_s * 1e9 / GRID_NS)))
+    idx = np.arange(0, g.size, k)
+    c = np.concatenate(([seq.start_stamp_ns], seq.control_stamps_ns)).astype(np.int64)
+    cum = np.concatenate(([0.0], np.cumsum(np.abs(seq.controls[:, 0]) * np.diff(c) * 1e-9)))
+    w = np.diff(np.interp((g[idx] - c[0]).astype(np.float64), (c - c[0]).astype(np.float64), cum))
+    d = np.hypot(np.diff(p[idx, 0]), np.diff(p[idx, 1]))
+    keep = near[idx][1:] & near[idx][:-1] & (w > 0)
+    if int(keep.sum()) < 3:
+        return {"windows": int(keep.sum()), "scale": None}
+    return {"windows": int(keep.sum()), "scale": float(d[keep] @ w[keep] / (w[keep] @ w[keep]))}
+
+
 def heading_checks(seq: Sequence) -> dict[str, Any]:
-    """:func:`motion_offset`, :func:`yaw_rate_lag` and :func:`yaw_rate_fit` of a log with truth poses."""
+    """:func:`motion_offset`, :func:`yaw_rate_lag`, :func:`yaw_rate_fit` and :func:`speed_fit` of a log
+    with truth poses."""
     if seq.truth_poses is None or seq.truth_stamps_ns is None or len(seq.truth_stamps_ns) < 2:
         raise ValueError("heading_checks: expected a sequence with truth poses")
-    return {"motion_offset": motion_offset(seq), "yaw_rate_lag": yaw_rate_lag(seq), "yaw_rate_fit": yaw_rate_fit(seq)}
+    return {"motion_offset": motion_offset(seq), "yaw_rate_lag": yaw_rate_lag(seq), "yaw_rate_fit": yaw_rate_fit(seq),
+            "speed_fit": speed_fit(seq)}

@@ -192,18 +192,20 @@ def _heading_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
       "brackets (a marker frame rotated against the body would show here). Lag: the shift of the cross-correlation "
       "maximum between the Vicon yaw rate and the imported yaw-rate command (0.05 s grid; 0 = aligned). Bearing bias: "
       "median bearing error against the Vicon pose and the true map. Yaw-rate fit: Vicon heading change over 5 s "
-      "windows = scale x integrated command + bias x T, and the rms window error before / after the fit. Smoother "
+      "windows = scale x integrated command + bias x T, and the rms window error before / after the fit. Speed scale: "
+      "Vicon distance over 1 s windows / integrated speed command. Smoother "
       "rotation: the rotation of the SE(2) alignment of the smoother's track onto Vicon, and its heading RMSE raw / "
       "aligned.")
     a("")
     a("| import | robot | motion offset [rad] | lag [s] (corr.) | bearing bias [rad] | yaw-rate scale, bias [rad/s] | "
-      "5 s rms before / after [rad] | smoother rotation [rad] | smoother heading raw / aligned [rad] |")
-    a("|---|---|---|---|---|---|---|---|---|")
+      "5 s rms before / after [rad] | speed scale | smoother rotation [rad] | smoother heading raw / aligned [rad] |")
+    a("|---|---|---|---|---|---|---|---|---|---|")
     for vname, robot, hc, bb, sm in rows:
         mo, lg, yf = hc["motion_offset"], hc["yaw_rate_lag"], hc["yaw_rate_fit"]
         a(f"| {vname} | {robot} | {_n(mo['median_rad'], '{:+.4f}')} ({_n(mo['robust_std_rad'], '{:.4f}')}) | "
           f"{lg['lag_s']:+.2f} ({lg['correlation']:.2f}) | {_n(bb, '{:+.4f}')} | {_n(yf['scale'], '{:.3f}')}, "
           f"{_n(yf['bias_radps'], '{:+.4f}')} | {_n(yf['rms_before_rad'])} / {_n(yf['rms_after_rad'])} | "
+          f"{_n((hc.get('speed_fit') or {}).get('scale'))} | "
           f"{_n(sm.get('alignment_rotation_rad'), '{:+.3f}')} | {_n(sm.get('heading_rmse_rad'))} / "
           f"{_n(sm.get('heading_aligned_rmse_rad'))} |")
     a("")

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from clients.real_data_heading import aligned_vs_truth, heading_checks, motion_offset, yaw_rate_fit, yaw_rate_lag
+from clients.real_data_heading import aligned_vs_truth, heading_checks, motion_offset, speed_fit, yaw_rate_fit, yaw_rate_lag
 from estimators.angles import wrap
 from estimators.sequence import Sequence
 
@@ -26,7 +26,7 @@ def _omega_profile(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _log(omega_cmd: np.ndarray, v: float = 0.1, *, delay_steps: int = 0, scale: float = 1.0, bias: float = 0.0,
-         heading_offset: float = 0.0) -> Sequence:
+         heading_offset: float = 0.0, v_scale: float = 1.0) -> Sequence:
     """Commands ``omega_cmd`` at 50 Hz; the truth moves with ``scale * omega_cmd(t - delay) + bias`` and
     reports its heading ``heading_offset`` off its direction of motion."""
     n = omega_cmd.size
@@ -35,8 +35,8 @@ def _log(omega_cmd: np.ndarray, v: float = 0.1, *, delay_steps: int = 0, scale: 
     w_true = scale * np.concatenate((np.zeros(delay_steps), omega_cmd[: n - delay_steps])) + bias
     dt = DT_NS * 1e-9
     th = np.concatenate(([0.0], np.cumsum(w_true * dt)))
-    x = np.concatenate(([0.0], np.cumsum(v * np.cos(th[:-1]) * dt)))
-    y = np.concatenate(([0.0], np.cumsum(v * np.sin(th[:-1]) * dt)))
+    x = np.concatenate(([0.0], np.cumsum(v_scale * v * np.cos(th[:-1]) * dt)))
+    y = np.concatenate(([0.0], np.cumsum(v_scale * v * np.sin(th[:-1]) * dt)))
     truth = np.column_stack([x, y, wrap(th + heading_offset)])
     return Sequence(
         motion_model="unicycle", motion_params={}, control_noise=np.array([0.05, 0.1]), sigma_range_m=0.1,
@@ -86,4 +86,10 @@ def test_yaw_rate_fit_recovers_scale_and_bias() -> None:
     f = yaw_rate_fit(_log(omega, scale=0.93, bias=-0.003))
     assert f["scale"] == pytest.approx(0.93, abs=0.01) and f["bias_radps"] == pytest.approx(-0.003, abs=5e-4)
     assert f["rms_after_rad"] < 0.2 * f["rms_before_rad"]
-    assert set(heading_checks(_log(omega))) == {"motion_offset", "yaw_rate_lag", "yaw_rate_fit"}
+    assert set(heading_checks(_log(omega))) == {"motion_offset", "yaw_rate_lag", "yaw_rate_fit", "speed_fit"}
+
+
+def test_speed_fit_recovers_the_speed_scale() -> None:
+    omega = _omega_profile(20000, np.random.default_rng(7))
+    assert speed_fit(_log(omega, v_scale=0.92))["scale"] == pytest.approx(0.92, abs=0.005)
+    assert speed_fit(_log(omega))["scale"] == pytest.approx(1.0, abs=0.005)

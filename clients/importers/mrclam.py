@@ -11,7 +11,9 @@ Mapping:
   (v, omega) at stamp t_{i+1} + delay (rows with a repeated stamp act for no time and are
   skipped); the run starts at the first odometry stamp + delay. The robots move about 0.22 s
   after their commands (``DEFAULT_COMMAND_DELAY_S``, measured against Dataset 6's Vicon truth,
-  docs/real-data.md; ``command_delay_s=0`` keeps the logged stamps);
+  docs/real-data.md; ``command_delay_s=0`` keeps the logged stamps), and slower, turning less
+  than commanded: each command is calibrated by ``DEFAULT_COMMAND_CALIBRATION``
+  (``command_calibration=(1, 1, 0)`` keeps the logged values);
 - measurement barcodes map to subjects with the same dataset's ``Barcodes.dat``; a landmark
   subject (6-20) becomes the observation's landmark id (the subject number, as in
   ``Landmark_Groundtruth.dat``); robot subjects (1-5: robot-to-robot sightings) and barcodes that are
@@ -57,6 +59,7 @@ __all__ = [
     "DEFAULT_SIGMA_BEARING_RAD",
     "DEFAULT_CONTROL_NOISE",
     "DEFAULT_COMMAND_DELAY_S",
+    "DEFAULT_COMMAND_CALIBRATION",
     "import_mrclam",
     "estimate_noise",
     "read_barcodes",
@@ -88,9 +91,13 @@ FOV_RAD = 1.3
 #: docs/results/real-data.md "command delay"): each command acts from its stamp plus this delay.
 DEFAULT_COMMAND_DELAY_S = 0.22
 
-#: (speed scale, yaw-rate scale, yaw-rate bias [rad/s]) applied to every command: v' = a v,
-#: omega' = b omega + c. (1, 1, 0) keeps the commands.
-DEFAULT_COMMAND_CALIBRATION = (1.0, 1.0, 0.0)
+#: (speed scale a, yaw-rate scale b, yaw-rate bias c [rad/s]) applied to every command: v' = a v,
+#: omega' = b omega + c; (1, 1, 0) keeps the logged commands. The robots move slower and turn less
+#: than commanded and drift clockwise: fitted against Dataset 6's Vicon truth with the default delay
+#: (clients/real_data_heading.py: speed_fit over 1 s windows, yaw_rate_fit over 5 s windows), the
+#: median of robots 1-5 (speed 0.90-0.95, yaw rate 0.93-0.97, bias -0.0039..-0.0008 rad/s; every
+#: robot slower, turning less and drifting the same way). docs/real-data.md, "Command calibration".
+DEFAULT_COMMAND_CALIBRATION = (0.924, 0.947, -0.00228)
 MAX_COMMAND_DELAY_S = 2.0
 
 
@@ -307,6 +314,10 @@ def import_mrclam(
             if short > 1.0:  # Dataset 6's robot 1: its Vicon file ends 128 s before the odometry
                 notes.append(f"the ground truth ends {short:.1f} s before the last control: that stretch has no "
                              "reference and is not scored (score pairs estimates with truth within 10 ms)")
+    notes.append(
+        f"commands calibrated: v' = {cal[0]:g} v, omega' = {cal[1]:g} omega {cal[2]:+g} rad/s (docs/real-data.md)"
+        if cal != (1.0, 1.0, 0.0) else "commands as logged (command_calibration (1, 1, 0))"
+    )
     notes.append(
         f"commands act {delay:g} s after their stamps (--command-delay; the robots lag their commands, docs/real-data.md)"
         if delay else "commands act at their logged stamps (--command-delay 0)"
