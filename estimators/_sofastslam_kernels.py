@@ -33,7 +33,7 @@ from ._small_angle import atan2_small
 from ._small_tria import tria24, tria35
 from ._sofastslam_predict import predict_kernel
 
-__all__ = ["predict_kernel", "update_kernel", "epoch_known_kernel", "gain2"]
+__all__ = ["predict_kernel", "update_kernel", "epoch_known_kernel", "gain2", "MAX_FUSED_ID"]
 
 
 @njit(cache=True, nogil=True)
@@ -363,19 +363,38 @@ def update_kernel(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, 
     _observation_step(poses, sx, lm_mean, lm_sqrt, lm_count, kind, slot, z, sr, sb, normals, h, nis, loglik)
 
 
+#: Largest landmark id the fused epoch takes (its id -> first-observation table has this many + 1 rows).
+MAX_FUSED_ID = 1 << 16
+
+
 @njit(cache=True, nogil=True)
 def epoch_known_kernel(
-    ids, n_used, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, poses, sx, log_weights,
+    ids, max_landmarks, lm_ids, n_lm, lm_count, lm_misses, lm_mean, lm_sqrt, poses, sx, log_weights,
     z, sr, sb, normals, h, kind, slot, nis,
 ):  # fmt: skip
-    """One epoch with known ids ``ids`` (k,) >= 0, in place; returns the index of the highest weight before it.
+    """One epoch with known ids ``ids`` (k,), in place; returns the index of the highest weight before it,
+    or -1 (nothing touched) when it does not apply: ``ids`` not all in ``[0, MAX_FUSED_ID]``, or no room
+    for ``k`` new slots after the used ones (``max(n_lm) + k`` > the capacity; the caller then grows the
+    arrays in its separate passes).
 
     ``_association_kernels.associate_allocate_known`` (``kind``/``slot`` as ``associate_known``
-    over the first ``n_used`` slots, the full-map rule, new slots as ``allocate_new``; the caller
-    guarantees the capacity), then :func:`_observation_step` and ``log_weights += loglik``.
+    over the first ``max(n_lm)`` slots, the full-map rule, new slots as ``allocate_new``), then
+    :func:`_observation_step` and ``log_weights += loglik``.
     Returns the first argmax of ``log_weights`` before the update.
     """
     m = poses.shape[0]
+    k = ids.shape[0]
+    if k != z.shape[0]:
+        return -1
+    for j in range(k):
+        if ids[j] < 0 or ids[j] > MAX_FUSED_ID:
+            return -1
+    n_used = 0
+    for i in range(m):
+        if n_lm[i] > n_used:
+            n_used = n_lm[i]
+    if n_used + k > lm_ids.shape[1]:
+        return -1
     best = 0
     for i in range(1, m):
         if log_weights[i] > log_weights[best]:

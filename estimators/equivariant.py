@@ -173,6 +173,23 @@ def map_cov(anchors: np.ndarray, mc: np.ndarray, pcov: np.ndarray, poses: np.nda
         cov[i, 2, 2] = p22
 
 
+@njit(cache=True, nogil=True)
+def _any_nonzero3(a: np.ndarray) -> bool:
+    for i in range(a.shape[0]):
+        for r in range(a.shape[1]):
+            for c in range(a.shape[2]):
+                if a[i, r, c] != 0.0:  # NaN too, as np.any
+                    return True
+    return False
+
+
+def _any_nonzero(a: np.ndarray) -> bool:
+    """``np.any(a)``; one compiled pass for the (M, 3, 3) float arrays of the interval check."""
+    if a.ndim == 3 and a.dtype == np.float64:
+        return bool(_any_nonzero3(a))
+    return bool(np.any(a))
+
+
 def _rotations(anchors: Array) -> Array:
     c, s = np.cos(anchors[:, 2]), np.sin(anchors[:, 2])
     a = np.zeros((anchors.shape[0], 3, 3))
@@ -309,7 +326,7 @@ class EquivariantTimeUpdate:
             d["_blocker"] = self._equivariance_blocker()
         reason = d["_blocker"]
         ps = d["_ps"]
-        if reason is None and np.any(ps.extra[self._spread_key]):
+        if reason is None and _any_nonzero(ps.extra[self._spread_key]):
             reason = "a particle's pose covariance was not zero at the start of the interval"
         if reason is not None:
             stats["per_particle_intervals"] += 1

@@ -232,9 +232,12 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
             pc.record_history(ps)
             self._end_epoch(False)
             return
+        # the pose sample's normals: the first draw of a non-empty epoch on every path (association draws none)
+        normals = self.rng.standard_normal((ps.m, 3))
+        fused = ids is not None and self.backend == "numba" and c.association != "unknown"
+        if fused and self._epoch_known(z, ids, normals):
+            return  # (the kernel checks the ids itself: with a negative one, use_known decides below)
         known = self.use_known(ids)
-        if known and self.backend == "numba" and self._epoch_known(z, ids):
-            return
         if known:
             kind, slot = da.associate_known(ps, np.asarray(ids, dtype=np.int64))
         else:
@@ -245,7 +248,6 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
         if full.any():
             kind[full] = da.OUTLIER
         slot = da.allocate_new(ps, kind, slot, np.asarray(ids, dtype=np.int64) if known else None)
-        normals = self.rng.standard_normal((ps.m, 3))
         # The NIS is reported for the particle that had the highest weight *before* this epoch: the
         # highest-weight one after weighting by the same innovations is selected for small ones
         # (mean NIS ~1.4 instead of 2 on the test bed, for every estimator).
@@ -278,28 +280,26 @@ class SOFastSLAM(EquivariantTimeUpdate, ParticleEstimator):
         pc.record_history(ps)
         self._end_epoch(True)
 
-    def _epoch_known(self, z: Array, ids: NDArray[np.int64] | None) -> bool:
+    def _epoch_known(self, z: Array, ids: NDArray[np.int64], normals: Array) -> bool:
         """The epoch in one compiled call (``_sofastslam_kernels.epoch_known_kernel``) when it applies:
-        ids given, in the slot table's range, and room for every new landmark without growing the
+        ids given, all in ``[0, MAX_FUSED_ID]``, and room for every new landmark without growing the
         arrays (else the caller's separate passes, same numbers). Returns whether it ran."""
-        if ids is None:
-            return False
         ids_a = np.ascontiguousarray(ids, dtype=np.int64).reshape(-1)
-        ps = self.ps
         k = z.shape[0]
-        n_used = ps.max_landmarks
-        if ids_a.shape[0] != k or ids_a.min() < 0 or ids_a.max() > 1 << 16 or n_used + k > ps.capacity:
+        if ids_a.shape[0] != k or k == 0:
             return False
+        ps = self.ps
         c = self.config
         m = ps.m
         kind = np.empty((m, k), dtype=np.int8)
         slot = np.empty((m, k), dtype=np.int64)
         nis = np.empty((m, k))
-        normals = self.rng.standard_normal((m, 3))
         best = kern.epoch_known_kernel(
-            ids_a, n_used, c.max_landmarks, ps.lm_ids, ps.n_lm, ps.lm_count, ps.lm_misses, ps.lm_mean, ps.lm_sqrt,
+            ids_a, c.max_landmarks, ps.lm_ids, ps.n_lm, ps.lm_count, ps.lm_misses, ps.lm_mean, ps.lm_sqrt,
             ps.poses, ps.extra["pose_sqrt"], ps.log_weights, z, c.sigma_range_m, c.sigma_bearing_rad, normals, self.h,
             kind, slot, nis,
         )  # fmt: skip
+        if best < 0:
+            return False
         self._finish(ps, kind, slot, nis, int(best))
         return True

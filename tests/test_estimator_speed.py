@@ -37,7 +37,7 @@ def _pair(seq: Sequence, m: int, **kw: object) -> tuple[SOFastSLAM, SOFastSLAM]:
     cfg = FilterConfig.from_sequence(seq, particles=m, **kw)
     fused = SOFastSLAM(cfg, np.random.default_rng(3))
     passes = SOFastSLAM(cfg, np.random.default_rng(3))
-    passes._epoch_known = lambda z, ids: False  # type: ignore[method-assign]  # force the separate passes
+    passes._epoch_known = lambda z, ids, normals: False  # type: ignore[method-assign]  # the separate passes
     return fused, passes
 
 
@@ -48,7 +48,7 @@ def test_fused_known_epoch_equals_the_separate_passes(one_loop: Sequence, kw: di
     ne = int(np.searchsorted(one_loop.epoch_control_index(), n_controls, side="right"))
     ran = []
     orig = fused._epoch_known
-    fused._epoch_known = lambda z, ids: ran.append(orig(z, ids)) or ran[-1]  # type: ignore[method-assign]
+    fused._epoch_known = lambda z, ids, nr: ran.append(orig(z, ids, nr)) or ran[-1]  # type: ignore[method-assign]
     mp_a, _ = _loop(fused, one_loop, n_controls, ne, None)
     mp_b, _ = _loop(passes, one_loop, n_controls, ne, None)
     assert sum(ran) > 0.8 * len(ran) > 100  # the fused path ran (capacity growth epochs fall back)
