@@ -113,8 +113,10 @@ class Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     def to_json(self) -> bytes:
-        """Compact JSON bytes (the wire and log form)."""
-        return self.model_dump_json().encode()
+        """Compact JSON bytes (the wire and log form): ``model_dump_json().encode()``, byte for byte,
+        straight from pydantic-core's serializer (no str in between: about 0.4 instead of 1.1 us for a
+        control; the recorder encodes batch members with it)."""
+        return self.__pydantic_serializer__.to_json(self)
 
     @classmethod
     def from_json(cls, data: bytes | str):  # noqa: ANN206 - returns cls

@@ -4,8 +4,9 @@ A session's worker (its own thread, or passes on the manager's small pool of wor
 :mod:`service.session_pool`) is fed by a bounded queue (:class:`~service.session_inputs.InputQueue`:
 :meth:`RobotSession.submit` never blocks), so the Zenoh callbacks and the HTTP server never wait
 for a robot (on a pool, a slow robot's pass delays the others on its thread by one batch). The worker orders the stream (:class:`~service.reorder.ReorderBuffer`),
-runs the config's estimator (default ``sofastslam``), publishes ``sofastslam/slam/<id>/pose``
-after every processed input and ``.../map`` throttled, answers the queryable
+runs the config's estimator (default ``sofastslam``), publishes after every pass of its worker the
+latest pose on ``sofastslam/slam/<id>/pose`` and every pose of the pass on ``.../poses``
+(service/session_output.py), ``.../map`` throttled, answers the queryable
 ``sofastslam/slam/<id>/state``, and feeds the session's :class:`~service.recorder.Recorder`.
 Readers never wait for it: :meth:`RobotSession.status`, :meth:`~RobotSession.pose`,
 :meth:`~RobotSession.map`, :meth:`~RobotSession.trajectory` and :meth:`~RobotSession.snapshot`
@@ -22,8 +23,8 @@ initial (reset) pose before the first checkpoint; counted ``diverged``, and an e
 ``diverged`` is published. The input that made it non-finite is counted ``dropped["diverged"]``.
 
 Throughput and capacity (docs/live-performance.md): payloads from Zenoh are validated once by
-the worker (:meth:`RobotSession.submit_raw`), in batches of up to 64; one hand-built pose JSON
-per update is shared by the Zenoh put and the recording; counters are published once per batch.
+the worker (:meth:`RobotSession.submit_raw`; a batched sample in one pass), up to 64 queue items a
+pass; one hand-built pose JSON per update is shared by the recording and the pass's publication.
 """
 
 from __future__ import annotations

@@ -3,10 +3,11 @@
 :class:`SessionWorker` is the part of ``RobotSession`` that runs on the worker: the session's
 own thread, or passes (:meth:`SessionWorker._step`) on the manager's pool
 (:mod:`service.session_pool`); ``session.py`` holds construction, the producer and reader API
-and control. Per batch of up to 64 inputs
-(under the session lock): validate, :class:`~service.reorder.ReorderBuffer` accept and release,
-estimator predict/update, pose JSON, Zenoh put, recorder item; then the status counters are
-published (:class:`~service.session_view.Counters`). The map is built at every ``map_period_s``
+and control. Per pass, up to 64 queue items
+(under the session lock; a batched sample is one item): validate, :class:`~service.reorder.ReorderBuffer`
+accept and release, estimator predict/update, pose JSON and recorder item
+(:mod:`service.session_output`); then the status counters are published
+(:class:`~service.session_view.Counters`) and the pass's poses put on Zenoh. The map is built at every ``map_period_s``
 (put on Zenoh, recorded) and once the worker has been idle for ``min(map_period_s, 0.1 s)``
 (for readers only). The map, checkpoints and the restore of a non-finite state are in
 :mod:`service.session_estimates` (a base of this class).
@@ -29,20 +30,18 @@ import numpy as np
 
 from .session_config import freeze_gc_once, gc_frozen, path_history_epochs
 from .session_inputs import STOP
-from .session_estimates import SessionEstimates
+from .session_output import SessionOutput
 from .session_view import Counters
-from .tracking import tracking_state
 
 __all__ = ["SessionWorker"]
 
 log = logging.getLogger("service.session")
 
-_INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
 _GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator kind counts as warmed up
 _IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
 
 
-class SessionWorker(SessionEstimates):
+class SessionWorker(SessionOutput):
     """The worker side of :class:`~service.session.RobotSession` (see the module docstring)."""
 
     robot_id: str
@@ -285,17 +284,6 @@ class SessionWorker(SessionEstimates):
         if self._taps:
             self._tap("write_input", msg, raw)
 
-    def _tap(self, method: str, *args: Any, **kwargs: Any) -> None:
-        """Call ``method`` on every tap; one that raises is counted and skipped (service/session_taps.py)."""
-        for tap in self._taps:
-            try:
-                getattr(tap, method)(*args, **kwargs)
-            except Exception:  # noqa: BLE001 - a tap never stops the estimate or the other taps
-                self._internal_errors += 1
-                self._rlog.warning(f"tap:{self.robot_id}:{type(tap).__name__}",
-                                   "robot %s: tap %s.%s failed", self.robot_id, type(tap).__name__, method)
-                log.debug("tap failed", exc_info=True)
-
     def _process(self, kind: str, msg: Any, raw: bytes | None, data: Any) -> bool:
         """Apply one control or observation epoch; True when it changed the estimate."""
         stamp = msg.stamp_ns
@@ -358,71 +346,3 @@ class SessionWorker(SessionEstimates):
             self._rlog.warning(f"emit:{self.robot_id}", "robot %s: pose output failed", self.robot_id)
             log.debug("pose output failed", exc_info=True)
         return True
-
-    def _emit_pose(
-        self, stamp: int, trigger: str, seq: int | None, x: float, y: float, th: float, msg: Any = None,
-        raw: bytes | None = None,
-    ) -> None:
-        """Publish and record the pose after one update; ``msg`` (with ``raw``, its JSON as
-        received): the processed input, recorded first, in the same recorder item."""
-        rec = self._recorder
-        ui = self._update_index
-        view = self._view
-        if (ui & 7) == 0 or view.pose_json is None:
-            o = self._order
-            self._state = tracking_state(
-                self._nis_summary, self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
-                jump_stamp=o.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
-                last_processed_wall=self._last_processed_wall,
-            )[0]
-        # Hand-built JSON of PoseEstimate (same fields and order as the model; the session's
-        # robot id matches ROBOT_ID_PATTERN); tests check it validates as PoseEstimate.
-        data = (
-            f'{self._pose_head}{stamp},"update_index":{ui},'
-            f'"trigger":"{trigger}","trigger_seq":{"null" if seq is None else seq},'
-            f'"x":{x!r},"y":{y!r},"theta":{th!r},"covariance":{self._cov_json},'
-            f'"covariance_stamp_ns":{self._cov_stamp_json},"state":"{self._state}",'
-            f'"controls_processed":{self._controls},"observations_processed":{self._epochs}}}'
-        ).encode()
-        view.pose_json = data
-        self._last_pose_stamp = stamp
-        view.append_mean(stamp, x, y, th)
-        taps = self._taps
-        if rec is not None or taps:
-            fox = trigger != "control" or stamp - self._fox_stamp >= self._fox_period_ns
-            if fox:
-                self._fox_stamp = stamp
-            if msg is None:
-                if rec is not None:
-                    rec.write_estimate(stamp, data, x, y, th, foxglove_pose=fox)
-                if taps:
-                    self._tap("write_estimate", stamp, data, x, y, th, foxglove_pose=fox)
-            else:
-                if raw is None:
-                    raw = msg.to_json()
-                topic = _INPUT_TOPICS[trigger]
-                if rec is not None:
-                    rec.write_update(topic, stamp, raw, data, x, y, th, fox)
-                if taps:
-                    self._tap("write_update", topic, stamp, raw, data, x, y, th, fox)
-        if self._pub_pose is not None:
-            self._poses_out.append(data)  # published per pass of the worker (_flush_poses)
-
-    def _flush_poses(self) -> None:
-        """Publish the poses of this pass: the latest on ``.../pose``, all of them in one
-        :class:`~service.messages_batch.PoseBatch` on ``.../poses`` (only while someone subscribes
-        to it). At real time a pass has one or two updates; flat out up to a batch's worth, so
-        Zenoh's cost is per pass, not per update (docs/messages.md, "Pose publication")."""
-        poses = self._poses_out
-        if not poses:
-            return
-        self._poses_out = []
-        try:
-            pub = self._pub_pose
-            if pub is not None:
-                pub.put(poses[-1])
-            many = self._pub_poses
-            if many is not None and many.matching_status.matching:
-                many.put(b"".join((self._poses_head, b",".join(poses), b"]}")))
-        except Exception:  # noqa: BLE001 - zenoh session closing
-            self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
