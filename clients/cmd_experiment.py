@@ -97,6 +97,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary on stdout when the sweep ends (output folder, runs, failures, files, "
                         "the meta.json record); progress stays on stderr")  # fmt: skip
+    p.add_argument("--report-partial", action="store_true",
+                   help="do not run: write the report of the seeds whose every task has finished, read from "
+                        "OUT/runs.partial.jsonl of a running or stopped sweep with these flags (the file is left as "
+                        "it is: --resume continues the sweep)")  # fmt: skip
     p.add_argument("--from-csv", default=None, metavar="CSV",
                    help="do not run: rebuild the report and plots from an existing runs.csv (and its meta.json)")  # fmt: skip
     p.set_defaults(func=run)
@@ -235,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
     jobs = args.jobs if args.jobs is not None else (1 if exp.name == "timing" else (os.cpu_count() or 1))
     if jobs < 1:
         raise ValueError("--jobs must be >= 1")
+    if getattr(args, "report_partial", False):
+        return _report_partial(args, exp, jobs)
     if args.ray_logs and not args.ray:
         raise ValueError("--ray-logs: expected --ray as well (the local pool simulates each log in its worker)")
     from clients.experiments import provenance
@@ -250,6 +256,36 @@ def run(args: argparse.Namespace) -> int:
         close = getattr(backend, "close", None)
         if close is not None:
             close()
+
+
+def _report_partial(args: argparse.Namespace, exp: ex.Experiment, jobs: int) -> int:
+    """``--report-partial``: the report of the complete seeds in OUT/runs.partial.jsonl (the file untouched)."""
+    from dataclasses import replace
+
+    from clients.experiments import provenance
+    from clients.experiments.partial import PARTIAL_NAME
+    from clients.experiments.partial_report import complete_seed_rows
+    from clients.experiments.runner import join_rows
+
+    if args.resume:
+        raise ValueError("--report-partial and --resume: expected one of them")
+    out = Path(args.out) if args.out else Path("results") / exp.name
+    runs, refs, seeds, header = complete_seed_rows(out / PARTIAL_NAME, exp)
+    part = replace(exp, seeds=tuple(seeds))
+    git = provenance.git_state(exclude=out, allow_dirty=True)
+    meta = provenance.experiment_meta(part, header.get("command", canonical_command(exp, jobs, out, args)), jobs, git=git)
+    if exp.name == "pareto":
+        from clients.experiments.pareto import reproduce_one_row
+
+        meta["reproduce_one_row"] = reproduce_one_row(part)
+    meta["partial"] = {"complete_seeds": len(seeds), "planned_seeds": len(exp.seeds), "started": header.get("started"),
+                       "note": "written from runs.partial.jsonl while the sweep ran; continue it with --resume"}  # fmt: skip
+    meta["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    rows = join_rows(exp, runs, refs)
+    paths = _report_module(exp.name).write_outputs(out, rows, meta)
+    print(f"{exp.name}: report of {len(seeds)} complete seeds of {len(exp.seeds)} ({len(rows)} runs); wrote "
+          + ", ".join(p.name for p in paths), file=sys.stderr)  # fmt: skip
+    return 0
 
 
 def _backend(args: argparse.Namespace, jobs: int) -> Backend:

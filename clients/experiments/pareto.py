@@ -158,12 +158,13 @@ def pareto_flags(exp: Experiment) -> list[str]:
 
 
 def reproduce_one_row(exp: Experiment) -> str:
-    """Shell commands that give one filter row directly (the first M, the first seed, the last filter)."""
+    """Shell commands that give one filter row directly (the first M, the first seed, the last filter without
+    options: ``run`` takes no estimator options; its RMSE equals the row's, its wall time is not the row's CPU)."""
     import shlex
 
     st, seed = exp.settings[0], exp.seeds[0]
-    name, opts = parse_variant([e for e in exp.estimators if e not in REFERENCE_POINTS][-1])
+    plain = [e for e in exp.estimators if e not in REFERENCE_POINTS and not parse_variant(e)[1]]
+    name = plain[-1] if plain else "sofastslam"
     sim = shlex.join(["sofastslam", "simulate", *st.scenario.simulate_args(seed), "-o", "log.mcap"])
     run = ["sofastslam", "run", "log.mcap", "--estimator", name, "--particles", str(st.particles), "--seed", str(seed)]
-    run += [a for k, v in opts.items() for a in ("--option", f"{k}={v}")]
     return f"{sim} && {shlex.join(run + ['--json'])}"
