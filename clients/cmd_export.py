@@ -83,6 +83,12 @@ def run_rosbag2(args: argparse.Namespace) -> int:
     require_controls(args.log, seq, "to export")
     est = None
     if args.estimates in ("auto", "recording") and lg.topic_counts.get("/slam/estimate", 0):
+        if lg.index_problems:  # recorded_estimates reads through mcap's seeking reader, which trusts the indexes
+            raise ValueError(
+                f"{args.log}: its index records disagree with its data ({lg.index_problems[0]}); the recorded "
+                "estimates are read through the index, so expected a file with a sound index, or pass --estimates "
+                "filter (or none)"
+            )
         try:
             est = recorded_estimates(args.log)
         except (McapError, ValueError) as exc:  # mcap's seeking reader: an unfinished file has no summary

@@ -41,6 +41,7 @@ from pathlib import Path
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
 
+from .mcap_guard_index import IndexCheck
 from .mcap_guard_records import MCAP_MAGIC, RECORD_HEAD, Exact, McapCorrupt, decompress_chunk, parse, read_message
 
 __all__ = ["MCAP_MAGIC", "GuardLimits", "McapCorrupt", "VerifiedMcap", "StreamFacts"]
@@ -48,6 +49,7 @@ __all__ = ["MCAP_MAGIC", "GuardLimits", "McapCorrupt", "VerifiedMcap", "StreamFa
 log = logging.getLogger(__name__)
 
 _KNOWN = frozenset(int(op) for op in Opcode)
+_PAIR = struct.Struct("<QQ")  # a MessageIndex entry: log time, offset of the Message record in the chunk
 # records that belong to the summary section (also tolerated, skipped, in the data section)
 _SUMMARY_ONLY = frozenset(
     {Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET}
@@ -85,6 +87,8 @@ class StreamFacts:
     unknown_records: int = 0
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     profile: str = ""  # the Header's profile ("ros2" for a ROS 2 bag, "" for sofastslam logs)
+    index_problems: list[str] = field(default_factory=list)  # index records that disagree with the data (the first few)
+    index_problem_count: int = 0  # service/mcap_guard_index.py; the data is read in full all the same
 
 
 class VerifiedMcap:
@@ -101,6 +105,7 @@ class VerifiedMcap:
         self.facts = StreamFacts()
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
+        self._index = IndexCheck()
 
     def schema_of(self, channel: Channel) -> Schema | None:
         """The Schema record of ``channel`` (None for schema id 0); known once the channel was yielded."""
@@ -158,6 +163,7 @@ class VerifiedMcap:
                 continue
             if data_end_at is None:  # the data section
                 if opcode == Opcode.DATA_END:
+                    self._index.other()
                     de = parse(DataEnd.read, body, "DataEnd", start)
                     if de.data_section_crc != 0:
                         if de.data_section_crc != data_crc:
@@ -171,6 +177,11 @@ class VerifiedMcap:
                 if opcode == Opcode.FOOTER:
                     raise McapCorrupt(start, "a Footer before any DataEnd record; expected DataEnd to end the data section")
                 data_crc = zlib.crc32(body, zlib.crc32(head, data_crc))
+                if opcode == Opcode.MESSAGE_INDEX:
+                    self._index.message_index(start, RECORD_HEAD.size + length, body)
+                    continue
+                if opcode != Opcode.CHUNK:
+                    self._index.other()
                 yield from self._data_record(opcode, body, start)
                 continue
             # the summary section
@@ -178,6 +189,8 @@ class VerifiedMcap:
                 footer = parse(Footer.read, body, "Footer", start)
                 self._check_footer(footer, head, body, summary_crc, data_end_at, start)
                 self._check_end(f, pos)
+                self._index.finish()
+                self._report_index()
                 return
             if opcode in _DATA_ONLY:
                 raise McapCorrupt(
@@ -186,6 +199,10 @@ class VerifiedMcap:
             summary_crc = zlib.crc32(body, zlib.crc32(head, summary_crc))
             if opcode == Opcode.SCHEMA:
                 parse(Schema.read, body, "Schema", start)
+            elif opcode == Opcode.CHUNK_INDEX:
+                self._index.chunk_index(start, body)
+            elif opcode == Opcode.STATISTICS:
+                self._index.statistics(start, body)
             elif opcode == Opcode.CHANNEL:
                 parse(Channel.read, body, "Channel", start)
             elif opcode not in _KNOWN:
@@ -202,11 +219,24 @@ class VerifiedMcap:
             )
         self.facts.recovered = True
         self.facts.cut_at = start if inside else None
+        self._index.other()
+        self._report_index()
         log.warning(  # the one damaged file that is read: say so (a CLI shows it as one line naming the file)
             "%s: unfinished MCAP file (no footer; it ends %s byte offset %d of %d bytes): reading the %d complete "
             "chunk(s) before the cut", self.path.name, "inside the record at" if inside else "at", start,
             self.facts.file_bytes, self.facts.chunks,
         )
+
+    def _report_index(self) -> None:
+        """The index problems into ``facts``, and one warning naming the file (the data was read in full)."""
+        self.facts.index_problems = list(self._index.problems)
+        self.facts.index_problem_count = self._index.count
+        if self._index.count:
+            log.warning(
+                "%s: %d index record(s) disagree with the data, first at %s; the data was read in full without "
+                "them (an index-using reader, e.g. mcap's seeking reader or Foxglove, would be misled)",
+                self.path.name, self._index.count, self._index.problems[0],
+            )
 
     def _check_footer(
         self, footer: Footer, head: bytes, body: bytes, summary_crc: int, data_end_at: int, start: int
@@ -244,7 +274,9 @@ class VerifiedMcap:
         if opcode == Opcode.CHUNK:
             yield from self._chunk(body, start)
         elif opcode == Opcode.MESSAGE:
-            yield self._message(read_message(body, start), start)
+            channel, message = self._message(read_message(body, start), start)
+            self._index.message(message.channel_id)
+            yield channel, message
         elif opcode == Opcode.SCHEMA:
             self._schema(parse(Schema.read, body, "Schema", start), start)
         elif opcode == Opcode.CHANNEL:
@@ -296,6 +328,7 @@ class VerifiedMcap:
 
     def _chunk(self, body: bytes, start: int) -> Iterator[tuple[Channel, Message]]:
         chunk = parse(Chunk.read, body, "Chunk", start)
+        record_length = len(body)
         del body
         declared = chunk.uncompressed_size
         where = f"the chunk at byte offset {start}"
@@ -319,9 +352,15 @@ class VerifiedMcap:
                 )
             self.facts.chunk_crcs_checked += 1
         self.facts.chunks += 1
-        yield from self._chunk_records(memoryview(content), start)
+        messages: dict[int, bytearray] = {}
+        yield from self._chunk_records(memoryview(content), start, messages)
+        self._index.chunk(start, RECORD_HEAD.size + record_length, chunk, messages)
 
-    def _chunk_records(self, content: memoryview, chunk_at: int) -> Iterator[tuple[Channel, Message]]:
+    def _chunk_records(
+        self, content: memoryview, chunk_at: int, messages: dict[int, bytearray]
+    ) -> Iterator[tuple[Channel, Message]]:
+        """The chunk's records; ``messages`` gets each message's (log time, record offset), packed as a
+        MessageIndex packs them, per channel (service/mcap_guard_index.py)."""
         p = 0
         n = len(content)
         while p < n:
@@ -334,10 +373,16 @@ class VerifiedMcap:
                     chunk_at, f"{where} declares {length} bytes, past the chunk's end; expected whole records in a chunk"
                 )
             body = content[p + RECORD_HEAD.size : p + RECORD_HEAD.size + length]
+            at = p
             p += RECORD_HEAD.size + length
             try:
                 if opcode == Opcode.MESSAGE:
-                    yield self._message(read_message(body, chunk_at), chunk_at)
+                    channel, message = self._message(read_message(body, chunk_at), chunk_at)
+                    pairs = messages.get(message.channel_id)
+                    if pairs is None:
+                        pairs = messages[message.channel_id] = bytearray()
+                    pairs += _PAIR.pack(message.log_time, at)
+                    yield channel, message
                 elif opcode == Opcode.CHANNEL:
                     self._channel(parse(Channel.read, body, "Channel", chunk_at), chunk_at)
                 elif opcode == Opcode.SCHEMA:

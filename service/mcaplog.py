@@ -16,7 +16,9 @@ All channels are ``json`` with ``jsonschema`` schemas named ``sofastslam.<Type>`
 Reading goes through the bounded reader of uploads (``service/mcap_guard.py``, docs/uploads.md):
 every declared CRC checked, a cap on record and chunk sizes and on all decompressed content, a
 corrupt file refused with the byte offset of the bad record, and a file whose writer died before
-``finish()`` read up to its last complete chunk (see ``docs/design.md``).
+``finish()`` read up to its last complete chunk (see ``docs/design.md``). The file is read linearly, never
+through its indexes; index records that disagree with the data are listed in ``Log.index_problems``
+(``service/mcap_guard_index.py``) and the data is read in full all the same.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from mcap.records import Channel, Message
 
 from estimators.sequence import Sequence
 
-from .mcap_guard import GuardLimits, McapCorrupt, VerifiedMcap
+from .mcap_guard import GuardLimits, McapCorrupt, StreamFacts, VerifiedMcap
 from .mcaplog_writer import TOPICS, LogError, LogWriter
 from .messages import (
     Control,
@@ -80,6 +82,9 @@ class Log:
     topic_counts: dict[str, int] = field(default_factory=dict)
     recovered: bool = False
     rejected: dict[str, int] = field(default_factory=dict)
+    #: index records (MessageIndex, ChunkIndex, Statistics) that disagree with the data, read in full without
+    #: them (service/mcap_guard_index.py): hand such a file to no index-using reader as it is
+    index_problems: list[str] = field(default_factory=list)
 
     def add(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap) -> None:
         """Append one decoded message to its list (the first config and the last true map are kept)."""
@@ -98,7 +103,7 @@ class Log:
 
 def _verified_items(
     path: Path, *, max_record_bytes: int, max_decompressed_bytes: int, recover: bool
-) -> tuple[list[tuple[Channel, Message]], dict[str, dict[str, str]], bool]:
+) -> tuple[list[tuple[Channel, Message]], StreamFacts]:
     """Every message of ``path`` in log-time order (file order on ties) from one bounded, CRC-checked pass.
 
     The reader is the uploads' (``service/mcap_guard.py``): a damaged or hostile file raises
@@ -121,7 +126,7 @@ def _verified_items(
             )
         log.info("recovered %d messages from unfinished log %s (it ends %s)", len(items), path, where)
     items.sort(key=lambda cm: cm[1].log_time)  # stable: file order on equal stamps, as the indexed reader
-    return items, facts.metadata, facts.recovered
+    return items, facts
 
 
 def read_log(
@@ -149,9 +154,10 @@ def read_log(
         raise LogError(f"{p}: no such file; expected an MCAP log")
     if not validate_crcs:
         raise LogError(f"{p}: validate_crcs=False: a local log is read with its CRCs checked, as an upload")
-    items, metadata, recovered = _verified_items(
+    items, facts = _verified_items(
         p, max_record_bytes=max_record_bytes, max_decompressed_bytes=max_decompressed_bytes, recover=recover
     )
+    metadata = facts.metadata
     out = Log(config=None, metadata=metadata)
     counts: Counter[str] = Counter()
     rejected: Counter[str] = Counter()
@@ -171,8 +177,9 @@ def read_log(
     if out.config is None and "sofastslam" in metadata and "run_config" in metadata["sofastslam"]:
         out.config = RunConfig.from_json(metadata["sofastslam"]["run_config"])
     out.topic_counts = dict(counts)
-    out.recovered = recovered
+    out.recovered = facts.recovered
     out.rejected = dict(rejected)
+    out.index_problems = list(facts.index_problems)
     return out
 
 
