@@ -36,7 +36,7 @@ from . import particles as pc
 from .base import FilterConfig
 from .sofastslam import SOFastSLAM
 
-__all__ = ["SOFastSLAMResampleMove", "DEFAULT_LAG", "distinct_at_lag"]
+__all__ = ["SOFastSLAMResampleMove", "DEFAULT_LAG", "MODES", "distinct_at_lag"]
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +44,8 @@ Array = NDArray[np.float64]
 
 #: Default lag (epochs) of the move.
 DEFAULT_LAG = 4
+#: ``options["mode"]``: ``"move"`` (resample-move, eq. R1, default) or ``"block"`` (block sampling, eq. R2).
+MODES: tuple[str, ...] = ("move", "block")
 
 _LM_FIELDS = ("lm_mean", "lm_sqrt", "lm_count", "lm_misses", "lm_ids")
 
@@ -145,7 +147,12 @@ class SOFastSLAMResampleMove(SOFastSLAM):
         if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 1:
             raise ValueError(f"option 'lag': expected an integer number of epochs >= 1, got {lag!r}")
         self.lag = int(lag)
-        super().__init__(config, rng)  # SOFastSLAM reads its own options only
+        self.mode = str(config.options.get("mode", "move"))
+        if self.mode not in MODES:
+            raise ValueError(f"option 'mode': expected one of {list(MODES)}, got {self.mode!r}")
+        self._threshold = float(config.resample_threshold)
+        # block mode resamples itself, after the block proposal's weights (the standard step never resamples)
+        super().__init__(config.with_(resample_threshold=0.0) if self.mode == "block" else config, rng)
         self.__dict__["_replayer"] = _Replayer(config, rng)
         self._reset_window()
 
@@ -202,7 +209,9 @@ class SOFastSLAMResampleMove(SOFastSLAM):
                 ep.state, ep.loglik = _gather(ep.state, parent), ep.loglik[parent]
         win.append(_Epoch(d["_controls"], zc, idc, _snapshot(ps), d["_raw"][parent] if resampled else d["_raw"]))
         d["_controls"] = []
-        if resampled and len(win) == self.lag:
+        if self.mode == "block" and len(win) == self.lag:
+            self._block()
+        elif resampled and len(win) == self.lag:
             self._move()
 
     # -- the move (eq. R1) ------------------------------------------------------------------------
@@ -255,6 +264,36 @@ class SOFastSLAMResampleMove(SOFastSLAM):
         _write_rows(ps, states[-1], acc)
         self._rewrite_history(ps, [ep.state["poses"] for ep in win])
         self.ps = ps  # the arrays were edited between an epoch and the next control: a new interval
+
+    def _block(self) -> None:
+        """Fixed-lag block sampling (Doucet, Briers & Senecal 2006; docs/pareto.md, eq. R2): every particle's last
+        ``lag`` epochs redrawn from its state ``lag`` epochs ago, weighted by the new block's incremental weights
+        over the old block's without its newest epoch; then resampling as SOFastSLAM does (eq. 38's rule)."""
+        d = self.__dict__
+        win: deque[_Epoch] = d["_window"]
+        ps = self.ps
+        m = ps.m
+        states, lls = self.replay()
+        old = np.sum([ep.loglik for ep in list(win)[:-1]], axis=0) if len(win) > 1 else np.zeros(m)
+        lw = d["_lw0"] - old + np.sum(lls, axis=0)  # eq. R2
+        for ep, st, ll in zip(win, states, lls):
+            ep.state, ep.loglik = st, ll
+        _write_rows(ps, states[-1], np.arange(m))
+        ps.log_weights = lw
+        pc.normalise(ps)
+        mv = d["_moves"]
+        mv["moves"] += 1
+        mv["proposed"] += m
+        mv["accepted"] += m
+        if pc.maybe_resample(ps, self.rng, self._threshold, self.config.resampler):
+            idx = ps.pending_parent.copy()
+            ps.pending_parent = np.arange(m, dtype=np.int64)
+            ps.hist_parent[ps.n_hist - 1] = idx
+            d["_base"] = _gather(d["_base"], idx)
+            for ep in win:
+                ep.state, ep.loglik = _gather(ep.state, idx), ep.loglik[idx]
+        self._rewrite_history(ps, [ep.state["poses"] for ep in win])
+        self.ps = ps
 
     def _rewrite_history(self, ps: pc.ParticleSet, poses: list[Array]) -> None:
         """Each particle's stored path over the window becomes its own (parents: itself, then its true ancestor)."""

@@ -23,6 +23,8 @@ def test_registered_and_options_checked() -> None:
     for bad in (0, -2, 2.5, "4", True):
         with pytest.raises(ValueError, match="lag"):
             SOFastSLAMResampleMove(_config(seq, 5, options={"lag": bad}), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="mode"):
+        SOFastSLAMResampleMove(_config(seq, 5, options={"mode": "smooth"}), np.random.default_rng(0))
 
 
 def test_replay_with_the_filters_numbers_gives_its_states_and_weights() -> None:
@@ -60,13 +62,15 @@ def _check_invariants(est: SOFastSLAMResampleMove) -> None:
         assert np.all(np.linalg.eigvalsh(cov) > 0.0), "landmark covariance not positive definite"
 
 
-def test_weights_sum_to_one_and_covariances_stay_positive_definite() -> None:
+@pytest.mark.parametrize("mode", ["move", "block"])
+def test_weights_sum_to_one_and_covariances_stay_positive_definite(mode: str) -> None:
     seq = make_sequence(seed=5, n_controls=900)
-    est = SOFastSLAMResampleMove(_config(seq, 30, options={"lag": 4}), np.random.default_rng(2))
+    est = SOFastSLAMResampleMove(_config(seq, 30, options={"lag": 4, "mode": mode}), np.random.default_rng(2))
     run_sequence(est, seq, on_epoch=lambda e, x: _check_invariants(x) if e % 10 == 0 else None, warmup=False)
     _check_invariants(est)
     info = est.move_info()
-    assert info["moves"] > 0 and 0 < info["accepted"] < info["proposed"]
+    assert info["moves"] > 0 and 0 < info["accepted"] <= info["proposed"]
+    assert (info["accepted"] < info["proposed"]) == (mode == "move")  # block sampling replaces every block
     assert np.all(np.isfinite(est.ps.poses))
 
 
@@ -82,8 +86,8 @@ def test_keeps_more_distinct_paths_at_the_lag_than_the_plain_filter() -> None:
     epoch, for the plain filter and the remedy on the same logs and seeds."""
     m, lag = 40, 6
 
-    def distinct(name: str, seq, seed: int) -> float:
-        est = make_estimator(name, _config(seq, m, options={"lag": lag}), np.random.default_rng(seed))
+    def distinct(name: str, seq, seed: int, options: dict) -> float:
+        est = make_estimator(name, _config(seq, m, options=options), np.random.default_rng(seed))
         counts: list[int] = []
 
         def on_epoch(e: int, x) -> None:
@@ -94,10 +98,12 @@ def test_keeps_more_distinct_paths_at_the_lag_than_the_plain_filter() -> None:
         run_sequence(est, seq, on_epoch=on_epoch, warmup=False)
         return float(np.mean(counts))
 
-    plain, remedy = [], []
+    plain, remedy, block = [], [], []
     for s in (1, 2, 3):
         seq = make_sequence(seed=s, n_controls=900)
-        plain.append(distinct("sofastslam", seq, s))
-        remedy.append(distinct("sofastslam-rm", seq, s))
-    print("distinct poses at lag", lag - 1, "plain", plain, "remedy", remedy)
-    assert min(r - p for r, p in zip(remedy, plain)) > 0.1 * m, (plain, remedy)
+        plain.append(distinct("sofastslam", seq, s, {}))
+        remedy.append(distinct("sofastslam-rm", seq, s, {"lag": lag}))
+        block.append(distinct("sofastslam-rm", seq, s, {"lag": lag, "mode": "block"}))
+    print("distinct poses at lag", lag - 1, "plain", plain, "resample-move", remedy, "block", block)
+    assert min(r - p for r, p in zip(remedy, plain)) > 0.1 * m, (plain, remedy)  # measured +14.2 .. +15.5 of 40
+    assert min(r - p for r, p in zip(block, plain)) > 0.05 * m, (plain, block)  # measured +3.2 .. +4.1 of 40
