@@ -1,6 +1,7 @@
 """The human summary of a score report (``sofastslam score`` and ``sofastslam evaluate``).
 
-The report is :func:`service.scoring.score_log`'s dictionary (its fields: docs/scoring.md).
+The report is :func:`service.scoring.score_log`'s dictionary (its fields: service/scoring.py's module doc and
+docs/design.md, "Reference and scoring").
 Lengths in metres, headings in degrees, times in seconds, NEES without unit (docs/cli.md).
 Standard library only: ``evaluate`` prints this without importing the estimators.
 """

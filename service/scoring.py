@@ -36,6 +36,11 @@ paired with the nearest truth stamp within 10 ms, never interpolated across gaps
 NaN truth heading leaves the heading metrics out. Real logs (``source`` ``dataset:...``) get a
 Huber loss on the references unless ``smoother_options={"huber_k": 0}``.
 
+The work is split by job: :mod:`service.scoring_filter` (the filter run and its moments),
+:mod:`service.scoring_refs` (the GTSAM references, their starts and the association of a log without ids),
+:mod:`service.scoring_report` (:func:`build_report`), :mod:`service.scoring_figures` (the per-section
+numbers); every public name is re-exported here.
+
 ``progress(fraction, message)`` is called with plain arguments, so a job queue can forward it
 from a worker process. GTSAM holds the GIL: call these from a worker process in the service.
 """
