@@ -16,7 +16,15 @@ the linear-Gaussian case; the same approximation the filter's weights make). Dup
 resampling then leave the resampling epoch with different recent paths and maps, and the path history
 (``ParticleSet.hist_*``) is rewritten over the lag so that each particle's stored path is its own.
 
-Registered as the estimator ``sofastslam-rm``; ``options={"lag": L}`` (epochs, default 4, at least 1).
+``options={"mode": "block"}`` runs the same replay at *every* epoch as fixed-lag block sampling (Doucet,
+Briers & Senecal 2006) instead: every particle takes the new block, weighted by
+
+    w_t = w_{t-1} * prod_{e=t-L+1..t} w_e(x') / prod_{e=t-L+1..t-1} w_e(x)          (docs/pareto.md, eq. R2)
+
+(the old block's proposal as the backward kernel), and resampling follows with the filter's rule.
+
+Registered as the estimator ``sofastslam-rm``; ``options={"lag": L}`` (epochs, default 4, at least 1) and
+``"mode"`` (``"move"``, default, or ``"block"``).
 Vectorised over particles (the compiled SOFastSLAM kernels run over all M particles of the block at
 once); every random number comes from the injected Generator (the block's normals, resampling-free
 replays, and one uniform per particle for the acceptance).
