@@ -10,8 +10,8 @@ Where each class is aimed (``target``; see docs/design.md "Service internals" fo
 - ``own``: the valid robot's own keys (``sofastslam/robots/<valid>/...``). Only messages that
   must change no state of its estimate: invalid ones (non-finite and huge numbers, stamps and
   seqs beyond int64 or negative, strings and bools for numbers, unknown and missing fields,
-  wrong shapes, bad JSON and random bytes, payloads over ``max_payload_bytes`` and junk just
-  under it, unknown channels, configs the service must refuse), duplicate seqs of messages it
+  wrong shapes, bad JSON and random bytes, batches with such a member or broken themselves,
+  payloads over ``max_payload_bytes`` and junk just under it, unknown channels, configs the service must refuse), duplicate seqs of messages it
   already sent, and late stamps (older than what the session has processed; only when the
   caller knows that stamp: :attr:`Context.late_stamp_ns`). So its estimate stays comparable
   with an offline run.
@@ -62,6 +62,7 @@ CLASSES: tuple[HostileClass, ...] = (
     HostileClass("missing_field", OWN, 30, hc.missing_field),
     HostileClass("wrong_shape", OWN, 30, hc.wrong_shape),
     HostileClass("bad_json", OWN, 60, hc.bad_json),
+    HostileClass("bad_batch", OWN, 30, hc.bad_batch),
     HostileClass("oversize", OWN, 3, hc.oversize),
     HostileClass("oversize_map", OWN, 1, hc.oversize_map),
     HostileClass("big_junk", OWN, 3, hc.big_junk),

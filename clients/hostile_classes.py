@@ -20,6 +20,7 @@ __all__ = [
     "missing_field",
     "wrong_shape",
     "bad_json",
+    "bad_batch",
     "oversize",
     "big_junk",
     "oversize_map",
@@ -215,6 +216,25 @@ def bad_json(draw: Draw, ctx: Context, target: str = OWN, robot: str | None = No
     return [Hostile(cls, f"{PREFIX}{rid}/{ch}", payload, target)]
 
 
+_BATCHABLE_INVALID = ("non_finite", "huge_number", "huge_stamp", "wrong_type", "unknown_field", "missing_field")
+
+
+def bad_batch(draw: Draw, ctx: Context) -> list[Hostile]:
+    """A batch (``.../batch``, docs/messages.md "Batches") that must be rejected as a whole: one of the
+    schema-invalid members above among valid-looking ones (their fresh seqs must never be applied), or
+    the batch itself broken (truncated, a member of no channel, no member, not an object)."""
+    k = draw.integer(0, 4)
+    if k == 0:
+        junk = pick(draw, (b'{"control": [', b'{"truth": 5}', b"{}", b"[]", b'{"config": []}', b'{"truth/map": []}'))
+        return _own("bad_batch", ctx, "batch", junk)
+    bad_h = _CLASS_FNS[pick(draw, _BATCHABLE_INVALID)](draw, ctx)[0]
+    ch, bad = bad_h.key.rsplit("/", 1)[1], bad_h.payload
+    good = [json.dumps(_template(draw, ctx, ch)).encode() for _ in range(draw.integer(0, 3))]
+    at = draw.integer(0, len(good))
+    members = good[:at] + [bad] + good[at:]
+    return _own("bad_batch", ctx, "batch", b'{"%s":[%s]}' % (ch.encode(), b",".join(members)))
+
+
 def _padded(obj: dict[str, Any], size: int) -> bytes:
     body = json.dumps(obj).encode()
     return body[:-1] + b" " * max(0, size - len(body)) + b"}"
@@ -403,3 +423,9 @@ def junk_other(draw: Draw, ctx: Context) -> list[Hostile]:
         return bad_json(draw, ctx, OTHER, rid, "junk_other")
     ch = pick(draw, UNKNOWN_CHANNELS)
     return [Hostile("junk_other", f"{PREFIX}{rid}/{ch}" if ch else f"{PREFIX}{rid}", b"{}", OTHER)]
+
+
+_CLASS_FNS = {
+    "non_finite": non_finite, "huge_number": huge_number, "huge_stamp": huge_stamp, "wrong_type": wrong_type,
+    "unknown_field": unknown_field, "missing_field": missing_field,
+}
