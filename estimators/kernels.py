@@ -97,6 +97,10 @@ def wrap(a: float) -> float:
     ``np.floor`` stays in floating point (``math.floor`` returns an integer: two conversions more on
     every call, ~5 % of SOFastSLAM's observation step); equal for every finite angle below 2^53.
     """
+    if -3.0 < a < 3.0:
+        # the usual case, already wrapped: (a + pi) / 2 pi lies in (0.02, 0.98), its floor is 0 and the
+        # formula returns a - 0.0 = a (also -0.0): the same value without the division
+        return a
     return a - TWO_PI * np.floor((a + math.pi) / TWO_PI)
 
 

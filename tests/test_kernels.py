@@ -19,8 +19,23 @@ RNG = np.random.default_rng(7)
 def test_wrap_bit_identical_to_angles_wrap() -> None:
     a = np.concatenate([RNG.uniform(-20, 20, 200), [math.pi, -math.pi, 0.0, 3 * math.pi, -3 * math.pi, 1e-17]])
     got = np.array([kn.wrap(float(x)) for x in a])
-    np.testing.assert_array_equal(got, wrap(a))
+    np.testing.assert_array_equal(got, ref_angles)
     assert np.all(got >= -math.pi) and np.all(got < math.pi)
+
+
+def test_wrap_fast_path_is_the_formula_bit_for_bit() -> None:
+    """kn.wrap returns |a| < 3 unchanged: the formula's value there, at the ends of that range, around
+    +-pi, for signed zeros and huge or non-finite angles."""
+    edges = [3.0, -3.0, math.pi, -math.pi, 0.0, -0.0, 1e300, -1e300, 2.0**52, 5e-324]
+    near = [np.nextafter(e, d) for e in edges for d in (-np.inf, np.inf)]
+    a = np.array(edges + near + list(RNG.uniform(-4.0, 4.0, 2000)) + [np.nan, np.inf, -np.inf])
+    got = np.array([kn.wrap(float(x)) for x in a])
+    with np.errstate(invalid="ignore"):
+        ref = a - kn.TWO_PI * np.floor((a + math.pi) / kn.TWO_PI)
+        ref_angles = wrap(a)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
+    np.testing.assert_array_equal(got, ref_angles)
 
 
 @pytest.mark.parametrize("name", ["bicycle", "unicycle", "odometry"])
