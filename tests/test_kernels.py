@@ -19,7 +19,7 @@ RNG = np.random.default_rng(7)
 def test_wrap_bit_identical_to_angles_wrap() -> None:
     a = np.concatenate([RNG.uniform(-20, 20, 200), [math.pi, -math.pi, 0.0, 3 * math.pi, -3 * math.pi, 1e-17]])
     got = np.array([kn.wrap(float(x)) for x in a])
-    np.testing.assert_array_equal(got, ref_angles)
+    np.testing.assert_array_equal(got, wrap(a))
     assert np.all(got >= -math.pi) and np.all(got < math.pi)
 
 
