@@ -119,6 +119,7 @@ class RobotSession(SessionWorker):
             self._recorder.write_input(config)
 
         self._pub_pose = self._pub_poses = self._pub_map = self._queryable = None
+        self._matched = {"pose": False, "poses": False}  # someone subscribes to .../pose, .../poses
         if self._zs is not None and options.publish:
             self._declare_outputs()
 
@@ -153,6 +154,11 @@ class RobotSession(SessionWorker):
                 drop = zenoh.CongestionControl.DROP
                 self._pub_pose = self._zs.declare_publisher(f"{base}/pose", congestion_control=drop)
                 self._pub_poses = self._zs.declare_publisher(f"{base}/poses", congestion_control=drop)
+                # a pose put only while someone subscribes (kept by Zenoh's matching listeners, not asked per pass)
+                for key, pub in (("pose", self._pub_pose), ("poses", self._pub_poses)):
+                    self._matched[key] = bool(pub.matching_status.matching)
+                    setattr(self, f"_match_{key}", pub.declare_matching_listener(
+                        lambda st, k=key: self._matched.__setitem__(k, bool(st.matching))))
                 self._pub_map = self._zs.declare_publisher(f"{base}/map", congestion_control=drop)
                 self._queryable = self._zs.declare_queryable(f"{base}/state", self._on_query)
             except Exception:
@@ -160,7 +166,7 @@ class RobotSession(SessionWorker):
                 raise
 
     def _undeclare_outputs(self) -> None:
-        for name in ("_queryable", "_pub_pose", "_pub_poses", "_pub_map"):
+        for name in ("_queryable", "_match_pose", "_match_poses", "_pub_pose", "_pub_poses", "_pub_map"):
             ent = getattr(self, name, None)
             setattr(self, name, None)
             if ent is not None:

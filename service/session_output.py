@@ -34,6 +34,7 @@ class SessionOutput(SessionEstimates):
     _pub_pose: Any
     _pub_poses: Any
     _poses_out: list[bytes]
+    _matched: dict[str, bool]
 
     def _tap(self, method: str, *args: Any, **kwargs: Any) -> None:
         """Call ``method`` on every tap; one that raises is counted and skipped (service/session_taps.py)."""
@@ -97,19 +98,20 @@ class SessionOutput(SessionEstimates):
 
     def _flush_poses(self) -> None:
         """Publish the poses of this pass: the latest on ``.../pose``, all of them in one
-        :class:`~service.messages_batch.PoseBatch` on ``.../poses`` (only while someone subscribes
-        to it). At real time a pass has one or two updates; flat out up to a batch's worth, so
+        :class:`~service.messages_batch.PoseBatch` on ``.../poses``, each only while someone subscribes
+        to it (``_matched``, kept by Zenoh's matching listeners: service/session.py). At real time a pass has one or two updates; flat out up to a batch's worth, so
         Zenoh's cost is per pass, not per update (docs/messages.md, "Pose publication")."""
         poses = self._poses_out
         if not poses:
             return
         self._poses_out = []
+        matched = self._matched
         try:
             pub = self._pub_pose
-            if pub is not None:
+            if pub is not None and matched["pose"]:
                 pub.put(poses[-1])
             many = self._pub_poses
-            if many is not None and many.matching_status.matching:
+            if many is not None and matched["poses"]:
                 many.put(b"".join((self._poses_head, b",".join(poses), b"]}")))
         except Exception:  # noqa: BLE001 - zenoh session closing
             self._rlog.warning(f"publish:{self.robot_id}", "robot %s: pose publication failed", self.robot_id)
