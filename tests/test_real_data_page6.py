@@ -75,3 +75,36 @@ def test_variants_of_an_earlier_run_are_kept_when_compatible(tmp_path: Path) -> 
     other["seeds"] = [0]  # different seeds: the earlier run is not merged
     path.write_text(json.dumps(other))
     assert list(_merge_previous(_result("default"), path)["variants"]) == ["default"]
+
+
+def _with_aligned(res: dict, pos_al: list[float], head_al: list[float], sm_al: float) -> dict:
+    """Adds the SE(2)-aligned numbers (clients/real_data_heading.py) to robot 2 of ``res``."""
+    rec = res["variants"]["default"]["robots"]["2"]
+    fr = rec["filters"]["sofastslam"]
+    for s, p, h in zip(fr["seeds"], pos_al, head_al):
+        s.update(position_aligned_rmse_m=p, heading_aligned_rmse_rad=h, alignment_rotation_rad=-0.2)
+    fr.update(position_aligned_rmse_m=_summary(pos_al), heading_aligned_rmse_rad=_summary(head_al),
+              alignment_rotation_abs_rad=_summary([0.2] * len(pos_al)))
+    rec["references"]["smoother"].update(position_aligned_rmse_m=sm_al, heading_aligned_rmse_rad=0.05,
+                                         alignment_rotation_rad=-0.1)
+    rec["heading_checks"] = {
+        "motion_offset": {"windows": 100, "median_rad": 0.0123, "robust_std_rad": 0.004},
+        "yaw_rate_lag": {"lag_s": -0.05, "correlation": 0.8},
+        "yaw_rate_fit": {"windows": 50, "scale": 0.947, "bias_radps": -0.0023, "rms_before_rad": 0.06, "rms_after_rad": 0.05},
+        "speed_fit": {"windows": 80, "scale": 0.924},
+    }
+    return res
+
+
+def test_target_is_judged_after_the_alignment_when_the_run_has_it() -> None:
+    # robot 2 misses raw (1.35 m, 0.5 rad) but meets after the alignment (0.28 <= 2 x 0.15, 0.09 < 0.1)
+    res = _with_aligned(_result(), [0.20, 0.25, 0.28], [0.05, 0.07, 0.09], 0.15)
+    text = "\n".join(dataset6_section(res, "cmd"))
+    aligned, raw = text.split("raw, in the Vicon frame:")
+    assert "after the SE(2) alignment (as the issue states it):" in aligned
+    assert "- robot 2: met: worst position 0.280 m = 1.87x the smoother's 0.150 m" in aligned
+    assert "- robot 2: **missed**: worst position 1.350 m = 5.40x" in raw
+    assert "| 2 | SOFastSLAM | 0.400 (1.350) | 0.060 (0.500) | 0.250 (0.280) | 0.070 (0.090) | 0.200 (0.200) |" in text
+    assert "| 2 | GTSAM smoother | 0.250 | 0.070 | 0.150 | 0.050 | -0.100 |" in text
+    # the heading checks of robot 2
+    assert "| default | 2 | +0.0123 (0.0040) | -0.05 (0.80) |" in text and "| 0.947, -0.0023 |" in text and "| 0.924 |" in text
