@@ -17,6 +17,9 @@ order, and never holds more than one top-level record and one chunk's declared c
   start of the file to the ``DataEnd`` record, the summary CRC (``Footer``, when nonzero)
   over the summary section and the footer's fields, then the closing magic and nothing
   after it;
+- the index records (``MessageIndex``, ``ChunkIndex``, ``Statistics``) are checked against the data
+  (``service/mcap_guard_index.py``) but never used: a mismatch is listed in ``StreamFacts.index_problems``
+  with its byte offset and one warning, and the data is read in full by the linear pass;
 - a clean truncation (the file ends at or inside a record, every complete record valid, no
   ``Footer``, and the file does not end with the closing magic) is the one damaged case
   that is accepted, as ``recovered``; the records before the cut are kept, a cut chunk is
@@ -293,8 +296,8 @@ class VerifiedMcap:
                 raise McapCorrupt(start, "attachment CRC mismatch; expected the CRC the Attachment record declares")
         elif opcode == Opcode.HEADER:
             raise McapCorrupt(start, "a second Header record; expected exactly one, at the start")
-        elif opcode == Opcode.MESSAGE_INDEX or opcode in _SUMMARY_ONLY:
-            return  # indexes are not used: the file is read linearly
+        elif opcode in _SUMMARY_ONLY:
+            return  # summary records in the data section: tolerated, unused (the file is read linearly)
         elif opcode not in _KNOWN:
             self.facts.unknown_records += 1  # the MCAP spec: readers skip unknown opcodes
 
