@@ -87,13 +87,21 @@ class LogWriter:
         return self._channels[topic]
 
     # -- messages -------------------------------------------------------------------
+    #: ``fast_add(writer, channel_id, stamp, data, sequence)``: set in the recorder's writer process by
+    #: :func:`service.recorder_fast.install_fast_add_message` (the same bytes); None: the library's add_message
+    fast_add: Any = None
+
     def write_raw(self, topic: str, stamp_ns: int, data: bytes) -> None:
         """Write pre-encoded JSON ``data`` on a registered ``topic``."""
         cid = self._channels[topic]
-        self._writer.add_message(
-            channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data, sequence=self._seq[topic]
-        )
-        self._seq[topic] += 1
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        fast = self.fast_add
+        if fast is not None:
+            fast(self._writer, cid, int(stamp_ns), data, seq)
+            return
+        self._writer.add_message(channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data,
+                                 sequence=seq)
 
     def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
         """Write one schema message on its topic."""

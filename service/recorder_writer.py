@@ -43,7 +43,7 @@ from . import foxglove
 from .mcaplog import TOPICS, LogWriter
 from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, RunConfig, schema_bytes
 from .messages_crosscheck import CROSSCHECK_SCHEMA_NAMES, CrosscheckReport, ReferencePose
-from .recorder_fast import _fast_message_write, install_fast_message_write  # noqa: F401 - re-exported
+from .recorder_fast import _fast_message_write, install_fast_add_message, install_fast_message_write  # noqa: F401
 
 __all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "writer_main"]
 
@@ -405,4 +405,5 @@ if __name__ == "__main__":
         sys.exit("usage: python -m service.recorder_writer FD  (started by service.recorder.RecorderHost)")
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s recorder-writer %(levelname)s %(message)s")
     install_fast_message_write()
+    install_fast_add_message()
     writer_main(Connection(int(sys.argv[1])))

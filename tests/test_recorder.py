@@ -227,6 +227,46 @@ def test_fast_message_records_are_the_librarys_bytes():
         assert ref.end() == fast.end()
 
 
+def test_fast_add_message_writes_the_librarys_file(tmp_path):
+    """LogWriter.write_raw with the writer process's fast_add_message (service/recorder_fast.py) gives the file
+    mcap's own add_message gives, byte for byte, on a real stream (inputs and estimates, chunks finalised), and
+    the file reads back as the same log."""
+    import io
+
+    from _live import scenario, stream
+    from service.mcaplog import TOPICS, LogWriter, read_log
+    from service.messages import SCHEMA_NAMES, schema_bytes
+    from service.recorder_fast import fast_add_message, install_fast_add_message
+
+    cfg, seq = scenario("fa", n_controls=120)
+    msgs = stream(cfg, seq)
+
+    def write(fast: bool) -> bytes:
+        f = io.BytesIO()
+        w = LogWriter(f, chunk_size=4096)
+        w.fast_add = fast_add_message if fast else None  # this writer only (an instance attribute)
+        for topic, model in TOPICS.items():
+            w.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
+        w.write(msgs[0])
+        for m in msgs[1:]:
+            w.write_raw({"Control": "/control", "Observations": "/observations", "GroundTruth": "/truth",
+                         "TrueMap": "/truth/map"}[type(m).__name__], m.stamp_ns, m.to_json())
+        w.close()
+        return f.getvalue()
+
+    ref = write(False)
+    assert write(True) == ref and len(ref) > 4 * 4096
+    path = tmp_path / "fa.mcap"
+    path.write_bytes(ref)
+    lg = read_log(path)
+    assert len(lg.controls) == seq.n_controls and len(lg.observations) == seq.n_epochs
+    saved = LogWriter.fast_add
+    try:
+        assert install_fast_add_message() and LogWriter.fast_add is fast_add_message
+    finally:
+        LogWriter.fast_add = saved
+
+
 # ------------------------------------------------------------------ the writer survives what it is handed
 def _map_json(stamp: int, *, x: float = 1.0) -> bytes:
     from service.messages import LandmarkEstimate
