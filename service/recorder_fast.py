@@ -2,7 +2,8 @@
 split from it by job), each installed only when it writes sample files byte for byte as the
 installed ``mcap`` library does:
 
-- :func:`install_fast_message_write`: ``Message.write`` in two buffer writes (:func:`_fast_message_write`);
+- :func:`install_fast_message_write`: ``Message.write`` in two buffer writes (:func:`_fast_message_write`),
+  and ``MessageIndex.write`` in one (:func:`_fast_index_write`), each only if it encodes samples as the library;
 - :func:`install_fast_add_message`: :meth:`service.mcaplog_writer.LogWriter.write_raw` adds a record
   with :func:`fast_add_message`, ``mcap.writer.Writer.add_message`` without the ``Message`` object and
   the three calls per record (about 1.4 instead of 3.0 us a record, compression included). It reads
@@ -41,6 +42,29 @@ def _fast_message_write(self: Message, stream: RecordBuilder) -> None:
     buf.write(data)
 
 
+def _fast_index_write(self: MessageIndex, stream: RecordBuilder) -> None:
+    """``mcap.records.MessageIndex.write`` in one pack (the library writes each (time, offset) pair
+    with two calls): the same bytes. One per channel and chunk."""
+    records = self.records
+    n = len(records)
+    stream._buffer.write(struct.pack(
+        f"<BQHI{2 * n}Q", Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n, *[v for r in records for v in r]
+    ))
+
+
+def _same_index_records() -> bool:
+    for idx in (MessageIndex(channel_id=2, records=[]),
+                MessageIndex(channel_id=65535, records=[(2**64 - 1, 0), (5, 77), (1_234_567_890_123, 2**40)])):
+        ref, fast = RecordBuilder(), RecordBuilder()
+        ref.write(b"prefix")
+        fast.write(b"prefix")
+        MessageIndex.write(idx, ref)
+        _fast_index_write(idx, fast)
+        if ref.count != fast.count or ref.end() != fast.end():
+            return False
+    return True
+
+
 def install_fast_message_write() -> bool:
     """Use :func:`_fast_message_write` for MCAP message records in this (writer) process, if it
     encodes sample records byte for byte as the installed library does; returns whether it does.
@@ -61,6 +85,8 @@ def install_fast_message_write() -> bool:
             log.warning("recorder: mcap %s encodes messages differently; using its own writer", Message.__module__)
             return False
     Message.write = _fast_message_write  # type: ignore[method-assign]
+    if MessageIndex.write is not _fast_index_write and _same_index_records():
+        MessageIndex.write = _fast_index_write  # type: ignore[method-assign]
     return True
 
 

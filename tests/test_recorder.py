@@ -206,16 +206,24 @@ def test_kill_9_of_service_alone_lets_the_writer_finish_the_file(tmp_path):
 def test_fast_message_records_are_the_librarys_bytes():
     """The writer process's message-record encoder (recorder_writer._fast_message_write) matches mcap's own."""
     from mcap.data_stream import RecordBuilder
-    from mcap.records import Message
+    from mcap.records import Message, MessageIndex
 
     from service import recorder_writer as recorder
+    from service.recorder_fast import _fast_index_write
 
-    original = Message.write
+    original, original_index = Message.write, MessageIndex.write
     try:
         assert recorder.install_fast_message_write()
     finally:
         installed, Message.write = Message.write, original
-    assert installed is recorder._fast_message_write
+        installed_index, MessageIndex.write = MessageIndex.write, original_index
+    assert installed is recorder._fast_message_write and installed_index is _fast_index_write
+    for idx in [MessageIndex(channel_id=4, records=[]),
+                MessageIndex(channel_id=9, records=[(218_925_000_000 + i, 1000 * i) for i in range(300)])]:
+        ref, fast = RecordBuilder(), RecordBuilder()
+        original_index(idx, ref)
+        _fast_index_write(idx, fast)
+        assert ref.end() == fast.end()
     for m in [
         Message(channel_id=1, log_time=0, data=b"", publish_time=0, sequence=0),
         Message(channel_id=7, log_time=218_925_000_000, data=b'{"stamp_ns":1,"seq":2,"u":[3.0,0.0]}',
