@@ -38,6 +38,7 @@ from service.score_types import EpochRecorder, ScoreRun, truth_at
 from service.scoring import build_report, estimator_rng, reference_starts
 
 from .importers import import_mrclam
+from .importers.mrclam import DATASET6_COMMAND_CALIBRATION
 from .real_data_heading import aligned_vs_truth, heading_checks
 from .real_data_noise import command_delay_scan, noise_validation
 
@@ -49,13 +50,14 @@ HUBER_K = 1.345
 
 #: Import variants compared on the page: name -> (description, ``import_mrclam`` keyword arguments).
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "files": ("before the fixes: each command at its logged stamp and value, control noise (0.1 m/s, 0.3 rad/s)",
-              {"command_delay_s": 0.0, "control_noise": (0.1, 0.3), "command_calibration": (1.0, 1.0, 0.0)}),
-    "delay": ("the previous defaults: commands delayed by 0.22 s, control noise (0.05 m/s, 0.1 rad/s), commands as logged",
-              {"command_calibration": (1.0, 1.0, 0.0)}),
-    "default": ("the importer's defaults: commands delayed by DEFAULT_COMMAND_DELAY_S and calibrated by "
-                "DEFAULT_COMMAND_CALIBRATION, DEFAULT_CONTROL_NOISE (clients/importers/mrclam.py)", {}),
-    "estimated": ("--estimate-noise: all four sigmas estimated from the robot's own Vicon truth, default delay and calibration",
+    "files": ("before the fix: each command at its logged stamp, control noise (0.1 m/s, 0.3 rad/s), the previous defaults",
+              {"command_delay_s": 0.0, "control_noise": (0.1, 0.3)}),
+    "default": ("the importer's defaults: commands delayed by DEFAULT_COMMAND_DELAY_S, DEFAULT_CONTROL_NOISE "
+                "(clients/importers/mrclam.py)", {}),
+    "calibrated": ("the defaults with the commands calibrated by Dataset 6's Vicon fit, DATASET6_COMMAND_CALIBRATION "
+                   "(speed x0.924, yaw rate x0.947 - 0.00228 rad/s; opt-in)",
+                   {"command_calibration": DATASET6_COMMAND_CALIBRATION}),
+    "estimated": ("--estimate-noise: all four sigmas estimated from the robot's own Vicon truth, default delay",
                   {"estimate_noise_from_truth": True}),
 }
 

@@ -11,9 +11,9 @@ Mapping:
   (v, omega) at stamp t_{i+1} + delay (rows with a repeated stamp act for no time and are
   skipped); the run starts at the first odometry stamp + delay. The robots move about 0.22 s
   after their commands (``DEFAULT_COMMAND_DELAY_S``, measured against Dataset 6's Vicon truth,
-  docs/real-data.md; ``command_delay_s=0`` keeps the logged stamps), and slower, turning less
-  than commanded: each command is calibrated by ``DEFAULT_COMMAND_CALIBRATION``
-  (``command_calibration=(1, 1, 0)`` keeps the logged values);
+  docs/real-data.md; ``command_delay_s=0`` keeps the logged stamps). They also move slower and
+  turn less than commanded: ``command_calibration`` scales the commands (off by default;
+  ``DATASET6_COMMAND_CALIBRATION`` is Dataset 6's fit);
 - measurement barcodes map to subjects with the same dataset's ``Barcodes.dat``; a landmark
   subject (6-20) becomes the observation's landmark id (the subject number, as in
   ``Landmark_Groundtruth.dat``); robot subjects (1-5: robot-to-robot sightings) and barcodes that are
@@ -60,6 +60,7 @@ __all__ = [
     "DEFAULT_CONTROL_NOISE",
     "DEFAULT_COMMAND_DELAY_S",
     "DEFAULT_COMMAND_CALIBRATION",
+    "DATASET6_COMMAND_CALIBRATION",
     "import_mrclam",
     "estimate_noise",
     "read_barcodes",
@@ -92,12 +93,14 @@ FOV_RAD = 1.3
 DEFAULT_COMMAND_DELAY_S = 0.22
 
 #: (speed scale a, yaw-rate scale b, yaw-rate bias c [rad/s]) applied to every command: v' = a v,
-#: omega' = b omega + c; (1, 1, 0) keeps the logged commands. The robots move slower and turn less
-#: than commanded and drift clockwise: fitted against Dataset 6's Vicon truth with the default delay
-#: (clients/real_data_heading.py: speed_fit over 1 s windows, yaw_rate_fit over 5 s windows), the
-#: median of robots 1-5 (speed 0.90-0.95, yaw rate 0.93-0.97, bias -0.0039..-0.0008 rad/s; every
-#: robot slower, turning less and drifting the same way). docs/real-data.md, "Command calibration".
-DEFAULT_COMMAND_CALIBRATION = (0.924, 0.947, -0.00228)
+#: omega' = b omega + c. The default (1, 1, 0) keeps the logged commands.
+DEFAULT_COMMAND_CALIBRATION = (1.0, 1.0, 0.0)
+#: Dataset 6's fit against its Vicon truth with the default delay (clients/real_data_heading.py:
+#: speed_fit over 1 s windows, yaw_rate_fit over 5 s windows; median of robots 1-5: speed 0.90-0.95,
+#: yaw rate 0.93-0.97, bias -0.0039..-0.0008 rad/s, the same sign on every robot). Opt-in
+#: (``command_calibration=DATASET6_COMMAND_CALIBRATION``), not the default: on Dataset 1 (held out,
+#: no robot truth) it made robot 1's maps worse (docs/real-data.md, "Command calibration").
+DATASET6_COMMAND_CALIBRATION = (0.924, 0.947, -0.00228)
 MAX_COMMAND_DELAY_S = 2.0
 
 
