@@ -139,7 +139,10 @@ def markdown_report(summary: Mapping[str, Any], meta: Mapping[str, Any]) -> str:
 
 
 def _err(iv: Interval) -> tuple[float, float]:
-    return (0.0, 0.0) if not math.isfinite(iv.lo) else (iv.mean - iv.lo, iv.hi - iv.mean)
+    """Whiskers of a CI, the lower one kept above 0 (the axes are CPU on a log scale and RMSE >= 0)."""
+    if not math.isfinite(iv.lo):
+        return 0.0, 0.0
+    return min(iv.mean - iv.lo, 0.999 * iv.mean), iv.hi - iv.mean
 
 
 def write_plot(summary: Mapping[str, Any], path: Path, title: str) -> None:
@@ -170,6 +173,7 @@ def write_plot(summary: Mapping[str, Any], path: Path, title: str) -> None:
         ax.axhline(summary["isam2_rmse_m"], color="black", lw=0.6, ls=":")
         ax.axvline(summary["isam2_cpu_s"], color="black", lw=0.6, ls=":")
     ax.set_xscale("log")
+    ax.set_ylim(bottom=0.0)
     ax.set_xlabel("CPU time per run (s, log scale)")
     ax.set_ylabel("position RMSE, eq. 39 (m)")
     ax.set_title(title)
