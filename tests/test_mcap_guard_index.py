@@ -2,8 +2,9 @@
 
 service/mcap_guard_index.py: a MessageIndex after each chunk must list exactly that chunk's messages on its
 channel, the summary's ChunkIndex records must describe the file's chunks, the Statistics record must count
-them. Files written by the mcap writer (LogWriter), the recorder and the rosbag2 export show no problem; a
-corrupted index is reported (byte offset, one warning naming the file) and loses no message.
+them. Files written by the mcap writer (LogWriter), the recorder's fast path (service/recorder_fast.py) and
+rosbags' writer (export --rosbag2) show no problem; a corrupted index is reported (byte offset, one warning
+naming the file) and loses no message.
 """
 
 from __future__ import annotations
@@ -86,8 +87,32 @@ def test_written_files_have_sound_indexes(log_bytes: bytes, tmp_path: Path) -> N
     assert read_log(p).index_problems == []
 
 
-def test_rosbag2_export_and_recording_indexes_are_sound(tmp_path: Path, one_loop) -> None:
-    """Files of the other writers: rosbags' MCAP writer (export --rosbag2) and the service recorder's."""
+def test_the_recorders_fast_writer_indexes_are_sound(tmp_path: Path) -> None:
+    """The recorder's write_raw with fast_add_message, small chunks: every chunk's MessageIndex and ChunkIndex."""
+    from _live import scenario, stream
+    from service.mcaplog import TOPICS
+    from service.messages import SCHEMA_NAMES, schema_bytes
+    from service.recorder_fast import fast_add_message
+
+    cfg, seq = scenario("fa", n_controls=120)
+    msgs = stream(cfg, seq)
+    path = tmp_path / "rec.mcap"
+    with open(path, "wb") as f:
+        w = LogWriter(f, chunk_size=4096)
+        w.fast_add = fast_add_message
+        for topic, model in TOPICS.items():
+            w.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
+        w.write(msgs[0])
+        for m in msgs[1:]:
+            w.write_raw({"Control": "/control", "Observations": "/observations", "GroundTruth": "/truth",
+                         "TrueMap": "/truth/map"}[type(m).__name__], m.stamp_ns, m.to_json())
+        w.close()
+    vm = _pass(path)
+    assert vm.facts.chunks >= 4 and vm.facts.index_problem_count == 0, vm.facts.index_problems
+
+
+def test_rosbag2_export_and_simulated_log_indexes_are_sound(tmp_path: Path, one_loop) -> None:
+    """rosbags' MCAP writer (export --rosbag2) and write_sequence's."""
     from clients.cli import main
     from service.mcaplog import write_sequence
 
