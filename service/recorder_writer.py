@@ -27,7 +27,6 @@ See docs/recording.md.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import signal
@@ -44,6 +43,7 @@ from .mcaplog import TOPICS, LogWriter
 from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, RunConfig, schema_bytes
 from .messages_crosscheck import CROSSCHECK_SCHEMA_NAMES, CrosscheckReport, ReferencePose
 from .recorder_fast import _fast_message_write, install_fast_add_message, install_fast_message_write  # noqa: F401
+from .recorder_views import map_views as _map_views
 
 __all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "writer_main"]
 
@@ -234,23 +234,6 @@ class _File:
             self.f.flush()
         finally:
             self.f.close()
-
-
-def _map_views(stamp: int, data: bytes, path: bytes | None) -> list[tuple[str, bytes]]:
-    """The Foxglove views of one map (landmarks, and the path when given), built before any is written."""
-    m = MapEstimate.from_json(data)
-    ids = np.asarray([lm.id for lm in m.landmarks], dtype=np.int64)
-    means = np.asarray([(lm.x, lm.y) for lm in m.landmarks], dtype=np.float64).reshape(-1, 2)
-    covs = np.asarray([lm.covariance for lm in m.landmarks], dtype=np.float64).reshape(-1, 2, 2)
-    out = [("/slam/landmarks", _dumps(foxglove.scene_update(stamp, ids, means, covs)))]
-    if path is not None:
-        poses = np.frombuffer(path, dtype=np.float64).reshape(-1, 3)
-        out.append(("/slam/path", _dumps(foxglove.poses_in_frame(stamp, poses))))
-    return out
-
-
-def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
 
 
 # ------------------------------------------------------------------------------------ the loop

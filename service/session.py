@@ -51,6 +51,7 @@ from .recorder import Recorder, RecorderError, RecorderHost
 from .reorder import ReorderBuffer
 from .session_config import config_digest, default_config_for, filter_config_for, path_history_epochs, utc_name
 from .session_inputs import INPUT_KINDS, InputQueue
+from .session_output import KEY_PREFIX
 from .session_pool import WorkerPool
 from .session_view import SessionView
 from .session_worker import SessionWorker
@@ -66,8 +67,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-KEY_PREFIX = "sofastslam"
 
 
 class RobotSession(SessionWorker):
@@ -145,36 +144,6 @@ class RobotSession(SessionWorker):
             threading.Thread(target=self._run, name=f"session:{self.robot_id}", daemon=True).start()
 
     # ------------------------------------------------------------------ zenoh outputs
-    def _declare_outputs(self) -> None:
-        import zenoh
-
-        base = f"{KEY_PREFIX}/slam/{self.robot_id}"
-        with self._out_lock:
-            try:
-                drop = zenoh.CongestionControl.DROP
-                self._pub_pose = self._zs.declare_publisher(f"{base}/pose", congestion_control=drop)
-                self._pub_poses = self._zs.declare_publisher(f"{base}/poses", congestion_control=drop)
-                # a pose put only while someone subscribes (kept by Zenoh's matching listeners, not asked per pass)
-                for key, pub in (("pose", self._pub_pose), ("poses", self._pub_poses)):
-                    self._matched[key] = bool(pub.matching_status.matching)
-                    setattr(self, f"_match_{key}", pub.declare_matching_listener(
-                        lambda st, k=key: self._matched.__setitem__(k, bool(st.matching))))
-                self._pub_map = self._zs.declare_publisher(f"{base}/map", congestion_control=drop)
-                self._queryable = self._zs.declare_queryable(f"{base}/state", self._on_query)
-            except Exception:
-                self._undeclare_outputs()
-                raise
-
-    def _undeclare_outputs(self) -> None:
-        for name in ("_queryable", "_match_pose", "_match_poses", "_pub_pose", "_pub_poses", "_pub_map"):
-            ent = getattr(self, name, None)
-            setattr(self, name, None)
-            if ent is not None:
-                try:
-                    ent.undeclare()
-                except Exception:  # noqa: BLE001 - the zenoh session may already be closed
-                    log.debug("undeclare %s of %s failed", name, self.robot_id, exc_info=True)
-
     def _on_query(self, query: Any) -> None:
         try:
             params = str(query.parameters or "")

@@ -1,5 +1,8 @@
 """A session's outputs after each update: the pose JSON, its recording and taps, and its publication per pass.
 
+Also the session's Zenoh outputs (``.../pose``, ``.../poses``, ``.../map``, the ``.../state``
+queryable): their declaration, matching listeners and undeclaration.
+
 The base of :class:`~service.session_worker.SessionWorker` (on top of
 :class:`~service.session_estimates.SessionEstimates`, the map and checkpoints): :meth:`SessionOutput._emit_pose`
 builds the pose JSON of one update by hand (the fields and order of
@@ -18,7 +21,9 @@ from typing import Any
 from .session_estimates import SessionEstimates
 from .tracking import tracking_state
 
-__all__ = ["SessionOutput"]
+__all__ = ["SessionOutput", "KEY_PREFIX"]
+
+KEY_PREFIX = "sofastslam"
 
 log = logging.getLogger("service.session")
 
@@ -35,6 +40,41 @@ class SessionOutput(SessionEstimates):
     _pub_poses: Any
     _poses_out: list[bytes]
     _matched: dict[str, bool]
+    _zs: Any
+    _out_lock: Any
+    _on_query: Any
+
+    # ------------------------------------------------------------------ zenoh outputs
+    def _declare_outputs(self) -> None:
+        import zenoh
+
+        base = f"{KEY_PREFIX}/slam/{self.robot_id}"
+        with self._out_lock:
+            try:
+                drop = zenoh.CongestionControl.DROP
+                self._pub_pose = self._zs.declare_publisher(f"{base}/pose", congestion_control=drop)
+                self._pub_poses = self._zs.declare_publisher(f"{base}/poses", congestion_control=drop)
+                # a pose put only while someone subscribes (kept by Zenoh's matching listeners, not asked per pass)
+                for key, pub in (("pose", self._pub_pose), ("poses", self._pub_poses)):
+                    self._matched[key] = bool(pub.matching_status.matching)
+                    setattr(self, f"_match_{key}", pub.declare_matching_listener(
+                        lambda st, k=key: self._matched.__setitem__(k, bool(st.matching))))
+                self._pub_map = self._zs.declare_publisher(f"{base}/map", congestion_control=drop)
+                self._queryable = self._zs.declare_queryable(f"{base}/state", self._on_query)
+            except Exception:
+                self._undeclare_outputs()
+                raise
+
+    def _undeclare_outputs(self) -> None:
+        for name in ("_queryable", "_match_pose", "_match_poses", "_pub_pose", "_pub_poses", "_pub_map"):
+            ent = getattr(self, name, None)
+            setattr(self, name, None)
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - the zenoh session may already be closed
+                    log.debug("undeclare %s of %s failed", name, self.robot_id, exc_info=True)
+
 
     def _tap(self, method: str, *args: Any, **kwargs: Any) -> None:
         """Call ``method`` on every tap; one that raises is counted and skipped (service/session_taps.py)."""

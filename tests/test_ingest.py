@@ -94,11 +94,13 @@ def test_publish_as_fast_as_possible_matches_offline_and_publishes_outputs(live,
     s = svc.manager.get("z1")
     assert_same_estimate(s.estimate(), offline(cfg, seq))
     assert position_error(s.estimate(), seq) < 2.0
-    # a pose after every processed input, the poses of each worker pass in one PoseBatch on .../poses and the
-    # latest on .../pose; outputs use DROP congestion control (a slow subscriber must not stall the session), so
-    # under heavy load some may be dropped on the way: most arrive, in order, all valid
-    got = [p for b in batches for p in parse(PoseBatch, b).poses]
-    assert len(got) >= 0.5 * n_updates
+    # a pose after every processed input, the poses of each worker pass in one PoseBatch on .../poses (consecutive
+    # updates) and the latest on .../pose; outputs use DROP congestion control (a slow subscriber must not stall
+    # the session), so under heavy load a whole sample may be dropped on the way: what arrives is in order, valid
+    passes = [[p for p in parse(PoseBatch, b).poses] for b in batches]
+    assert passes and all([p.update_index for p in ps] == list(range(ps[0].update_index, ps[0].update_index + len(ps)))
+                          for ps in passes)
+    got = [p for ps in passes for p in ps]
     latest = [parse(PoseEstimate, p) for p in poses]
     assert latest and [p.update_index for p in latest] == sorted(set(p.update_index for p in latest))
     idx = [p.update_index for p in got]

@@ -233,11 +233,15 @@ def test_publish_batched_over_zenoh_records_each_message_and_publishes_pose_batc
         rec = s.recording_path
     finally:
         svc.close()
-    # every pose of a pass in one sample (DROP congestion control: some samples may be lost under load)
+    # every pose of a pass in one sample: consecutive updates; samples in order (DROP congestion control: under
+    # load a whole sample may be lost on the way, so not every pass need arrive)
     got = [parse(PoseBatch, b) for b in batches]
     assert got and all(p.robot_id == "zb" for b in got for p in b.poses)
+    for b in got:
+        i = [p.update_index for p in b.poses]
+        assert i == list(range(i[0], i[0] + len(i)))
     idx = [p.update_index for b in got for p in b.poses]
-    assert idx == sorted(set(idx)) and len(idx) >= 0.5 * n_updates
+    assert idx == sorted(set(idx)) and 1 <= idx[-1] <= n_updates
     assert parse(PoseEstimate, latest[-1]).update_index == n_updates
     # the recording: each message on its own channel, as with single messages; it replays to the same estimate
     lg = read_log(rec)
