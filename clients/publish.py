@@ -8,9 +8,9 @@ stream on ``sofastslam/robots/<id>/<channel>`` with ``CongestionControl.BLOCK``:
 - a flow-control window: at most ``window`` messages in flight beyond what the session has
   handled (read from its ``state`` queryable), so an as-fast-as-possible stream never
   overflows the session's bounded queue;
-- batched samples (``batch`` > 1, the default 64): the data messages due at the same time (at
-  real time the control, truth pose and observation epoch of one control period; flat out the
-  next ``batch`` messages) go in one :class:`~service.messages_batch.Batch` on
+- batched samples (``batch`` > 1; the commands' ``--batch`` defaults to 64, this function's
+  ``batch`` to 1): the data messages due at the same time (at real time the control, truth pose
+  and observation epoch of one control period; flat out the next ``batch`` messages) go in one :class:`~service.messages_batch.Batch` on
   ``sofastslam/robots/<id>/batch``, at most ``batch_bytes`` of JSON a sample (docs/messages.md,
   "Batches"); ``batch=1`` (``--batch 1``) sends single messages as before. The true map is
   always sent alone;
@@ -156,7 +156,7 @@ def publish_messages(
     stall_timeout: float = 10.0,
     on_put: PutHook | None = None,
     wait: bool = True,
-    batch: int = DEFAULT_BATCH,
+    batch: int = 1,
     batch_bytes: int = DEFAULT_BATCH_BYTES,
 ) -> PublishResult:
     """Publish ``messages`` (a RunConfig first, then data in stream order, each a schema message
@@ -164,8 +164,10 @@ def publish_messages(
 
     ``on_put(channel, msg, perf_counter_time)`` is called right after each put (latency
     measurement; for a batch, once per member after the batch's put). ``batch``: at most this many
-    messages per sample (1: single messages), at most ``batch_bytes`` of JSON unless one message is
-    larger (then it goes alone). Raises :class:`PublishError` when the service does not take the config
+    messages per sample, at most ``batch_bytes`` of JSON unless one message is larger (then it goes
+    alone); the default 1 sends single messages, as before batches (the commands' ``--batch``
+    defaults to :data:`DEFAULT_BATCH`). A subscriber of the robots' per-channel keys (the dashboard's
+    truth) sees batched messages only on ``.../batch``. Raises :class:`PublishError` when the service does not take the config
     within ``config_timeout``, makes no progress for ``stall_timeout`` while the window is
     full, or (with ``wait``) has not handled everything ``wait_timeout`` after the last put.
     """
