@@ -33,16 +33,12 @@ MAX_BATCH_MESSAGES = 4096
 """At most this many members (controls + observations + truth) in one :class:`Batch`."""
 
 
-def _members(model: type) -> object:
-    return Annotated[list[model], Field(default_factory=list, max_length=MAX_BATCH_MESSAGES)]  # type: ignore[valid-type]
-
-
 class Batch(Msg):
     """Several data messages of one robot in one sample; each list in stream order (see the module docstring)."""
 
-    control: _members(Control)  # type: ignore[valid-type]
-    observations: _members(Observations)  # type: ignore[valid-type]
-    truth: _members(GroundTruth)  # type: ignore[valid-type]
+    control: Annotated[list[Control], Field(max_length=MAX_BATCH_MESSAGES)] = Field(default_factory=list)
+    observations: Annotated[list[Observations], Field(max_length=MAX_BATCH_MESSAGES)] = Field(default_factory=list)
+    truth: Annotated[list[GroundTruth], Field(max_length=MAX_BATCH_MESSAGES)] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _size(self) -> "Batch":
