@@ -12,20 +12,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
 from clients.importers import ImportResult, import_gtsam_graph, import_mrclam, import_victoria, write_result
 
 
-def _floats(n: int, what: str):  # noqa: ANN202 - argparse type factory
+def _floats(n: int, what: str, signed: bool = False):  # noqa: ANN202 - argparse type factory
+    kind = "finite" if signed else "non-negative"
+
     def parse(text: str) -> tuple[float, ...]:
         try:
             vals = tuple(float(v) for v in text.split(","))
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {n} comma-separated numbers ({what}), got {text!r}") from None
-        if len(vals) != n or any(not v >= 0 for v in vals):
-            raise argparse.ArgumentTypeError(f"expected {n} comma-separated non-negative numbers ({what}), got {text!r}")
+        bad = [v for v in vals if not (math.isfinite(v) if signed else v >= 0)]
+        if len(vals) != n or bad:
+            raise argparse.ArgumentTypeError(f"expected {n} comma-separated {kind} numbers ({what}), got {text!r}")
         return vals
 
     return parse
@@ -82,6 +86,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument(
         "--command-delay", type=_nonnegative, default=None, metavar="S",
         help="seconds between a velocity command's stamp and the robot's response (default: the importer's, see docs/real-data.md)",
+    )
+    m.add_argument(
+        "--command-calibration", type=_floats(3, "speed scale, yaw-rate scale, yaw-rate bias rad/s", signed=True), default=None,
+        metavar="A,B,C",
+        help="v' = A v, omega' = B omega + C (default 1,1,0: as logged; Dataset 6's Vicon fit is "
+        "0.924,0.947,-0.00228, docs/real-data.md)",
     )
     m.add_argument("--duration", type=_positive, default=None, help="keep only the first seconds of the run")
     m.add_argument(
@@ -152,6 +162,7 @@ def run_mrclam(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         swap_truth=tuple(args.swap_truth),
         command_delay_s=args.command_delay,
+        command_calibration=tuple(args.command_calibration) if args.command_calibration else None,
     )
     return _finish(result, args, t0)
 
