@@ -29,6 +29,7 @@ import numpy as np
 
 from .dashboard_crosscheck import crosscheck_frame, crosscheck_key, crosscheck_source
 from .messages import GroundTruth, MessageError, TrueMap, is_robot_id, parse
+from .messages_batch import Batch
 
 __all__ = ["DashboardFeed", "Track", "ellipse_2sigma"]
 
@@ -132,6 +133,7 @@ class DashboardFeed:
         if zenoh_session is not None:
             self._subs.append(zenoh_session.declare_subscriber(f"{KEY_PREFIX}/robots/*/truth", self._on_truth))
             self._subs.append(zenoh_session.declare_subscriber(f"{KEY_PREFIX}/robots/*/truth/map", self._on_truth))
+            self._subs.append(zenoh_session.declare_subscriber(f"{KEY_PREFIX}/robots/*/batch", self._on_batch))
         self._thread = threading.Thread(target=self._loop, name="dashboard-feed", daemon=True)
         self._thread.start()
 
@@ -142,17 +144,31 @@ class DashboardFeed:
         except Exception:  # noqa: BLE001 - never raise into zenoh's thread
             log.exception("dashboard: truth message on %s not taken", sample.key_expr)
 
+    def _on_batch(self, sample: Any) -> None:
+        try:
+            payload = sample.payload.to_bytes()
+            if b'"truth"' in payload:  # a batching publisher's truth poses (docs/messages.md, "Batches")
+                self.take_truth(str(sample.key_expr), payload)
+        except Exception:  # noqa: BLE001 - never raise into zenoh's thread
+            log.exception("dashboard: batch on %s not taken", sample.key_expr)
+
     def take_truth(self, key: str, payload: bytes) -> bool:
-        """Keep a truth pose or true map published on ``key``; False (logged at debug) when invalid."""
+        """Keep a truth pose, true map or a batch's truth poses published on ``key``; False (logged at debug) when invalid."""
         parts = key.split("/")
         if len(parts) < 4 or parts[0] != KEY_PREFIX or parts[1] != "robots" or not is_robot_id(parts[2]):
             return False
         rid, channel = parts[2], "/".join(parts[3:])
+        model: type[GroundTruth | TrueMap | Batch] = {"truth": GroundTruth, "batch": Batch}.get(channel, TrueMap)
         try:
-            msg: GroundTruth | TrueMap = parse(GroundTruth if channel == "truth" else TrueMap, payload)
+            msg = parse(model, payload)
         except MessageError as exc:
             log.debug("dashboard: invalid truth of %s: %s", rid, exc)
             return False
+        if isinstance(msg, Batch):
+            return all([self._keep_truth(rid, g) for g in msg.truth])
+        return self._keep_truth(rid, msg)
+
+    def _keep_truth(self, rid: str, msg: GroundTruth | TrueMap) -> bool:
         with self._lock:
             r = self._robots.get(rid)
             truth = r.truth if r is not None else self._pending_truth.setdefault(rid, _Truth())

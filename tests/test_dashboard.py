@@ -23,6 +23,7 @@ from service.dashboard import STATIC_DIR
 from service.dashboard_feed import DashboardFeed, ellipse_2sigma
 from service.manager import SessionManager
 from service.messages import GroundTruth, TrueMap
+from service.messages_batch import batch_payload
 from service.options import SessionOptions
 from service_helpers import api_config, write_small_log
 
@@ -67,8 +68,12 @@ def test_feed_frames_match_the_session_and_truth(tmp_path: Path) -> None:
             s = m.configure(cfg)
             for msg in data:
                 assert s.submit(KIND[type(msg)], msg)
-            for t in truth[len(truth) // 2:]:
-                assert feed.take_truth("sofastslam/robots/r1/truth", t.model_dump_json().encode())
+            # the second half as a batching publisher sends it (docs/messages.md, "Batches"): 16 per sample
+            rest = truth[len(truth) // 2:]
+            for i in range(0, len(rest), 16):
+                payload = batch_payload([(t, t.model_dump_json().encode()) for t in rest[i:i + 16]])
+                assert feed.take_truth("sofastslam/robots/r1/batch", payload)
+            assert not feed.take_truth("sofastslam/robots/r1/batch", b'{"truth": [{"stamp_ns": "soon"}]}')
             assert feed.take_truth("sofastslam/robots/r1/truth/map", true_map[0].model_dump_json().encode())
             assert s.wait_idle(WAIT)
             feed.sample(now=1e9)
