@@ -132,7 +132,11 @@ def markdown_tables(summary: Mapping[str, Any]) -> str:
 
 
 def markdown_report(summary: Mapping[str, Any], meta: Mapping[str, Any]) -> str:
-    parts = [f"# Experiment `{meta['experiment']}`", "", _meta_text(meta), "", POLICY, "", markdown_tables(summary),
+    pa = meta.get("partial")
+    note = ([f"- **partial**: {pa['complete_seeds']} complete seeds of {pa['planned_seeds']} planned, written from "
+             f"runs.partial.jsonl of the sweep started {pa.get('started')} (`--report-partial`); the commit above is "
+             "the report's, `--resume` with the command's flags completes the sweep", ""] if pa else [])  # fmt: skip
+    parts = [f"# Experiment `{meta['experiment']}`", "", _meta_text(meta), "", *note, POLICY, "", markdown_tables(summary),
              "Files: `runs.csv` (one row per estimator, setting and seed; the reference points in setting "
              "`references`), `summary.json`, `meta.json`, `pareto.png` (RMSE against CPU, log x).", ""]  # fmt: skip
     return "\n".join(parts)
