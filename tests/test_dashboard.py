@@ -238,8 +238,11 @@ def test_dashboard_in_chromium(demo_service, tmp_path: Path) -> None:
             # the demo robot is listed with its counters, and drawn
             page.wait_for_selector('#robots tr[data-robot="sim"]', timeout=COLD_START_S * 1000)
             page.wait_for_selector("#pose-marker-sim", timeout=COLD_START_S * 1000)
-            first = page.get_attribute("#pose-marker-sim", "transform")
-            first_update = int(page.get_attribute("#map-sim", "data-update"))
+            # the marker and the map's update counter read in one script run (the page renders between two reads)
+            first, first_update_s = page.evaluate(
+                "() => [document.querySelector('#pose-marker-sim').getAttribute('transform'), "
+                "document.querySelector('#map-sim').getAttribute('data-update')]")
+            first_update = int(first_update_s)
             # the map updates as the pose changes: a later reading differs
             page.wait_for_function(
                 "t => { const m = document.querySelector('#pose-marker-sim'); return m && m.getAttribute('transform') !== t; }",
@@ -253,7 +256,10 @@ def test_dashboard_in_chromium(demo_service, tmp_path: Path) -> None:
                 "document.querySelector('#map-sim .truth-track').getAttribute('points').split(' ').length > 2",
                 timeout=COLD_START_S * 1000,
             )
-            assert page.locator("#map-sim .landmark-ellipse").count() == page.locator("#map-sim .landmark").count()
+            # both counts in one script run: the page renders between two separate locator counts
+            n_ellipses, n_landmarks = page.evaluate(
+                "() => ['#map-sim .landmark-ellipse', '#map-sim .landmark'].map(s => document.querySelectorAll(s).length)")
+            assert n_ellipses == n_landmarks
             assert page.locator("#map-sim .pose-ellipse").count() == 1
             row = page.locator('#robots tr[data-robot="sim"]')
             assert int(row.locator('[data-col="controls"]').inner_text()) > 0
