@@ -115,3 +115,14 @@ def sys_modules() -> dict[str, object]:
     import sys
 
     return sys.modules  # type: ignore[return-value]
+
+
+def test_fingerprint_covers_every_scoring_module() -> None:
+    """The sweep's source fingerprint hashes every module that computes its numbers: a split of
+    service/scoring.py must not drop the new modules from it."""
+    from clients.experiments.provenance import SOURCE_DIRS, source_fingerprint
+
+    root = Path(__file__).resolve().parents[1]
+    for f in sorted((root / "service").glob("scor*.py")):
+        assert f"service/{f.name}" in SOURCE_DIRS, f"service/{f.name} is not in SOURCE_DIRS"
+    assert source_fingerprint(root)["sha256"]

@@ -96,7 +96,13 @@ def dirty_error(state: dict[str, Any]) -> str:
 
 
 #: Source files whose content determines the numbers (hashed into the metadata).
-SOURCE_DIRS: tuple[str, ...] = ("estimators", "reference", "service/scoring.py", "clients/simulator.py", "clients/cmd_run.py")
+SOURCE_DIRS: tuple[str, ...] = (
+    "estimators", "reference", "service/scoring.py", "service/scoring_filter.py", "service/scoring_refs.py",
+    "service/scoring_report.py", "service/scoring_figures.py", "service/score_types.py", "clients/simulator.py",
+    "clients/cmd_run.py",
+)
+"""The code that computes a sweep's numbers (its SHA-256 goes into meta.json); a test checks every
+``service/scor*.py`` module is listed."""
 
 
 def source_fingerprint(root: Path | None = None) -> dict[str, Any]:
