@@ -126,3 +126,17 @@ def test_fingerprint_covers_every_scoring_module() -> None:
     for f in sorted((root / "service").glob("scor*.py")):
         assert f"service/{f.name}" in SOURCE_DIRS, f"service/{f.name} is not in SOURCE_DIRS"
     assert source_fingerprint(root)["sha256"]
+
+
+def test_a_tracked_docs_change_does_not_make_the_describe_dirty(repo: Path) -> None:
+    """Regenerating published results (tracked files under docs/) between two sweeps leaves the second
+    sweep's software line as clean as its commit line (git describe --dirty alone would say -dirty)."""
+    (repo / "docs").mkdir()
+    (repo / "docs" / "r.md").write_text("1\n")
+    _git(repo, "add", "docs/r.md")
+    _git(repo, "commit", "-q", "-m", "docs")
+    (repo / "docs" / "r.md").write_text("2\n")
+    st = provenance.git_state(repo)
+    assert st["dirty"] is False and st["describe"] == st["commit"][:12]
+    (repo / "a.py").write_text("x = 3\n")
+    assert provenance.git_state(repo)["describe"] == st["commit"][:12] + "-dirty"

@@ -83,7 +83,10 @@ def git_state(root: Path | None = None, exclude: Path | None = None, allow_dirty
         if skip is not None and (Path(path) == skip or skip in Path(path).parents):
             continue
         changed.append(path)
-    return {"commit": commit.strip(), "describe": git_revision(base), "dirty": bool(changed), "changed": changed,
+    # the describe's "-dirty" follows the same rule as "dirty" (changes under NOT_CODE do not count)
+    describe = git_revision(base).removesuffix("-dirty")
+    describe += "-dirty" if changed and describe else ""
+    return {"commit": commit.strip(), "describe": describe, "dirty": bool(changed), "changed": changed,
             "allow_dirty": allow_dirty}  # fmt: skip
 
 
