@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
-from .messages import MAX_ABS_COORD_M
+from .messages import MAX_ABS_COORD_M, EstimatorName
 
 __all__ = [
     "ErrorBody",
@@ -154,7 +154,7 @@ class EvaluationOptions(BaseModel):
     so by default an evaluation re-runs exactly what the recorded session ran."""
 
     model_config = ConfigDict(extra="forbid")
-    estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] | None = Field(
+    estimator: EstimatorName | None = Field(
         default=None, description="estimator (default: the log's, else sofastslam)"
     )
     particles: int | None = Field(default=None, ge=1, le=100_000, description="particles (default: the log's)")

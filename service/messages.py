@@ -73,6 +73,7 @@ from .messages_out import (
 )
 
 __all__ = [
+    "EstimatorName",
     "MessageError",
     "REASONS",
     "Bicycle",
@@ -237,6 +238,11 @@ class InputLimits(Msg):
     )
 
 
+EstimatorName = Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam", "sofastslam-rm"]
+"""The registered estimators (estimators.base); ``sofastslam-rm`` is SOFastSLAM with the opt-in fixed-lag remedy
+(docs/pareto.md) at its default options. A test checks this list against the registry."""
+
+
 class RunConfig(Msg):
     """Configuration of one robot's run: models, noise, limits, and provenance (seed, version)."""
 
@@ -250,7 +256,7 @@ class RunConfig(Msg):
     observations_have_ids: Annotated[bool, Strict()] = True
     start_stamp_ns: StampNs = 0
     initial_pose: tuple[Coord, Coord, Heading] = (0.0, 0.0, 0.0)
-    estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] = "sofastslam"
+    estimator: EstimatorName = "sofastslam"
     particles: Annotated[StrictInteger, Field(ge=1, le=MAX_PARTICLES)] = 100
     seed: Annotated[StrictInteger, Field(ge=0, le=UINT64_MAX)] | None = Field(
         default=None, description="RNG seed (0 .. 2**64-1); None: the service draws one"

@@ -30,7 +30,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .messages import (
-    MAX_PARTICLES, ROBOT_ID_PATTERN, Odometry, RunConfig, SensorModel, Unicycle, is_robot_id,
+    MAX_PARTICLES, ROBOT_ID_PATTERN, EstimatorName, Odometry, RunConfig, SensorModel, Unicycle, is_robot_id,
 )
 
 __all__ = ["Ros2Robot", "Ros2Outputs", "Ros2Mapping", "MappingError", "load_mapping", "topic_name", "DEFAULT_NOISE"]
@@ -82,7 +82,7 @@ class Ros2Robot(_Strict):
     control_noise: Annotated[list[Annotated[float, Field(ge=0.0, le=1e6)]], Field(min_length=2, max_length=3)] | None = None
     sensor: SensorModel = Field(default_factory=SensorModel)
     observations_have_ids: bool = True
-    estimator: Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam"] = "sofastslam"
+    estimator: EstimatorName = "sofastslam"
     particles: Annotated[int, Field(ge=1, le=MAX_PARTICLES)] = 100
     seed: Annotated[int, Field(ge=0, le=2**64 - 1)] | None = None
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
