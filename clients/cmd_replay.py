@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from clients.publish import DEFAULT_BATCH, add_publish_arguments, open_client_session, publish_messages, security_from_args
+from clients.cli_inputs import require_file
 from service.mcaplog import iter_messages_in_order, read_log
 
 if TYPE_CHECKING:
@@ -36,9 +37,11 @@ def main(path: str | Path, *, robot: str | None, rate: float, connect: list[str]
          zenoh_config: str | None = None, overrides: list[str] = (), include_truth: bool = True,  # type: ignore[assignment]
          wait_timeout: float = 60.0, security: "ZenohSecurity | None" = None, as_json: bool = False,
          batch: int = DEFAULT_BATCH) -> int:
-    lg = read_log(path)
+    lg = read_log(require_file(path))
     if lg.config is None:
         raise ValueError(f"{path}: no /config in the log; expected a sofastslam log")
+    if not lg.controls:
+        raise ValueError(f"{path}: the log has no /control messages; expected at least one control to replay")
     msgs = iter_messages_in_order(lg)
     if not include_truth:
         from service.messages import GroundTruth, TrueMap

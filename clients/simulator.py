@@ -54,7 +54,7 @@ def load_map(path: str | Path | None = None) -> WorldMap:
     p = Path(path) if path is not None else default_map_path()
     try:
         data = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{p}: expected a JSON map file with 'landmarks' and 'waypoints': {exc}") from None
     out = {}
     for key in ("landmarks", "waypoints"):

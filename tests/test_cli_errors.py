@@ -181,3 +181,24 @@ def test_local_detail_replaces_only_the_leading_label() -> None:
     assert local_detail("upload: byte offset 8: x; expected y", "a/b.mcap") == "a/b.mcap: byte offset 8: x; expected y"
     assert local_detail("upload:rosbag2: no topic /odom", "bag.mcap") == "bag.mcap: no topic /odom"
     assert local_detail("upload too large: the body of 9 bytes", "b.mcap") == "b.mcap: upload too large: the body of 9 bytes"
+
+
+def test_replay_refuses_a_log_without_controls_before_any_zenoh_session(tmp_path: Path, capsys) -> None:
+    """A log with its config but no /control message: one line naming the file, exit 2, nothing published."""
+    from service.mcaplog import LogWriter
+    from service.messages import RunConfig
+
+    path = tmp_path / "config_only.mcap"
+    with LogWriter(path) as w:
+        w.write(RunConfig(robot_id="r1"))
+    assert main(["replay", str(path)]) == 2
+    line = _one_error_line(capsys, "replay", path)
+    assert "no /control messages; expected at least one control to replay" in line
+
+
+def test_simulate_names_a_map_file_that_is_not_text(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "map.json"
+    path.write_bytes(b"\xa3\x00\xff binary")
+    assert main(["simulate", "--map", str(path), "-o", str(tmp_path / "s.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: expected a JSON map file with 'landmarks' and 'waypoints'" in err and "Traceback" not in err
