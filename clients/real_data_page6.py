@@ -166,8 +166,9 @@ def _noise_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
             if not nv:
                 continue
             d, cw = nv["declared"], nv["controls_by_window_s"]
-            rv = " / ".join(_n(cw[w]["ratio_v"], "{:.2f}") for w in cw)
-            rw = " / ".join(_n(cw[w]["ratio_omega"], "{:.2f}") for w in cw)
+            windows = sorted(cw, key=float)  # JSON keys come back as strings, sorted as text ("20" < "5")
+            rv = " / ".join(_n(cw[w]["ratio_v"], "{:.2f}") for w in windows)
+            rw = " / ".join(_n(cw[w]["ratio_omega"], "{:.2f}") for w in windows)
             ds = rec.get("command_delay_scan")
             dtxt = (f"{ds['best_extra_delay_s']:.2f} s ({ds['mse_at_zero_rad2']:.5f} / {ds['mse_best_rad2']:.5f})"
                     if ds else "–")

@@ -108,3 +108,17 @@ def test_target_is_judged_after_the_alignment_when_the_run_has_it() -> None:
     assert "| 2 | GTSAM smoother | 0.250 | 0.070 | 0.150 | 0.050 | -0.100 |" in text
     # the heading checks of robot 2
     assert "| default | 2 | +0.0123 (0.0040) | -0.05 (0.80) |" in text and "| 0.947, -0.0023 |" in text and "| 0.924 |" in text
+
+
+def test_noise_windows_are_shown_in_time_order_after_a_json_round_trip() -> None:
+    """The window keys of a result read back from real-data-dataset6.json are strings that a sorted
+    dump puts in text order ("1", "20", "5", "60"); the table's columns are T = 1 / 5 / 20 / 60 s."""
+    res = _result()
+    cw = {w: {"ratio_v": float(w), "ratio_omega": 10.0 * float(w), "windows": 3} for w in (1, 5, 20, 60)}
+    res["variants"]["default"]["robots"]["1"]["noise_validation"] = {
+        "declared": {"sigma_v_mps": 0.05, "sigma_omega_radps": 0.1}, "controls_by_window_s": cw,
+        "range": {"within_2_sigma": 0.95}, "bearing": {"within_2_sigma": 0.94}}
+    back = json.loads(json.dumps(res, sort_keys=True))
+    for r in (res, back):
+        text = "\n".join(dataset6_section(r, "sofastslam real-data --parts mrclam6"))
+        assert "| 1.00 / 5.00 / 20.00 / 60.00 | 10.00 / 50.00 / 200.00 / 600.00 |" in text
