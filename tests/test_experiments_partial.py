@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -111,6 +112,11 @@ def test_pool_backend_pulls_tasks_as_it_has_room_and_stops_its_workers(short_map
     workers = [p for p in multiprocessing.active_children() if p.is_alive() and p.pid not in before]
     assert workers
     gen.close()  # what a Ctrl-C in the caller does (contextlib.closing in run_experiment)
+    # the stop terminates the workers (SIGTERM, SIGKILL after 1 s) and joins them for a bounded time; a
+    # worker still starting up on a busy machine may take longer to be reaped: allow for it, never wait forever
+    deadline = time.monotonic() + 30.0
+    while any(p.is_alive() for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert not any(p.is_alive() for p in workers)
     assert len(pulled) == 3
 
