@@ -159,11 +159,7 @@ class Ingest:
             return
         new = self._zs.declare_subscriber(gate.subscription, self._on_sample)
         old, self._sub = self._sub, new
-        if old is not None:
-            try:
-                old.undeclare()
-            except Exception:  # noqa: BLE001 - the zenoh session may be closed already
-                log.debug("ingest: undeclare failed", exc_info=True)
+        _undeclare(old)
         log.info("ingest: subscribed to %s", gate.subscription)
 
     # ------------------------------------------------------------------ callback side
@@ -323,11 +319,7 @@ class Ingest:
     def close(self, timeout: float = 10.0) -> None:
         """Stop the subscriber, then handle what is on the admin queue (bounded by ``timeout``)."""
         sub, self._sub = self._sub, None
-        if sub is not None:
-            try:
-                sub.undeclare()
-            except Exception:  # noqa: BLE001 - the zenoh session may be closed already
-                log.debug("ingest: undeclare failed", exc_info=True)
+        _undeclare(sub)
         self._stop_admin(timeout)
 
     def __enter__(self) -> "Ingest":
@@ -347,3 +339,13 @@ class IngestGate(Protocol):
     def claim(self, robot_id: str, *, config: bool) -> str | None: ...
 
     def release(self, robot_id: str) -> None: ...
+
+
+def _undeclare(sub: Any) -> None:
+    """Undeclare a Zenoh subscriber if there is one; the session may be closed already (logged, not raised)."""
+    if sub is None:
+        return
+    try:
+        sub.undeclare()
+    except Exception:  # noqa: BLE001 - the zenoh session may be closed already
+        log.debug("ingest: undeclare failed", exc_info=True)

@@ -115,18 +115,10 @@ def run_reference(seq: Any, which: str) -> dict[str, Any]:
 
 
 def _base_row(task: ParetoRunTask) -> Row:
-    sc = task.setting.scenario
-    return {
-        "experiment": task.experiment,
-        "setting": task.setting.name,
-        "estimator": task.estimator,
-        "particles": task.setting.particles,
-        "sigma_r_m": sc.sigma_r_m,
-        "sigma_b_deg": sc.sigma_b_deg,
-        "seed": task.seed,
-        "loops": sc.loops,
-        "map": sc.map_path or "",
-    }
+    """The run row's identifying columns: those of every experiment (:func:`clients.experiments.tasks._base_row`) and the map."""
+    from clients.experiments.tasks import _base_row as common_row
+
+    return {**common_row(task), "map": task.setting.scenario.map_path or ""}
 
 
 def execute(task: ParetoRunTask, sequence: Any = None) -> Row:
