@@ -105,12 +105,16 @@ class ProcessPoolBackend:
                     t = next(it, None)
                     if t is None:
                         break
-                    with _sigint_ignored():
+                    # SIGINT is ignored only while a submit may start a worker (3.11's pool spawns them on demand
+                    # until it has ``jobs``): an ignored Ctrl-C is lost, and submits are frequent with fast tasks
+                    guard = _sigint_ignored() if _may_spawn(pool, self.jobs) else contextlib.nullcontext()
+                    with guard:
                         try:
                             pending[pool.submit(execute, t)] = t
                         except BrokenProcessPool:
-                            pool = self._replace(pool)
-                            pending[pool.submit(execute, t)] = t
+                            with _sigint_ignored():
+                                pool = self._replace(pool)
+                                pending[pool.submit(execute, t)] = t
                 if not pending:
                     break
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -138,6 +142,12 @@ class ProcessPoolBackend:
         log.warning("worker pool broken; starting a new one for the remaining tasks")
         _stop_now(pool)
         return self._pool()
+
+
+def _may_spawn(pool: ProcessPoolExecutor, jobs: int) -> bool:
+    """Whether a submit to ``pool`` may still start a worker process (fewer than ``jobs`` alive or unknown)."""
+    procs = getattr(pool, "_processes", None)
+    return procs is None or len(procs) < jobs
 
 
 def _stop_now(pool: ProcessPoolExecutor, join_s: float = 1.0) -> None:
