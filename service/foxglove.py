@@ -19,7 +19,7 @@ import json
 import math
 from functools import lru_cache
 from importlib import resources
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +31,7 @@ __all__ = [
     "timestamp",
     "pose_in_frame",
     "pose_in_frame_json",
+    "pose_in_frame_json_many",
     "poses_in_frame",
     "scene_update",
     "ellipse_points",
@@ -94,6 +95,33 @@ def pose_in_frame_json(stamp_ns: int, x: float, y: float, theta: float, frame_id
         f'{{"x":{float(x)!r},"y":{float(y)!r},"z":0.0}},"orientation":{{"x":0.0,"y":0.0,'
         f'"z":{math.sin(half)!r},"w":{math.cos(half)!r}}}}}}}'
     ).encode()
+
+
+def pose_in_frame_json_many(
+    stamps_ns: Sequence[int], x: Sequence[float], y: Sequence[float], theta: Sequence[float]
+) -> list[bytes]:
+    """``[pose_in_frame_json(s, x, y, t) for ...]`` (frame ``map``): the same bytes for each pose.
+
+    Like the single call it does not check finiteness (a non-finite value gives ``nan`` or ``inf``,
+    not JSON): the recorder's writer checks each pose before asking for its message.
+    """
+    n = len(stamps_ns)
+    if len(x) != n or len(y) != n or len(theta) != n:
+        raise ValueError(f"pose_in_frame_json_many: expected as many x, y and theta as stamps ({n}), "
+                         f"got {len(x)}, {len(y)} and {len(theta)}")
+    sin, cos = math.sin, math.cos
+    out = []
+    for s, px, py, th in zip(stamps_ns, x, y, theta):
+        sec, ns = divmod(int(s), 1_000_000_000)
+        half = 0.5 * float(th)
+        out.append((_POSE_FMT % (sec, ns, float(px), float(py), sin(half), cos(half))).encode())
+    return out
+
+
+_POSE_FMT = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"map","pose":{"position":{"x":%r,"y":%r,"z":0.0},'
+    '"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}'
+)
 
 
 def poses_in_frame(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> dict[str, Any]:

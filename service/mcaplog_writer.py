@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Sequence
 
 from mcap.writer import CompressionType, Writer
 
@@ -29,6 +29,7 @@ TOPICS: dict[str, type] = {
 _TOPIC_OF = {v: k for k, v in TOPICS.items()}
 
 LIBRARY = "sofastslam"
+_U64 = (1 << 64) - 1
 
 
 class LogError(ValueError):
@@ -102,6 +103,54 @@ class LogWriter:
             return
         self._writer.add_message(channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data,
                                  sequence=seq)
+
+    #: ``fast_add_many(writer, channel_ids, stamps, payloads, sequences)``: set in the recorder's writer
+    #: process by :func:`service.recorder_fast.install_fast_add_message` (the same bytes as adding the
+    #: records one by one); None: the library's add_message per record
+    fast_add_many: Any = None
+
+    def write_raw_many(self, topics: Sequence[str], stamps_ns: Sequence[int], payloads: Sequence[bytes]) -> None:
+        """Write pre-encoded JSON ``payloads[i]`` on the registered ``topics[i]`` at ``stamps_ns[i]``, in order.
+
+        The file is byte for byte what ``write_raw`` of each record in order writes (the same
+        records, sequences, chunks and indices). Everything is checked before anything is
+        written: a topic that is not registered raises KeyError, a stamp outside 0..2**64-1 or a
+        payload that is not bytes ValueError, and then nothing of the call is written.
+        """
+        n = len(topics)
+        if len(stamps_ns) != n or len(payloads) != n:
+            raise ValueError(f"write_raw_many: expected as many stamps and payloads as topics ({n}), "
+                             f"got {len(stamps_ns)} stamps and {len(payloads)} payloads")
+        if n == 0:
+            return
+        channels = self._channels
+        try:
+            cids = [channels[t] for t in topics]
+        except KeyError as exc:
+            raise KeyError(f"write_raw_many: topic {exc.args[0]!r} is not registered") from None
+        stamps = [int(s) for s in stamps_ns]
+        if min(stamps) < 0 or max(stamps) > _U64:
+            raise ValueError("write_raw_many: expected stamps in 0..2**64-1")
+        if not all(isinstance(d, bytes) for d in payloads):
+            raise ValueError("write_raw_many: expected every payload to be bytes")
+        seqs = self._sequences(topics)
+        fast = self.fast_add_many
+        if fast is not None:
+            fast(self._writer, cids, stamps, payloads, seqs)
+            return
+        add = self._writer.add_message
+        for cid, t, data, seq in zip(cids, stamps, payloads, seqs):
+            add(channel_id=cid, log_time=t, publish_time=t, data=data, sequence=seq)
+
+    def _sequences(self, topics: Sequence[str]) -> list[int]:
+        """The sequence numbers of records on ``topics`` in order (each topic counts from where it was)."""
+        seq = self._seq
+        out = []
+        for t in topics:
+            s = seq[t]
+            seq[t] = s + 1
+            out.append(s)
+        return out
 
     def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
         """Write one schema message on its topic."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import struct
+from typing import Sequence
 
 import io
 
@@ -24,7 +25,7 @@ from mcap.opcode import Opcode
 from mcap.records import Message, MessageIndex
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["install_fast_message_write", "install_fast_add_message", "fast_add_message"]
+__all__ = ["install_fast_message_write", "install_fast_add_message", "fast_add_message", "fast_add_many"]
 
 log = logging.getLogger("service.recorder_writer")
 
@@ -121,35 +122,53 @@ def fast_add_message(w: Writer, channel_id: int, log_time: int, data: bytes, seq
         w._Writer__finalize_chunk()  # type: ignore[attr-defined]
 
 
-def _sample_file(fast: bool) -> bytes:
+def fast_add_many(w: Writer, channel_ids: Sequence[int], log_times: Sequence[int], payloads: Sequence[bytes],
+                  sequences: Sequence[int]) -> None:
+    """:func:`fast_add_message` of each record in order (the same file)."""
+    for cid, t, data, seq in zip(channel_ids, log_times, payloads, sequences):
+        fast_add_message(w, cid, t, data, seq)
+
+
+def _sample_file(mode: str) -> bytes:
+    """A small file with several chunks, its records added by ``mode``: ``library`` (``add_message``),
+    ``one`` (:func:`fast_add_message`) or ``many`` (:func:`fast_add_many` in batches of 1 to 60)."""
     f = io.BytesIO()
     w = Writer(f, chunk_size=300, compression=CompressionType.ZSTD)  # small chunks: several are finalised
     w.start(profile="", library="check")
     sid = w.register_schema(name="s", encoding="jsonschema", data=b"{}")
     cids = [w.register_channel(topic=t, message_encoding="json", schema_id=sid) for t in ("/a", "/b", "/c")]
-    for i in range(200):
-        cid, t, data = cids[i % 3], 10_000 + 7 * i - 13 * (i % 5), b'{"i":%d}' % i * (1 + i % 4)
-        if fast:
-            fast_add_message(w, cid, t, data, i // 3)
+    recs = [(cids[i % 3], 10_000 + 7 * i - 13 * (i % 5), b'{"i":%d}' % i * (1 + i % 4), i // 3) for i in range(200)]
+    if mode == "many":
+        i, k = 0, 1
+        while i < len(recs):
+            part = recs[i:i + k]
+            fast_add_many(w, *(list(c) for c in zip(*part)))  # type: ignore[arg-type]
+            i, k = i + k, k % 60 + 7
+    for cid, t, data, seq in recs if mode != "many" else ():
+        if mode == "one":
+            fast_add_message(w, cid, t, data, seq)
         else:
-            w.add_message(channel_id=cid, log_time=t, data=data, publish_time=t, sequence=i // 3)
+            w.add_message(channel_id=cid, log_time=t, data=data, publish_time=t, sequence=seq)
     w.finish()
     return f.getvalue()
 
 
 def install_fast_add_message() -> bool:
-    """Let :class:`~service.mcaplog_writer.LogWriter` add records with :func:`fast_add_message` in this
-    (writer) process, if a sample file comes out byte for byte as the library writes it; returns whether."""
+    """Let :class:`~service.mcaplog_writer.LogWriter` add records with :func:`fast_add_message` and
+    :func:`fast_add_many` in this (writer) process, if sample files come out byte for byte as the
+    library writes them; returns whether."""
     from .mcaplog_writer import LogWriter
 
-    if LogWriter.fast_add is fast_add_message:
+    if LogWriter.fast_add is fast_add_message and LogWriter.fast_add_many is fast_add_many:
         return True
     try:
-        same = _sample_file(True) == _sample_file(False)
+        ref = _sample_file("library")
+        same = _sample_file("one") == ref and _sample_file("many") == ref
     except Exception:  # noqa: BLE001 - private state of another mcap version: keep the library's path
         same = False
     if not same:
         log.warning("recorder: mcap %s adds messages differently; using its add_message", Writer.__module__)
         return False
     LogWriter.fast_add = staticmethod(fast_add_message)  # type: ignore[assignment]
+    LogWriter.fast_add_many = staticmethod(fast_add_many)  # type: ignore[assignment]
     return True
