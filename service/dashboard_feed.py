@@ -13,6 +13,7 @@ RMSE then catches up from the session's mean trajectory, against the truth kept 
 ``MAX_TRUTH_STAMPS`` poses per robot). Tracks are kept as points at least ``min_step_m`` apart (at most ``max_track_points``; past that every
 other point is dropped and the track's ``generation`` changes), so a browser receives only the points
 appended since its last frame (:meth:`DashboardFeed.frames_since`). See docs/dashboard.md.
+Tracks, ellipses and the frame's pose and counters are in ``service/dashboard_frames.py``.
 """
 
 from __future__ import annotations
@@ -25,10 +26,9 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from .dashboard_crosscheck import crosscheck_frame, crosscheck_key, crosscheck_source
 from .messages import GroundTruth, MessageError, TrueMap, is_robot_id, parse
+from .dashboard_frames import Track, TruthBuffer, ellipse_2sigma, pose_frame, status_counters, track_delta
 from .messages_batch import Batch
 
 __all__ = ["DashboardFeed", "Track", "ellipse_2sigma"]
@@ -39,55 +39,12 @@ KEY_PREFIX = "sofastslam"
 MAX_TRUTH_STAMPS = 20_000  # truth poses held per robot for the RMSE until the estimate reaches their stamp
 
 
-def ellipse_2sigma(cov2: list[float] | np.ndarray) -> tuple[float, float, float]:
-    """The 2-sigma ellipse of a row-major 2x2 covariance: semi-axes (major, minor) in metres and the
-    major axis' angle in radians (counter-clockwise from +x)."""
-    c = np.asarray(cov2, dtype=float).reshape(2, 2)
-    c = 0.5 * (c + c.T)
-    vals, vecs = np.linalg.eigh(c)  # ascending
-    vals = np.clip(vals, 0.0, None)
-    major = vecs[:, 1]
-    return 2.0 * math.sqrt(vals[1]), 2.0 * math.sqrt(vals[0]), math.atan2(major[1], major[0])
-
-
-@dataclass
-class Track:
-    """Points at least ``min_step`` apart, at most ``max_points`` (then halved: ``generation`` + 1)."""
-
-    min_step: float
-    max_points: int
-    points: list[tuple[float, float]] = field(default_factory=list)
-    generation: int = 0
-
-    def add(self, x: float, y: float) -> None:
-        if self.points:
-            px, py = self.points[-1]
-            if math.hypot(x - px, y - py) < self.min_step:
-                return
-        self.points.append((round(x, 3), round(y, 3)))
-        if len(self.points) > self.max_points:
-            self.points = self.points[::2]
-            self.generation += 1
-
-    def clear(self) -> None:
-        self.points = []
-        self.generation += 1
-
-
-@dataclass
-class _Truth:
-    stamps: list[int] = field(default_factory=list)  # ascending, not yet compared with the estimate
-    xy: dict[int, tuple[float, float]] = field(default_factory=dict)
-    last_stamp: int | None = None
-    true_map: list[tuple[int, float, float]] = field(default_factory=list)
-
-
 @dataclass
 class _Robot:
     session: Any
     track: Track
     truth_track: Track
-    truth: _Truth = field(default_factory=_Truth)
+    truth: TruthBuffer = field(default_factory=TruthBuffer)
     sq_sum: float = 0.0
     n_matched: int = 0
     mean_done_stamp: int = -1
@@ -123,7 +80,7 @@ class DashboardFeed:
         self._min_step = min_step_m
         self._max_points = max_track_points
         self._robots: dict[str, _Robot] = {}
-        self._pending_truth: OrderedDict[str, _Truth] = OrderedDict()  # truth of robots without a session yet
+        self._pending_truth: OrderedDict[str, TruthBuffer] = OrderedDict()  # truth of robots without a session yet
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self.tick = 0
@@ -171,7 +128,7 @@ class DashboardFeed:
     def _keep_truth(self, rid: str, msg: GroundTruth | TrueMap) -> bool:
         with self._lock:
             r = self._robots.get(rid)
-            truth = r.truth if r is not None else self._pending_truth.setdefault(rid, _Truth())
+            truth = r.truth if r is not None else self._pending_truth.setdefault(rid, TruthBuffer())
             if r is None:
                 self._pending_truth.move_to_end(rid)
                 while len(self._pending_truth) > 64:
@@ -216,7 +173,7 @@ class DashboardFeed:
             for rid, s in sessions.items():
                 r = self._robots.get(rid)
                 if r is None or r.session is not s:
-                    truth = self._pending_truth.pop(rid, None) or (r.truth if r is not None else _Truth())
+                    truth = self._pending_truth.pop(rid, None) or (r.truth if r is not None else TruthBuffer())
                     r = _Robot(
                         session=s,
                         track=Track(self._min_step, self._max_points, generation=0 if r is None else r.track.generation + 1),
@@ -263,14 +220,14 @@ class DashboardFeed:
                 r.cc_report, r.cc_key, r.cc_seen = report, key, now
             changed = update != r.last_update or traj is not None or not r.frame or cc_changed
             r.last_update = update
-            if not changed and r.frame and r.frame["status"] == _counters(st):
+            if not changed and r.frame and r.frame["status"] == status_counters(st):
                 return
             r.version += 1
             r.frame = {
                 "id": rid,
                 "version": r.version,
-                "status": _counters(st),
-                "pose": None if pose is None else _pose(pose),
+                "status": status_counters(st),
+                "pose": None if pose is None else pose_frame(pose),
                 "landmarks": r.landmarks,
                 "n_eff": m.n_eff,
                 "particles": m.particles,
@@ -352,8 +309,8 @@ class DashboardFeed:
                 if ver == r.version and tsent == len(r.truth_track.points) and tgen == r.truth_track.generation:
                     continue
                 frame = dict(r.frame)
-                frame["track"] = _delta(r.track, gen, sent)
-                frame["truth_track"] = _delta(r.truth_track, tgen, tsent)
+                frame["track"] = track_delta(r.track, gen, sent)
+                frame["truth_track"] = track_delta(r.truth_track, tgen, tsent)
                 seen[rid] = (r.version, r.track.generation, len(r.track.points),
                              r.truth_track.generation, len(r.truth_track.points))
                 out.append(frame)
@@ -377,37 +334,3 @@ class DashboardFeed:
         self.close()
 
 
-def _delta(track: Track, gen: int, sent: int) -> dict[str, Any]:
-    reset = gen != track.generation
-    start = 0 if reset else min(sent, len(track.points))
-    return {"reset": reset, "points": track.points[start:]}
-
-
-def _pose(p: Any) -> dict[str, Any]:
-    out: dict[str, Any] = {"x": p.x, "y": p.y, "theta": p.theta, "stamp_ns": p.stamp_ns, "update_index": p.update_index}
-    if p.covariance is not None:
-        c = p.covariance
-        a, b, ang = ellipse_2sigma([c[0], c[1], c[3], c[4]])
-        out["ellipse"] = {"a": a, "b": b, "angle": ang}
-    return out
-
-
-def _counters(st: Any) -> dict[str, Any]:
-    return {
-        "state": st.state,
-        "state_reason": st.state_reason,
-        "estimator": st.estimator,
-        "particles": st.particles,
-        "controls": st.controls_processed,
-        "observations": st.observations_processed,
-        "truth": st.truth_received,
-        "received": st.received,
-        "pending": st.pending,
-        "rejected": sum(st.rejected.values()),
-        "dropped": sum(st.dropped.values()),
-        "late": sum(st.late.values()),
-        "diverged": st.diverged,
-        "default_config": st.default_config,
-        "recording": st.recording,
-        "closed": st.closed,
-    }
