@@ -3,7 +3,8 @@
 A :class:`RecorderHost` owns one writer process (``python -m service.recorder_writer FD``, a
 fresh interpreter: no fork after Zenoh is open, no re-import of the caller's ``__main__``)
 that holds every session's file; a :class:`Recorder` is one session's handle on it. Producers
-(:meth:`Recorder.write_input`, :meth:`~Recorder.write_update`, :meth:`~Recorder.write_map`)
+(:meth:`Recorder.write_input`, :meth:`~Recorder.write_update`, :meth:`~Recorder.write_map`, and the bulk
+items of :mod:`service.recorder_bulk`: :meth:`~Recorder.write_run`, :meth:`~Recorder.write_inputs_raw`)
 only append small tuples to a buffer; the host's supervisor thread ships the buffers every
 ``send_period_s`` (50 ms), so the JSON building and MCAP encoding run outside the service
 process and do not compete with the estimators, the Zenoh callbacks or the HTTP server for the GIL.
@@ -40,6 +41,7 @@ import numpy as np
 from .mcap_snapshot import SnapshotStream, copy_finished_prefix, finished_file_stream, prefix_stream
 from .mcaplog import TOPICS
 from .messages import Control, GroundTruth, MapEstimate, Observations, RunConfig, TrueMap
+from .recorder_bulk import BulkProducers
 from .recorder_host import RecorderHealth, WriterHost, next_recording_path
 from .recorder_proc import RecorderError, RecorderTimeout, WriterProcess
 from .recorder_writer import CROSSCHECK_TOPICS, OUTPUT_TOPICS
@@ -76,7 +78,7 @@ class RecorderHost(WriterHost):
         return Recorder(path, host=self, flush_period_s=flush_period_s, chunk_size=chunk_size)
 
 
-class Recorder:
+class Recorder(BulkProducers):
     """One recording. ``Recorder(path)`` starts a private :class:`RecorderHost` (closed with it);
     sessions get theirs from a shared host via :meth:`RecorderHost.open`.
 

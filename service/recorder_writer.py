@@ -42,6 +42,7 @@ from . import foxglove
 from .mcaplog import TOPICS, LogWriter
 from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, RunConfig, schema_bytes
 from .messages_crosscheck import CROSSCHECK_SCHEMA_NAMES, CrosscheckReport, ReferencePose
+from .recorder_bulk import BULK_KINDS, write_bulk_item
 from .recorder_fast import _fast_message_write, install_fast_add_message, install_fast_message_write  # noqa: F401
 from .recorder_views import map_views as _map_views
 
@@ -158,6 +159,11 @@ class _File:
             if not isinstance(raw, bytes):
                 return "bad_payload"
             w.write_raw(topic, stamp, raw)
+        elif kind in BULK_KINDS:  # many records in one item (service/recorder_bulk.py)
+            reason = write_bulk_item(w, item, _DATA_TOPICS)
+            if reason is None or reason == "nonfinite_pose":
+                self.dirty = True
+            return reason
         elif kind == "config":
             if len(item) != 2 or not isinstance(item[1], (bytes, str)):
                 return "bad_item"

@@ -18,6 +18,12 @@ only (no locking). Documented in docs/design.md, "Service internals":
 
 The hot path (every data message) is :meth:`accept` then :meth:`release_ready`; entries are
 lists ``[stamp, rank, seq, counter, accepted_wall, kind, msg, alive, raw, data]``.
+
+A batch already in order takes the bulk route (:meth:`accept_in_order`, then
+:meth:`note_released` for what the session processed at once, :meth:`push_in_order` for the
+rest): the same checks, counters and release order as :meth:`accept` and :meth:`release_one`
+of each member, without a heap entry for the members that the watermark releases at once
+(docs/live-performance.md, "The in-order lane").
 """
 
 from __future__ import annotations
@@ -138,6 +144,107 @@ class ReorderBuffer:
         heapq.heappush(self.heap, entry)
         self.arrivals.append(entry)
         return True
+
+    # -- the in-order lane
+    def accept_in_order(self, c_stamps: list[int], c_seqs: list[int], o_stamps: list[int], o_seqs: list[int],
+                        t_stamps: list[int], t_seqs: list[int]) -> bool:
+        """Take a whole batch at once when :meth:`accept` of each member would keep every one of them
+        and the release order is the channels' own order: stamps and seqs strictly increasing on each
+        channel, every seq above the channel's highest so far (no duplicate), nothing late or beyond
+        the stamp horizon, and every buffered entry before the batch's first control and epoch. Then
+        the counters, seqs and watermarks are updated as :meth:`accept` of each member would, and
+        True is returned (the caller processes the members up to :meth:`watermark` and hands the rest
+        to :meth:`push_in_order`); else nothing changes and False is returned (the caller takes the
+        members one by one)."""
+        last = self.last_processed_stamp
+        horizon = last is not None and self.last_processed_kind is not None
+        max_seq = self.max_seq
+        for kind, stamps, seqs in (("control", c_stamps, c_seqs), ("observations", o_stamps, o_seqs),
+                                   ("truth", t_stamps, t_seqs)):
+            if not stamps:
+                continue
+            top = max_seq[kind]
+            if top is not None and seqs[0] <= top:
+                return False
+            if len(stamps) > 1 and not (all(a < b for a, b in zip(stamps, stamps[1:]))
+                                        and all(a < b for a, b in zip(seqs, seqs[1:]))):
+                return False
+            if last is not None:
+                if horizon and stamps[-1] - last > self._horizon_ns:
+                    return False
+                first = stamps[0]
+                if kind != "truth" and (first < last or (first == last and kind == "control"
+                                                         and self.last_processed_kind == "observations")):
+                    return False
+        heap = self.heap
+        if heap:
+            top_key = max(e[:3] for e in heap)
+            if (c_stamps and top_key >= [c_stamps[0], 0, c_seqs[0]]) or (o_stamps and top_key >= [o_stamps[0], 1, o_seqs[0]]):
+                return False
+        for kind, seqs in (("control", c_seqs), ("observations", o_seqs), ("truth", t_seqs)):
+            if not seqs:
+                continue
+            seen, recent = self._seen[kind], self._recent[kind]
+            seen.update(seqs)
+            recent.extend(seqs)
+            while len(recent) > RECENT_SEQS:
+                seen.discard(recent.popleft())
+            max_seq[kind] = seqs[-1]
+        if t_stamps:
+            self.truth += len(t_stamps)
+            lt, mt = self.last_truth_stamp, t_stamps[-1]
+            if lt is None or mt > lt:
+                self.last_truth_stamp = mt
+        if c_stamps:
+            w = self.last_control_stamp_seen
+            if w is None or c_stamps[-1] > w:
+                self.last_control_stamp_seen = c_stamps[-1]
+        if o_stamps:
+            w = self.last_obs_stamp_seen
+            if w is None or o_stamps[-1] > w:
+                self.last_obs_stamp_seen = o_stamps[-1]
+        return True
+
+    def watermark(self) -> int | None:
+        """min(latest control stamp, latest observations stamp) seen; None before both were seen."""
+        wm_c, wm_o = self.last_control_stamp_seen, self.last_obs_stamp_seen
+        if wm_c is None or wm_o is None:
+            return None
+        return wm_c if wm_c < wm_o else wm_o
+
+    def release_through(self, stamp: int, process: Process) -> None:
+        """Release (to ``process``) every buffered entry with a stamp <= ``stamp``, in order."""
+        heap = self.heap
+        while heap and heap[0][0] <= stamp:
+            self.release_one(process)
+
+    def note_released(self, kind: str, stamp: int, first_seq: int, last_seq: int, n: int, processed: bool) -> None:
+        """``n`` entries of ``kind`` with strictly increasing seqs ``first_seq`` .. ``last_seq`` were
+        released at once, the last at ``stamp``; ``processed``: the last one changed the estimate. The
+        seq-gap counters and the last processed stamp as :meth:`release_one` of each would leave them."""
+        released = self._released_seq
+        prev = released[kind]
+        gaps = (last_seq - first_seq) - (n - 1) if prev is None else (last_seq - prev) - n
+        if gaps > 0:
+            self.gaps[kind] += gaps
+        released[kind] = last_seq
+        if processed:
+            self.last_processed_stamp = stamp
+            self.last_processed_kind = kind
+
+    def push_in_order(self, kind: str, stamps: list[int], seqs: list[int], msgs: list[Any], raws: list[Any],
+                      datas: list[Any], arrived: float) -> None:
+        """Buffer members taken by :meth:`accept_in_order` that the watermark does not release yet
+        (each after everything buffered, so appending keeps the heap ordered)."""
+        rank = 0 if kind == "control" else 1
+        heap, arrivals = self.heap, self.arrivals
+        c = self._counter
+        for stamp, seq, msg, raw, data in zip(stamps, seqs, msgs, raws, datas):
+            entry = [stamp, rank, seq, c, arrived, kind, msg, True, raw, data]
+            c += 1
+            heapq.heappush(heap, entry)
+            arrivals.append(entry)
+        self._counter = c
 
     def _count_old(self, kind: str, stamp: int, seq: int) -> None:
         """Count an input older than the last processed one: ``time_jump_back`` or ``late``."""

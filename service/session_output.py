@@ -19,15 +19,18 @@ import logging
 from typing import Any
 
 from .session_estimates import SessionEstimates
+from .session_pose import pose_json
 from .tracking import tracking_state
 
-__all__ = ["SessionOutput", "KEY_PREFIX"]
+__all__ = ["SessionOutput", "KEY_PREFIX", "INPUT_TOPICS"]
 
 KEY_PREFIX = "sofastslam"
 
 log = logging.getLogger("service.session")
 
-_INPUT_TOPICS = {"control": "/control", "observations": "/observations"}  # recording topics of processed inputs
+#: recording topics of processed inputs
+INPUT_TOPICS = {"control": "/control", "observations": "/observations"}
+_INPUT_TOPICS = INPUT_TOPICS
 
 
 class SessionOutput(SessionEstimates):
@@ -103,15 +106,9 @@ class SessionOutput(SessionEstimates):
                 jump_stamp=o.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
                 last_processed_wall=self._last_processed_wall,
             )[0]
-        # Hand-built JSON of PoseEstimate (same fields and order as the model; the session's
-        # robot id matches ROBOT_ID_PATTERN); tests check it validates as PoseEstimate.
-        data = (
-            f'{self._pose_head}{stamp},"update_index":{ui},'
-            f'"trigger":"{trigger}","trigger_seq":{"null" if seq is None else seq},'
-            f'"x":{x!r},"y":{y!r},"theta":{th!r},"covariance":{self._cov_json},'
-            f'"covariance_stamp_ns":{self._cov_stamp_json},"state":"{self._state}",'
-            f'"controls_processed":{self._controls},"observations_processed":{self._epochs}}}'
-        ).encode()
+        # Hand-built JSON of PoseEstimate (service/session_pose.py; tests check it validates as PoseEstimate)
+        data = pose_json(self._pose_head, stamp, ui, trigger, seq, x, y, th, self._cov_json, self._cov_stamp_json,
+                         self._state, self._controls, self._epochs)
         view.pose_json = data
         self._last_pose_stamp = stamp
         view.append_mean(stamp, x, y, th)

@@ -133,6 +133,18 @@ class SessionView:
         self.hist_y.append(y)
         self.hist_th.append(th)
 
+    def append_means(self, stamps: list[int], xs: list[float], ys: list[float], ths: list[float]) -> None:
+        """:meth:`append_mean` of each pose of a run, in order (the in-order lane: service/session_lane.py)."""
+        hist_t = self.hist_t
+        if len(hist_t) + len(stamps) > self.hist_max:
+            for s, x, y, t in zip(stamps, xs, ys, ths):
+                self.append_mean(s, x, y, t)
+            return
+        hist_t.extend(stamps)
+        self.hist_x.extend(xs)
+        self.hist_y.extend(ys)
+        self.hist_th.extend(ths)
+
     def publish_map(self, m: MapEstimate, est: Estimate, stamps: list[int]) -> None:
         path = np.asarray(est.path, dtype=np.float64).reshape(-1, 3)  # a fresh array per estimate
         n_eff = float(max(0.0, est.n_eff))

@@ -30,7 +30,9 @@ import numpy as np
 
 from .session_config import freeze_gc_once, gc_frozen, path_history_epochs
 from .session_inputs import STOP
-from .session_output import SessionOutput
+from .session_output import INPUT_TOPICS as _INPUT_TOPICS
+from .session_pose import pose_head
+from .session_lane import SessionLane
 from .session_view import Counters
 
 __all__ = ["SessionWorker"]
@@ -41,7 +43,7 @@ _GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator ki
 _IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
 
 
-class SessionWorker(SessionOutput):
+class SessionWorker(SessionLane):
     """The worker side of :class:`~service.session.RobotSession` (see the module docstring)."""
 
     robot_id: str
@@ -69,7 +71,7 @@ class SessionWorker(SessionOutput):
         self._cov_stamp_json = "null"
         self._fox_stamp = -(1 << 62)
         self._fox_period_ns = int(opts.foxglove_pose_period_s * 1e9)
-        self._pose_head = f'{{"robot_id":"{self.robot_id}","stamp_ns":'
+        self._pose_head = pose_head(self.robot_id)
         self._poses_head = f'{{"robot_id":"{self.robot_id}","poses":['.encode()
         self._poses_out: list[bytes] = []  # pose JSON of this pass, not yet published
         self._last_pose_stamp: int | None = None
@@ -173,6 +175,7 @@ class SessionWorker(SessionOutput):
         inq, order, process = self._in, self._order, self._process
         with self._lock:
             accept, validate, validate_batch = self._accept, inq.validate, inq.validate_batch
+            take_batch = self._take_batch
             for item in batch:
                 if item is STOP:
                     stop = True
@@ -180,7 +183,9 @@ class SessionWorker(SessionOutput):
                 try:
                     arrived = item[4]  # its reorder window counts from its arrival in the queue
                     if item[1] is None:  # from submit_raw: validate here
-                        if item[0] == "batch":  # one pass over the sample, then its members
+                        if item[0] == "batch":  # the in-order lane, else one pass over the sample, then its members
+                            if take_batch(item, arrived):
+                                continue
                             for member in validate_batch(item):
                                 accept(member, arrived)
                             continue
@@ -319,7 +324,10 @@ class SessionWorker(SessionOutput):
             return False
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
             if self._recorder is not None:
-                self._recorder.write_input(msg, raw)
+                if raw is None:
+                    self._recorder.write_input(msg)
+                else:  # as received (a member of the in-order lane has no pydantic model)
+                    self._recorder.write_input_raw(_INPUT_TOPICS[kind], stamp, raw)
             if self._taps:
                 self._tap("write_input", msg, raw)
             self._wdropped["diverged"] += 1
