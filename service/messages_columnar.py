@@ -117,18 +117,23 @@ class ColumnarBatch:
         return len(self.c_stamps) + len(self.o_stamps) + len(self.t_stamps)
 
 
+def _decode(payload: bytes) -> _Batch | None:
+    try:
+        b = _DECODE(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, RecursionError):
+        return None
+    n = len(b.control) + len(b.observations) + len(b.truth)
+    return b if 1 <= n <= MAX_BATCH_MESSAGES else None
+
+
 def decode_batch(payload: bytes) -> ColumnarBatch | None:
     """The batch of ``payload`` as columns, or None when the lane does not take it (the caller then
     validates it with pydantic: see the module docstring). Never raises for any bytes."""
-    try:
-        b = _DECODE(payload)
-        r = _DECODE_RAW(payload)
-    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, RecursionError):
+    b = _decode(payload)
+    if b is None:
         return None
+    r = _DECODE_RAW(payload)  # valid JSON of the same shape: it cannot fail
     ctl, obs, tru = b.control, b.observations, b.truth
-    n = len(ctl) + len(obs) + len(tru)
-    if not 1 <= n <= MAX_BATCH_MESSAGES:
-        return None
     if ctl:
         us = [c.u for c in ctl]
         k = len(us[0])
@@ -153,7 +158,5 @@ def decode_batch(payload: bytes) -> ColumnarBatch | None:
 def member_values(payload: bytes) -> dict[str, list[Any]] | None:
     """Every member of ``payload`` as plain values (``msgspec.to_builtins`` of the lane's Structs),
     or None when the lane does not take it: what tests compare with pydantic's ``model_dump``."""
-    try:
-        return msgspec.to_builtins(_DECODE(payload))
-    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, RecursionError):
-        return None
+    b = _decode(payload)
+    return None if b is None else msgspec.to_builtins(b)
