@@ -12,7 +12,10 @@ and each import variant (:data:`VARIANTS`):
   position RMSE (weighted mean after every control against the Vicon pose within 10 ms, paper
   eq. 39), heading RMSE, landmark RMSE after an SE(2) alignment of the matched landmarks, mean
   pose NEES at the epochs; and the divergence signal (:mod:`estimators.divergence`) of each run;
-- per estimator the median and the worst (largest) value over the seeds of each number.
+- per estimator the median and the worst (largest) value over the seeds of each number;
+- from the data alone: the declared noise against Vicon (:mod:`clients.real_data_noise`), the heading
+  checks (:mod:`clients.real_data_heading`), the commands' window residuals against Vicon and the
+  heading floor of an estimate reset to Vicon at every epoch (:mod:`clients.real_data_odometry`).
 
 Robot 1's truth ends 128 s before its odometry: every estimate is paired only with a truth stamp
 within 10 ms, so its last 128 s are not scored. Nothing is cached or typed in.
@@ -38,9 +41,10 @@ from service.score_types import EpochRecorder, ScoreRun, truth_at
 from service.scoring import build_report, estimator_rng, reference_starts
 
 from .importers import import_mrclam
-from .importers.mrclam import DATASET6_COMMAND_CALIBRATION
+from .importers.mrclam import DATASET6_COMMAND_CALIBRATION, DATASET6_STRAIGHT_CONTROL_NOISE
 from .real_data_heading import aligned_vs_truth, heading_checks
 from .real_data_noise import command_delay_scan, noise_validation
+from .real_data_odometry import epoch_oracle_bound, odometry_residuals
 
 __all__ = ["VARIANTS", "HUBER_K", "evaluate_dataset6", "score_seed", "references", "METRICS", "ALIGNED"]
 
@@ -57,6 +61,9 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "calibrated": ("the defaults with the commands calibrated by Dataset 6's Vicon fit, DATASET6_COMMAND_CALIBRATION "
                    "(speed x0.924, yaw rate x0.947 - 0.00228 rad/s; opt-in)",
                    {"command_calibration": DATASET6_COMMAND_CALIBRATION}),
+    "straight": ("the calibrated commands with the per-command control noise of Dataset 6's straight driving against "
+                 "Vicon, DATASET6_STRAIGHT_CONTROL_NOISE (0.03 m/s, 0.05 rad/s; opt-in; clients/real_data_odometry.py)",
+                 {"command_calibration": DATASET6_COMMAND_CALIBRATION, "control_noise": DATASET6_STRAIGHT_CONTROL_NOISE}),
     "estimated": ("--estimate-noise: all four sigmas estimated from the robot's own Vicon truth, default delay",
                   {"estimate_noise_from_truth": True}),
 }
@@ -192,6 +199,8 @@ def _robot(root: str, robot: int, variant: str, estimators: list[str], particles
         "noise_validation": noise_validation(seq),
         "command_delay_scan": command_delay_scan(seq),
         "heading_checks": heading_checks(seq),
+        "odometry_residuals": odometry_residuals(seq),
+        "epoch_oracle": epoch_oracle_bound(seq),
     }
 
 

@@ -138,10 +138,31 @@ def dataset6_section(res: dict[str, Any], command: str, env: dict[str, Any] | No
                     a(f"- robot {robot}: {text}")
                 a(f"- met on {met} of {len(rob)} robots.")
                 a("")
+    _target_summary(res, a)
     _noise_table(res, a)
     _heading_table(res, a)
+    _odometry_table(res, a)
     L.append(END)
     return L
+
+
+def _target_summary(res: dict[str, Any], a) -> None:  # noqa: ANN001
+    """Per import variant, the robots on which SOFastSLAM's worst seed meets issue 13's target (aligned errors)."""
+    rows = []
+    for vname, var in res["variants"].items():
+        rob = {r: rec for r, rec in var["robots"].items() if "sofastslam" in rec["filters"]
+               and "position_aligned_rmse_m" in rec["filters"]["sofastslam"]}
+        if rob:
+            ok = [r for r, rec in rob.items() if _target(rec["filters"]["sofastslam"], rec["references"]["smoother"])[1]]
+            miss = [r for r in rob if r not in ok]
+            rows.append(f"- {vname}: met on {len(ok)} of {len(rob)} robots (met: {', '.join(ok) or 'none'}; missed: "
+                        f"{', '.join(miss) or 'none'}).")
+    if rows:
+        a("### Target (issue 13) by import variant, after the SE(2) alignment")
+        a("")
+        for line in rows:
+            a(line)
+        a("")
 
 
 def _noise_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
@@ -209,6 +230,43 @@ def _heading_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
           f"{_n((hc.get('speed_fit') or {}).get('scale'))} | "
           f"{_n(sm.get('alignment_rotation_rad'), '{:+.3f}')} | {_n(sm.get('heading_rmse_rad'))} / "
           f"{_n(sm.get('heading_aligned_rmse_rad'))} |")
+    a("")
+
+
+def _odometry_table(res: dict[str, Any], a) -> None:  # noqa: ANN001
+    """The commands' 1 s window residuals against Vicon and the epoch oracle (clients/real_data_odometry.py)."""
+    rows = [(v, r, rec["odometry_residuals"], rec["epoch_oracle"]) for v, var in res["variants"].items()
+            for r, rec in var["robots"].items() if rec.get("odometry_residuals") and rec.get("epoch_oracle")]
+    if not rows:
+        return
+    a("### Odometry against the Vicon truth")
+    a("")
+    a("Over consecutive 1 s windows: the Vicon heading change minus the integrated (imported) yaw-rate command, and the "
+      "Vicon displacement along the start heading minus the commanded one; robust std per bin of the commanded turn "
+      "(mean |omega| over the window, rad/s), the same spread as a per-command sigma (the importers' model: std / "
+      "sqrt(sum dt²)) for the straight windows, the correlation of consecutive windows' residuals, and the fit "
+      "e² = a² + (b |commanded turn|)². Oracle: the pose reset to the Vicon pose at every observation epoch and "
+      "dead-reckoned from the commands in between, scored like the filters (every control; raw / after the SE(2) "
+      "alignment): what perfect knowledge at each detection plus these commands gives; 'gaps': share of the scored time "
+      "more than 5 s / 20 s after the last detection, and the longest gap (clients/real_data_odometry.py).")
+    a("")
+    a("| import | robot | yaw std by turn 0-0.01 / 0.01-0.05 / 0.05-0.1 / 0.1-0.2 / > 0.2 [rad] | speed std straight / "
+      "turning > 0.2 [m] | per-command sigma straight (v, omega) | lag-1 corr. yaw / speed | fit a [rad], b | "
+      "oracle heading raw / aligned [rad] | oracle position [m] | gaps > 5 s / > 20 s, longest |")
+    a("|---|---|---|---|---|---|---|---|---|---|")
+    for vname, robot, od, orc in rows:
+        tb = od["turn_bins"]
+        sc = od.get("per_command_scale_s")
+        yw = " / ".join(_n(b["yaw"]["robust_std"], "{:.4f}") for b in tb)
+        st, tu = tb[0], tb[-1]
+        sig = (f"({_n(st['speed']['robust_std'] / sc, '{:.3f}')}, {_n(st['yaw']['robust_std'] / sc, '{:.3f}')})"
+               if sc and st["speed"]["robust_std"] is not None and st["yaw"]["robust_std"] is not None else "–")
+        ac = od["autocorrelation"]
+        a(f"| {vname} | {robot} | {yw} | {_n(st['speed']['robust_std'], '{:.4f}')} / {_n(tu['speed']['robust_std'], '{:.4f}')} | "
+          f"{sig} | {_n(ac['yaw'][0], '{:+.2f}')} / {_n(ac['speed'][0], '{:+.2f}')} | {_n(od['yaw_fit']['a_rad'], '{:.4f}')}, "
+          f"{_n(od['yaw_fit']['b'], '{:.3f}')} | {_n(orc['heading_rmse_rad'])} / {_n(orc['heading_aligned_rmse_rad'])} | "
+          f"{_n(orc['position_rmse_m'])} | {100 * orc['share_over_5s_since_epoch']:.0f} % / "
+          f"{100 * orc['share_over_20s_since_epoch']:.0f} %, {_n(orc['longest_gap_s'], '{:.0f}')} s |")
     a("")
 
 

@@ -122,3 +122,24 @@ def test_noise_windows_are_shown_in_time_order_after_a_json_round_trip() -> None
     for r in (res, back):
         text = "\n".join(dataset6_section(r, "sofastslam real-data --parts mrclam6"))
         assert "| 1.00 / 5.00 / 20.00 / 60.00 | 10.00 / 50.00 / 200.00 / 600.00 |" in text
+
+
+def test_target_summary_and_odometry_table() -> None:
+    res = _with_aligned(_result(), [0.20, 0.25, 0.28], [0.05, 0.07, 0.09], 0.15)
+    rec = res["variants"]["default"]["robots"]["2"]
+    stat = lambda sd: {"windows": 50, "robust_std": sd, "median": 0.0, "rms": sd}  # noqa: E731
+    rec["odometry_residuals"] = {
+        "window_s": 1.0, "windows": 800, "per_command_scale_s": 0.125,
+        "turn_bins": [{"from": 0.0, "to": 0.01, "yaw": stat(0.005), "speed": stat(0.004)}]
+        + [{"from": f, "to": None, "yaw": stat(0.02 + f), "speed": stat(0.012)} for f in (0.01, 0.05, 0.1, 0.2)],
+        "autocorrelation": {"lags": [1, 2, 5, 10], "yaw": [0.08, 0.0, 0.0, 0.0], "speed": [0.65, 0.4, 0.1, 0.0]},
+        "yaw_fit": {"a_rad": 0.02, "b": 0.085},
+    }
+    rec["epoch_oracle"] = {"heading_rmse_rad": 0.1159, "heading_aligned_rmse_rad": 0.1157, "position_rmse_m": 0.106,
+                           "position_aligned_rmse_m": 0.105, "share_over_5s_since_epoch": 0.26,
+                           "share_over_20s_since_epoch": 0.12, "longest_gap_s": 47.5}
+    text = "\n".join(dataset6_section(res, "cmd"))
+    # robot 1 has no aligned numbers: only robot 2 is judged (met after the alignment)
+    assert "- default: met on 1 of 1 robots (met: 2; missed: none)." in text
+    assert ("| default | 2 | 0.0050 / 0.0300 / 0.0700 / 0.1200 / 0.2200 | 0.0040 / 0.0120 | (0.032, 0.040) | "
+            "+0.08 / +0.65 | 0.0200, 0.085 | 0.116 / 0.116 | 0.106 | 26 % / 12 %, 48 s |") in text
