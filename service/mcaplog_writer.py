@@ -13,6 +13,7 @@ from collections import Counter
 from pathlib import Path
 from typing import IO, Any, Sequence
 
+import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from .messages import SCHEMA_NAMES, Control, GroundTruth, Observations, RunConfig, TrueMap, schema_bytes
@@ -30,6 +31,8 @@ _TOPIC_OF = {v: k for k, v in TOPICS.items()}
 
 LIBRARY = "sofastslam"
 _U64 = (1 << 64) - 1
+#: records collected before they are handed to ``fast_add_many`` (a few chunks of the recorder's 256 KiB)
+DRAIN_AT = 4096
 
 
 class LogError(ValueError):
@@ -61,6 +64,10 @@ class LogWriter:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._seq: Counter[str] = Counter()
+        # records collected for fast_add_many (see write_raw), in order
+        self._p_topics: list[str] = []
+        self._p_stamps: list[int] = []
+        self._p_payloads: list[bytes] = []
         self._closed = False
 
     # -- channels -------------------------------------------------------------------
@@ -70,6 +77,7 @@ class LogWriter:
         """Register a JSON channel with a jsonschema schema (idempotent per topic)."""
         if topic in self._channels:
             return self._channels[topic]
+        self._drain()  # the channel record goes into the open chunk: after what was written before
         if schema_name not in self._schemas:
             data = schema if isinstance(schema, bytes) else json.dumps(schema, sort_keys=True).encode()
             self._schemas[schema_name] = self._writer.register_schema(
@@ -91,10 +99,28 @@ class LogWriter:
     #: ``fast_add(writer, channel_id, stamp, data, sequence)``: set in the recorder's writer process by
     #: :func:`service.recorder_fast.install_fast_add_message` (the same bytes); None: the library's add_message
     fast_add: Any = None
+    #: ``fast_add_many(writer, channel_ids, stamps, payloads, sequences)``: set in the recorder's writer
+    #: process by :func:`service.recorder_fast.install_fast_add_message` (the same bytes as adding the
+    #: records one by one). With it, ``write_raw`` and ``write_raw_many`` collect their (checked) records
+    #: and hand them over :data:`DRAIN_AT` at a time, and before anything else touches the file
+    #: (docs/recording.md, "How the writer encodes"); None: each record is added when written
+    fast_add_many: Any = None
 
     def write_raw(self, topic: str, stamp_ns: int, data: bytes) -> None:
-        """Write pre-encoded JSON ``data`` on a registered ``topic``."""
+        """Write pre-encoded JSON ``data`` on a registered ``topic`` (KeyError otherwise)."""
         cid = self._channels[topic]
+        if self.fast_add_many is not None:
+            stamp = int(stamp_ns)
+            if not 0 <= stamp <= _U64:
+                raise ValueError(f"write_raw: expected a stamp in 0..2**64-1, got {stamp}")
+            if not isinstance(data, bytes):
+                raise ValueError(f"write_raw: expected bytes, got {type(data).__name__}")
+            self._p_topics.append(topic)
+            self._p_stamps.append(stamp)
+            self._p_payloads.append(data)
+            if len(self._p_payloads) >= DRAIN_AT:
+                self._drain()
+            return
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
         fast = self.fast_add
@@ -103,11 +129,6 @@ class LogWriter:
             return
         self._writer.add_message(channel_id=cid, log_time=int(stamp_ns), publish_time=int(stamp_ns), data=data,
                                  sequence=seq)
-
-    #: ``fast_add_many(writer, channel_ids, stamps, payloads, sequences)``: set in the recorder's writer
-    #: process by :func:`service.recorder_fast.install_fast_add_message` (the same bytes as adding the
-    #: records one by one); None: the library's add_message per record
-    fast_add_many: Any = None
 
     def write_raw_many(self, topics: Sequence[str], stamps_ns: Sequence[int], payloads: Sequence[bytes]) -> None:
         """Write pre-encoded JSON ``payloads[i]`` on the registered ``topics[i]`` at ``stamps_ns[i]``, in order.
@@ -123,38 +144,52 @@ class LogWriter:
                              f"got {len(stamps_ns)} stamps and {len(payloads)} payloads")
         if n == 0:
             return
-        channels = self._channels
-        try:
-            cids = [channels[t] for t in topics]
-        except KeyError as exc:
-            raise KeyError(f"write_raw_many: topic {exc.args[0]!r} is not registered") from None
-        stamps = [int(s) for s in stamps_ns]
+        missing = set(topics).difference(self._channels)
+        if missing:
+            raise KeyError(f"write_raw_many: topic {sorted(missing)[0]!r} is not registered")
+        stamps = stamps_ns.tolist() if isinstance(stamps_ns, np.ndarray) else stamps_ns
+        if set(map(type, stamps)) != {int}:
+            stamps = list(map(int, stamps))  # as write_raw's int(stamp_ns)
         if min(stamps) < 0 or max(stamps) > _U64:
             raise ValueError("write_raw_many: expected stamps in 0..2**64-1")
-        if not all(isinstance(d, bytes) for d in payloads):
+        kinds = set(map(type, payloads))
+        if kinds != {bytes} and not all(issubclass(k, bytes) for k in kinds):
             raise ValueError("write_raw_many: expected every payload to be bytes")
-        seqs = self._sequences(topics)
-        fast = self.fast_add_many
-        if fast is not None:
-            fast(self._writer, cids, stamps, payloads, seqs)
+        if self.fast_add_many is not None:
+            self._p_topics.extend(topics)
+            self._p_stamps.extend(stamps)
+            self._p_payloads.extend(payloads)
+            if len(self._p_payloads) >= DRAIN_AT:
+                self._drain()
             return
-        add = self._writer.add_message
-        for cid, t, data, seq in zip(cids, stamps, payloads, seqs):
-            add(channel_id=cid, log_time=t, publish_time=t, data=data, sequence=seq)
+        add, seq, channels = self._writer.add_message, self._seq, self._channels
+        for topic, t, data in zip(topics, stamps, payloads):
+            s = seq[topic]
+            seq[topic] = s + 1
+            add(channel_id=channels[topic], log_time=t, publish_time=t, data=data, sequence=s)
 
-    def _sequences(self, topics: Sequence[str]) -> list[int]:
-        """The sequence numbers of records on ``topics`` in order (each topic counts from where it was)."""
-        seq = self._seq
-        out = []
-        for t in topics:
-            s = seq[t]
-            seq[t] = s + 1
-            out.append(s)
-        return out
+    def _drain(self) -> None:
+        """Hand the collected records to ``fast_add_many``, each topic's sequence counting on from where it was."""
+        payloads = self._p_payloads
+        if not payloads:
+            return
+        topics, stamps = self._p_topics, self._p_stamps
+        self._p_topics, self._p_stamps, self._p_payloads = [], [], []
+        n = len(payloads)
+        cids = np.fromiter(map(self._channels.__getitem__, topics), dtype=np.int64, count=n)
+        seqs = np.empty(n, dtype=np.int64)
+        for pos in np.unique(cids, return_index=True)[1].tolist():
+            sel = cids == cids[pos]
+            k = int(np.count_nonzero(sel))
+            s0 = self._seq[topics[pos]]
+            seqs[sel] = np.arange(s0, s0 + k)
+            self._seq[topics[pos]] = s0 + k
+        self.fast_add_many(self._writer, cids, np.asarray(stamps, dtype=np.uint64), payloads, seqs)
 
     def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
         """Write one schema message on its topic."""
         cid = self._channel_for(type(msg))
+        self._drain()
         topic = _TOPIC_OF[type(msg)]
         if stamp_ns is None:
             stamp_ns = getattr(msg, "stamp_ns", None)
@@ -180,6 +215,7 @@ class LogWriter:
 
     def flush(self) -> None:
         """End the open chunk and flush it to the OS (bounds what a crash loses)."""
+        self._drain()
         self._writer.flush()
         self._file.flush()
 
@@ -188,6 +224,7 @@ class LogWriter:
         if self._closed:
             return
         self._closed = True
+        self._drain()
         self._writer.finish()
         self._file.flush()
         if self._owns:

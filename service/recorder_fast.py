@@ -16,14 +16,18 @@ from __future__ import annotations
 
 import logging
 import struct
-from typing import Sequence
+from itertools import chain
+from typing import Any, Sequence
 
 import io
 
+import numpy as np
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import Message, MessageIndex
 from mcap.writer import CompressionType, Writer
+
+from .mcap_bulk import add_records
 
 __all__ = ["install_fast_message_write", "install_fast_add_message", "fast_add_message", "fast_add_many"]
 
@@ -49,7 +53,7 @@ def _fast_index_write(self: MessageIndex, stream: RecordBuilder) -> None:
     records = self.records
     n = len(records)
     stream._buffer.write(struct.pack(
-        f"<BQHI{2 * n}Q", Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n, *[v for r in records for v in r]
+        f"<BQHI{2 * n}Q", Opcode.MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n, *chain.from_iterable(records)
     ))
 
 
@@ -122,11 +126,11 @@ def fast_add_message(w: Writer, channel_id: int, log_time: int, data: bytes, seq
         w._Writer__finalize_chunk()  # type: ignore[attr-defined]
 
 
-def fast_add_many(w: Writer, channel_ids: Sequence[int], log_times: Sequence[int], payloads: Sequence[bytes],
-                  sequences: Sequence[int]) -> None:
-    """:func:`fast_add_message` of each record in order (the same file)."""
-    for cid, t, data, seq in zip(channel_ids, log_times, payloads, sequences):
-        fast_add_message(w, cid, t, data, seq)
+def fast_add_many(w: Writer, channel_ids: Any, log_times: Any, payloads: Sequence[bytes], sequences: Any) -> None:
+    """:func:`fast_add_message` of each record in order, in bulk (:func:`service.mcap_bulk.add_records`):
+    the same file. ``log_times`` ints in 0..2**64-1, ``sequences`` in 0..2**32-1 (lists or arrays)."""
+    add_records(w, np.asarray(channel_ids, dtype=np.int64), np.asarray(log_times, dtype=np.uint64), list(payloads),
+                np.asarray(sequences, dtype=np.int64))
 
 
 def _sample_file(mode: str) -> bytes:

@@ -131,3 +131,34 @@ def test_install_sets_both_fast_paths_when_sample_files_match() -> None:
         assert LogWriter.fast_add_many is recorder_fast.fast_add_many
     finally:
         LogWriter.fast_add, LogWriter.fast_add_many = saved
+
+
+@pytest.mark.parametrize("chunk_size", [900, 64 * 1024])
+def test_collected_records_keep_their_place_among_every_other_call(chunk_size: int) -> None:
+    """With fast_add_many, write_raw and write_raw_many collect records (service/mcaplog_writer.py, DRAIN_AT);
+    write() through the library (on a channel whose index the bulk path started in the same chunk),
+    add_channel and flush in between still give the library's file, byte for byte, and more than DRAIN_AT
+    records in one go too."""
+    from service.mcaplog_writer import DRAIN_AT
+    from service.messages import Control, RunConfig
+
+    records = _records(11, 2 * DRAIN_AT + 300)
+
+    def write(fast: bool) -> bytes:
+        f, w = _writer(chunk_size, fast)
+        w.write(RunConfig(robot_id="m", seed=3))
+        w.write_raw_many(*zip(*records[:50]))
+        w.write(Control(stamp_ns=5_000_000_000, seq=1, u=[1.0, 0.0]))  # library add_message on /control
+        for topic, stamp, data in records[50:80]:
+            w.write_raw(topic, stamp, data)
+        w.write(Control(stamp_ns=5_000_000_001, seq=2, u=[1.0, 0.5]))
+        w.add_channel("/extra", "x", b"{}")
+        w.write_raw_many(["/extra", "/control"], [7, 8], [b'{"e":1}', b'{"c":1}'])
+        w.flush()
+        w.write_raw_many(*zip(*records[80:]))  # more than DRAIN_AT at once
+        w.write_raw("/extra", 9, b"{}")
+        w.close()
+        return f.getvalue()
+
+    ref = write(False)
+    assert write(True) == ref

@@ -1,0 +1,151 @@
+"""The recorder's writer process's CPU on a recorded run: ``python -m clients.bench_writer``.
+
+1. **capture** (``--capture FILE``): runs the fast test's stream (the paper's world, one loop,
+   SOFastSLAM with 100 particles, truth included, batches of 64 as ``bench-service`` publishes
+   them) through an in-process :class:`service.manager.SessionManager` that records, and keeps
+   every ``("items", rid, batch)`` message the service sends its writer process, pickled as it
+   goes over the socket. The writer process itself runs as usual (its file is discarded).
+2. **measure** (default): feeds those pickled messages, ``--repeat`` times, to the writer's own
+   loop code in this process (``pickle.loads`` and :meth:`service.recorder_writer._Writer.items`
+   into a fresh file, the fast paths installed as the writer process installs them), and prints
+   the CPU (``time.process_time``) per run: the best, the median, and per input message.
+   ``--profile`` adds a cProfile table of one more run (top functions by own time).
+
+What is measured is the writer's work on the service's real items; the socket's own cost is
+not (a ``recv`` of a few bytes per batch). Figures: docs/live-performance.md, docs/recording.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pickle
+import pstats
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+
+def capture(out: Path, *, particles: int = 100, batch: int = 64, loops: int = 1) -> dict[str, int]:
+    """Run the fast test's stream in process and pickle the writer's item messages to ``out``."""
+    from clients.simulator import SimConfig, simulate
+    from service.ingest_core import Ingest
+    from service.manager import SessionManager
+    from service.mcaplog import messages_from_sequence
+    from service.messages import RunConfig
+    from service.messages_batch import batch_payload
+    from service.options import SessionOptions
+    from service.recorder_proc import WriterProcess
+
+    cfg, seq = simulate(SimConfig(seed=0, loops=loops))
+    cfg = cfg.model_copy(update={"estimator": "sofastslam", "particles": particles, "seed": 1, "robot_id": "w"})
+    msgs = list(messages_from_sequence(cfg, seq, include_truth=True))
+    sent: list[bytes] = []
+    original = WriterProcess.send
+
+    def keep(self: Any, msg: tuple[Any, ...]) -> None:
+        if msg and msg[0] == "items":
+            sent.append(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+        original(self, msg)
+
+    WriterProcess.send = keep  # type: ignore[method-assign]
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-writer-") as d:
+            with SessionManager(None, d, SessionOptions()) as m:
+                ingest = Ingest(None, m)
+                key = "sofastslam/robots/w/"
+                assert isinstance(msgs[0], RunConfig)
+                ingest.handle(key + "config", msgs[0].to_json())
+                ingest.wait_idle(120)
+                pending: list[tuple[Any, bytes]] = []
+                names = {"Control": "control", "Observations": "observations", "GroundTruth": "truth"}
+                for msg in msgs[1:]:
+                    if type(msg).__name__ == "TrueMap" or batch == 1:
+                        if pending:
+                            ingest.handle(key + "batch", batch_payload(pending))
+                            pending = []
+                        ch = "truth/map" if type(msg).__name__ == "TrueMap" else names[type(msg).__name__]
+                        ingest.handle(key + ch, msg.to_json())
+                        continue
+                    pending.append((msg, msg.to_json()))
+                    if len(pending) >= batch:
+                        ingest.handle(key + "batch", batch_payload(pending))
+                        pending = []
+                if pending:
+                    ingest.handle(key + "batch", batch_payload(pending))
+                m.wait_idle(600)
+    finally:
+        WriterProcess.send = original  # type: ignore[method-assign]
+    with open(out, "wb") as fh:
+        pickle.dump({"inputs": len(msgs), "messages": sent}, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    items = sum(len(pickle.loads(b)[2]) for b in sent)
+    return {"inputs": len(msgs), "batches": len(sent), "items": items}
+
+
+def replay(messages: list[bytes], path: Path) -> float:
+    """Feed the pickled item messages to the writer's loop code into a new file at ``path``; CPU seconds."""
+    from service.recorder_writer import _Writer
+
+    w = _Writer(conn=None)
+    c0 = time.process_time()
+    w.request(("open", None, 1, str(path), 1.0, 256 * 1024))
+    f = w.files[1]
+    loads, items = pickle.loads, w.items
+    for raw in messages:
+        msg = loads(raw)
+        items(msg[1], msg[2])
+        if f.dirty and f.next_flush <= time.monotonic():
+            f.flush()
+    w.request(("close", None, 1))
+    return time.process_time() - c0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m clients.bench_writer", description=__doc__.splitlines()[0])
+    ap.add_argument("--capture", type=Path, default=None, metavar="FILE", help="capture the items into FILE and exit")
+    ap.add_argument("--items", type=Path, default=Path("/tmp/bench_writer_items.pkl"),
+                    help="captured items to measure (default %(default)s; captured first if missing)")
+    ap.add_argument("--repeat", type=int, default=5, help="runs measured (default %(default)s)")
+    ap.add_argument("--profile", action="store_true", help="print a cProfile table of one more run")
+    ap.add_argument("--keep", type=Path, default=None, metavar="FILE", help="keep the last run's MCAP file here")
+    args = ap.parse_args(argv)
+    if args.capture is not None:
+        print(capture(args.capture))
+        return 0
+    if not args.items.exists():
+        print("capturing", args.items, capture(args.items))
+    from service.recorder_fast import install_fast_add_message, install_fast_message_write
+
+    install_fast_message_write()
+    install_fast_add_message()
+    with open(args.items, "rb") as fh:
+        data = pickle.load(fh)
+    messages = data["messages"]
+    with tempfile.TemporaryDirectory(prefix="bench-writer-") as d:
+        cpus = []
+        for i in range(args.repeat):
+            p = Path(d) / f"run{i}.mcap"
+            cpus.append(replay(messages, p))
+            size = p.stat().st_size
+            if args.keep is not None and i == args.repeat - 1:
+                args.keep.write_bytes(p.read_bytes())
+            p.unlink()
+        best, med = min(cpus), statistics.median(cpus)
+        print(f"writer CPU over {data['inputs']} inputs ({len(messages)} batches): best {best:.3f} s, "
+              f"median {med:.3f} s of {args.repeat}; {1e6 * best / data['inputs']:.2f} us an input; file {size / 1e6:.2f} MB")
+        if args.profile:
+            prof = cProfile.Profile()
+            prof.enable()
+            replay(messages, Path(d) / "prof.mcap")
+            prof.disable()
+            s = io.StringIO()
+            pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(25)
+            print(s.getvalue())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
