@@ -8,7 +8,7 @@ record (docs/recording.md, "IPC items"):
 - ``("ins", topic, stamps, raws)``: input messages on ``topic`` (``/truth`` of a batch), as
   ``("in", topic, stamp, raw)`` of each;
 - ``("run", topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov,
-  cov_stamp, state, fox)``: a run of updates (the controls between two epochs), as ``("upd", ...)``
+  cov_stamp, states, fox)``: a run of updates (the controls between two epochs), as ``("upd", ...)``
   of each: the input ``raws[k]`` on ``topic``, its ``/slam/estimate`` (the PoseEstimate JSON of
   :func:`service.session_pose.pose_json_run`, built here in the writer), and with ``fox[k]`` its
   Foxglove ``/slam/pose``.
@@ -49,12 +49,12 @@ class BulkProducers:
 
     def write_run(self, topic: str, stamps: list[int], raws: list[bytes], head: str, trigger: str, seqs: list[int],
                   xs: list[float], ys: list[float], ths: list[float], ui0: int, c0: int, dc: int, epochs: int,
-                  cov: str, cov_stamp: str, state: str, fox: list[bool]) -> None:
+                  cov: str, cov_stamp: str, states: list[str], fox: list[bool]) -> None:
         """Record a run of updates in one item: per update the input (``raws[k]`` on ``topic``), its
         ``/slam/estimate`` and, with ``fox[k]``, its Foxglove ``/slam/pose`` (see the module docstring)."""
         if stamps:
             self._put(("run", topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov,
-                       cov_stamp, state, fox))
+                       cov_stamp, states, fox))
 
 
 def _stamps_ok(stamps: Any) -> bool:
@@ -87,20 +87,20 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
         return None
     if len(item) != 18:
         return "bad_item"
-    (_k, topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, state,
+    (_k, topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states,
      fox) = item
     if topic not in data_topics:
         return "unknown_topic"
     if not _stamps_ok(stamps):
         return "bad_stamp"
     n = len(stamps)
-    cols = (raws, seqs, xs, ys, ths, fox)
+    cols = (raws, seqs, xs, ys, ths, states, fox)
     if any(type(c) is not list or len(c) != n for c in cols) or not all(type(r) is bytes for r in raws):
         return "bad_payload"
     if not (all(type(v) is int for v in (ui0, c0, dc, epochs)) and all(type(q) is int for q in seqs)
-            and all(type(v) is str for v in (head, trigger, cov, cov_stamp, state))):
+            and all(type(v) is str for v in (head, trigger, cov, cov_stamp)) and all(type(v) is str for v in states)):
         return "bad_item"
-    ests = pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, state)
+    ests = pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states)
     topics: list[str] = []
     ts: list[int] = []
     payloads: list[bytes] = []

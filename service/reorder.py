@@ -212,12 +212,6 @@ class ReorderBuffer:
             return None
         return wm_c if wm_c < wm_o else wm_o
 
-    def release_through(self, stamp: int, process: Process) -> None:
-        """Release (to ``process``) every buffered entry with a stamp <= ``stamp``, in order."""
-        heap = self.heap
-        while heap and heap[0][0] <= stamp:
-            self.release_one(process)
-
     def note_released(self, kind: str, stamp: int, first_seq: int, last_seq: int, n: int, processed: bool) -> None:
         """``n`` entries of ``kind`` with strictly increasing seqs ``first_seq`` .. ``last_seq`` were
         released at once, the last at ``stamp``; ``processed``: the last one changed the estimate. The
@@ -307,6 +301,24 @@ class ReorderBuffer:
         arrivals = self.arrivals
         while arrivals and not arrivals[0][7]:
             arrivals.popleft()
+        self.release_entry(entry, process)
+
+    def pop_through(self, stamp: int) -> list[list[Any]]:
+        """Pop (in release order) every buffered entry with a stamp <= ``stamp``; the caller hands each to
+        :meth:`release_entry` in order, or processes them at once (the in-order lane)."""
+        heap, pop = self.heap, heapq.heappop
+        out = []
+        while heap and heap[0][0] <= stamp:
+            entry = pop(heap)
+            entry[7] = False
+            out.append(entry)
+        arrivals = self.arrivals
+        while arrivals and not arrivals[0][7]:
+            arrivals.popleft()
+        return out
+
+    def release_entry(self, entry: list[Any], process: Process) -> None:
+        """The release of a popped entry: its late check, seq gaps, ``process``, the last processed stamp."""
         stamp, _rank, seq, _c, _t, kind, msg, _alive, raw, data = entry
         last = self.last_processed_stamp
         if last is not None and (

@@ -35,6 +35,7 @@ and the run's later controls are applied one by one to the restored state (an es
 
 from __future__ import annotations
 
+import math
 import time
 from bisect import bisect_right
 from typing import Any, ClassVar, NamedTuple
@@ -97,72 +98,121 @@ class SessionLane(SessionOutput):
         return True
 
     def _release_lane(self, cb: ColumnarBatch, arrived: float) -> None:
+        """Process what the watermark releases (the buffered entries first, then the batch's members), in
+        stream order; buffer the rest. Buffered entries that the lane itself buffered (in order) join the
+        batch's columns; any other is released one by one, as :meth:`~service.reorder.ReorderBuffer.release_one` does."""
         order = self._order
-        cs, os_ = cb.c_stamps, cb.o_stamps
-        nc, no = len(cs), len(os_)
-        i = j = 0
+        cs, cq, cu, cr = cb.c_stamps, cb.c_seqs, cb.c_u, cb.c_raw
+        os_, oq, od, orw = cb.o_stamps, cb.o_seqs, list(zip(cb.o_z, cb.o_ids)), cb.o_raw
         wm = order.watermark()
+        i = j = 0
         if wm is not None:
-            order.release_through(wm, self._process)  # what was buffered comes first
-            if not order.heap:  # else every member comes after a buffered entry that still waits
-                while True:
-                    epoch = j < no and os_[j] <= wm
-                    i2 = bisect_right(cs, os_[j] if epoch else wm, i)  # a control at an epoch's stamp comes first
-                    if i2 > i:
-                        self._lane_controls(cb, i, i2)
-                        i = i2
-                    if not epoch:
-                        break
-                    seq = cb.o_seqs[j]
-                    ok = self._process("observations", LaneMsg(os_[j], seq), cb.o_raw[j], (cb.o_z[j], cb.o_ids[j]))
-                    order.note_released("observations", os_[j], seq, seq, 1, ok)
-                    j += 1
+            old = order.pop_through(wm)
+            if old and not all(type(e[6]) is LaneMsg for e in old):
+                for e in old:
+                    order.release_entry(e, self._process)
+                old = []
+            oc = [e for e in old if e[1] == 0]
+            oo = [e for e in old if e[1] == 1]
+            if order.heap:  # entries beyond the watermark still wait: every member of the batch comes after them
+                if old:
+                    self._release_cols([e[0] for e in oc], [e[2] for e in oc], np.array([e[9] for e in oc]),
+                                       [e[8] for e in oc], [e[0] for e in oo], [e[2] for e in oo],
+                                       [e[9] for e in oo], [e[8] for e in oo], wm)
+            else:
+                if oc:
+                    ou = np.array([e[9] for e in oc])
+                    cu = np.concatenate((ou, cu)) if cs else ou
+                    cs, cq, cr = [e[0] for e in oc] + cs, [e[2] for e in oc] + cq, [e[8] for e in oc] + cr
+                if oo:
+                    os_, oq = [e[0] for e in oo] + os_, [e[2] for e in oo] + oq
+                    od, orw = [e[9] for e in oo] + od, [e[8] for e in oo] + orw
+                i, j = self._release_cols(cs, cq, cu, cr, os_, oq, od, orw, wm)
+        nc, no = len(cs), len(os_)
         if i < nc:
-            u = cb.c_u
-            order.push_in_order("control", cs[i:], cb.c_seqs[i:], [LaneMsg(s, q) for s, q in zip(cs[i:], cb.c_seqs[i:])],
-                                cb.c_raw[i:], [u[k] for k in range(i, nc)], arrived)
+            order.push_in_order("control", cs[i:], cq[i:], [LaneMsg(s, q) for s, q in zip(cs[i:], cq[i:])],
+                                cr[i:], [cu[k] for k in range(i, nc)], arrived)
         if j < no:
-            order.push_in_order("observations", os_[j:], cb.o_seqs[j:],
-                                [LaneMsg(s, q) for s, q in zip(os_[j:], cb.o_seqs[j:])], cb.o_raw[j:],
-                                list(zip(cb.o_z[j:], cb.o_ids[j:])), arrived)
+            order.push_in_order("observations", os_[j:], oq[j:], [LaneMsg(s, q) for s, q in zip(os_[j:], oq[j:])],
+                                orw[j:], od[j:], arrived)
 
-    def _lane_controls(self, cb: ColumnarBatch, i: int, i2: int) -> None:
-        """Controls ``i .. i2-1`` of the batch, released in order: one ``predict_many``, then their outputs."""
-        stamps, seqs, raws = cb.c_stamps[i:i2], cb.c_seqs[i:i2], cb.c_raw[i:i2]
-        u = cb.c_u[i:i2]
-        n = i2 - i
-        order = self._order
+    def _release_cols(self, cs: list[int], cq: list[int], cu: np.ndarray, cr: list[bytes], os_: list[int],
+                      oq: list[int], od: list[Any], orw: list[bytes], wm: int) -> tuple[int, int]:
+        """Process the controls and epochs (columns, in stream order) with a stamp <= ``wm``: the runs of
+        controls between epochs at once, each epoch as before. Returns how many of each were processed."""
+        order, process = self._order, self._process
+        no = len(os_)
+        i = j = 0
+        while True:
+            epoch = j < no and os_[j] <= wm
+            i2 = bisect_right(cs, os_[j] if epoch else wm, i)  # a control at an epoch's stamp comes first
+            if i2 > i:
+                self._lane_controls(cs[i:i2], cq[i:i2], cu[i:i2], cr[i:i2])
+                i = i2
+            if not epoch:
+                return i, j
+            seq = oq[j]
+            ok = process("observations", LaneMsg(os_[j], seq), orw[j], od[j])
+            order.note_released("observations", os_[j], seq, seq, 1, ok)
+            j += 1
+
+    def _lane_controls(self, stamps: list[int], seqs: list[int], u: np.ndarray, raws: list[bytes]) -> None:
+        """Controls released in order, strictly increasing seqs: one ``predict_many`` per segment (a capped dt
+        starts a segment, so the tracking state sees each cap when the per-member path would), then their outputs."""
+        n = len(stamps)
         prev = self._last_control_stamp
-        dts = np.empty(n)
-        dts[0] = 0.0 if prev is None else (stamps[0] - prev) * 1e-9
-        if n > 1:
-            dts[1:] = np.diff(np.array(stamps, dtype=np.int64)) * 1e-9  # the same floats as (b - a) * 1e-9
+        # the same floats as the per-member path's (stamp - prev) * 1e-9
+        dtl = [0.0 if prev is None else (stamps[0] - prev) * 1e-9]
+        dtl += [(b - a) * 1e-9 for a, b in zip(stamps, stamps[1:])]
         max_dt = self.options.max_dt_s
-        over = np.flatnonzero(dts > max_dt)
-        for k in over.tolist():
-            self._dt_capped += 1
-            self._last_cap_wall = time.monotonic()
-            self._rlog.warning(f"dt_capped:{self.robot_id}", "robot %s: control seq %d dt %.3f s capped at %.3f s",
-                               self.robot_id, seqs[k], float(dts[k]), max_dt)
-            dts[k] = max_dt
+        caps = [k for k, dt in enumerate(dtl) if dt > max_dt] if max(dtl) > max_dt else []
+        cuts = [k for k in caps if k > 0] + [n]
+        a = 0
+        for b in cuts:
+            if a in caps:  # as _process does before its predict
+                self._dt_capped += 1
+                self._last_cap_wall = time.monotonic()
+                self._rlog.warning(f"dt_capped:{self.robot_id}", "robot %s: control seq %d dt %.3f s capped at %.3f s",
+                                   self.robot_id, seqs[a], dtl[a], max_dt)
+                dtl[a] = max_dt
+            bad = self._lane_segment(stamps[a:b], seqs[a:b], u[a:b], raws[a:b], dtl[a:b])
+            if bad is not None:  # diverged at a + bad: the rest one by one on the restored state (the per-member path)
+                order = self._order
+                for k in range(a + bad + 1, n):
+                    ok = self._process("control", LaneMsg(stamps[k], seqs[k]), raws[k], u[k])
+                    order.note_released("control", stamps[k], seqs[k], seqs[k], 1, ok)
+                return
+            a = b
+
+    def _lane_segment(self, stamps: list[int], seqs: list[int], u: np.ndarray, raws: list[bytes],
+                      dtl: list[float]) -> int | None:
+        """One ``predict_many`` over controls with their dts; the index of a control whose mean pose is not
+        finite (handled: counted, recorded, the state restored), else None."""
+        n = len(stamps)
+        order = self._order
         est = self._est
         out = np.empty((n, 3))
         try:
             many = getattr(est, "predict_many", None)
             if many is not None:
-                many(u, dts, out)
+                many(u, np.array(dtl), out)
             else:
                 for k in range(n):
-                    est.predict(u[k], float(dts[k]))
+                    est.predict(u[k], dtl[k])
                     out[k] = est.mean_pose()
         except Exception as exc:  # noqa: BLE001 - a bad input must not kill the session
             self._wdropped["estimator_error"] += n
             self._rlog.warning(f"estimator:{self.robot_id}", "robot %s: estimator rejected controls seq %d..%d: %s",
                                self.robot_id, seqs[0], seqs[-1], exc)
             order.note_released("control", stamps[-1], seqs[0], seqs[-1], n, False)
-            return
-        fin = np.isfinite(out).all(axis=1)
-        m = n if bool(fin.all()) else int(np.argmin(fin))
+            return None
+        xs, ys, ths = out[:, 0].tolist(), out[:, 1].tolist(), out[:, 2].tolist()
+        m = n
+        if not math.isfinite(sum(xs) + sum(ys) + sum(ths)):  # a non-finite pose (or a sum beyond the float range)
+            fin = np.isfinite(out).all(axis=1)
+            if not bool(fin.all()):
+                m = int(np.argmin(fin))
+                xs, ys, ths = xs[:m], ys[:m], ths[:m]
         if m:
             c0 = self._controls + 1
             self._last_control_stamp = stamps[m - 1]
@@ -173,37 +223,40 @@ class SessionLane(SessionOutput):
             self._update_index += m
             order.note_released("control", stamps[m - 1], seqs[0], seqs[m - 1], m, True)
             try:
-                self._emit_run(stamps[:m], seqs[:m], raws[:m], out[:m], ui0, c0)
+                self._emit_run(stamps[:m], seqs[:m], raws[:m], xs, ys, ths, ui0, c0)
             except Exception:  # noqa: BLE001 - outputs failing never undo an update
                 self._internal_errors += 1
                 self._rlog.warning(f"emit:{self.robot_id}", "robot %s: pose output failed", self.robot_id)
         if m == n:
-            return
+            return None
         order.note_released("control", stamps[m], seqs[m], seqs[m], 1, False)
         if self._recorder is not None:
             self._recorder.write_input_raw("/control", stamps[m], raws[m])
         self._wdropped["diverged"] += 1
         self._diverge(f"the mean pose after control seq {seqs[m]} (stamp {stamps[m]} ns)")
-        for k in range(m + 1, n):  # on the restored state, one by one (the per-member path)
-            ok = self._process("control", LaneMsg(stamps[k], seqs[k]), raws[k], u[k])
-            order.note_released("control", stamps[k], seqs[k], seqs[k], 1, ok)
+        return m
 
-    def _emit_run(self, stamps: list[int], seqs: list[int], raws: list[bytes], out: np.ndarray, ui0: int,
-                  c0: int) -> None:
+    def _emit_run(self, stamps: list[int], seqs: list[int], raws: list[bytes], xs: list[float], ys: list[float],
+                  ths: list[float], ui0: int, c0: int) -> None:
         """The outputs of a run of control updates ``ui0 ..``: history, recording, latest pose (see the module docstring)."""
         view = self._view
         m = len(stamps)
         last_ui = ui0 + m - 1
-        if view.pose_json is None or (last_ui >> 3) != ((ui0 - 1) >> 3):  # an update index divisible by 8 in the run
+        # the tracking state is recomputed at every update index divisible by 8 (as _emit_pose does): once a run
+        k8 = 0 if view.pose_json is None else (-ui0) % 8
+        if k8 < m:
+            old = self._state
             self._state = tracking_state(
                 self._nis_summary, self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
                 jump_stamp=self._order.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
                 last_processed_wall=self._last_processed_wall,
             )[0]
-        xs, ys, ths = out[:, 0].tolist(), out[:, 1].tolist(), out[:, 2].tolist()
+            states = [self._state] * m if k8 == 0 or old == self._state else [old] * k8 + [self._state] * (m - k8)
+        else:
+            states = [self._state] * m
         view.append_means(stamps, xs, ys, ths)
         self._last_pose_stamp = stamps[-1]
-        head, cov, cov_stamp, state, epochs = self._pose_head, self._cov_json, self._cov_stamp_json, self._state, self._epochs
+        head, cov, cov_stamp, epochs = self._pose_head, self._cov_json, self._cov_stamp_json, self._epochs
         rec = self._recorder
         if rec is not None:
             fs, per = self._fox_stamp, self._fox_period_ns
@@ -215,14 +268,14 @@ class SessionLane(SessionOutput):
                 fox.append(f)
             self._fox_stamp = fs
             rec.write_run("/control", stamps, raws, head, "control", seqs, xs, ys, ths, ui0, c0, 1, epochs, cov,
-                          cov_stamp, state, fox)
+                          cov_stamp, states, fox)
         if self._pub_pose is not None and self._matched["poses"]:
-            datas = pose_json_run(head, "control", stamps, seqs, xs, ys, ths, ui0, c0, 1, epochs, cov, cov_stamp, state)
+            datas = pose_json_run(head, "control", stamps, seqs, xs, ys, ths, ui0, c0, 1, epochs, cov, cov_stamp, states)
             view.pose_json = datas[-1]
             self._poses_out.extend(datas)
             return
         data = pose_json(head, stamps[-1], last_ui, "control", seqs[-1], xs[-1], ys[-1], ths[-1], cov, cov_stamp,
-                         state, c0 + m - 1, epochs)
+                         states[-1], c0 + m - 1, epochs)
         view.pose_json = data
         if self._pub_pose is not None:
             self._poses_out.append(data)

@@ -34,11 +34,11 @@ def pose_json(head: str, stamp: int, ui: int, trigger: str, seq: int | None, x: 
 
 def pose_json_run(head: str, trigger: str, stamps: Sequence[int], seqs: Sequence[int], xs: Sequence[float],
                   ys: Sequence[float], ths: Sequence[float], ui0: int, c0: int, dc: int, epochs: int, cov: str,
-                  cov_stamp: str, state: str) -> list[bytes]:
+                  cov_stamp: str, states: Sequence[str]) -> list[bytes]:
     """``pose_json`` of update ``k`` of a run: update index ``ui0 + k``, ``controls_processed`` ``c0 + dc * k``,
-    the other fields the run's (``dc`` is 1 for a run of controls)."""
+    tracking state ``states[k]``, the other fields the run's (``dc`` is 1 for a run of controls)."""
     fmt = _FMT
     return [
-        (fmt % (head, s, ui0 + k, trigger, q, x, y, t, cov, cov_stamp, state, c0 + dc * k, epochs)).encode()
-        for k, (s, q, x, y, t) in enumerate(zip(stamps, seqs, xs, ys, ths))
+        (fmt % (head, s, ui0 + k, trigger, q, x, y, t, cov, cov_stamp, st, c0 + dc * k, epochs)).encode()
+        for k, (s, q, x, y, t, st) in enumerate(zip(stamps, seqs, xs, ys, ths, states))
     ]
