@@ -33,7 +33,9 @@ __all__ = [
     "pose_in_frame_json",
     "pose_in_frame_json_many",
     "poses_in_frame",
+    "poses_in_frame_json",
     "scene_update",
+    "scene_update_json",
     "ellipse_points",
 ]
 
@@ -109,13 +111,16 @@ def pose_in_frame_json_many(
     if len(x) != n or len(y) != n or len(theta) != n:
         raise ValueError(f"pose_in_frame_json_many: expected as many x, y and theta as stamps ({n}), "
                          f"got {len(x)}, {len(y)} and {len(theta)}")
-    sin, cos = math.sin, math.cos
-    out = []
-    for s, px, py, th in zip(stamps_ns, x, y, theta):
-        sec, ns = divmod(int(s), 1_000_000_000)
-        half = 0.5 * float(th)
-        out.append((_POSE_FMT % (sec, ns, float(px), float(py), sin(half), cos(half))).encode())
-    return out
+    sin, cos, fmt = math.sin, math.cos, _POSE_FMT
+    secs = [divmod(int(v), 1_000_000_000) for v in (stamps_ns.tolist() if isinstance(stamps_ns, np.ndarray) else stamps_ns)]
+    halves = [0.5 * v for v in _floats(theta)]
+    return [(fmt % (s, ns, px, py, sin(h), cos(h))).encode()
+            for (s, ns), px, py, h in zip(secs, _floats(x), _floats(y), halves)]
+
+
+def _floats(v: Sequence[float]) -> list[float]:
+    """``[float(e) for e in v]`` (what the single call's ``float(x)`` gives), arrays at once."""
+    return np.asarray(v, dtype=np.float64).tolist() if isinstance(v, np.ndarray) else list(map(float, v))
 
 
 _POSE_FMT = (
@@ -216,3 +221,73 @@ def scene_update(
         "models": [],
     }
     return {"deletions": [], "entities": [entity]}
+
+
+# -- the same messages as compact JSON bytes, formatted directly (docs/recording.md, "How the writer encodes"):
+# json.dumps(message dict, separators=(",", ":"), allow_nan=False) of the functions above, byte for byte
+# (floats as repr, as json does), without building the dicts; a non-finite number raises ValueError as
+# json.dumps does. Hand-written because the recorder's writer builds these views for every map and the dicts'
+# construction and encoding were most of its cost (tests/test_foxglove_many.py compares them).
+_PATH_POSE = '{"position":{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}'
+_SPHERE = ('{"pose":{"position":{"x":%r,"y":%r,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}},'
+           '"size":{"x":%r,"y":%r,"z":%r},"color":{"r":0.1,"g":0.5,"b":1.0,"a":1.0}}')
+_LINE_HEAD = ('{"type":1,"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":0.0,'
+              '"w":1.0}},"thickness":0.05,"scale_invariant":false,"points":[')
+_LINE_TAIL = '],"color":{"r":1.0,"g":0.6,"b":0.0,"a":0.9},"colors":[],"indices":[]}'
+_POINT = '{"x":%r,"y":%r,"z":0.0}'
+assert _LANDMARK_COLOR == {"r": 0.1, "g": 0.5, "b": 1.0, "a": 1.0} and _ELLIPSE_COLOR == {"r": 1.0, "g": 0.6, "b": 0.0, "a": 0.9}
+
+
+def _finite(name: str, *arrays: NDArray[np.float64]) -> None:
+    for a in arrays:
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name}: expected finite numbers (JSON has no NaN or Infinity)")
+
+
+def _frame(frame_id: str) -> str:
+    return json.dumps(frame_id)
+
+
+def poses_in_frame_json(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> bytes:
+    """The compact JSON of :func:`poses_in_frame` (see above)."""
+    arr = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    half = 0.5 * arr[:, 2]
+    sz, cz = np.sin(half), np.cos(half)
+    _finite("poses_in_frame_json", arr[:, :2], sz, cz)
+    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    fmt = _PATH_POSE
+    body = ",".join([fmt % p for p in zip(arr[:, 0].tolist(), arr[:, 1].tolist(), sz.tolist(), cz.tolist())])
+    return f'{{"timestamp":{{"sec":{s},"nsec":{ns}}},"frame_id":{_frame(frame_id)},"poses":[{body}]}}'.encode()
+
+
+def scene_update_json(
+    stamp_ns: int,
+    landmark_ids: NDArray[np.int64],
+    landmarks: NDArray[np.float64],
+    landmark_covs: NDArray[np.float64],
+    *,
+    frame_id: str = "map",
+    n_sigma: float = 2.0,
+    sphere_m: float = 0.5,
+) -> bytes:
+    """The compact JSON of :func:`scene_update` (see above)."""
+    means = np.asarray(landmarks, dtype=np.float64).reshape(-1, 2)
+    ids = np.asarray(landmark_ids).reshape(-1).tolist()
+    sphere = float(sphere_m)
+    _finite("scene_update_json", means, np.asarray([sphere]))
+    spheres = ",".join([_SPHERE % (mx, my, sphere, sphere, sphere) for mx, my in means.tolist()])
+    lines = ""
+    if len(means):
+        pts = ellipse_points(means, landmark_covs, n_sigma)
+        _finite("scene_update_json", pts)
+        per = pts.shape[1]
+        flat = (_POINT * per).replace("}{", "},{")
+        lines = ",".join([_LINE_HEAD + flat % tuple(row) + _LINE_TAIL for row in pts.reshape(len(means), -1).tolist()])
+    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    meta = (f'[{{"key":"count","value":{json.dumps(str(len(ids)))}}},'
+            f'{{"key":"ids","value":{json.dumps(",".join(str(int(i)) for i in ids))}}},'
+            f'{{"key":"ellipse","value":{json.dumps(f"{n_sigma:g}-sigma")}}}]')
+    return (f'{{"deletions":[],"entities":[{{"timestamp":{{"sec":{s},"nsec":{ns}}},"frame_id":{_frame(frame_id)},'
+            f'"id":"landmarks","lifetime":{{"sec":0,"nsec":0}},"frame_locked":false,"metadata":{meta},'
+            f'"arrows":[],"cubes":[],"spheres":[{spheres}],"cylinders":[],"lines":[{lines}],"triangles":[],'
+            f'"texts":[],"models":[]}}]}}').encode()

@@ -46,3 +46,47 @@ def test_many_parses_as_the_pose_in_frame_dict() -> None:
 def test_many_names_mismatched_lengths() -> None:
     with pytest.raises(ValueError, match="as many"):
         fx.pose_in_frame_json_many([1, 2], [0.0, 1.0], [0.0], [0.0, 1.0])
+
+
+def _dumps(obj: object) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+@pytest.mark.parametrize("n_landmarks", [0, 1, 7, 60])
+def test_scene_update_json_is_the_dicts_json(n_landmarks: int) -> None:
+    """The recorder's /slam/landmarks bytes (service/foxglove.py, formatted directly) equal json.dumps of the
+    scene_update dict, for covariances that are PD, degenerate or slightly non-PD, and other frames and sizes."""
+    rng = np.random.default_rng(n_landmarks)
+    ids = rng.choice(10_000, n_landmarks, replace=False)
+    means = rng.normal(0, 80, (n_landmarks, 2))
+    a = rng.normal(0, 1, (n_landmarks, 2, 2))
+    covs = a @ np.swapaxes(a, 1, 2)
+    if n_landmarks > 2:
+        covs[0] = [[1.0, 1.0], [1.0, 1.0]]  # degenerate
+        covs[1] = [[1.0, 1.1], [1.1, 1.0]]  # slightly non-PD: clipped
+    for stamp in (0, 218_925_000_123, 2**64 - 1):
+        assert fx.scene_update_json(stamp, ids, means, covs) == _dumps(fx.scene_update(stamp, ids, means, covs))
+    kw = {"frame_id": 'odom "2"', "n_sigma": 3.0, "sphere_m": 0.25}
+    assert fx.scene_update_json(5, ids, means, covs, **kw) == _dumps(fx.scene_update(5, ids, means, covs, **kw))
+
+
+@pytest.mark.parametrize("n_poses", [0, 1, 975])
+def test_poses_in_frame_json_is_the_dicts_json(n_poses: int) -> None:
+    rng = np.random.default_rng(n_poses)
+    poses = np.column_stack([rng.normal(0, 1e3, n_poses), rng.standard_cauchy(n_poses), rng.uniform(-10, 10, n_poses)])
+    for stamp in (0, 1_999_999_999, 2**64 - 1):
+        assert fx.poses_in_frame_json(stamp, poses) == _dumps(fx.poses_in_frame(stamp, poses))
+    assert fx.poses_in_frame_json(3, poses, frame_id="world") == _dumps(fx.poses_in_frame(3, poses, frame_id="world"))
+
+
+def test_the_formatted_views_refuse_non_finite_numbers_as_json_does() -> None:
+    means, covs = np.array([[1.0, 2.0]]), np.eye(2)[None]
+    with pytest.raises(ValueError, match="finite"):
+        fx.scene_update_json(1, [1], np.array([[np.nan, 2.0]]), covs)
+    with pytest.raises(ValueError, match="finite"):
+        fx.scene_update_json(1, [1], means, np.array([[[np.inf, 0.0], [0.0, 1.0]]]))
+    with pytest.raises(ValueError, match="finite"):
+        fx.poses_in_frame_json(1, np.array([[0.0, 1.0, np.inf]]))
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError):
+            _dumps(fx.poses_in_frame(1, np.array([[bad, 1.0, 0.0]])))
