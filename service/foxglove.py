@@ -248,16 +248,73 @@ def _frame(frame_id: str) -> str:
     return json.dumps(frame_id)
 
 
-def poses_in_frame_json(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> bytes:
-    """The compact JSON of :func:`poses_in_frame` (see above)."""
+def path_pose_values(poses: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(P, 4): the numbers each pose of :func:`poses_in_frame` shows (x, y, and the heading's quaternion
+    z and w, computed as that function does), checked finite."""
     arr = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     half = 0.5 * arr[:, 2]
-    sz, cz = np.sin(half), np.cos(half)
-    _finite("poses_in_frame_json", arr[:, :2], sz, cz)
-    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    with np.errstate(invalid="ignore"):  # a non-finite heading: refused just below
+        vals = np.column_stack((arr[:, 0], arr[:, 1], np.sin(half), np.cos(half)))
+    _finite("poses_in_frame_json", vals)
+    return vals
+
+
+def path_pose_strings(values: NDArray[np.float64]) -> list[str]:
+    """The JSON of each pose of :func:`path_pose_values` rows."""
     fmt = _PATH_POSE
-    body = ",".join([fmt % p for p in zip(arr[:, 0].tolist(), arr[:, 1].tolist(), sz.tolist(), cz.tolist())])
+    return [fmt % tuple(v) for v in values.tolist()]
+
+
+def poses_in_frame_json_from(stamp_ns: int, pose_strings: list[str], frame_id: str = "map") -> bytes:
+    """The compact JSON of :func:`poses_in_frame` from its poses' strings (:func:`path_pose_strings`)."""
+    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    body = ",".join(pose_strings)
     return f'{{"timestamp":{{"sec":{s},"nsec":{ns}}},"frame_id":{_frame(frame_id)},"poses":[{body}]}}'.encode()
+
+
+def poses_in_frame_json(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> bytes:
+    """The compact JSON of :func:`poses_in_frame` (see above)."""
+    return poses_in_frame_json_from(stamp_ns, path_pose_strings(path_pose_values(poses)), frame_id)
+
+
+def landmark_rows(landmarks: NDArray[np.float64], landmark_covs: NDArray[np.float64], n_sigma: float = 2.0,
+                  ) -> NDArray[np.float64]:
+    """(L, 2 + 2 * points): each landmark's numbers in :func:`scene_update` (its mean, then its ellipse's
+    points x, y, ...), checked finite."""
+    means = np.asarray(landmarks, dtype=np.float64).reshape(-1, 2)
+    if not len(means):
+        return np.empty((0, 2 + 2 * _ELLIPSE_POINTS))
+    rows = np.column_stack((means, ellipse_points(means, landmark_covs, n_sigma).reshape(len(means), -1)))
+    _finite("scene_update_json", rows)
+    return rows
+
+
+def landmark_strings(rows: NDArray[np.float64], sphere_m: float = 0.5) -> tuple[list[str], list[str]]:
+    """The JSON of each landmark's sphere and ellipse (line loop) in :func:`scene_update`, from its row of
+    :func:`landmark_rows`."""
+    sphere = float(sphere_m)
+    if len(rows):
+        _finite("scene_update_json", np.asarray([sphere]))
+    flat = (_POINT * ((rows.shape[1] - 2) // 2)).replace("}{", "},{")
+    spheres, lines = [], []
+    for row in rows.tolist():
+        spheres.append(_SPHERE % (row[0], row[1], sphere, sphere, sphere))
+        lines.append(_LINE_HEAD + flat % tuple(row[2:]) + _LINE_TAIL)
+    return spheres, lines
+
+
+def scene_update_json_from(stamp_ns: int, landmark_ids: NDArray[np.int64], spheres: list[str], lines: list[str], *,
+                           frame_id: str = "map", n_sigma: float = 2.0) -> bytes:
+    """The compact JSON of :func:`scene_update` from its landmarks' strings (:func:`landmark_strings`)."""
+    ids = np.asarray(landmark_ids).reshape(-1).tolist()
+    s, ns = divmod(int(stamp_ns), 1_000_000_000)
+    meta = (f'[{{"key":"count","value":{json.dumps(str(len(ids)))}}},'
+            f'{{"key":"ids","value":{json.dumps(",".join(str(int(i)) for i in ids))}}},'
+            f'{{"key":"ellipse","value":{json.dumps(f"{n_sigma:g}-sigma")}}}]')
+    return (f'{{"deletions":[],"entities":[{{"timestamp":{{"sec":{s},"nsec":{ns}}},"frame_id":{_frame(frame_id)},'
+            f'"id":"landmarks","lifetime":{{"sec":0,"nsec":0}},"frame_locked":false,"metadata":{meta},'
+            f'"arrows":[],"cubes":[],"spheres":[{",".join(spheres)}],"cylinders":[],"lines":[{",".join(lines)}],'
+            f'"triangles":[],"texts":[],"models":[]}}]}}').encode()
 
 
 def scene_update_json(
@@ -271,23 +328,5 @@ def scene_update_json(
     sphere_m: float = 0.5,
 ) -> bytes:
     """The compact JSON of :func:`scene_update` (see above)."""
-    means = np.asarray(landmarks, dtype=np.float64).reshape(-1, 2)
-    ids = np.asarray(landmark_ids).reshape(-1).tolist()
-    sphere = float(sphere_m)
-    _finite("scene_update_json", means, np.asarray([sphere]))
-    spheres = ",".join([_SPHERE % (mx, my, sphere, sphere, sphere) for mx, my in means.tolist()])
-    lines = ""
-    if len(means):
-        pts = ellipse_points(means, landmark_covs, n_sigma)
-        _finite("scene_update_json", pts)
-        per = pts.shape[1]
-        flat = (_POINT * per).replace("}{", "},{")
-        lines = ",".join([_LINE_HEAD + flat % tuple(row) + _LINE_TAIL for row in pts.reshape(len(means), -1).tolist()])
-    s, ns = divmod(int(stamp_ns), 1_000_000_000)
-    meta = (f'[{{"key":"count","value":{json.dumps(str(len(ids)))}}},'
-            f'{{"key":"ids","value":{json.dumps(",".join(str(int(i)) for i in ids))}}},'
-            f'{{"key":"ellipse","value":{json.dumps(f"{n_sigma:g}-sigma")}}}]')
-    return (f'{{"deletions":[],"entities":[{{"timestamp":{{"sec":{s},"nsec":{ns}}},"frame_id":{_frame(frame_id)},'
-            f'"id":"landmarks","lifetime":{{"sec":0,"nsec":0}},"frame_locked":false,"metadata":{meta},'
-            f'"arrows":[],"cubes":[],"spheres":[{spheres}],"cylinders":[],"lines":[{lines}],"triangles":[],'
-            f'"texts":[],"models":[]}}]}}').encode()
+    spheres, lines = landmark_strings(landmark_rows(landmarks, landmark_covs, n_sigma), sphere_m)
+    return scene_update_json_from(stamp_ns, landmark_ids, spheres, lines, frame_id=frame_id, n_sigma=n_sigma)
