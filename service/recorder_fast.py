@@ -4,12 +4,17 @@ installed ``mcap`` library does:
 
 - :func:`install_fast_message_write`: ``Message.write`` in two buffer writes (:func:`_fast_message_write`),
   and ``MessageIndex.write`` in one (:func:`_fast_index_write`), each only if it encodes samples as the library;
+- :func:`install_reused_compressor`: ``mcap.writer`` compresses chunks with one kept zstd compressor
+  instead of a new one per chunk (the same bytes);
 - :func:`install_fast_add_message`: :meth:`service.mcaplog_writer.LogWriter.write_raw` adds a record
   with :func:`fast_add_message`, ``mcap.writer.Writer.add_message`` without the ``Message`` object and
   the three calls per record (about 1.4 instead of 3.0 us a record, compression included). It reads
   and updates the writer's private state (statistics, chunk builder, its message indices) exactly as
   ``add_message`` of mcap 1.6 does; hand-written because the library has no bulk or raw add, and
   checked against the library at install, so another mcap version that differs keeps its own path.
+  It also installs :func:`fast_add_many` (many records at once, :func:`service.mcap_bulk.add_records`),
+  with which ``LogWriter`` collects its records and hands them over in thousands (docs/recording.md,
+  "How the writer encodes"), and :func:`install_reused_compressor`.
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ from mcap.writer import CompressionType, Writer
 
 from .mcap_bulk import add_records
 
-__all__ = ["install_fast_message_write", "install_fast_add_message", "fast_add_message", "fast_add_many"]
+__all__ = ["install_fast_message_write", "install_fast_add_message", "install_reused_compressor", "fast_add_message",
+           "fast_add_many"]
 
 log = logging.getLogger("service.recorder_writer")
 
@@ -160,7 +166,7 @@ def _sample_file(mode: str) -> bytes:
 def install_fast_add_message() -> bool:
     """Let :class:`~service.mcaplog_writer.LogWriter` add records with :func:`fast_add_message` and
     :func:`fast_add_many` in this (writer) process, if sample files come out byte for byte as the
-    library writes them; returns whether."""
+    library writes them, and compress with :func:`install_reused_compressor`; returns whether."""
     from .mcaplog_writer import LogWriter
 
     if LogWriter.fast_add is fast_add_message and LogWriter.fast_add_many is fast_add_many:
@@ -175,4 +181,41 @@ def install_fast_add_message() -> bool:
         return False
     LogWriter.fast_add = staticmethod(fast_add_message)  # type: ignore[assignment]
     LogWriter.fast_add_many = staticmethod(fast_add_many)  # type: ignore[assignment]
+    install_reused_compressor()
     return True
+
+
+class _ReusedZstd:
+    """Stands in for the ``zstandard`` module in ``mcap.writer``: ``compress`` with one compressor kept
+    (``zstandard.compress(data)`` is documented as ``ZstdCompressor(level=3).compress(data)``: it builds a
+    compressor, about 0.05 ms, per chunk). One writer thread per process (the recorder's writer)."""
+
+    def __init__(self, module: Any) -> None:
+        self._module = module
+        self.compress = module.ZstdCompressor(level=3).compress
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+
+def install_reused_compressor() -> bool:
+    """Let ``mcap.writer`` compress chunks with one kept zstd compressor in this (writer) process, if a
+    sample file comes out byte for byte as with ``zstandard.compress``; returns whether."""
+    import mcap.writer as mw
+
+    original = mw.zstandard
+    if isinstance(original, _ReusedZstd):
+        return True
+    if original is None:
+        return False
+    ref = _sample_file("library")
+    mw.zstandard = _ReusedZstd(original)  # type: ignore[assignment]
+    try:
+        same = _sample_file("library") == ref and _sample_file("library") == ref
+    except Exception:  # noqa: BLE001 - keep the library's own call
+        same = False
+    if not same:
+        mw.zstandard = original
+        log.warning("recorder: a kept zstd compressor writes other bytes; using zstandard.compress")
+    return same
+

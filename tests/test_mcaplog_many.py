@@ -124,13 +124,16 @@ def test_install_sets_both_fast_paths_when_sample_files_match() -> None:
 
     for mode in ("one", "many"):
         assert recorder_fast._sample_file(mode) == recorder_fast._sample_file("library")
-    saved = LogWriter.fast_add, LogWriter.fast_add_many
+    import mcap.writer as mw
+
+    saved, zstd = (LogWriter.fast_add, LogWriter.fast_add_many), mw.zstandard
     try:
         assert recorder_fast.install_fast_add_message()
         assert LogWriter.fast_add is recorder_fast.fast_add_message
         assert LogWriter.fast_add_many is recorder_fast.fast_add_many
+        assert isinstance(mw.zstandard, recorder_fast._ReusedZstd)
     finally:
-        LogWriter.fast_add, LogWriter.fast_add_many = saved
+        (LogWriter.fast_add, LogWriter.fast_add_many), mw.zstandard = saved, zstd
 
 
 @pytest.mark.parametrize("chunk_size", [900, 64 * 1024])
@@ -162,3 +165,22 @@ def test_collected_records_keep_their_place_among_every_other_call(chunk_size: i
 
     ref = write(False)
     assert write(True) == ref
+
+
+def test_the_kept_compressor_writes_the_librarys_bytes() -> None:
+    """install_reused_compressor (service/recorder_fast.py): files with one kept zstd compressor are the
+    files zstandard.compress gives; installed once, undone here."""
+    import mcap.writer as mw
+
+    from service import recorder_fast
+
+    original = mw.zstandard
+    ref = recorder_fast._sample_file("library")
+    try:
+        assert recorder_fast.install_reused_compressor()
+        assert isinstance(mw.zstandard, recorder_fast._ReusedZstd) and recorder_fast.install_reused_compressor()
+        assert recorder_fast._sample_file("library") == ref == recorder_fast._sample_file("many")
+        records = _records(5, 400)
+        assert _many(records, 700, True, [400]) == _single(records, 700)
+    finally:
+        mw.zstandard = original
