@@ -10,8 +10,8 @@ never makes a forward row the source of a backward one: ``p < i`` with ``idx[p] 
 The epoch's weight bookkeeping is compiled too (one call each instead of several numpy calls,
 which dominate an epoch at M = 100): :func:`normalise_finite`, :func:`weights_neff`,
 :func:`resample_strata_in_place` (the resampler's indices and the gather in one call),
-:func:`record_row` (a path row) and :func:`back_track` (``particles.best_path``). Their sums run
-left to right where numpy sums pairwise and ``math.exp`` is libm's where numpy has its own, so
+:func:`record_row` (a path row), :func:`back_track` and :func:`back_track_cached`
+(``particle_paths.best_path``'s walks), :func:`map_rows` (``particles.particle_map``'s selection). Their sums run left to right where numpy sums pairwise and ``math.exp`` is libm's where numpy has its own, so
 they differ from the numpy expressions they replace in rounding only (docs/equivariant.md).
 """
 
@@ -29,7 +29,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "strata_indices", "sorted_in_range", "gather_sorted_rows", "resample_in_place", "normalise_finite",
-    "weights_neff", "resample_strata_in_place", "record_row", "back_track",
+    "weights_neff", "resample_strata_in_place", "record_row", "back_track", "back_track_cached",
+    "map_rows",
 ]
 
 
@@ -246,3 +247,54 @@ def back_track(hist_poses, hist_parent, h, j, path):
         path[t, 1] = hist_poses[t, j, 1]
         path[t, 2] = hist_poses[t, j, 2]
         j = hist_parent[t, j]
+
+
+@njit(cache=True, nogil=True)
+def back_track_cached(hist_poses, hist_parent, h, j, anc, path, n_valid):
+    """:func:`back_track` into a cached walk (``particle_paths.best_path``): ``anc[t]``/``path[t]`` hold the
+    previous walk's particle and pose at row ``t``, for ``t < n_valid``. Walks down from row ``h - 1`` writing
+    ``anc`` and ``path`` until a row ``t < n_valid`` where ``anc[t] == j_t``: rows ``0..t`` are then the
+    previous walk's already. Returns the number of rows walked (-1, nothing written: ``anc`` or ``path``
+    has fewer than ``h`` rows)."""
+    if anc.shape[0] < h or path.shape[0] < h:
+        return -1
+    walked = 0
+    for t in range(h - 1, -1, -1):
+        if t < n_valid and anc[t] == j:
+            break
+        anc[t] = j
+        path[t, 0] = hist_poses[t, j, 0]
+        path[t, 1] = hist_poses[t, j, 1]
+        path[t, 2] = hist_poses[t, j, 2]
+        j = hist_parent[t, j]
+        walked += 1
+    return walked
+
+
+@njit(cache=True, nogil=True)
+def map_rows(lm_ids, lm_mean, lm_sqrt, i, n):
+    """``particles.particle_map``'s selection: the landmarks of particle ``i`` among its first ``n`` slots
+    (id >= 0), ordered by id (stable: ``np.argsort(kind="mergesort")``, as ``kind="stable"``); returns
+    copies ``(ids (L,), means (L, 2), square roots (L, 2, 2))``."""
+    keep = np.empty(n, dtype=np.int64)
+    vals = np.empty(n, dtype=np.int64)
+    k = 0
+    for s in range(n):
+        if lm_ids[i, s] >= 0:
+            keep[k] = s
+            vals[k] = lm_ids[i, s]
+            k += 1
+    order = np.argsort(vals[:k], kind="mergesort")
+    ids = np.empty(k, dtype=np.int64)
+    means = np.empty((k, 2))
+    sqrts = np.empty((k, 2, 2))
+    for r in range(k):
+        s = keep[order[r]]
+        ids[r] = lm_ids[i, s]
+        means[r, 0] = lm_mean[i, s, 0]
+        means[r, 1] = lm_mean[i, s, 1]
+        sqrts[r, 0, 0] = lm_sqrt[i, s, 0, 0]
+        sqrts[r, 0, 1] = lm_sqrt[i, s, 0, 1]
+        sqrts[r, 1, 0] = lm_sqrt[i, s, 1, 0]
+        sqrts[r, 1, 1] = lm_sqrt[i, s, 1, 1]
+    return ids, means, sqrts

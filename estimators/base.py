@@ -240,8 +240,11 @@ class ParticleEstimator(Estimator):
         return pc.mean_pose(self.ps)
 
     def estimate(self) -> Estimate:
+        """The weighted mean pose and covariance, the highest-weight particle's map and path (its walk
+        cached between calls: ``estimators/particle_paths.py``), N_eff and the last NIS (docs/design.md)."""
         ps = self.ps
-        mean, cov = pc.pose_mean_cov(ps)
+        w = pc.weights(ps)
+        mean, cov = pc.pose_mean_cov(ps, w)
         best = pc.best_index(ps)
         ids, lms, covs = pc.particle_map(ps, best)
         path, idx = pc.best_path(ps, best)
@@ -251,7 +254,7 @@ class ParticleEstimator(Estimator):
             landmark_ids=ids,
             landmarks=lms,
             landmark_covs=covs,
-            n_eff=pc.n_eff(ps),
+            n_eff=float(1.0 / np.dot(w, w)),  # particles.n_eff(ps), from the same weights
             particles=ps.m,
             path=path,
             path_stamps_index=idx,

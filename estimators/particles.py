@@ -35,7 +35,9 @@ How an estimator uses it:
 Ancestry: ``record_history`` stores the poses after each update in ``hist_poses (H, M, 3)``
 and, for each particle, the index of its ancestor in the previous row (``hist_parent``);
 resampling only composes the pending ancestor map, so no path is copied per resample.
-``best_path`` back-tracks one particle's path on request. With ``hist_max > 0`` (a long-running
+``best_path`` back-tracks one particle's path on request (``estimators/particle_paths.py``: it walks
+only down to where its previous walk joins; code that writes a stored row calls
+``particle_paths.history_rewritten``). With ``hist_max > 0`` (a long-running
 session) the history is bounded: when it holds ``hist_max`` rows the oldest half is dropped
 (``hist_start`` counts the dropped rows), so paths cover the recent updates only.
 
@@ -53,6 +55,7 @@ from numpy.typing import NDArray
 from . import _particle_kernels as pk
 from . import kernels as kn
 from .angles import circular_mean, wrap
+from .particle_paths import PathCache, best_index, best_path, forget_paths
 from .particle_weights import (
     logsumexp, maybe_resample, n_eff, normalise, resample, stratified_indices, systematic_indices, weights,
 )
@@ -61,7 +64,7 @@ __all__ = [
     "ParticleSet", "make_particles", "ensure_capacity", "add_landmarks", "find_slots", "delete_landmarks",
     "active_mask", "normalise", "weights", "n_eff", "stratified_indices", "systematic_indices", "resample",
     "maybe_resample", "record_history", "best_index", "best_path", "mean_pose", "pose_mean_cov",
-    "particle_map", "sqrt_psd", "logsumexp", "wrap",
+    "particle_map", "particle_map_numpy", "sqrt_psd", "logsumexp", "wrap",
 ]
 
 Array = NDArray[np.float64]
@@ -87,6 +90,7 @@ class ParticleSet:
     pending_parent: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     hist_start: int = 0  # update index of history row 0 (rows dropped so far)
     hist_max: int = 0  # rows kept at most (0: unbounded); past it the oldest half is dropped
+    path_cache: PathCache = field(default_factory=PathCache)  # best_path's last walk (particle_paths)
 
     @property
     def m(self) -> int:
@@ -243,6 +247,7 @@ def record_history(ps: ParticleSet) -> None:
         ps.hist_parent[:keep] = ps.hist_parent[h - keep : h].copy()
         ps.hist_start += h - keep
         h = keep
+        forget_paths(ps)
     if h >= ps.hist_poses.shape[0]:
         new = 2 * ps.hist_poses.shape[0]
         if ps.hist_max:
@@ -255,23 +260,6 @@ def record_history(ps: ParticleSet) -> None:
     ps.n_hist = h + 1
 
 
-def best_index(ps: ParticleSet) -> int:
-    """Index of the highest-weight particle (first on ties)."""
-    return int(np.argmax(ps.log_weights))
-
-
-def best_path(ps: ParticleSet, i: int | None = None) -> tuple[Array, IntArray]:
-    """Back-track particle ``i``'s path over the recorded updates: ``(path (P, 3), update index (P,))``
-    (update indices start at ``ps.hist_start``: 0 unless a bounded history dropped rows)."""
-    if i is None:
-        i = best_index(ps)
-    h = ps.n_hist
-    path = np.empty((h, 3))
-    if h:
-        pk.back_track(ps.hist_poses, ps.hist_parent, h, int(ps.pending_parent[i]), path)  # compiled walk
-    return path, np.arange(ps.hist_start, ps.hist_start + h, dtype=np.int64)
-
-
 def mean_pose(ps: ParticleSet) -> Array:
     """Weighted mean pose; circular mean for the heading (compiled; called after every control)."""
     out = np.empty(3)
@@ -279,9 +267,11 @@ def mean_pose(ps: ParticleSet) -> Array:
     return out
 
 
-def pose_mean_cov(ps: ParticleSet) -> tuple[Array, Array]:
-    """Weighted mean and covariance of the particle poses (heading deviations wrapped about the mean)."""
-    w = weights(ps)
+def pose_mean_cov(ps: ParticleSet, w: Array | None = None) -> tuple[Array, Array]:
+    """Weighted mean and covariance of the particle poses (heading deviations wrapped about the mean);
+    ``w``: the normalised weights if the caller has them already (``weights(ps)``)."""
+    if w is None:
+        w = weights(ps)
     p = ps.poses
     mean = np.empty(3)
     mean[:2] = w @ p[:, :2]
@@ -293,7 +283,17 @@ def pose_mean_cov(ps: ParticleSet) -> tuple[Array, Array]:
 
 
 def particle_map(ps: ParticleSet, i: int) -> tuple[IntArray, Array, Array]:
-    """Map of particle ``i``: ``(ids (L,), means (L, 2), covariances (L, 2, 2))``, sorted by id."""
+    """Map of particle ``i``: ``(ids (L,), means (L, 2), covariances (L, 2, 2))``, sorted by id.
+
+    The selection in one compiled call (``_particle_kernels.map_rows``), the covariances ``S S^T`` by
+    numpy's matmul of the same square roots: the values of :func:`particle_map_numpy` exactly.
+    """
+    ids, means, s = pk.map_rows(ps.lm_ids, ps.lm_mean, ps.lm_sqrt, int(i), int(ps.n_lm[i]))
+    return ids, means, s @ np.swapaxes(s, -1, -2)
+
+
+def particle_map_numpy(ps: ParticleSet, i: int) -> tuple[IntArray, Array, Array]:
+    """:func:`particle_map` by numpy indexing (the reference)."""
     n = int(ps.n_lm[i])
     ids = ps.lm_ids[i, :n]
     keep = np.flatnonzero(ids >= 0)

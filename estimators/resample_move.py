@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from . import particles as pc
 from .base import FilterConfig
+from .particle_paths import history_rewritten
 from .sofastslam import SOFastSLAM
 
 __all__ = ["SOFastSLAMResampleMove", "DEFAULT_LAG", "MODES", "distinct_at_lag"]
@@ -297,6 +298,7 @@ class SOFastSLAMResampleMove(SOFastSLAM):
             idx = ps.pending_parent.copy()
             ps.pending_parent = np.arange(m, dtype=np.int64)
             ps.hist_parent[ps.n_hist - 1] = idx
+            history_rewritten(ps, ps.n_hist - 1)
             d["_base"] = _gather(d["_base"], idx)
             for ep in win:
                 ep.state, ep.loglik = _gather(ep.state, idx), ep.loglik[idx]
@@ -312,6 +314,7 @@ class SOFastSLAMResampleMove(SOFastSLAM):
         for r in range(n - 1, n - lag - 1, -1):
             idx = ps.hist_parent[r, idx]
         ps.hist_parent[n - lag] = idx
+        history_rewritten(ps, n - lag)
         for j, r in enumerate(range(n - lag, n)):
             ps.hist_poses[r] = poses[j]
             if j:
