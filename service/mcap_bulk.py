@@ -41,35 +41,38 @@ _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel_id, recor
 
 
 class Pairs:
-    """A message index's (log_time, offset) pairs, kept as uint64 arrays of pairs (and single pairs
+    """A message index's (log_time, offset) pairs, kept as arrays of times and offsets (and single pairs
     appended one by one, for the library's own ``add_message`` on the same chunk), in order."""
 
-    __slots__ = ("_parts", "_tail", "_n")
+    __slots__ = ("_times", "_offsets", "_n")
 
     def __init__(self) -> None:
-        self._parts: list[NDArray[np.uint64]] = []  # (k, 2) arrays
-        self._tail: list[int] = []  # pairs appended one by one, flat, after the last part
+        self._times: list[Any] = []  # uint64 arrays, or lists of one-by-one times
+        self._offsets: list[Any] = []
         self._n = 0
 
     def add(self, times: NDArray[np.uint64], offsets: NDArray[np.uint64]) -> None:
         """Append pairs ``(times[k], offsets[k])``."""
-        if self._tail:
-            self._parts.append(np.asarray(self._tail, dtype=np.uint64).reshape(-1, 2))
-            self._tail = []
-        self._parts.append(np.column_stack((times, offsets)))
+        self._times.append(times)
+        self._offsets.append(offsets)
         self._n += len(times)
 
     def append(self, pair: tuple[int, int]) -> None:
         """Append one ``(time, offset)`` (the library's ``ChunkBuilder.add_message`` does this)."""
-        self._tail.extend(pair)
+        if not self._times or not isinstance(self._times[-1], list):
+            self._times.append([])
+            self._offsets.append([])
+        self._times[-1].append(pair[0])
+        self._offsets[-1].append(pair[1])
         self._n += 1
 
     def tobytes(self) -> bytes:
         """The pairs as the index record stores them: little-endian uint64 time, offset, ..."""
-        parts = self._parts + ([np.asarray(self._tail, dtype=np.uint64).reshape(-1, 2)] if self._tail else [])
-        if not parts:
-            return b""
-        return np.concatenate(parts).astype("<u8", copy=False).tobytes()
+        out = np.empty((self._n, 2), dtype="<u8")
+        if self._n:
+            out[:, 0] = np.concatenate([np.asarray(t, dtype=np.uint64) for t in self._times])
+            out[:, 1] = np.concatenate([np.asarray(o, dtype=np.uint64) for o in self._offsets])
+        return out.tobytes()
 
     def __len__(self) -> int:
         return self._n
