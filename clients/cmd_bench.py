@@ -28,7 +28,9 @@ import sys
 import time
 from typing import Any
 
-__all__ = ["register", "run", "bench_one"]
+from clients.cli_inputs import named, require_controls, require_file
+
+__all__ = ["register", "run", "bench_one", "check_log"]
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +124,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def check_log(path: str) -> None:
+    """Refuse ``--log FILE`` before any worker starts, in one line naming it and what was expected
+    (``clients/cli_inputs.py``): not a file, not a readable MCAP log, or a log without controls."""
+    from service.mcaplog import LogError, read_sequence
+
+    require_file(path)
+    try:
+        seq = read_sequence(path)
+    except LogError as exc:
+        raise named(path, exc) from None
+    require_controls(path, seq, "to bench an estimator on")
+
+
 def _worker(spec: dict[str, Any], timeout: float) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "clients.cmd_bench", json.dumps(spec)]
     env = dict(os.environ)
@@ -153,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--particles needs positive integers")
     if args.repeat < 1:
         raise ValueError("--repeat must be >= 1")
+    if args.log is not None:
+        check_log(args.log)
     if args.paired_seeds:
         return paired_rmse(args.paired_seeds, ms[0], args.loops, args.json)
     rows: list[dict[str, Any]] = []

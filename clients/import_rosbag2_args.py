@@ -90,8 +90,10 @@ def add_rosbag2_parser(kinds: argparse._SubParsersAction) -> argparse.ArgumentPa
 def run_rosbag2(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from clients.cli_inputs import named
     from clients.importers.common import write_result
     from clients.importers.rosbag2 import import_rosbag2
+    from service.rosbag2_decode import BagError
     from service.rosbag2_log import BagOptions, BagTopics
 
     t0 = time.perf_counter()
@@ -107,7 +109,10 @@ def run_rosbag2(args: argparse.Namespace) -> int:
         stamps=args.stamps,
         name=Path(args.bag).name,
     )
-    result = import_rosbag2(args.bag, topics, options)  # a BagError (ValueError) is one line from the CLI
+    try:
+        result = import_rosbag2(args.bag, topics, options)
+    except BagError as exc:  # one line from the CLI, starting with the bag as typed (clients/cli_inputs.py)
+        raise named(args.bag, exc) from None
     write_result(result, args.output)
     seconds = time.perf_counter() - t0
     if args.json:

@@ -66,3 +66,35 @@ def test_bench_one_setting(capsys: pytest.CaptureFixture[str]) -> None:
     assert r["estimator"] == "sofastslam" and r["particles"] == 5 and r["n_controls"] == 8779
     assert r["wall_time_s"] > 0 and r["real_time_factor"] == pytest.approx(r["simulated_s"] / r["wall_time_s"])
     assert r["peak_rss_mib"] > 10 and math.isfinite(r["position_rmse_m"])
+
+
+def test_bench_log_errors_are_one_line_before_any_worker(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """``bench --log FILE`` of a bad file: one error line naming the file and what was expected, exit 2,
+    and no worker started (the error used to show only inside a table row)."""
+    import clients.cmd_bench as cmd_bench
+    from service.mcaplog import LogWriter
+    from service.messages import RunConfig
+
+    started: list[object] = []
+    monkeypatch.setattr(cmd_bench, "_worker", lambda spec, timeout: started.append(spec) or {**spec, "error": "x"})
+    text = tmp_path / "notes.mcap"
+    text.write_text("not an MCAP file\n")
+    folder = tmp_path / "folder.mcap"
+    folder.mkdir()
+    bare = tmp_path / "config-only.mcap"
+    with LogWriter(bare) as w:
+        w.write(RunConfig(robot_id="r"))
+    cases = {
+        text: "expected the MCAP magic 894d434150300d0a, got 6e6f7420616e204d",
+        tmp_path / "missing.mcap": "no such file; expected an MCAP log",
+        folder: "a folder; expected an MCAP log (a file)",
+        bare: "the log has no /control messages; expected at least one control to bench an estimator on",
+    }
+    for path, expected in cases.items():
+        assert main(["bench", "--log", str(path), "--estimators", "sofastslam", "-M", "5"]) == 2
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in err, err
+        assert lines[0].startswith(f"sofastslam bench: error: {path}: ") and expected in lines[0], lines[0]
+    assert started == []

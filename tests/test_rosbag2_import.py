@@ -218,3 +218,34 @@ def test_the_noise_note_gives_units(tmp_path: Path) -> None:
     res = import_rosbag2(_foreign(tmp_path), TOPICS)
     note = next(n for n in res.notes if n.startswith("control noise from the twist covariance"))
     assert note.endswith(f"dx 0.1 m, dy 0.05 m, dtheta {math.degrees(0.01):.4g} deg per control")
+
+
+def test_a_folder_without_metadata_is_one_line_naming_what_was_expected(tmp_path: Path, capsys) -> None:
+    """``import rosbag2 DIR`` of a folder without metadata.yaml: one error line naming the folder as typed
+    and what a bag is, pointing at a lone storage file it holds; nothing is written."""
+    from clients.cli import main
+
+    good = _bag(tmp_path / "g", GOOD_ODOM + GOOD_LM)  # a bag folder: metadata.yaml and one .mcap
+    topics = BagTopics(landmarks="/lm")
+    whole = import_rosbag2(good, topics).sequence
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    out = tmp_path / "out.mcap"
+    argv = ["--odom", "/odom", "--landmarks", "/lm", "-o", str(out)]
+    for folder, hint in ((bare, None), (good, mcap_of(good).name)):
+        if folder is good:
+            (good / "metadata.yaml").unlink()
+        assert main(["import", "rosbag2", str(folder), *argv]) == 2
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in err, err
+        assert lines[0].startswith(f"sofastslam import: error: {folder}: a folder without metadata.yaml; expected a "
+                                   "ROS 2 bag folder (metadata.yaml beside its .mcap or .db3 files), a .db3 or a "
+                                   ".mcap file"), lines[0]
+        assert (f"(it holds {hint}: give that file)" in lines[0]) == (hint is not None), lines[0]
+        assert not out.exists()
+    with pytest.raises(BagError, match=r"a folder without metadata.yaml"):
+        import_rosbag2(bare)
+    # the hint's file is the bag itself: importing it gives the run the folder gave
+    lone = import_rosbag2(good / hint, topics).sequence
+    assert lone.n_controls == whole.n_controls > 0 and np.array_equal(lone.controls, whole.controls)

@@ -47,7 +47,7 @@ def _with_rosbags(path: Path, topics: BagTopics, options: BagOptions) -> BagConv
     try:
         reader = Reader(path)
         reader.open()
-    except ReaderError as exc:
+    except (ReaderError, OSError) as exc:  # rosbags raises FileNotFoundError for a file metadata.yaml names
         raise BagError(f"{label}: not a readable ROS 2 bag ({exc}); expected a bag folder with metadata.yaml, a .db3 or a .mcap file") from None
     try:
         wanted = []
@@ -74,11 +74,26 @@ def _with_rosbags(path: Path, topics: BagTopics, options: BagOptions) -> BagConv
     return asm.finish(options, custom)
 
 
+def _lone_files_hint(folder: Path) -> str:
+    """``" (it holds a.mcap: give that file)"`` when a folder without metadata.yaml holds storage files."""
+    try:
+        files = sorted(f.name for f in folder.iterdir() if f.suffix in (".mcap", ".db3") and f.is_file())
+    except OSError:
+        return ""
+    if not files:
+        return ""
+    shown = ", ".join(files[:3]) + (f" and {len(files) - 3} more" if len(files) > 3 else "")
+    return f" (it holds {shown}: give {'that file' if len(files) == 1 else 'one of those files'})"
+
+
 def read_bag(path: str | Path, topics: BagTopics, options: BagOptions) -> BagConversion:
     """The run of the bag at ``path`` (folder, ``.db3`` or ``.mcap``); raises :class:`BagError`."""
     p = Path(path)
     if not p.exists():
         raise BagError(f"{p}: no such file or folder; expected a ROS 2 bag (folder with metadata.yaml, .db3 or .mcap)")
+    if p.is_dir() and not (p / "metadata.yaml").is_file():
+        raise BagError(f"{p}: a folder without metadata.yaml; expected a ROS 2 bag folder (metadata.yaml beside its "
+                       f".mcap or .db3 files), a .db3 or a .mcap file{_lone_files_hint(p)}")
     if p.is_file() and p.suffix == ".mcap":
         try:
             return read_bag_mcap(p, topics, options, LOCAL_LIMITS, label=p.name)
