@@ -28,6 +28,19 @@ Array = NDArray[np.float64]
 # --------------------------------------------------------------------------------------------
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _compose(anchors: np.ndarray, i: int, m0: float, m1: float, m2: float, poses: np.ndarray) -> tuple[float, float]:
+    """``poses[i] = anchors[i] (+) (m0, m1, m2)`` (SE(2) composition, heading wrapped); returns
+    ``(cos, sin)`` of the anchor's heading, which the covariance maps rotate by. Inlined into both maps."""
+    t = anchors[i, 2]
+    c = math.cos(t)
+    s = math.sin(t)
+    poses[i, 0] = anchors[i, 0] + c * m0 - s * m1
+    poses[i, 1] = anchors[i, 1] + s * m0 + c * m1
+    poses[i, 2] = kn.wrap(t + m2)
+    return c, s
+
+
 @njit(cache=True, nogil=True)
 def map_sqrt(anchors: np.ndarray, mc: np.ndarray, sc: np.ndarray, poses: np.ndarray, sx: np.ndarray) -> None:
     """``poses[i] = anchors[i] (+) mc``, ``sx[i] = tria(blkdiag(R(th_i), 1) sc)`` (lower, diagonal >= 0;
@@ -37,12 +50,7 @@ def map_sqrt(anchors: np.ndarray, mc: np.ndarray, sc: np.ndarray, poses: np.ndar
     m1 = mc[1]
     m2 = mc[2]
     for i in range(anchors.shape[0]):
-        t = anchors[i, 2]
-        c = math.cos(t)
-        s = math.sin(t)
-        poses[i, 0] = anchors[i, 0] + c * m0 - s * m1
-        poses[i, 1] = anchors[i, 1] + s * m0 + c * m1
-        poses[i, 2] = kn.wrap(t + m2)
+        c, s = _compose(anchors, i, m0, m1, m2, poses)
         # A S_c keeps a zero third column (S_c lower): one Givens rotation of columns 0, 1 makes it
         # lower triangular again (the same factor as tria, which is unique when A S_c is regular)
         r00 = c * sc[0, 0] - s * sc[1, 0]
@@ -93,12 +101,7 @@ def map_cov(anchors: np.ndarray, mc: np.ndarray, pcov: np.ndarray, poses: np.nda
     p12 = pcov[1, 2]
     p22 = pcov[2, 2]
     for i in range(anchors.shape[0]):
-        t = anchors[i, 2]
-        c = math.cos(t)
-        s = math.sin(t)
-        poses[i, 0] = anchors[i, 0] + c * m0 - s * m1
-        poses[i, 1] = anchors[i, 1] + s * m0 + c * m1
-        poses[i, 2] = kn.wrap(t + m2)
+        c, s = _compose(anchors, i, m0, m1, m2, poses)
         # R P11 R^T, R p12
         b00 = c * p00 - s * p01
         b01 = c * p01 - s * p11
@@ -144,7 +147,7 @@ def _rotations(anchors: Array) -> Array:
     return a
 
 
-def _compose(anchors: Array, mc: Array, a: Array) -> Array:
+def _compose_numpy(anchors: Array, mc: Array, a: Array) -> Array:
     poses = anchors + (a @ mc)
     poses[:, 2] = wrap(anchors[:, 2] + mc[2])
     return poses
@@ -153,12 +156,12 @@ def _compose(anchors: Array, mc: Array, a: Array) -> Array:
 def map_sqrt_numpy(anchors: Array, mc: Array, sc: Array) -> tuple[Array, Array]:
     """Numpy reference of :func:`map_sqrt`: ``(poses, tria(A_i sc))``."""
     a = _rotations(anchors)
-    return _compose(anchors, mc, a), triangularise(a @ sc)
+    return _compose_numpy(anchors, mc, a), triangularise(a @ sc)
 
 
 def map_cov_numpy(anchors: Array, mc: Array, pcov: Array) -> tuple[Array, Array]:
     """Numpy reference of :func:`map_cov`: ``(poses, A_i pcov A_i^T)``."""
     a = _rotations(anchors)
-    return _compose(anchors, mc, a), a @ pcov @ np.swapaxes(a, -1, -2)
+    return _compose_numpy(anchors, mc, a), a @ pcov @ np.swapaxes(a, -1, -2)
 
 
