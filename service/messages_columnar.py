@@ -89,6 +89,8 @@ class _BatchRaw(msgspec.Struct):
     truth: list[msgspec.Raw] = []
 
 
+_NO_CONTROLS = np.zeros((0, 0))
+_NO_CONTROLS.flags.writeable = False
 _DECODE = msgspec.json.Decoder(_Batch).decode
 _DECODE_RAW = msgspec.json.Decoder(_BatchRaw).decode
 
@@ -98,7 +100,8 @@ class ColumnarBatch:
     """A decoded batch as columns, each channel in the order sent. ``c_u`` is (n, k) float64
     (k the control size; every control of the batch has the same size, else the sample is not
     columnar); ``o_z[i]`` (n_i, 2) ranges and bearings and ``o_ids[i]`` (n_i,) int64 landmark ids
-    (-1: unknown) of epoch i, fresh arrays; ``*_raw`` each member's JSON as received."""
+    (-1: unknown) of epoch i, fresh arrays; ``*_raw`` each member's JSON as received; ``k``, ``u_max``,
+    ``range_max`` what the session checks against its config."""
 
     c_stamps: list[int]
     c_seqs: list[int]
@@ -112,6 +115,10 @@ class ColumnarBatch:
     t_stamps: list[int]
     t_seqs: list[int]
     t_raw: list[bytes]
+    #: the size of every control (0: no control), the largest |u_i| and the largest range of the batch
+    k: int = 0
+    u_max: float = 0.0
+    range_max: float = 0.0
 
     def __len__(self) -> int:
         return len(self.c_stamps) + len(self.o_stamps) + len(self.t_stamps)
@@ -134,24 +141,35 @@ def decode_batch(payload: bytes) -> ColumnarBatch | None:
         return None
     r = _DECODE_RAW(payload)  # valid JSON of the same shape: it cannot fail
     ctl, obs, tru = b.control, b.observations, b.truth
+    u_max = r_max = 0.0
     if ctl:
         us = [c.u for c in ctl]
         k = len(us[0])
-        if any(len(u) != k for u in us):
-            return None  # ragged: the per-member checks of the slow path say which is wrong
+        for u in us:
+            if len(u) != k:
+                return None  # ragged: the per-member checks of the slow path say which is wrong
+            for v in u:
+                a = v if v >= 0.0 else -v
+                if a > u_max:
+                    u_max = a
         c_u = np.array(us, dtype=np.float64)
     else:
-        c_u = np.zeros((0, 0))
+        k = 0
+        c_u = _NO_CONTROLS
     o_z: list[np.ndarray] = []
     o_ids: list[np.ndarray] = []
     for e in obs:
         ol = e.observations
-        o_z.append(np.array([(o.range_m, o.bearing_rad) for o in ol], dtype=np.float64).reshape(-1, 2))
+        zl = [(o.range_m, o.bearing_rad) for o in ol]
+        for rb in zl:
+            if rb[0] > r_max:
+                r_max = rb[0]
+        o_z.append(np.array(zl, dtype=np.float64).reshape(-1, 2))
         o_ids.append(np.array([-1 if o.landmark_id is None else o.landmark_id for o in ol], dtype=np.int64))
     return ColumnarBatch(
         [c.stamp_ns for c in ctl], [c.seq for c in ctl], c_u, [bytes(x) for x in r.control],
         [e.stamp_ns for e in obs], [e.seq for e in obs], o_z, o_ids, [bytes(x) for x in r.observations],
-        [t.stamp_ns for t in tru], [t.seq for t in tru], [bytes(x) for x in r.truth],
+        [t.stamp_ns for t in tru], [t.seq for t in tru], [bytes(x) for x in r.truth], k, u_max, r_max,
     )
 
 

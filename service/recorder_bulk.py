@@ -8,10 +8,11 @@ record (docs/recording.md, "IPC items"):
 - ``("ins", topic, stamps, raws)``: input messages on ``topic`` (``/truth`` of a batch), as
   ``("in", topic, stamp, raw)`` of each;
 - ``("run", topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov,
-  cov_stamp, states, fox)``: a run of updates (the controls between two epochs), as ``("upd", ...)``
+  cov_stamp, states, fox, ests)``: a run of updates (the controls between two epochs), as ``("upd", ...)``
   of each: the input ``raws[k]`` on ``topic``, its ``/slam/estimate`` (the PoseEstimate JSON of
   :func:`service.session_pose.pose_json_run`, built here in the writer), and with ``fox[k]`` its
-  Foxglove ``/slam/pose``.
+  Foxglove ``/slam/pose`` (``states[k]``: update k's tracking state; ``ests``: the estimates' JSON when the
+  session built them already, for a subscriber of ``.../poses``, else None).
 
 Everything of an item is checked before anything of it is written; a malformed item is skipped
 whole with a reason, as a single item is.
@@ -49,12 +50,12 @@ class BulkProducers:
 
     def write_run(self, topic: str, stamps: list[int], raws: list[bytes], head: str, trigger: str, seqs: list[int],
                   xs: list[float], ys: list[float], ths: list[float], ui0: int, c0: int, dc: int, epochs: int,
-                  cov: str, cov_stamp: str, states: list[str], fox: list[bool]) -> None:
+                  cov: str, cov_stamp: str, states: list[str], fox: list[bool], ests: list[bytes] | None = None) -> None:
         """Record a run of updates in one item: per update the input (``raws[k]`` on ``topic``), its
         ``/slam/estimate`` and, with ``fox[k]``, its Foxglove ``/slam/pose`` (see the module docstring)."""
         if stamps:
             self._put(("run", topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov,
-                       cov_stamp, states, fox))
+                       cov_stamp, states, fox, ests))
 
 
 def _stamps_ok(stamps: Any) -> bool:
@@ -85,10 +86,10 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
             return "bad_payload"
         w.write_raw_many([topic] * len(stamps), stamps, raws)
         return None
-    if len(item) != 18:
+    if len(item) != 19:
         return "bad_item"
     (_k, topic, stamps, raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states,
-     fox) = item
+     fox, ests) = item
     if topic not in data_topics:
         return "unknown_topic"
     if not _stamps_ok(stamps):
@@ -100,7 +101,10 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
     if not (all(type(v) is int for v in (ui0, c0, dc, epochs)) and all(type(q) is int for q in seqs)
             and all(type(v) is str for v in (head, trigger, cov, cov_stamp)) and all(type(v) is str for v in states)):
         return "bad_item"
-    ests = pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states)
+    if ests is None:
+        ests = pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states)
+    elif type(ests) is not list or len(ests) != n or not all(type(e) is bytes for e in ests):
+        return "bad_payload"
     topics: list[str] = []
     ts: list[int] = []
     payloads: list[bytes] = []

@@ -77,14 +77,8 @@ class SessionLane(SessionOutput):
         if cb is None:
             return False
         inq = self._in
-        if cb.c_stamps:
-            u = cb.c_u
-            if u.shape[1] != inq._k or not float(np.abs(u).max()) <= inq._max_u:
-                return False
-        rmax = inq._max_range
-        for z in cb.o_z:
-            if len(z) and not float(z[:, 0].max()) <= rmax:
-                return False
+        if (cb.k and cb.k != inq._k) or cb.u_max > inq._max_u or cb.range_max > inq._max_range:
+            return False  # the per-member path rejects the member alone (shape, out_of_range)
         if not self._order.accept_in_order(cb.c_stamps, cb.c_seqs, cb.o_stamps, cb.o_seqs, cb.t_stamps, cb.t_seqs):
             return False
         n = len(cb)
@@ -258,6 +252,9 @@ class SessionLane(SessionOutput):
         self._last_pose_stamp = stamps[-1]
         head, cov, cov_stamp, epochs = self._pose_head, self._cov_json, self._cov_stamp_json, self._epochs
         rec = self._recorder
+        datas = None
+        if self._pub_pose is not None and self._matched["poses"]:  # someone takes every pose: built once, here
+            datas = pose_json_run(head, "control", stamps, seqs, xs, ys, ths, ui0, c0, 1, epochs, cov, cov_stamp, states)
         if rec is not None:
             fs, per = self._fox_stamp, self._fox_period_ns
             fox = []
@@ -268,9 +265,8 @@ class SessionLane(SessionOutput):
                 fox.append(f)
             self._fox_stamp = fs
             rec.write_run("/control", stamps, raws, head, "control", seqs, xs, ys, ths, ui0, c0, 1, epochs, cov,
-                          cov_stamp, states, fox)
-        if self._pub_pose is not None and self._matched["poses"]:
-            datas = pose_json_run(head, "control", stamps, seqs, xs, ys, ths, ui0, c0, 1, epochs, cov, cov_stamp, states)
+                          cov_stamp, states, fox, datas)
+        if datas is not None:
             view.pose_json = datas[-1]
             self._poses_out.extend(datas)
             return
