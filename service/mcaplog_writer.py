@@ -3,7 +3,9 @@
 Channels are ``json`` with ``jsonschema`` schemas named ``sofastslam.<Type>``, one topic per message
 type (:data:`TOPICS`); ``log_time = publish_time = stamp_ns``; the run config also goes into the
 metadata record ``sofastslam``. The reader, the format's doc and the sequence conversions are in
-``service.mcaplog``.
+``service.mcaplog``. Pre-encoded records go in one by one (:meth:`LogWriter.write_raw`) or many at
+once (:meth:`LogWriter.write_raw_many`); in the recorder's writer process both are collected and
+added in bulk, the same bytes (docs/recording.md, "How the writer encodes").
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from mcap.writer import CompressionType, Writer
 
 from .messages import SCHEMA_NAMES, Control, GroundTruth, Observations, RunConfig, TrueMap, schema_bytes
 
-__all__ = ["TOPICS", "LIBRARY", "LogError", "LogWriter"]
+__all__ = ["TOPICS", "LIBRARY", "DRAIN_AT", "LogError", "LogWriter"]
 
 TOPICS: dict[str, type] = {
     "/config": RunConfig,
@@ -110,7 +112,7 @@ class LogWriter:
         """Write pre-encoded JSON ``data`` on a registered ``topic`` (KeyError otherwise)."""
         cid = self._channels[topic]
         if self.fast_add_many is not None:
-            stamp = int(stamp_ns)
+            stamp = stamp_ns if type(stamp_ns) is int else int(stamp_ns)
             if not 0 <= stamp <= _U64:
                 raise ValueError(f"write_raw: expected a stamp in 0..2**64-1, got {stamp}")
             if not isinstance(data, bytes):

@@ -113,6 +113,13 @@ def test_write_raw_many_that_fails_writes_nothing(fast: bool) -> None:
         w.write_raw_many(["/control", "/control"], [1, 2], [b"{}", "{}"])  # type: ignore[list-item]
     with pytest.raises(ValueError, match="as many"):
         w.write_raw_many(["/control", "/control"], [1], [b"{}", b"{}"])
+    if fast:  # collected single records are checked at the call too (the library's path fails inside mcap)
+        with pytest.raises(ValueError, match="0..2"):
+            w.write_raw("/control", -1, b"{}")
+        with pytest.raises(ValueError, match="bytes"):
+            w.write_raw("/control", 1, "{}")  # type: ignore[arg-type]
+    with pytest.raises(KeyError):
+        w.write_raw("/nope", 1, b"{}")
     w.write_raw_many([], [], [])
     w.write_raw_many(*zip(*records[20:]))
     w.close()
