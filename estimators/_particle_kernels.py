@@ -11,7 +11,8 @@ The epoch's weight bookkeeping is compiled too (one call each instead of several
 which dominate an epoch at M = 100): :func:`normalise_finite`, :func:`weights_neff`,
 :func:`resample_strata_in_place` (the resampler's indices and the gather in one call),
 :func:`record_row` (a path row), :func:`back_track` and :func:`back_track_cached`
-(``particle_paths.best_path``'s walks), :func:`map_rows` (``particles.particle_map``'s selection). Their sums run left to right where numpy sums pairwise and ``math.exp`` is libm's where numpy has its own, so
+(``particle_paths.best_path``'s walks), :func:`map_rows` (``particles.particle_map``'s selection), :func:`pose_deviations`
+(``particles.pose_mean_cov``'s). Their sums run left to right where numpy sums pairwise and ``math.exp`` is libm's where numpy has its own, so
 they differ from the numpy expressions they replace in rounding only (docs/equivariant.md).
 """
 
@@ -24,13 +25,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
+from . import kernels as kn
+
 if TYPE_CHECKING:  # pragma: no cover
     from .particles import ParticleSet
 
 __all__ = [
     "strata_indices", "sorted_in_range", "gather_sorted_rows", "resample_in_place", "normalise_finite",
     "weights_neff", "resample_strata_in_place", "record_row", "back_track", "back_track_cached",
-    "map_rows",
+    "map_rows", "pose_deviations",
 ]
 
 
@@ -298,3 +301,20 @@ def map_rows(lm_ids, lm_mean, lm_sqrt, i, n):
         sqrts[r, 1, 0] = lm_sqrt[i, s, 1, 0]
         sqrts[r, 1, 1] = lm_sqrt[i, s, 1, 1]
     return ids, means, sqrts
+
+
+@njit(cache=True, nogil=True)
+def pose_deviations(poses, mean, w, d, dw):
+    """``particles.pose_mean_cov``'s deviations in one pass: ``d = poses - mean`` with the heading's
+    wrapped (``kernels.wrap``, bit-identical to ``angles.wrap``) and ``dw = d * w[:, None]``; the same
+    IEEE operations as the numpy expressions, so the same values."""
+    for i in range(poses.shape[0]):
+        d0 = poses[i, 0] - mean[0]
+        d1 = poses[i, 1] - mean[1]
+        d2 = kn.wrap(poses[i, 2] - mean[2])
+        d[i, 0] = d0
+        d[i, 1] = d1
+        d[i, 2] = d2
+        dw[i, 0] = d0 * w[i]
+        dw[i, 1] = d1 * w[i]
+        dw[i, 2] = d2 * w[i]

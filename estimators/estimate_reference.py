@@ -1,7 +1,8 @@
 """The ``Estimate`` as ``ParticleEstimator.estimate`` built it before its map extraction got cheaper:
 the reference that tests and ``clients/bench_estimate.py`` compare the current one with.
 
-Before: the weights computed twice (``pose_mean_cov`` and ``n_eff``), the best particle's map by
+Before: the weights computed twice (``pose_mean_cov`` and ``n_eff``), the pose deviations by numpy
+expressions (``particles.pose_mean_cov_numpy``), the best particle's map by
 numpy indexing (``particles.particle_map_numpy``) and its path by the full back-track over every
 history row (``particle_paths.best_path_full``). The current ``estimate`` gives the same values,
 bit for bit (docs/design.md, "Estimators"; the module docstring of ``estimators/particle_paths.py``).
@@ -19,7 +20,7 @@ __all__ = ["estimate_reference"]
 def estimate_reference(est: ParticleEstimator) -> Estimate:
     """``est.estimate()`` the way it was computed before (same values; slower)."""
     ps = est.ps
-    mean, cov = pc.pose_mean_cov(ps)
+    mean, cov = pc.pose_mean_cov_numpy(ps)
     best = pc.best_index(ps)
     ids, lms, covs = pc.particle_map_numpy(ps, best)
     path, idx = best_path_full(ps, best)

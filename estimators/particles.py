@@ -64,7 +64,7 @@ __all__ = [
     "ParticleSet", "make_particles", "ensure_capacity", "add_landmarks", "find_slots", "delete_landmarks",
     "active_mask", "normalise", "weights", "n_eff", "stratified_indices", "systematic_indices", "resample",
     "maybe_resample", "record_history", "best_index", "best_path", "mean_pose", "pose_mean_cov",
-    "particle_map", "particle_map_numpy", "sqrt_psd", "logsumexp", "wrap",
+    "pose_mean_cov_numpy", "particle_map", "particle_map_numpy", "sqrt_psd", "logsumexp", "wrap",
 ]
 
 Array = NDArray[np.float64]
@@ -269,9 +269,27 @@ def mean_pose(ps: ParticleSet) -> Array:
 
 def pose_mean_cov(ps: ParticleSet, w: Array | None = None) -> tuple[Array, Array]:
     """Weighted mean and covariance of the particle poses (heading deviations wrapped about the mean);
-    ``w``: the normalised weights if the caller has them already (``weights(ps)``)."""
+    ``w``: the normalised weights if the caller has them already (``weights(ps)``).
+
+    The deviations in one compiled pass (``_particle_kernels.pose_deviations``); the sums, sines and
+    cosines by numpy as in :func:`pose_mean_cov_numpy`, whose values it gives exactly.
+    """
     if w is None:
         w = weights(ps)
+    p = ps.poses
+    mean = np.empty(3)
+    mean[:2] = w @ p[:, :2]
+    mean[2] = float(circular_mean(p[:, 2], w))
+    m = p.shape[0]
+    d, dw = np.empty((m, 3)), np.empty((m, 3))
+    pk.pose_deviations(p, mean, w, d, dw)
+    cov = dw.T @ d
+    return mean, 0.5 * (cov + cov.T)
+
+
+def pose_mean_cov_numpy(ps: ParticleSet) -> tuple[Array, Array]:
+    """:func:`pose_mean_cov` in numpy expressions (the reference)."""
+    w = weights(ps)
     p = ps.poses
     mean = np.empty(3)
     mean[:2] = w @ p[:, :2]

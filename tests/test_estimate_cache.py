@@ -144,3 +144,21 @@ def test_particle_map_equals_the_numpy_selection() -> None:
             np.testing.assert_array_equal(g, r)
         assert np.all(np.diff(got[0]) > 0) or got[0].size <= 1
     assert pc.particle_map(ps, 0)[0].shape == (0,)
+
+
+def test_pose_mean_cov_equals_the_numpy_expressions() -> None:
+    """Headings straddling +-pi (the deviations' wrap takes its slow path), NaN-free weights of every
+    spread, M from 1 to 1000: the compiled deviations give the numpy reference's mean and covariance."""
+    rng = np.random.default_rng(6)
+    for m in (1, 2, 7, 100, 1000):
+        for spread in (1e-3, 0.5, 3.0):
+            ps = pc.make_particles(m, np.zeros(3))
+            ps.poses[:, :2] = rng.normal(size=(m, 2)) * 10
+            ps.poses[:, 2] = pc.wrap(np.pi + rng.normal(size=m) * spread)
+            ps.log_weights[:] = rng.normal(scale=spread, size=m)
+            pc.normalise(ps)
+            for got, ref in zip(pc.pose_mean_cov(ps), pc.pose_mean_cov_numpy(ps)):
+                np.testing.assert_array_equal(got, ref)
+            w = pc.weights(ps)
+            for got, ref in zip(pc.pose_mean_cov(ps, w), pc.pose_mean_cov_numpy(ps)):
+                np.testing.assert_array_equal(got, ref)
