@@ -104,3 +104,16 @@ def test_dataset6_commands_lead_the_motion_and_the_default_delay_takes_it_out() 
     # the per-command model fits one time scale: the measured spread grows with the window
     w = nv["controls_by_window_s"]
     assert w["1"]["sigma_omega_radps"] < w["20"]["sigma_omega_radps"]
+
+
+def test_sweep_verdict_follows_from_its_numbers() -> None:
+    from clients.real_data_sweep import sweep_robot
+
+    r = sweep_robot(MRCLAM6, 3, {"duration_s": 60.0}, particles=10, seeds=[0, 1])
+    assert [s["seed"] for s in r["seeds"]] == [0, 1]
+    pos = [s["position_m"] for s in r["seeds"]]
+    head = [s["heading_rad"] for s in r["seeds"]]
+    assert r["position_worst_m"] == max(pos) and r["heading_worst_rad"] == max(head)
+    assert r["position_worst_ratio"] == pytest.approx(max(pos) / r["smoother"]["position_m"])
+    assert r["met"] == (r["position_worst_ratio"] <= 2.0 and max(head) < 0.1)
+    assert 0.0 < r["smoother"]["position_m"] < 0.5  # the first minute of robot 3, aligned

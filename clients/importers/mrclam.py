@@ -103,12 +103,13 @@ DEFAULT_COMMAND_CALIBRATION = (1.0, 1.0, 0.0)
 #: no robot truth) it made robot 1's maps worse (docs/real-data.md, "Command calibration").
 DATASET6_COMMAND_CALIBRATION = (0.924, 0.947, -0.00228)
 #: Per-command control noise (v [m/s], omega [rad/s]) of Dataset 6's straight driving against its Vicon truth,
-#: with DATASET6_COMMAND_CALIBRATION (clients/real_data_odometry.py, docs/real-data.md "Odometry against
-#: Vicon"): 1 s windows commanding |omega| < 0.01 rad/s have a yaw residual of 0.0045-0.0069 rad (robust
-#: std, robots 1-5), i.e. 0.037-0.056 rad/s per command, and a speed residual of 0.0035-0.0064 m, i.e.
-#: 0.03-0.05 m/s. Turning windows spread 5-7x more, which a constant per-command noise cannot
-#: represent; of (0.02-0.05, 0.03-0.2) tried with SOFastSLAM over 3 seeds x 5 robots, this one met
-#: issue 13's target on the most robots. Opt-in (``control_noise=DATASET6_STRAIGHT_CONTROL_NOISE``).
+#: with DATASET6_COMMAND_CALIBRATION (clients/real_data_odometry.py; docs/results/real-data.md "Odometry against
+#: the Vicon truth"): 1 s windows commanding |omega| < 0.01 rad/s have a speed residual of 0.0035-0.0064 m
+#: and a yaw residual of 0.0045-0.0069 rad (robust std, robots 1-5), i.e. (0.028-0.040 m/s,
+#: 0.028-0.052 rad/s) per command. Turning windows spread 3-8x more in yaw, which a constant
+#: per-command noise cannot represent; more noise made SOFastSLAM's heading worse (docs/real-data.md,
+#: "Odometry against Vicon"). Opt-in (``control_noise=DATASET6_STRAIGHT_CONTROL_NOISE``); import variant
+#: 'straight' of clients/real_data_dataset6.py.
 DATASET6_STRAIGHT_CONTROL_NOISE = (0.03, 0.05)
 MAX_COMMAND_DELAY_S = 2.0
 
