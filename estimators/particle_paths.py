@@ -73,7 +73,7 @@ def best_path(ps: ParticleSet, i: int | None = None) -> tuple[Array, IntArray]:
     if c.start != ps.hist_start:
         c.n, c.start = 0, ps.hist_start
     if c.anc.shape[0] < h:
-        cap = max(h, 2 * c.anc.shape[0], 16)
+        cap = min(max(h, 2 * c.anc.shape[0], 16), max(h, ps.hist_poses.shape[0]))  # at most the history's rows
         anc, path = np.zeros(cap, dtype=np.int64), np.zeros((cap, 3))
         anc[: c.n], path[: c.n] = c.anc[: c.n], c.path[: c.n]
         c.anc, c.path = anc, path
