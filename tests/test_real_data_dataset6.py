@@ -117,3 +117,15 @@ def test_sweep_verdict_follows_from_its_numbers() -> None:
     assert r["position_worst_ratio"] == pytest.approx(max(pos) / r["smoother"]["position_m"])
     assert r["met"] == (r["position_worst_ratio"] <= 2.0 and max(head) < 0.1)
     assert 0.0 < r["smoother"]["position_m"] < 0.5  # the first minute of robot 3, aligned
+
+
+def test_straight_variant_is_the_calibrated_import_with_the_straight_noise() -> None:
+    from clients.importers.mrclam import DATASET6_COMMAND_CALIBRATION, DATASET6_STRAIGHT_CONTROL_NOISE
+    from clients.real_data_dataset6 import VARIANTS
+
+    kw = VARIANTS["straight"][1]
+    seq = import_mrclam(MRCLAM6, 3, duration_s=30.0, **kw).sequence
+    cal = import_mrclam(MRCLAM6, 3, duration_s=30.0, command_calibration=DATASET6_COMMAND_CALIBRATION).sequence
+    np.testing.assert_array_equal(seq.control_noise, np.array(DATASET6_STRAIGHT_CONTROL_NOISE))
+    np.testing.assert_array_equal(seq.controls, cal.controls)  # only the declared noise differs
+    np.testing.assert_array_equal(seq.obs_z, cal.obs_z)
