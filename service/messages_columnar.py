@@ -38,7 +38,7 @@ from .messages import (
 )
 from .messages_batch import MAX_BATCH_MESSAGES
 
-__all__ = ["ColumnarBatch", "decode_batch"]
+__all__ = ["ColumnarBatch", "decode_batch", "member_raws", "member_values"]
 
 _Int = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]
 _Coord = Annotated[float, msgspec.Meta(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M)]
@@ -171,6 +171,16 @@ def decode_batch(payload: bytes) -> ColumnarBatch | None:
         [e.stamp_ns for e in obs], [e.seq for e in obs], o_z, o_ids, [bytes(x) for x in r.observations],
         [t.stamp_ns for t in tru], [t.seq for t in tru], [bytes(x) for x in r.truth], k, u_max, r_max,
     )
+
+
+def member_raws(payload: bytes) -> list[bytes] | None:
+    """Each member's JSON as received, in the order controls, observations, truth (what
+    :func:`service.session_inputs.batch_members` lists); None when ``payload`` is not JSON of that shape."""
+    try:
+        r = _DECODE_RAW(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError, ValueError, TypeError, RecursionError):
+        return None
+    return [bytes(x) for x in (*r.control, *r.observations, *r.truth)]
 
 
 def member_values(payload: bytes) -> dict[str, list[Any]] | None:

@@ -25,6 +25,7 @@ import numpy as np
 
 from .messages import RunConfig
 from .messages_batch import BATCH_ADAPTER, Batch
+from .messages_columnar import member_raws
 from .options import ByteBudget, RateLimitedLog, SessionOptions
 from .session_config import message_error
 
@@ -245,8 +246,8 @@ class InputQueue:
         then its members' queue items (as :meth:`prepare` gives them, in the order controls,
         observations, truth). A malformed batch is one reject (its reason); a valid one counts as
         its members in ``received`` (the sample was counted once when queued), and a member beyond
-        the config's limits is rejected alone, as if sent alone. Members carry no raw JSON (they are
-        re-encoded when recorded)."""
+        the config's limits is rejected alone, as if sent alone. Each member carries its JSON as
+        received (its bytes inside the sample: service/messages_columnar.py, ``member_raws``)."""
         _kind, _none, payload, (model, channel), _t = item
         try:
             batch = BATCH_ADAPTER.validate_json(payload)
@@ -259,9 +260,13 @@ class InputQueue:
             with self.lock:
                 self.received += n - 1
         prepare = self.prepare
+        members = batch_members(batch)
+        raws = member_raws(payload)  # each member recorded as received, as a single message is
+        if raws is None or len(raws) != len(members):
+            raws = [None] * len(members)  # (cannot happen for a valid batch) re-encoded when recorded
         out = []
-        for kind, member in batch_members(batch):
-            it = prepare(kind, member, None)
+        for (kind, member), raw in zip(members, raws):
+            it = prepare(kind, member, raw)
             if it is not None:
                 out.append(it)
         return out
