@@ -22,8 +22,7 @@ values pydantic gives.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import msgspec
 import numpy as np
@@ -95,8 +94,7 @@ _DECODE = msgspec.json.Decoder(_Batch).decode
 _DECODE_RAW = msgspec.json.Decoder(_BatchRaw).decode
 
 
-@dataclass(frozen=True, slots=True)
-class ColumnarBatch:
+class ColumnarBatch(NamedTuple):
     """A decoded batch as columns, each channel in the order sent. ``c_u`` is (n, k) float64
     (k the control size; every control of the batch has the same size, else the sample is not
     columnar); ``o_z[i]`` (n_i, 2) ranges and bearings and ``o_ids[i]`` (n_i,) int64 landmark ids
@@ -120,7 +118,8 @@ class ColumnarBatch:
     u_max: float = 0.0
     range_max: float = 0.0
 
-    def __len__(self) -> int:
+    def members(self) -> int:
+        """How many members the batch holds."""
         return len(self.c_stamps) + len(self.o_stamps) + len(self.t_stamps)
 
 

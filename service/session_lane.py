@@ -81,7 +81,7 @@ class SessionLane(SessionOutput):
             return False  # the per-member path rejects the member alone (shape, out_of_range)
         if not self._order.accept_in_order(cb.c_stamps, cb.c_seqs, cb.o_stamps, cb.o_seqs, cb.t_stamps, cb.t_seqs):
             return False
-        n = len(cb)
+        n = cb.members()
         if n > 1:
             with inq.lock:
                 inq.received += n - 1  # the sample was counted once when queued

@@ -142,7 +142,7 @@ def test_a_batch_of_the_publisher_decodes_in_columns_with_the_members_bytes() ->
     t = [GroundTruth(stamp_ns=20, seq=5, x=1.0, y=2.0)]
     members = [(m, m.to_json()) for m in (*c, *o, *t)]
     cb = decode_batch(batch_payload(members))
-    assert cb is not None and len(cb) == 5
+    assert cb is not None and cb.members() == 5
     assert cb.c_raw == [m.to_json() for m in c] and cb.o_raw == [o[0].to_json()] and cb.t_raw == [t[0].to_json()]
     np.testing.assert_array_equal(cb.c_u, [[0.0, -0.1], [0.5, -0.1], [1.0, -0.1]])
     np.testing.assert_array_equal(cb.o_z[0], [[3.0, 0.1], [2.0, -0.3]])

@@ -40,7 +40,7 @@ def _run(tmp_path, name: str, cfg, samples: list[bytes], lane: bool, monkeypatch
     release = SessionLane._release_lane
 
     def counted(self, cb, arrived):  # the batches the lane took
-        taken.append(len(cb))
+        taken.append(cb.members())
         release(self, cb, arrived)
 
     monkeypatch.setattr(SessionLane, "_release_lane", counted)
@@ -156,3 +156,30 @@ def test_a_member_beyond_the_limits_is_rejected_alone_by_either_path(tmp_path, m
     _compare(on, off)
     assert on[1].rejected == {"out_of_range": 1}
     assert KIND[Observations] == "observations"
+
+
+def test_a_non_finite_pose_inside_a_run_is_restored_and_the_rest_applied_one_by_one(tmp_path, monkeypatch):
+    import numpy as np
+
+    from estimators.equivariant import EquivariantTimeUpdate
+
+    cfg, seq = scenario("dv", n_controls=120)
+    data = [m for m in stream(cfg, seq)[1:] if not isinstance(m, TrueMap)]
+    real = EquivariantTimeUpdate.predict_many
+    calls = {"n": 0}
+
+    def poisoned(self, controls, dts, out):  # the 5th run's third pose comes out non-finite, once
+        real(self, controls, dts, out)
+        calls["n"] += 1
+        if calls["n"] == 5 and len(dts) >= 4:
+            out[2, 0] = np.nan
+
+    monkeypatch.setattr(EquivariantTimeUpdate, "predict_many", poisoned)
+    samples = _batches(data, [64])
+    est, st, hist, rec = _run(tmp_path, "on", cfg, samples, True, monkeypatch)
+    n_ctl = sum(isinstance(m, Control) for m in data)
+    assert st.diverged == 1 and st.dropped == {"diverged": 1}
+    assert st.controls_processed == n_ctl - 1 and st.observations_processed == seq.n_epochs
+    assert len(rec["/control"]) == n_ctl  # the diverged control is recorded too
+    assert len(rec["/slam/estimate"]) == n_ctl - 1 + seq.n_epochs
+    assert np.all(np.isfinite(est.pose)) and all(np.isfinite(p).all() for p in hist[1])
