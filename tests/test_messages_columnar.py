@@ -1,9 +1,10 @@
 """The fast decoder of batch samples (service/messages_columnar.py) against the pydantic ``Batch`` model.
 
-Property: for any payload (valid members with values at and beyond every bound, wrong types,
-unknown and missing fields, hostile bytes), the fast decoder either declines (None: the session
-then validates with pydantic, which gives the reason) or pydantic accepts the payload too with
-exactly the same member values; the columns hold those values and each member's exact bytes.
+Property: for any payload (members mostly valid, with values at and beyond every bound, wrong
+types, unknown and missing fields, hostile bytes), the fast decoder accepts exactly the samples
+pydantic accepts, with exactly the same member values (a declined sample would take the slow
+path: the session then validates with pydantic, which gives the reason); the columns hold those
+values and each member's exact bytes.
 """
 
 from __future__ import annotations
@@ -20,20 +21,35 @@ from service.messages_batch import MAX_BATCH_MESSAGES, Batch, batch_payload
 from service.messages_columnar import decode_batch, member_values
 
 _BIG = [0, 1, -1, INT64_MAX, INT64_MAX + 1, -(2**63), 2**64, 1.0, 5.0, True, None, "7", 1e400]
-_FLOATS = st.one_of(
+_HOSTILE = st.one_of(
     st.floats(allow_nan=False, allow_infinity=False, width=64),
-    st.sampled_from([MAX_ABS_CONTROL, -MAX_ABS_CONTROL, MAX_RANGE_M, MAX_ABS_COORD_M, MAX_ABS_ANGLE_RAD,
-                     2 * math.pi, -2 * math.pi, math.nextafter(2 * math.pi, 10), -0.0, 0.0, 5e-324]),
+    st.sampled_from(_BIG + [MAX_ABS_CONTROL, -MAX_ABS_CONTROL, MAX_RANGE_M, MAX_ABS_COORD_M, MAX_ABS_ANGLE_RAD,
+                            2 * math.pi, -2 * math.pi, math.nextafter(2 * math.pi, 10), -0.0, 5e-324, "1.0", [1.0]]),
     st.integers(min_value=-(2**65), max_value=2**65),
-    st.sampled_from([True, None, "1.0", [1.0]]),
 )
-_INTS = st.one_of(st.integers(min_value=-5, max_value=2**64 + 5), st.sampled_from(_BIG))
+
+
+@st.composite
+def _value(draw, valid: st.SearchStrategy) -> object:
+    """Mostly a valid value of the field (so that many samples are accepted), sometimes a hostile one."""
+    return draw(_HOSTILE) if draw(st.integers(0, 11)) == 0 else draw(valid)
+
+
+def _float(lo: float, hi: float) -> st.SearchStrategy:
+    return _value(st.one_of(st.floats(min_value=lo, max_value=hi), st.integers(min_value=int(lo), max_value=int(hi)),
+                            st.sampled_from([lo, hi, 0.0, -0.0]).filter(lambda v: lo <= v <= hi)))
+
+
+_INT = _value(st.one_of(st.integers(min_value=0, max_value=INT64_MAX), st.sampled_from([0, INT64_MAX])))
+_U = _float(-MAX_ABS_CONTROL, MAX_ABS_CONTROL)
+_COORD = _float(-MAX_ABS_COORD_M, MAX_ABS_COORD_M)
+_HEADING = _float(-MAX_ABS_ANGLE_RAD, MAX_ABS_ANGLE_RAD)
 
 
 def _maybe(d: dict, draw, extra: bool) -> dict:
-    if extra and draw(st.booleans()):
+    if extra and draw(st.integers(0, 19)) == 0:
         d = dict(d, odometry=1)
-    if draw(st.integers(0, 9)) == 0 and d:
+    if draw(st.integers(0, 19)) == 0 and d:
         d = dict(d)
         d.pop(draw(st.sampled_from(sorted(d))))
     return d
@@ -42,18 +58,19 @@ def _maybe(d: dict, draw, extra: bool) -> dict:
 @st.composite
 def _member(draw, kind: str) -> dict:
     if kind == "control":
-        d = {"stamp_ns": draw(_INTS), "seq": draw(_INTS), "u": draw(st.lists(_FLOATS, min_size=0, max_size=7))}
+        d = {"stamp_ns": draw(_INT), "seq": draw(_INT),
+             "u": draw(st.lists(_U, min_size=0 if draw(st.integers(0, 15)) == 0 else 1, max_size=6 + (draw(st.integers(0, 15)) == 0)))}
     elif kind == "observations":
-        obs = [{"range_m": draw(_FLOATS), "bearing_rad": draw(_FLOATS),
-                **({"landmark_id": draw(st.one_of(st.none(), _INTS))} if draw(st.booleans()) else {})}
+        obs = [{"range_m": draw(_float(0.0, MAX_RANGE_M)), "bearing_rad": draw(_float(-2 * math.pi, 2 * math.pi)),
+                **({"landmark_id": draw(st.one_of(st.none(), _INT))} if draw(st.booleans()) else {})}
                for _ in range(draw(st.integers(0, 3)))]
-        d = {"stamp_ns": draw(_INTS), "seq": draw(_INTS), "observations": obs}
+        d = {"stamp_ns": draw(_INT), "seq": draw(_INT), "observations": obs}
     else:
-        d = {"stamp_ns": draw(_INTS), "seq": draw(_INTS), "x": draw(_FLOATS), "y": draw(_FLOATS)}
+        d = {"stamp_ns": draw(_INT), "seq": draw(_INT), "x": draw(_COORD), "y": draw(_COORD)}
         if draw(st.booleans()):
-            d["theta"] = draw(st.one_of(st.none(), _FLOATS))
+            d["theta"] = draw(st.one_of(st.none(), _HEADING))
         if draw(st.booleans()):
-            d["observed_landmark_ids"] = draw(st.one_of(st.none(), st.lists(_INTS, max_size=3)))
+            d["observed_landmark_ids"] = draw(st.one_of(st.none(), st.lists(_INT, max_size=3)))
     return _maybe(d, draw, True)
 
 
@@ -82,6 +99,7 @@ def test_the_fast_decoder_accepts_only_what_pydantic_accepts_with_the_same_value
     cb = decode_batch(payload)
     if fast is None:
         assert cb is None
+        assert slow is None, payload  # nor does the lane decline a sample pydantic accepts (it would take the slow path)
         return
     assert slow is not None, payload
     assert fast == slow.model_dump(), payload
