@@ -24,7 +24,9 @@ initial (reset) pose before the first checkpoint; counted ``diverged``, and an e
 
 Throughput and capacity (docs/live-performance.md): payloads from Zenoh are validated once by
 the worker (:meth:`RobotSession.submit_raw`; a batched sample in one pass), up to 64 queue items a
-pass; one hand-built pose JSON per update is shared by the recording and the pass's publication.
+pass; a batch in order takes the in-order lane (service/session_lane.py: decoded in columns, its
+controls between epochs in one ``predict_many``, one recorder item per run); otherwise one
+hand-built pose JSON per update is shared by the recording and the pass's publication.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ own thread, or passes (:meth:`SessionWorker._step`) on the manager's pool
 and control. Per pass, up to 64 queue items
 (under the session lock; a batched sample is one item): validate, :class:`~service.reorder.ReorderBuffer`
 accept and release, estimator predict/update, pose JSON and recorder item
-(:mod:`service.session_output`); then the status counters are published
+(:mod:`service.session_output`), or, for a batch in order, the in-order lane (:mod:`service.session_lane`,
+a base of this class); then the status counters are published
 (:class:`~service.session_view.Counters`) and the pass's poses put on Zenoh. The map is built at every ``map_period_s``
 (put on Zenoh, recorded) and once the worker has been idle for ``min(map_period_s, 0.1 s)``
 (for readers only). The map, checkpoints and the restore of a non-finite state are in
