@@ -33,7 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "strata_indices", "sorted_in_range", "gather_sorted_rows", "resample_in_place", "normalise_finite",
     "weights_neff", "resample_strata_in_place", "record_row", "back_track", "back_track_cached",
-    "map_rows", "pose_deviations",
+    "map_rows", "stable_argsort", "pose_deviations",
 ]
 
 
@@ -275,10 +275,48 @@ def back_track_cached(hist_poses, hist_parent, h, j, anc, path, n_valid):
 
 
 @njit(cache=True, nogil=True)
+def stable_argsort(vals, k):
+    """The order of ``np.argsort(vals[:k], kind="stable")`` (the same permutation: a stable sort's is
+    unique). ``vals`` already non-decreasing (the usual map) is one pass; otherwise a bottom-up merge
+    sort of the indices, written here because numba's own ``argsort(kind="mergesort")`` takes ~3 s to
+    compile on a fresh clone (the first map a live session publishes would wait for it)."""
+    order = np.empty(k, dtype=np.int64)
+    for r in range(k):
+        order[r] = r
+    done = True
+    for r in range(1, k):
+        if vals[r] < vals[r - 1]:
+            done = False
+            break
+    if done:
+        return order
+    tmp = np.empty(k, dtype=np.int64)
+    width = 1
+    while width < k:
+        lo = 0
+        while lo < k:
+            mid = min(lo + width, k)
+            hi = min(lo + 2 * width, k)
+            a = lo
+            b = mid
+            for o in range(lo, hi):
+                if a < mid and (b >= hi or vals[order[a]] <= vals[order[b]]):  # ties: the left run first
+                    tmp[o] = order[a]
+                    a += 1
+                else:
+                    tmp[o] = order[b]
+                    b += 1
+            lo = hi
+        order, tmp = tmp, order
+        width *= 2
+    return order
+
+
+@njit(cache=True, nogil=True)
 def map_rows(lm_ids, lm_mean, lm_sqrt, i, n):
     """``particles.particle_map``'s selection: the landmarks of particle ``i`` among its first ``n`` slots
-    (id >= 0), ordered by id (stable: ``np.argsort(kind="mergesort")``, as ``kind="stable"``); returns
-    copies ``(ids (L,), means (L, 2), square roots (L, 2, 2))``."""
+    (id >= 0), ordered by id (:func:`stable_argsort`, as ``np.argsort(kind="stable")``); returns copies
+    ``(ids (L,), means (L, 2), square roots (L, 2, 2))``."""
     keep = np.empty(n, dtype=np.int64)
     vals = np.empty(n, dtype=np.int64)
     k = 0
@@ -287,7 +325,7 @@ def map_rows(lm_ids, lm_mean, lm_sqrt, i, n):
             keep[k] = s
             vals[k] = lm_ids[i, s]
             k += 1
-    order = np.argsort(vals[:k], kind="mergesort")
+    order = stable_argsort(vals, k)
     ids = np.empty(k, dtype=np.int64)
     means = np.empty((k, 2))
     sqrts = np.empty((k, 2, 2))

@@ -162,3 +162,16 @@ def test_pose_mean_cov_equals_the_numpy_expressions() -> None:
             w = pc.weights(ps)
             for got, ref in zip(pc.pose_mean_cov(ps, w), pc.pose_mean_cov_numpy(ps)):
                 np.testing.assert_array_equal(got, ref)
+
+
+def test_stable_argsort_is_numpys_stable_order() -> None:
+    """The compiled merge sort behind particle_map: numpy's stable permutation for sorted, permuted and
+    tied ids of every length (only the first k values are sorted)."""
+    rng = np.random.default_rng(7)
+    for k in (0, 1, 2, 3, 5, 8, 17, 100, 1001):
+        for trial in range(12):
+            v = rng.integers(0, k // 3 + 1, size=k) if trial % 2 else rng.permutation(k)
+            if trial % 3 == 0:
+                v = np.sort(v)
+            v = np.concatenate([v, [-5, 10**9]]).astype(np.int64)  # beyond k: never looked at
+            np.testing.assert_array_equal(pk.stable_argsort(v, k), np.argsort(v[:k], kind="stable"))
