@@ -46,6 +46,7 @@ ESTIMATORS: dict[str, tuple[str, str]] = {
     "ufastslam": ("estimators.ufastslam", "UFastSLAM"),
     "sofastslam": ("estimators.sofastslam", "SOFastSLAM"),
     "sofastslam-rm": ("estimators.resample_move", "SOFastSLAMResampleMove"),  # opt-in remedy, docs/pareto.md
+    "sofastslam-islands": ("estimators.islands", "SOFastSLAMIslands"),  # opt-in remedy, docs/pareto.md
 }
 
 
