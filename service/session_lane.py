@@ -241,7 +241,7 @@ class SessionLane(SessionOutput):
         if k8 < m:
             old = self._state
             self._state = tracking_state(
-                self._nis_summary, self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
+                self._nis_now(), self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
                 jump_stamp=self._order.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
                 last_processed_wall=self._last_processed_wall,
             )[0]

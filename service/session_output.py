@@ -79,6 +79,13 @@ class SessionOutput(SessionEstimates):
                     log.debug("undeclare %s of %s failed", name, self.robot_id, exc_info=True)
 
 
+    def _nis_now(self) -> Any:
+        """The NIS window's summary, computed once after each change of the window."""
+        s = self._nis_summary
+        if s is None:
+            s = self._nis_summary = self._nis.summary()
+        return s
+
     def _tap(self, method: str, *args: Any, **kwargs: Any) -> None:
         """Call ``method`` on every tap; one that raises is counted and skipped (service/session_taps.py)."""
         for tap in self._taps:
@@ -102,7 +109,7 @@ class SessionOutput(SessionEstimates):
         if (ui & 7) == 0 or view.pose_json is None:
             o = self._order
             self._state = tracking_state(
-                self._nis_summary, self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
+                self._nis_now(), self.options, nonfinite=self._nonfinite, last_cap_wall=self._last_cap_wall,
                 jump_stamp=o.jump_stamp, n_eff=view.n_eff, particles=self.config.particles,
                 last_processed_wall=self._last_processed_wall,
             )[0]

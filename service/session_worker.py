@@ -89,8 +89,8 @@ class SessionWorker(SessionLane):
         self._next_checkpoint = now
         self._restores = 0  # restores since the last finite map check
         self._reset_pose: tuple[float, float, float] | None = None
-        # the NIS window's summary, recomputed only when the window changes (track, clear): it is
-        # read with every batch's counters and every 8th pose (about 5 us a call)
+        # the NIS window's summary, recomputed when read after the window changed (track: None; clear): it
+        # is read with every pass's counters and every 8th pose (about 5 us a call)
         self._nis_summary = self._nis.summary()
         # the session's taps (service/session_taps.py: live Foxglove, cross-check, ROS 2); RobotSession sets them
         self._taps: tuple[Any, ...] = ()
@@ -220,7 +220,7 @@ class SessionWorker(SessionLane):
             self._obs_before_control, self._diverged, len(o.heap), dropped, dict(o.late), dict(o.gaps),
             dict(o.rejected), o.last_control_stamp_seen, o.last_obs_stamp_seen, o.last_truth_stamp,
             o.last_processed_stamp, o.max_seq["control"], o.max_seq["observations"], o.jump_stamp,
-            self._nis_summary, self._nonfinite, self._last_cap_wall, self._last_processed_wall,
+            self._nis_now(), self._nonfinite, self._last_cap_wall, self._last_processed_wall,
             self._internal_errors,
         )
 
@@ -343,7 +343,7 @@ class SessionWorker(SessionLane):
                 self._obs_before_control += 1
             self._epochs += 1
             self._nis.track(est, len(data[1]))
-            self._nis_summary = self._nis.summary()
+            self._nis_summary = None  # summarised when next read (_nis_now)
             if self._epochs == _GC_FREEZE_EPOCHS and not gc_frozen(self.config.estimator):
                 freeze_gc_once(self.config.estimator)
         self._last_processed_wall = time.monotonic()
