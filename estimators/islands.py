@@ -74,6 +74,29 @@ def mixture_cov(means: Array, covs: Array, mean: Array) -> Array:
     return np.mean(covs, axis=0) + d.T @ d / d.shape[0]
 
 
+class _Island(SOFastSLAM):
+    """SOFastSLAM that also sums the log of each epoch's weight normaliser: ``log_evidence`` is the log of
+    the island's estimate of the data's likelihood (the product over epochs of the weighted mean
+    incremental weight, eq. 27; the normalising constant of Verge et al.'s island weights)."""
+
+    name = "sofastslam-island"
+
+    def __init__(self, config: FilterConfig, rng: np.random.Generator) -> None:
+        super().__init__(config, rng)
+        self.log_evidence = 0.0
+
+    def _finish(self, ps: pc.ParticleSet, kind: NDArray[np.int8], slot: NDArray[np.int64], nis: Array, best: int) -> None:
+        lw = ps.log_weights  # normalised before the epoch, plus its log incremental weights
+        top = float(np.max(lw))
+        if np.isfinite(top):
+            self.log_evidence += top + float(np.log(np.sum(np.exp(lw - top))))
+        super()._finish(ps, kind, slot, nis, best)
+
+    def reset(self, pose: Array | None = None) -> None:
+        super().reset(pose)
+        self.log_evidence = 0.0
+
+
 class SOFastSLAMIslands(Estimator):
     """K non-interacting SOFastSLAM islands, their estimates averaged (module docstring)."""
 
@@ -85,8 +108,8 @@ class SOFastSLAMIslands(Estimator):
         k = opts.pop("islands", 1)
         sizes = island_sizes(config.particles, k)
         rngs = [rng, *rng.spawn(len(sizes) - 1)] if len(sizes) > 1 else [rng]
-        self.islands: list[SOFastSLAM] = [
-            SOFastSLAM(config.with_(particles=m, options=dict(opts)), g) for m, g in zip(sizes, rngs)
+        self.islands: list[_Island] = [
+            _Island(config.with_(particles=m, options=dict(opts)), g) for m, g in zip(sizes, rngs)
         ]
         self._buf = np.zeros((len(sizes), 0, 3))
         log.debug("sofastslam-islands: %d islands of %s particles", len(sizes), sizes)
@@ -120,6 +143,12 @@ class SOFastSLAMIslands(Estimator):
     def update(self, z: Array, ids: NDArray[np.int64] | None) -> None:
         for isl in self.islands:
             isl.update(z, ids)
+
+    def island_weights(self) -> Array:
+        """Normalised ``exp(log_evidence)`` of the islands (diagnostic: how unequal their evidence is)."""
+        le = np.array([isl.log_evidence for isl in self.islands])
+        w = np.exp(le - le.max())
+        return w / w.sum()
 
     def _island_means(self) -> Array:
         return np.stack([isl.mean_pose() for isl in self.islands])
