@@ -12,6 +12,7 @@ a bound, so a value that no estimator, array or MCAP record can hold is rejected
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Annotated, Any, TypeVar
 
@@ -192,6 +193,8 @@ def parse(model: type[M], data: bytes | bytearray | str) -> M:
         raise MessageError(f"{model.__name__}: expected UTF-8 JSON object: {exc}", reason="malformed_json") from None
 
 
+@functools.lru_cache(maxsize=None)
 def schema_bytes(model: type[Msg]) -> bytes:
-    """The model's JSON Schema as bytes, for MCAP schema records."""
+    """The model's JSON Schema as bytes, for MCAP schema records (cached: every recording file writes them,
+    and pydantic builds a schema in about 1 ms)."""
     return json.dumps(model.json_schema(), sort_keys=True).encode()

@@ -268,11 +268,13 @@ def test_fast_add_message_writes_the_librarys_file(tmp_path):
     path.write_bytes(ref)
     lg = read_log(path)
     assert len(lg.controls) == seq.n_controls and len(lg.observations) == seq.n_epochs
-    saved = LogWriter.fast_add
+    import mcap.writer as mw
+
+    saved = LogWriter.__dict__["fast_add"], LogWriter.__dict__["fast_add_many"], mw.zstandard
     try:
         assert install_fast_add_message() and LogWriter.fast_add is fast_add_message
-    finally:
-        LogWriter.fast_add = saved
+    finally:  # later in-process tests get the library's paths back (the class attributes as they were)
+        LogWriter.fast_add, LogWriter.fast_add_many, mw.zstandard = saved
 
 
 # ------------------------------------------------------------------ the writer survives what it is handed
