@@ -20,7 +20,8 @@ independent draws, and their average approaches the posterior mean.
   landmark sets differ), and the medoid's map is the one consistent with the reported pose. ``n_eff``: the
   sum of the islands' (each island resamples on its own N_eff); ``particles``: M.
 
-Options: ``islands=K`` (an integer, 1 <= K <= M; default 1); the other options go to every island
+Options: ``islands=K`` (an integer, 1 <= K <= M; default ``min(DEFAULT_ISLANDS, M)``, so that ``run`` and
+``score``, which pass no options, run islands too; docs/pareto.md gives the measured choice); the other options go to every island
 (e.g. ``time_update``, ``backend``). Island k has ``M // K`` particles, one more for the first ``M % K``.
 Random numbers: island 0 draws from the injected Generator itself, islands 1..K-1 from its children
 (``Generator.spawn``, which does not draw from the parent's stream), so ``islands=1`` is plain SOFastSLAM
@@ -44,11 +45,15 @@ from .angles import circular_mean, wrap
 from .base import Estimate, Estimator, FilterConfig
 from .sofastslam import SOFastSLAM
 
-__all__ = ["SOFastSLAMIslands", "island_sizes", "average_poses", "mixture_cov"]
+__all__ = ["SOFastSLAMIslands", "DEFAULT_ISLANDS", "island_sizes", "average_poses", "mixture_cov"]
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
+
+#: Islands when ``options`` has no ``islands`` (capped at M): the averaging's gain had levelled off by K = 16
+#: on the paper's world (docs/pareto.md, "Islands").
+DEFAULT_ISLANDS = 16
 
 
 def island_sizes(particles: int, islands: int) -> list[int]:
@@ -105,7 +110,7 @@ class SOFastSLAMIslands(Estimator):
     def __init__(self, config: FilterConfig, rng: np.random.Generator) -> None:
         super().__init__(config, rng)
         opts = dict(config.options)
-        k = opts.pop("islands", 1)
+        k = opts.pop("islands", min(DEFAULT_ISLANDS, config.particles))
         sizes = island_sizes(config.particles, k)
         rngs = [rng, *rng.spawn(len(sizes) - 1)] if len(sizes) > 1 else [rng]
         self.islands: list[_Island] = [

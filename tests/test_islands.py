@@ -21,6 +21,8 @@ def test_registered_and_options_checked() -> None:
     est = make_estimator("sofastslam-islands", _config(seq, 10, options={"islands": 3}), np.random.default_rng(0))
     assert isinstance(est, SOFastSLAMIslands)
     assert [isl.ps.m for isl in est.islands] == [4, 3, 3] and island_sizes(10, 3) == [4, 3, 3]
+    assert len(SOFastSLAMIslands(_config(seq, 100), np.random.default_rng(0)).islands) == 16  # the default
+    assert len(SOFastSLAMIslands(_config(seq, 5), np.random.default_rng(0)).islands) == 5  # capped at M
     for bad in (0, 11, 2.5, "4", True):
         with pytest.raises(ValueError, match="islands"):
             SOFastSLAMIslands(_config(seq, 10, options={"islands": bad}), np.random.default_rng(0))
