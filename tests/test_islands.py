@@ -82,3 +82,19 @@ def test_islands_are_independent_filters_and_the_average_is_no_worse() -> None:
         avg = position_rmse(run.mean_poses, seq.truth_poses)
         singles = [position_rmse(p, seq.truth_poses) for p in alone]
         assert avg <= np.mean(singles) + 1e-12 and avg < 1.0, (avg, singles)
+
+
+def test_live_session_equals_offline_run(tmp_path) -> None:
+    """The service runs sofastslam-islands (at its default islands) live exactly as offline (docs/pareto.md)."""
+    from _live import KIND, assert_same_estimate, offline, scenario, stream
+    from service.manager import SessionManager
+    from service.options import SessionOptions
+
+    cfg, seq = scenario("r1", estimator="sofastslam-islands")
+    with SessionManager(None, tmp_path, SessionOptions(map_period_s=0.05)) as m:
+        s = m.configure(cfg)
+        for msg in stream(cfg, seq)[1:]:
+            assert s.submit(KIND[type(msg)], msg)
+        assert s.wait_idle(120.0)  # allows a cold numba compile on a busy machine
+        assert s.status().controls_processed == seq.n_controls
+        assert_same_estimate(s.estimate(), offline(cfg, seq))
