@@ -10,7 +10,6 @@ the checkpoint (or the initial or reset pose) when the state went non-finite
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 import time
@@ -19,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from .session_view import build_map, path_stamps
+from . import session_checkpoint
+from .session_view import map_json, path_stamps
 
 __all__ = ["SessionEstimates"]
 
@@ -68,25 +68,27 @@ class SessionEstimates:
                     return
                 self._restores = 0
                 stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
-                m = build_map(self.robot_id, est, stamp, ui)
-                self._view.publish_map(m, est, path_stamps(est, self._update_stamps, self._update_stamps_start))
-                cache = self._map_cache = (ui, m, est)
+                data = map_json(self.robot_id, est, stamp, ui)  # the map in one pass: recorded, put, parsed by readers
+                self._view.publish_map(data, ui, est, path_stamps(est, self._update_stamps, self._update_stamps_start))
+                cache = self._map_cache = (ui, data, est)
                 now = time.monotonic()
                 if now >= self._next_checkpoint and ui > 0:
-                    self._checkpoint = copy.deepcopy(self._est)
+                    self._checkpoint = session_checkpoint.take(self._est)
                     self._ck_epochs = self._update_stamps_start + len(self._update_stamps)
-                    cost = time.monotonic() - now  # ~1 ms at M=100; ~0.1 s at M=5000 with a full path history
+                    cost = time.monotonic() - now  # ~0.07 ms at M=100 (arrays copied: service/session_checkpoint.py)
                     self._next_checkpoint = now + max(self.options.checkpoint_period_s, _CHECKPOINT_SHARE * cost)
             self._map_index = ui
             if publish:
                 self._pub_map_index = ui
-                _, m, est = cache
-                data = m.to_json()  # once, for the recording and Zenoh
+                _, data, est = cache
                 path = np.asarray(est.path, dtype=np.float64)
-                if self._recorder is not None and not self._recorder.closed:
-                    self._recorder.write_map(m, path, data=data)
-                if self._taps:
-                    self._tap("write_map", m, path, data=data)
+                rec, taps = self._recorder, self._taps
+                if (rec is not None and not rec.closed) or taps:
+                    m = self._view.map_model(data)  # parsed once a publication, shared with the readers
+                    if rec is not None and not rec.closed:
+                        rec.write_map(m, path, data=data)
+                    if taps:
+                        self._tap("write_map", m, path, data=data)
                 pub = self._pub_map
                 if pub is not None:
                     try:
@@ -103,7 +105,7 @@ class SessionEstimates:
         """The state went non-finite: restore the checkpoint (or the initial/reset pose), count, tell."""
         self._diverged += 1
         if self._checkpoint is not None and self._restores < 2:
-            self._est = copy.deepcopy(self._checkpoint)
+            self._est = self._checkpoint.restore()
             source = "checkpoint"
             keep = self._ck_epochs - self._update_stamps_start
             if keep >= 0:

@@ -9,7 +9,7 @@ halve the mean-pose history); readers hold it only to take references. How old a
 
 - pose: the last update (the worker publishes the pose JSON after every update);
 - status counters: the end of the last batch the worker processed (at most 64 inputs);
-- map, best path and N_eff: the last map publication (every ``map_period_s`` of wall time while
+- map, best path and N_eff: the last map publication (the map kept as its JSON, parsed on the first read) (every ``map_period_s`` of wall time while
   inputs are processed, and once the worker has been idle for ``min(map_period_s, 0.1 s)``);
 - the mean-pose history of the trajectory: the last update.
 """
@@ -21,14 +21,16 @@ from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from estimators.base import Estimate
 
 from .messages import LandmarkEstimate, MapEstimate, PoseEstimate, Trajectory
+from .messages_base import MAX_LANDMARKS_IN_MAP
 from .tracking import NisSummary
 
-__all__ = ["Counters", "SessionView", "build_map", "path_stamps"]
+__all__ = ["Counters", "SessionView", "build_map", "map_json", "path_stamps"]
 
 
 @dataclass(slots=True)
@@ -94,6 +96,29 @@ def build_map(robot_id: str, est: Estimate, stamp_ns: int, update_index: int) ->
     )
 
 
+_encode = msgspec.json.Encoder().encode
+
+
+def map_json(robot_id: str, est: Estimate, stamp_ns: int, update_index: int) -> bytes:
+    """The JSON of ``build_map(robot_id, est, stamp_ns, update_index)`` in one pass from the arrays, without the
+    model: a dict of the :class:`MapEstimate` fields in its order encoded by msgspec (about 4x cheaper than the
+    model's validation and ``to_json``; floats in shortest round-trip form, as pydantic writes them), for the
+    recording and ``.../map``; readers parse it once (:meth:`SessionView.map_model`). The caller checked the
+    estimate finite. Tests check it parses to :func:`build_map`'s model (tests/test_session_checkpoint.py)."""
+    ids = np.asarray(est.landmark_ids).reshape(-1).tolist()
+    if len(ids) > MAX_LANDMARKS_IN_MAP:
+        raise ValueError(f"map of robot {robot_id}: expected at most {MAX_LANDMARKS_IN_MAP} landmarks, got {len(ids)}")
+    lms = np.asarray(est.landmarks, dtype=np.float64).reshape(-1, 2).tolist()
+    covs = np.asarray(est.landmark_covs, dtype=np.float64).reshape(-1, 4).tolist()
+    x, y, th = np.asarray(est.pose, dtype=np.float64).reshape(3).tolist()
+    return _encode({
+        "robot_id": robot_id, "stamp_ns": int(stamp_ns), "update_index": int(update_index), "x": x, "y": y, "theta": th,
+        "covariance": np.asarray(est.pose_cov, dtype=np.float64).reshape(9).tolist(),
+        "n_eff": float(max(0.0, est.n_eff)), "particles": int(est.particles),
+        "landmarks": [{"id": i, "x": m[0], "y": m[1], "covariance": c} for i, m, c in zip(ids, lms, covs)],
+    })
+
+
 class SessionView:
     """The published snapshot of one session (see the module docstring)."""
 
@@ -104,8 +129,9 @@ class SessionView:
         # the pose after every update: the JSON bytes (what is published on Zenoh), parsed on read
         self.pose_json: bytes | None = None
         self._pose_cache: tuple[bytes, PoseEstimate] | None = None
-        # at map publication
-        self.map: MapEstimate | None = None
+        # at map publication: the map's JSON (what is recorded and put on Zenoh), parsed on read
+        self.map_json: bytes | None = None
+        self._map_cache: tuple[bytes, MapEstimate] | None = None
         self.map_index = -1
         self.n_eff: float | None = None
         self._path: np.ndarray = np.zeros((0, 3))
@@ -145,11 +171,12 @@ class SessionView:
         self.hist_y.extend(ys)
         self.hist_th.extend(ths)
 
-    def publish_map(self, m: MapEstimate, est: Estimate, stamps: list[int]) -> None:
+    def publish_map(self, data: bytes, update_index: int, est: Estimate, stamps: list[int]) -> None:
+        """The map of ``est`` at ``update_index`` (``data``: its :func:`map_json`), with its path and N_eff."""
         path = np.asarray(est.path, dtype=np.float64).reshape(-1, 3)  # a fresh array per estimate
         n_eff = float(max(0.0, est.n_eff))
         with self.lock:
-            self.map, self.map_index, self.n_eff = m, m.update_index, n_eff
+            self.map_json, self.map_index, self.n_eff = data, update_index, n_eff
             self._path, self._path_stamps = path, stamps
 
     # -- readers
@@ -179,5 +206,15 @@ class SessionView:
         )
 
     def snapshot_map(self) -> tuple[MapEstimate | None, Any]:
+        """The last published map (parsed from its JSON once per publication) and its N_eff."""
         with self.lock:
-            return self.map, self.n_eff
+            data, n_eff = self.map_json, self.n_eff
+        return (None if data is None else self.map_model(data)), n_eff
+
+    def map_model(self, data: bytes) -> MapEstimate:
+        """The :class:`MapEstimate` of a published map's JSON, parsed (and so validated) once per publication."""
+        cache = self._map_cache
+        if cache is None or cache[0] is not data:
+            cache = (data, MapEstimate.model_validate_json(data))
+            self._map_cache = cache  # one reference swap: a racing reader parses the same bytes
+        return cache[1]
