@@ -52,7 +52,7 @@ def _streams(n: int, duration_s: float) -> tuple[list[tuple[str, Any, list[tuple
     return out, period
 
 
-def run(robots: int, duration_s: float) -> dict[str, float]:
+def run(robots: int, duration_s: float, map_period_s: float = 0.5) -> dict[str, float]:
     """One in-process run; the figures (see the module docstring)."""
     from clients.bench_procs import child_pids, proc_cpu_s
     from service.manager import SessionManager
@@ -61,7 +61,7 @@ def run(robots: int, duration_s: float) -> dict[str, float]:
 
     streams, _period = _streams(robots, duration_s)
     with tempfile.TemporaryDirectory() as tmp:
-        mgr = SessionManager(None, tmp, SessionOptions(record=True))
+        mgr = SessionManager(None, tmp, SessionOptions(record=True, map_period_s=map_period_s))
         try:
             sessions = [mgr.configure(cfg.model_copy(update={"robot_id": rid})) for rid, cfg, _ in streams]
             merged = heapq.merge(*[[(due, i, k, p) for k, (due, p) in enumerate(rows)]
@@ -102,12 +102,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=40)
     p.add_argument("--duration", type=float, default=8.0, help="seconds of data per robot")
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--map-period", default="0.5", help="map_period_s, comma-separated to alternate (default %(default)s)")
     a = p.parse_args(argv)
+    periods = [float(v) for v in a.map_period.split(",")]
     for _ in range(a.repeat):
-        r = run(a.robots, a.duration)
-        print(f"{r['robots']} robots, {r['stream_s']:.1f} s stream ({r['wall_s']:.1f} s to idle): service "
-              f"{r['service_cpu_s']:.2f} s + writer {r['writer_cpu_s']:.2f} s CPU = {r['ms_per_robot_s']:.2f} ms/s a robot "
-              f"(feeder {r['feeder_cpu_s']:.2f} s, late up to {r['feeder_late_max_s'] * 1e3:.0f} ms)", flush=True)
+        for mp in periods:
+            r = run(a.robots, a.duration, mp)
+            print(f"map_period_s {mp}: {r['robots']} robots, {r['stream_s']:.1f} s stream ({r['wall_s']:.1f} s to idle): "
+                  f"service {r['service_cpu_s']:.2f} s + writer {r['writer_cpu_s']:.2f} s CPU = {r['ms_per_robot_s']:.2f} ms/s "
+                  f"a robot (feeder {r['feeder_cpu_s']:.2f} s, late up to {r['feeder_late_max_s'] * 1e3:.0f} ms)", flush=True)
     return 0
 
 
