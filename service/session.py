@@ -16,7 +16,7 @@ A session never dies of its data (docs/design.md, "Service internals"): values b
 config's limits and stamps beyond the horizon are rejected; an exception in the worker is
 logged and counted, and the worker goes on; after every update the mean pose, and at every map
 publication the whole estimate, is checked finite. A non-finite state is replaced by the last
-checkpoint (a ``copy.deepcopy`` of the estimator, taken at the first map publication at least
+checkpoint (the estimator's arrays copied, :mod:`service.session_checkpoint`, restored exactly as a ``copy.deepcopy``; taken at the first map publication at least
 ``checkpoint_period_s`` after the previous one, and at least 50x its own cost after it, so at
 most 2 % of the worker's time; always of a state checked finite), or by the
 initial (reset) pose before the first checkpoint; counted ``diverged``, and an event
