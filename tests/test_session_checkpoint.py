@@ -66,16 +66,23 @@ def _run(est, seq, steps) -> None:
         est.update(z, ids if seq.has_ids else None)
 
 
+@pytest.mark.parametrize("mid", [False, True], ids=["at-epoch", "mid-interval"])
 @pytest.mark.parametrize("name", estimator_names())
-def test_restored_checkpoint_continues_bit_for_bit_as_deepcopy(world, name):
+def test_restored_checkpoint_continues_bit_for_bit_as_deepcopy(world, name, mid):
     cfg, seq = world
     fcfg = FilterConfig.from_sequence(seq, particles=20, path_history_max=16)  # the history is halved on the way
     est = make_estimator(name, fcfg, np.random.default_rng(7))
     half = seq.n_epochs // 2
     _run(est, seq, _steps(seq, 0, half))
+    rest = _steps(seq, half, seq.n_epochs)
+    if mid:  # taken between two epochs, the equivariant interval open (docs/equivariant.md): nothing read first
+        ks, e = rest[0]
+        dts = seq.dts()
+        for k in ks[: len(ks) // 2]:
+            est.predict(seq.controls[k], float(dts[k]))
+        rest[0] = (ks[len(ks) // 2:], e)
     ck = session_checkpoint.take(est)
     deep = copy.deepcopy(est)
-    rest = _steps(seq, half, seq.n_epochs)
     a = ck.restore()
     assert type(a) is type(est) and a is not est
     _run(deep, seq, rest)
