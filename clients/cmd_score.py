@@ -9,6 +9,7 @@ error line naming it (``clients/cli_inputs.py``).
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 from pathlib import Path
 
@@ -37,17 +38,29 @@ def register(sub: argparse._SubParsersAction) -> None:
         "'dataset:' logs, off on others; 0 switches it off)")
     p.add_argument("--single-start", action="store_true", help="start the batch smoother from dead reckoning only (default: "
         "also from the iSAM2 pass and the filter's best particle, keeping the lowest final error)")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE", dest="options",
+                   help="an estimator option, repeatable (as 'run --option'; docs/cli.md, 'Estimator options')")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--json", action="store_true", help="print the full JSON report instead of the summary")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from clients.estimator_options import check_options, options_from_args
     from service.mcaplog import LogError
     from service.scoring import score_log
 
     if args.particles < 1:
         raise ValueError(f"--particles must be >= 1, got {args.particles}")
+    est_opts = options_from_args(args.options)
+    check_options(args.estimator, est_opts, args.particles)
+    extra: dict = {}
+    if est_opts:
+        if "estimator_options" not in inspect.signature(score_log).parameters:
+            raise ValueError("--option: scoring with estimator options needs "
+                             "service.scoring.score_log(..., estimator_options=...) (not in this build); "
+                             "expected 'sofastslam run --option' for the filter's accuracy alone")  # fmt: skip
+        extra["estimator_options"] = est_opts
     require_file(args.log)
     opts: dict = {}
     if args.huber is not None:
@@ -56,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         opts["multi_start"] = False
     progress = None if args.quiet else ProgressLines()
     try:
-        report = score_log(args.log, args.estimator, args.particles, args.seed, progress, args.plots, opts or None)
+        report = score_log(args.log, args.estimator, args.particles, args.seed, progress, args.plots, opts or None,
+                           **extra)
     except LogError as exc:  # the reader's texts name a byte offset, not always the file
         raise named(args.log, exc) from None
     finally:

@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+from clients.estimator_options import parse_variant  # the shared KEY=VALUE parser (also run/score --option)
 from clients.experiments.plan import ESTIMATORS, Experiment, Row, RunTask, Scenario, Setting
 
 __all__ = [
@@ -41,36 +42,6 @@ PARETO_NOISE: tuple[float, float] = (0.1, 1.0)
 REFERENCE_POINTS: tuple[str, ...] = ("causal-isam2", "gtsam-smoother")
 #: Name of the setting holding the reference points.
 REFERENCE_SETTING = "references"
-
-
-def _value(text: str) -> Any:
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
-
-
-def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
-    """``"sofastslam:remedy=resample-move,lag=4"`` -> ``("sofastslam", {"remedy": "resample-move", "lag": 4})``.
-
-    A plain estimator name has no options; a registered name beyond the four (``sofastslam-rm``) is a
-    variant with or without options. Raises ``ValueError`` naming the expected form."""
-    name, _, opts = spec.partition(":")
-    if name not in ESTIMATORS:
-        from estimators.base import estimator_names  # the registry (numpy): only for a name not among the four
-
-        if name not in estimator_names():
-            raise ValueError(f"variant {spec!r}: expected ESTIMATOR[:KEY=VALUE,...] with ESTIMATOR one of "
-                             f"{estimator_names()}")  # fmt: skip
-    out: dict[str, Any] = {}
-    for part in filter(None, opts.split(",")):
-        k, eq, v = part.partition("=")
-        if not eq or not k or not v:
-            raise ValueError(f"variant {spec!r}: expected KEY=VALUE options separated by commas, got {part!r}")
-        out[k] = _value(v)
-    return name, out
 
 
 def variant_label(spec: str, labels: dict[str, str]) -> str:
