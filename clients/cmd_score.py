@@ -9,7 +9,6 @@ error line naming it (``clients/cli_inputs.py``).
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 from pathlib import Path
 
@@ -56,10 +55,6 @@ def run(args: argparse.Namespace) -> int:
     check_options(args.estimator, est_opts, args.particles)
     extra: dict = {}
     if est_opts:
-        if "estimator_options" not in inspect.signature(score_log).parameters:
-            raise ValueError("--option: scoring with estimator options needs "
-                             "service.scoring.score_log(..., estimator_options=...) (not in this build); "
-                             "expected 'sofastslam run --option' for the filter's accuracy alone")  # fmt: skip
         extra["estimator_options"] = est_opts
     require_file(args.log)
     opts: dict = {}

@@ -21,7 +21,7 @@ independent draws, and their average approaches the posterior mean.
   sum of the islands' (each island resamples on its own N_eff); ``particles``: M.
 
 Options: ``islands=K`` (an integer, 1 <= K <= M; default ``min(DEFAULT_ISLANDS, M)``, so that ``run`` and
-``score``, which pass no options, run islands too; docs/pareto.md gives the measured choice); the other options go to every island
+``score`` without ``--option islands=K`` run islands too; docs/pareto.md gives the measured choice); the other options go to every island
 (e.g. ``time_update``, ``backend``). Island k has ``M // K`` particles, one more for the first ``M % K``.
 Random numbers: island 0 draws from the injected Generator itself, islands 1..K-1 from its children
 (``Generator.spawn``, which does not draw from the parent's stream), so ``islands=1`` is plain SOFastSLAM

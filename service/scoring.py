@@ -96,16 +96,18 @@ def run_all(
     seed: int = 0,
     progress: Progress | None = None,
     smoother_options: dict[str, Any] | None = None,
+    estimator_options: dict[str, Any] | None = None,
 ) -> ScoreRun:
     """Run the estimator (:func:`run_filter_with_moments`), then the iSAM2 pass and the batch smoother.
 
     The smoother starts from dead reckoning, the iSAM2 estimate and the filter's best particle
     (:func:`reference_starts`), keeping the lowest final error, unless ``smoother_options`` has
-    ``multi_start=False``.
+    ``multi_start=False``. ``estimator_options``: the estimator's options (docs/cli.md, "Estimator options").
     """
     if progress is not None:
         progress(0.0, f"running {estimator} with {particles} particles (seed {seed})")
-    fr = run_filter_with_moments(seq, estimator, particles, seed, scaled_progress(progress, 0.0, 0.5))
+    fr = run_filter_with_moments(seq, estimator, particles, seed, scaled_progress(progress, 0.0, 0.5),
+                                 options=estimator_options)
     run, means, covs, filter_wall = fr.run, fr.epoch_pose_means, fr.epoch_pose_covs, fr.wall_time_s
 
     refs = solve_references(seq, run.final, smoother_options, scaled_progress(progress, 0.5, 0.95))
@@ -121,10 +123,13 @@ def score_sequence(
     progress: Progress | None = None,
     plots_dir: str | Path | None = None,
     smoother_options: dict[str, Any] | None = None,
+    estimator_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Score ``estimator`` on ``seq`` against the truth (if any) and the GTSAM references; see the module doc."""
-    sr = run_all(seq, estimator, particles, seed, progress, smoother_options)
+    sr = run_all(seq, estimator, particles, seed, progress, smoother_options, estimator_options)
     report = build_report(sr, estimator, particles, seed)
+    if estimator_options:
+        report["estimator_options"] = dict(estimator_options)
     if plots_dir is not None:
         from .plots import write_plots  # matplotlib only when plots are asked for
 
@@ -146,6 +151,7 @@ def score_log(
     plots_dir: str | Path | None = None,
     smoother_options: dict[str, Any] | None = None,
     limits: GuardLimits | None = None,
+    estimator_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Read an MCAP log and :func:`score_sequence` it; adds the log's file name and SHA-256.
 
@@ -163,6 +169,7 @@ def score_log(
     seq = sequence_from_log(read_verified_log(path, limits))
     if seq.n_controls == 0:  # e.g. an unfinished file cut before its first complete chunk
         raise LogError(f"{name}: the log has no /control messages; expected at least one control to score")
-    report = score_sequence(seq, estimator, particles, seed, progress, plots_dir, smoother_options)
+    report = score_sequence(seq, estimator, particles, seed, progress, plots_dir, smoother_options,
+                            estimator_options)
     report["log"] = {"path": name, "sha256": file_sha256(path)}
     return report

@@ -110,19 +110,14 @@ def test_time_update_given_twice_and_option_twice(log: Path, capsys) -> None:
 
 
 def test_score_option(log: Path, capsys) -> None:
-    """``score --option``: the filter section equals that of the plain estimator (islands=1), once
-    ``service.scoring.score_log`` takes ``estimator_options``; until then one line saying so, exit 2."""
-    from service.scoring import score_log
-
+    """``score --option``: the filter section equals that of the plain estimator (islands=1), and the report
+    names the options."""
     argv = ["score", str(log), "--particles", "6", "--seed", "4", "--quiet", "--single-start"]
     with_option = argv + ["--estimator", "sofastslam-islands", "--option", "islands=1"]
-    if "estimator_options" not in inspect.signature(score_log).parameters:
-        line = _error_line(capsys, with_option)
-        assert "needs service.scoring.score_log(..., estimator_options=...)" in line
-        return
     one = _run_json(capsys, *with_option)
     plain = _run_json(capsys, *argv, "--estimator", "sofastslam")
     assert one["filter_vs_truth"] == plain["filter_vs_truth"]
+    assert one["estimator_options"] == {"islands": 1} and "estimator_options" not in plain
 
 
 def test_parser_is_shared_with_pareto_variants() -> None:
