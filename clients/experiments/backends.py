@@ -58,9 +58,8 @@ def _ignore_sigint() -> None:
 
 @contextlib.contextmanager
 def _sigint_ignored() -> Iterator[None]:
-    """SIGINT ignored here for a moment (main thread only): workers started now inherit SIG_IGN from birth
-    (the disposition survives exec, and Python keeps it), so a terminal's Ctrl-C cannot hit one that is
-    still importing; and a second Ctrl-C cannot cut the stopping of the workers short."""
+    """SIGINT ignored here for a moment (main thread only), around the stopping of the workers: a second
+    Ctrl-C cannot cut it short."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -69,6 +68,23 @@ def _sigint_ignored() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, old if old is not None else signal.default_int_handler)
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """SIGINT blocked in the main thread for a moment, around a submit that may start a worker: the worker
+    inherits the blocked mask (it survives fork and exec) until its initializer ignores SIGINT, so a
+    terminal's Ctrl-C cannot hit one that is still importing. A Ctrl-C that arrives meanwhile is not lost,
+    as an ignored one would be: it stays pending and is handled when the mask is restored (the pool's own
+    threads are started inside the first such window, so they block it too)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 class ProcessPoolBackend:
@@ -105,16 +121,13 @@ class ProcessPoolBackend:
                     t = next(it, None)
                     if t is None:
                         break
-                    # SIGINT is ignored only while a submit may start a worker (3.11's pool spawns them on demand
-                    # until it has ``jobs``): an ignored Ctrl-C is lost, and submits are frequent with fast tasks
-                    guard = _sigint_ignored() if _may_spawn(pool, self.jobs) else contextlib.nullcontext()
-                    with guard:
+                    # every submit may start a worker (3.11's pool spawns them on demand): SIGINT deferred, not lost
+                    with _sigint_deferred():
                         try:
                             pending[pool.submit(execute, t)] = t
                         except BrokenProcessPool:
-                            with _sigint_ignored():
-                                pool = self._replace(pool)
-                                pending[pool.submit(execute, t)] = t
+                            pool = self._replace(pool)
+                            pending[pool.submit(execute, t)] = t
                 if not pending:
                     break
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -142,12 +155,6 @@ class ProcessPoolBackend:
         log.warning("worker pool broken; starting a new one for the remaining tasks")
         _stop_now(pool)
         return self._pool()
-
-
-def _may_spawn(pool: ProcessPoolExecutor, jobs: int) -> bool:
-    """Whether a submit to ``pool`` may still start a worker process (fewer than ``jobs`` alive or unknown)."""
-    procs = getattr(pool, "_processes", None)
-    return procs is None or len(procs) < jobs
 
 
 def _stop_now(pool: ProcessPoolExecutor, join_s: float = 1.0) -> None:
