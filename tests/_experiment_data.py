@@ -31,7 +31,10 @@ def stop_sweep(argv: list[str], partial: Path, sig: int, err_path: Path, timeout
     import time
 
     with open(err_path, "w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv], stdout=subprocess.DEVNULL, stderr=err)
+        # the command starts as from a user's shell: SIGINT at its default and not blocked, whatever earlier
+        # in-process tests did to this pytest process's signal state (both are inherited through fork and exec)
+        proc = subprocess.Popen([sys.executable, "-m", "clients.cli", *argv], stdout=subprocess.DEVNULL, stderr=err,
+                                preexec_fn=_user_signal_state)
         try:
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline and proc.poll() is None:
@@ -40,6 +43,7 @@ def stop_sweep(argv: list[str], partial: Path, sig: int, err_path: Path, timeout
                 time.sleep(0.02)
             assert proc.poll() is None, "the sweep ended before it could be stopped: " + err_path.read_text()[-2000:]
             children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+            sig_state = _signal_lines(proc.pid)
             t0 = time.monotonic()
             proc.send_signal(sig)
             rc = proc.wait(timeout=60)
@@ -48,7 +52,24 @@ def stop_sweep(argv: list[str], partial: Path, sig: int, err_path: Path, timeout
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    return rc, stopped_s, err_path.read_text(), [int(c) for c in children]
+    return rc, stopped_s, err_path.read_text() + sig_state, [int(c) for c in children]
+
+
+def _user_signal_state() -> None:
+    """In the child before exec: SIGINT handled by default and unblocked, as a shell starts a command."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _signal_lines(pid: int) -> str:
+    """The process's signal masks (``/proc/PID/status``: blocked, ignored, caught), for a failure's message."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return ""
+    return "\n[signal state before the signal] " + " ".join(x for x in lines if x.startswith(("SigBlk", "SigIgn", "SigCgt")))
 
 
 def alive(pid: int) -> bool:

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import io
 import math
+import os
 
 import numpy as np
 import pytest
 
-from _experiment_data import all_exit, stop_sweep, write_short_map
+from _experiment_data import _signal_lines, all_exit, stop_sweep, write_short_map
 from clients import experiments as ex
 
 # ---------------------------------------------------------------------------------------------
@@ -332,7 +333,7 @@ def test_ctrl_c_stops_the_sweep_keeping_finished_runs_and_resume_gives_the_same_
     argv = ["experiment", "noise", *SWEEP_ARGS, "--map", short_map, "--out", str(out), *DIRTY]
     partial = out / "runs.partial.jsonl"
     rc, stopped_s, text, workers = stop_sweep(argv, partial, signal.SIGINT, tmp_path / "stderr.txt")
-    assert stopped_s < 2.0, (stopped_s, text)
+    assert stopped_s < 2.0, (stopped_s, text, "pytest's own:" + _signal_lines(os.getpid()))
     assert rc == 130 and "Traceback" not in text and "KeyboardInterrupt" not in text, text
     assert "--resume" in text
     assert workers and all_exit(workers)  # no worker left running (within 2 s of the exit)
