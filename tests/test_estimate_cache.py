@@ -12,21 +12,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from _estimate_checks import assert_same_estimate
 from estimators import _particle_kernels as pk
 from estimators import particles as pc
-from estimators.base import Estimate, FilterConfig, make_estimator
+from estimators.base import FilterConfig, make_estimator
 from estimators.estimate_reference import estimate_reference
 from estimators.particle_paths import best_path_full, history_rewritten
-
-_ARRAYS = ("pose", "pose_cov", "landmark_ids", "landmarks", "landmark_covs", "path", "path_stamps_index", "nis")
-
-
-def _assert_same(a: Estimate, b: Estimate) -> None:
-    for f in _ARRAYS:
-        x, y = getattr(a, f), getattr(b, f)
-        assert x.shape == y.shape and x.dtype == y.dtype, f
-        np.testing.assert_array_equal(x, y, err_msg=f)
-    assert a.n_eff == b.n_eff and a.particles == b.particles
 
 
 def _run(name: str, seq, epochs: int, particles: int, every: int, options: dict | None = None,
@@ -49,11 +40,11 @@ def _run(name: str, seq, epochs: int, particles: int, every: int, options: dict 
         resampled += not np.array_equal(ps.hist_parent[ps.n_hist - 1], np.arange(ps.m))
         if e % every == 0:
             got = est.estimate()
-            _assert_same(got, estimate_reference(est))
+            assert_same_estimate(got, estimate_reference(est))
             if e % (5 * every) == 0:
-                _assert_same(copy.deepcopy(est).estimate(), got)  # a checkpoint's cache is its own
+                assert_same_estimate(copy.deepcopy(est).estimate(), got)  # a checkpoint's cache is its own
             n += 1
-    _assert_same(est.estimate(), estimate_reference(est))
+    assert_same_estimate(est.estimate(), estimate_reference(est))
     return n, resampled, est
 
 

@@ -19,6 +19,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from _estimate_checks import assert_same_estimate
 from _live import CHANNEL, KIND, scenario, stream
 from estimators.base import Estimate, FilterConfig, estimator_names, make_estimator
 from service import session_checkpoint
@@ -29,17 +30,6 @@ from service.session import RobotSession
 from service.session_view import build_map, map_json
 
 WAIT = 300.0  # a cold numba compile on a busy machine
-
-_FIELDS = ("pose", "pose_cov", "landmark_ids", "landmarks", "landmark_covs", "path", "path_stamps_index", "nis")
-
-
-def _same(a: Estimate, b: Estimate) -> None:
-    for f in _FIELDS:
-        x, y = getattr(a, f), getattr(b, f)
-        assert x.shape == y.shape and x.dtype == y.dtype, f
-        np.testing.assert_array_equal(x, y, err_msg=f)
-    assert a.n_eff == b.n_eff and a.particles == b.particles
-
 
 @pytest.fixture(scope="module")
 def world():
@@ -88,11 +78,11 @@ def test_restored_checkpoint_continues_bit_for_bit_as_deepcopy(world, name, mid)
     _run(deep, seq, rest)
     _run(a, seq, rest)
     _run(est, seq, rest)  # the live one runs on: the checkpoint must not change with it
-    _same(a.estimate(), deep.estimate())
-    _same(a.estimate(), est.estimate())
+    assert_same_estimate(a.estimate(), deep.estimate())
+    assert_same_estimate(a.estimate(), est.estimate())
     b = ck.restore()  # restored again after all that: the same continuation
     _run(b, seq, rest)
-    _same(b.estimate(), deep.estimate())
+    assert_same_estimate(b.estimate(), deep.estimate())
     assert a.rng.random() == deep.rng.random() == est.rng.random() == b.rng.random()
 
 
