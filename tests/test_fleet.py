@@ -93,7 +93,9 @@ def test_two_instances_answer_for_the_whole_fleet_and_a_standby_takes_over(fleet
         assert far.json() == own.json()
         assert far.headers["x-sofastslam-owner"] == ("a" if rid == "fa-1" else "b")
         assert "x-sofastslam-owner" not in own.headers
-        assert other.get(f"/v1/robots/{rid}/map").json()["landmarks"] == owner.get(f"/v1/robots/{rid}/map").json()["landmarks"]
+        # the last map goes out at the next map period after the final update: wait for it to reach both answers
+        wait_for(lambda: other.get(f"/v1/robots/{rid}/map").json()["landmarks"]
+                 == owner.get(f"/v1/robots/{rid}/map").json()["landmarks"] or None, COLD, f"{rid}: the same map from both")
         assert other.get(f"/v1/robots/{rid}/trajectory").json() == owner.get(f"/v1/robots/{rid}/trajectory").json()
         s_far, s_own = other.get(f"/v1/robots/{rid}/status").json(), owner.get(f"/v1/robots/{rid}/status").json()
         assert s_far["controls_processed"] == s_own["controls_processed"] and s_far["config_digest"] == s_own["config_digest"]
