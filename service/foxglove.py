@@ -24,6 +24,8 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from .json_floats import repr_texts
+
 __all__ = [
     "FOXGLOVE_SCHEMAS",
     "schema",
@@ -111,11 +113,18 @@ def pose_in_frame_json_many(
     if len(x) != n or len(y) != n or len(theta) != n:
         raise ValueError(f"pose_in_frame_json_many: expected as many x, y and theta as stamps ({n}), "
                          f"got {len(x)}, {len(y)} and {len(theta)}")
-    sin, cos, fmt = math.sin, math.cos, _POSE_FMT
+    if n == 0:
+        return []
+    fx, fy, ft = _floats(x), _floats(y), _floats(theta)
+    halves = list(map(_HALF, ft))  # 0.5 * t, as the single call
+    sz, cw = list(map(math.sin, halves)), list(map(math.cos, halves))
     secs = [divmod(int(v), 1_000_000_000) for v in (stamps_ns.tolist() if isinstance(stamps_ns, np.ndarray) else stamps_ns)]
-    halves = [0.5 * v for v in _floats(theta)]
-    return [(fmt % (s, ns, px, py, sin(h), cos(h))).encode()
-            for (s, ns), px, py, h in zip(secs, _floats(x), _floats(y), halves)]
+    texts = repr_texts((fx, fy, sz, cw))  # repr's texts, through msgspec (service/json_floats.py), or None
+    if texts is None:
+        fmt = _POSE_FMT
+        return [(fmt % (s, ns, px, py, a, b)).encode() for (s, ns), px, py, a, b in zip(secs, fx, fy, sz, cw)]
+    sec, nsec = zip(*secs)
+    return list(map(_POSE_FMT_BYTES.__mod__, zip(sec, nsec, *texts)))
 
 
 def _floats(v: Sequence[float]) -> list[float]:
@@ -127,6 +136,9 @@ _POSE_FMT = (
     '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":"map","pose":{"position":{"x":%r,"y":%r,"z":0.0},'
     '"orientation":{"x":0.0,"y":0.0,"z":%r,"w":%r}}}'
 )
+#: the same with the floats' texts given (bytes of repr)
+_POSE_FMT_BYTES = _POSE_FMT.replace("%r", "%s").encode()
+_HALF = (0.5).__mul__
 
 
 def poses_in_frame(stamp_ns: int, poses: NDArray[np.float64], frame_id: str = "map") -> dict[str, Any]:

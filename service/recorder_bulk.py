@@ -21,6 +21,7 @@ whole with a reason, as a single item is.
 from __future__ import annotations
 
 import math
+from itertools import chain, compress
 from typing import Any
 
 from . import foxglove
@@ -29,8 +30,11 @@ from .session_pose import pose_json_run
 __all__ = ["BulkProducers", "write_bulk_item", "BULK_KINDS"]
 
 BULK_KINDS = frozenset({"ins", "run"})
-_INT = (int,)
+_INT_SET = {int}
 _NUM = (float, int)
+_NUM_SET = {float, int}
+_EST = "/slam/estimate"
+_POSE = "/slam/pose"
 
 
 class BulkProducers:
@@ -59,13 +63,38 @@ class BulkProducers:
 
 
 def _stamps_ok(stamps: Any) -> bool:
-    return type(stamps) is list and all(type(s) is int and 0 <= s < (1 << 64) for s in stamps)
+    """A list of ints in 0..2**64-1 (bools are not ints here)."""
+    if type(stamps) is not list:
+        return False
+    if not stamps:
+        return True
+    return set(map(type, stamps)) == _INT_SET and min(stamps) >= 0 and max(stamps) < (1 << 64)
+
+
+def _all_type(values: list[Any], kind: type) -> bool:
+    """Every element of ``values`` (a list) is exactly of type ``kind``: one set of the types."""
+    return not values or set(map(type, values)) == {kind}
 
 
 def _finite(x: Any, y: Any, t: Any) -> bool:
     try:
         return (type(x) in _NUM and type(y) in _NUM and type(t) in _NUM
                 and math.isfinite(x) and math.isfinite(y) and math.isfinite(t))
+    except OverflowError:
+        return False
+
+
+def _all_finite(*cols: list[Any]) -> bool:
+    """Every value of the columns is a finite float or int (what :func:`_finite` checks one by one), at once:
+    the types in one set, finiteness from the sum (a sum beyond the float range answers False: the caller
+    then checks one by one)."""
+    values = list(chain.from_iterable(cols))
+    if not values:
+        return True
+    if not set(map(type, values)) <= _NUM_SET:
+        return False
+    try:
+        return math.isfinite(sum(values))
     except OverflowError:
         return False
 
@@ -82,7 +111,7 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
             return "unknown_topic"
         if not _stamps_ok(stamps):
             return "bad_stamp"
-        if type(raws) is not list or len(raws) != len(stamps) or not all(type(r) is bytes for r in raws):
+        if type(raws) is not list or len(raws) != len(stamps) or not _all_type(raws, bytes):
             return "bad_payload"
         w.write_raw_many([topic] * len(stamps), stamps, raws)
         return None
@@ -96,31 +125,35 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
         return "bad_stamp"
     n = len(stamps)
     cols = (raws, seqs, xs, ys, ths, states, fox)
-    if any(type(c) is not list or len(c) != n for c in cols) or not all(type(r) is bytes for r in raws):
+    if any(type(c) is not list or len(c) != n for c in cols) or not _all_type(raws, bytes):
         return "bad_payload"
-    if not (all(type(v) is int for v in (ui0, c0, dc, epochs)) and all(type(q) is int for q in seqs)
-            and all(type(v) is str for v in (head, trigger, cov, cov_stamp)) and all(type(v) is str for v in states)):
+    if not (all(type(v) is int for v in (ui0, c0, dc, epochs)) and _all_type(seqs, int)
+            and all(type(v) is str for v in (head, trigger, cov, cov_stamp)) and _all_type(states, str)):
         return "bad_item"
     if ests is None:
         ests = pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states)
-    elif type(ests) is not list or len(ests) != n or not all(type(e) is bytes for e in ests):
+    elif type(ests) is not list or len(ests) != n or not _all_type(ests, bytes):
         return "bad_payload"
-    topics: list[str] = []
-    ts: list[int] = []
-    payloads: list[bytes] = []
-    fk = [k for k in range(n) if fox[k]]
-    ok = [k for k in fk if _finite(xs[k], ys[k], ths[k])]
-    poses = dict(zip(ok, foxglove.pose_in_frame_json_many([stamps[k] for k in ok], [xs[k] for k in ok],
-                                                          [ys[k] for k in ok], [ths[k] for k in ok])))
-    for k in range(n):
-        s = stamps[k]
-        topics += (topic, "/slam/estimate")
-        ts += (s, s)
-        payloads += (raws[k], ests[k])
-        p = poses.get(k)
-        if p is not None:
-            topics.append("/slam/pose")
-            ts.append(s)
-            payloads.append(p)
-    w.write_raw_many(topics, ts, payloads)
+    fk = list(compress(range(n), fox))
+    px, py, pt = [xs[k] for k in fk], [ys[k] for k in fk], [ths[k] for k in fk]
+    if not _all_finite(px, py, pt):  # some are not: keep those that are
+        ok = [k for k in fk if _finite(xs[k], ys[k], ths[k])]
+        px, py, pt = [xs[k] for k in ok], [ys[k] for k in ok], [ths[k] for k in ok]
+    else:
+        ok = fk
+    # per update k: the input, its estimate, and (k in ok) its Foxglove pose; one (topic, stamp, payload)
+    # group of 2 or 3 records per update, flattened at once
+    tgroups = [(topic, _EST)] * n
+    sgroups = list(zip(stamps, stamps))
+    pgroups = list(zip(raws, ests))
+    if ok:
+        poses = foxglove.pose_in_frame_json_many([stamps[k] for k in ok], px, py, pt)
+        three = (topic, _EST, _POSE)
+        for k, p in zip(ok, poses):
+            s = stamps[k]
+            tgroups[k] = three
+            sgroups[k] = (s, s, s)
+            pgroups[k] = (raws[k], ests[k], p)
+    w.write_raw_many(list(chain.from_iterable(tgroups)), list(chain.from_iterable(sgroups)),
+                     list(chain.from_iterable(pgroups)))
     return "nonfinite_pose" if len(ok) != len(fk) else None

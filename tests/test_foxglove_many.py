@@ -4,6 +4,7 @@ for lists and numpy arrays, extreme stamps and values; and its messages are the 
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -90,3 +91,17 @@ def test_the_formatted_views_refuse_non_finite_numbers_as_json_does() -> None:
     for bad in (np.nan, np.inf):
         with pytest.raises(ValueError):
             _dumps(fx.poses_in_frame(1, np.array([[bad, 1.0, 0.0]])))
+
+
+@pytest.mark.parametrize("v", [-0.0, 1e-4, 9.99e-5, 2e-4, 1e-5, 1e16, 9.9e15, 10.00001, math.nan, math.inf, True, 3],
+                         ids=repr)
+def test_many_is_the_single_call_at_the_edges_of_the_fast_number_texts(v: object) -> None:
+    """The numbers' texts come from msgspec where they are repr's (service/json_floats.py), else from repr:
+    an edge value in any column (a theta whose half-angle sine is below 1e-4 included) gives the single call's bytes."""
+    stamps, xs, ys, ths = [1, 2, 3], [1.5, 2.5, 3.5], [-1.0, 0.5, 2.0], [0.1, -0.2, 0.3]
+    cases = [(xs[:1] + [v] + xs[2:], ys, ths), (xs, ys[:1] + [v] + ys[2:], ths)]
+    if isinstance(v, (int, float)) and math.isfinite(v):
+        cases.append((xs, ys, ths[:1] + [v] + ths[2:]))  # math.sin refuses infinities in both calls
+    for cx, cy, ct in cases:
+        assert fx.pose_in_frame_json_many(stamps, cx, cy, ct) == [
+            fx.pose_in_frame_json(s, a, b, c) for s, a, b, c in zip(stamps, cx, cy, ct)]

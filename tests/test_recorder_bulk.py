@@ -106,3 +106,44 @@ def test_a_malformed_bulk_item_is_skipped_whole_with_its_reason(tmp_path):
     counts = Counter(t for t, _s, _d in _records(tmp_path / "bad.mcap"))
     assert counts["/slam/estimate"] == 3 and counts["/control"] == 3 and counts["/slam/pose"] == sum(fox) - 1
     assert "/truth" not in counts
+
+
+def test_the_checks_at_once_refuse_what_the_one_by_one_checks_refused(tmp_path):
+    """The bulk checks (one set of the types, min/max, a sum for finiteness) skip exactly what the checks
+    element by element skipped: bools and numpy ints as stamps, a str estimate, and a Foxglove pose whose
+    number is a bool, an int beyond the float range or infinite (only that pose left out)."""
+    import numpy as np
+    from collections import Counter
+
+    head = pose_head("rb")
+    stamps, seqs, raws, xs, ys, ths, states, fox = _run_args(3)
+    good = ("run", "/control", stamps, raws, head, "control", seqs, xs, ys, ths, 1, 1, 1, 0, "null", "null", states,
+            fox, None)
+
+    def bad(k: int, v):
+        return good[:k] + (v,) + good[k + 1:]
+
+    hostile = [
+        (bad(2, [True, stamps[1], stamps[2]]), "bad_stamp"),
+        (bad(2, [np.int64(s) for s in stamps]), "bad_stamp"),
+        (bad(6, [1, False, 3]), "bad_item"),
+        (bad(18, [b"{}", "{}", b"{}"]), "bad_payload"),
+        (bad(7, [True, 0.0, 0.0]), "nonfinite_pose"),
+        (bad(8, [10**400, 0.0, 0.0]), "nonfinite_pose"),
+        (bad(9, [0.0, 0.0, -float("inf")]), "nonfinite_pose"),
+        (bad(7, [1e308, 0.0, 1e308]), None),  # finite, though their sum is not: both poses written
+    ]
+    host = RecorderHost()
+    try:
+        rec = host.open(tmp_path / "bad.mcap")
+        rec.write_input(RunConfig(robot_id="rb", seed=1))
+        for item, _reason in hostile:
+            rec._put(item)
+        stats = host.stats()
+        assert stats["files"][rec._rid]["skip_reasons"] == dict(Counter(r for _i, r in hostile if r is not None))
+        rec.close()
+    finally:
+        host.close()
+    counts = Counter(t for t, _s, _d in _records(tmp_path / "bad.mcap"))
+    assert counts["/slam/estimate"] == 3 * 4 and counts["/control"] == 3 * 4
+    assert counts["/slam/pose"] == 3 * (sum(fox) - 1) + sum(fox)
