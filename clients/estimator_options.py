@@ -31,6 +31,7 @@ ESTIMATOR_OPTIONS: dict[str, tuple[str, ...]] = {
     "sofastslam": _SOFASTSLAM,
     "sofastslam-rm": (*_SOFASTSLAM, "lag", "mode"),
     "sofastslam-islands": (*_SOFASTSLAM, "islands"),
+    "sofastslam-smooth": (*_SOFASTSLAM, "gap_s", "min_interval_s", "period_s", "max_iterations"),
 }
 
 

@@ -47,6 +47,7 @@ ESTIMATORS: dict[str, tuple[str, str]] = {
     "sofastslam": ("estimators.sofastslam", "SOFastSLAM"),
     "sofastslam-rm": ("estimators.resample_move", "SOFastSLAMResampleMove"),  # opt-in remedy, docs/pareto.md
     "sofastslam-islands": ("estimators.islands", "SOFastSLAMIslands"),  # opt-in remedy, docs/pareto.md
+    "sofastslam-smooth": ("estimators.smoothed", "SOFastSLAMSmooth"),  # opt-in remedy, docs/pareto.md
 }
 
 

@@ -238,7 +238,8 @@ class InputLimits(Msg):
     )
 
 
-EstimatorName = Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam", "sofastslam-rm", "sofastslam-islands"]
+EstimatorName = Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam", "sofastslam-rm", "sofastslam-islands",
+                        "sofastslam-smooth"]
 """The registered estimators (estimators.base); ``sofastslam-rm`` is SOFastSLAM with the opt-in fixed-lag remedy
 (docs/pareto.md) at its default options. A test checks this list against the registry."""
 
