@@ -290,6 +290,45 @@ class ReorderBuffer:
             while heap and heap[0][:4] <= key:
                 release(process)
 
+    def pop_ready(self, windowed: bool = True) -> list[list[Any]]:
+        """Pop (in release order) exactly the entries :meth:`release_ready` would release now, for the
+        caller to hand to :meth:`release_entry` in order or to process at once (the in-order lane:
+        controls released by their windows in one run). Popping first changes nothing: what is due
+        depends on the heap, the arrivals and the watermarks only, never on what a release processes."""
+        opts = self.options
+        heap, arrivals = self.heap, self.arrivals
+        pop = heapq.heappop
+        out: list[list[Any]] = []
+        while len(heap) > opts.reorder_max:
+            e = pop(heap)
+            e[7] = False
+            out.append(e)
+        wm_c, wm_o = self.last_control_stamp_seen, self.last_obs_stamp_seen
+        if wm_c is not None and wm_o is not None:
+            wm = wm_c if wm_c < wm_o else wm_o
+            while heap and heap[0][0] <= wm:
+                e = pop(heap)
+                e[7] = False
+                out.append(e)
+        if windowed and arrivals:
+            now = time.monotonic()
+            window = opts.reorder_window_s
+            while arrivals:
+                front = arrivals[0]
+                if not front[7]:
+                    arrivals.popleft()
+                    continue
+                if now - front[4] < window:
+                    break
+                key = front[:4]
+                while heap and heap[0][:4] <= key:
+                    e = pop(heap)
+                    e[7] = False
+                    out.append(e)
+        while arrivals and not arrivals[0][7]:
+            arrivals.popleft()
+        return out
+
     def release_all(self, process: Process) -> None:
         while self.heap:
             self.release_one(process)

@@ -43,6 +43,8 @@ NOMINAL_ITEM_BYTES = 1024
 BATCH = 64
 #: at most this long a control or truth message waits for a worker that will wake by itself (s)
 DEFER_MAX_S = 0.025
+#: a batch sample holds an observation epoch only if its JSON has this key (service/messages_batch.py)
+_OBS_KEY = b'"observations"'
 #: bytes a queue takes from the shared budget at a time (its lock is then taken once per chunk,
 #: not per message); what a queue holds beyond its use goes back when it empties
 BUDGET_CHUNK = 64 * 1024
@@ -75,8 +77,13 @@ class InputQueue:
         self.sleeping = False
         #: monotonic time by which the sleeping worker wakes by itself (set by it before sleeping)
         self.wake_by = 0.0
-        #: a control or truth message does not wake a worker that wakes within this (observations always do)
+        #: the slack a worker gives a buffered entry's reorder window (twice this: see :attr:`hold_s`)
         self.defer_s = min(float(options.reorder_window_s), DEFER_MAX_S)
+        #: a control or truth message (or a batch without observations) does not wake a worker that wakes
+        #: within this of its arrival (observations always do): it could not be released earlier anyway (its
+        #: reorder window), and the worker waits for the oldest entry's window with ``2 defer_s`` of slack, so
+        #: at real time one pass releases two control periods' controls (docs/live-performance.md)
+        self.hold_s = float(options.reorder_window_s) + 2 * self.defer_s
         self._reserved = 0  # bytes taken from the shared budget (>= self.bytes)
         self.lock = threading.Lock()  # the counters below; never held while processing
         self.received = 0  # data messages routed to the session (configs never)
@@ -111,12 +118,13 @@ class InputQueue:
                              kind == "observations", sample)
 
     def submit_raw(self, kind: str, model: type, payload: bytes, channel: str | None = None) -> bool:
-        """Queue a payload to be validated by the worker; a batch is one item, and urgent (it may hold
-        an observation epoch, and at real time a publisher sends one per control period)."""
+        """Queue a payload to be validated by the worker; a batch is one item, urgent when it may hold an
+        observation epoch (its JSON has the key ``"observations"``: a batch without it holds none, and
+        one that has it escaped or is malformed only waits for the worker's own wake, as a control does)."""
         if kind not in _RAW_KIND_SET:
             raise ValueError(f"kind {kind!r}: expected one of {INPUT_KINDS} or 'batch'")
         return self._enqueue((kind, None, payload, (model, channel or kind), time.monotonic()), len(payload),
-                             kind == "observations" or kind == "batch")
+                             kind == "observations" or (kind == "batch" and _OBS_KEY in payload))
 
     def _enqueue(self, item: tuple[str, Any, Any, Any, float], n: int, urgent: bool, sample: bool = True) -> bool:
         """Queue ``item`` (kind, msg or None, raw, data, arrival time) of ``n`` bytes; ``urgent``
@@ -148,9 +156,9 @@ class InputQueue:
                     self.robot_id, reason, len(self.queue), self.bytes,
                 )
             return False
-        # A control or truth message need not wake a worker that wakes by itself soon (it polls
-        # every defer_s while a stream is active): one wake per period instead of one per message.
-        if self.sleeping and (urgent or self.wake_by > time.monotonic() + self.defer_s):
+        # A control or truth message need not wake a worker that wakes by itself before the message
+        # could be released (hold_s): at real time one wake per two control periods, not one per message.
+        if self.sleeping and (urgent or self.wake_by > time.monotonic() + self.hold_s):
             self.wake.set()
         return True
 

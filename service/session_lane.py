@@ -130,6 +130,27 @@ class SessionLane(SessionOutput):
             order.push_in_order("observations", os_[j:], oq[j:], [LaneMsg(s, q) for s, q in zip(os_[j:], oq[j:])],
                                 orw[j:], od[j:], arrived)
 
+    def _release_due(self, windowed: bool) -> None:
+        """Release what :meth:`~service.reorder.ReorderBuffer.release_ready` would release now (``windowed``:
+        by the reorder windows too). Two or more entries all buffered by the lane (in order) are processed in
+        columns, as the watermark's releases are: at real time the controls whose windows passed since the
+        last pass in one ``predict_many`` and one recorder item; anything else one by one."""
+        order = self._order
+        due = order.pop_ready(windowed)
+        if not due:
+            return
+        if len(due) > 1 and all(type(e[6]) is LaneMsg for e in due):
+            oc = [e for e in due if e[1] == 0]
+            oo = [e for e in due if e[1] == 1]
+            self._release_cols([e[0] for e in oc], [e[2] for e in oc],
+                               np.array([e[9] for e in oc]) if oc else np.zeros((0, 0)), [e[8] for e in oc],
+                               [e[0] for e in oo], [e[2] for e in oo], [e[9] for e in oo], [e[8] for e in oo],
+                               due[-1][0])
+            return
+        process = self._process
+        for e in due:
+            order.release_entry(e, process)
+
     def _release_cols(self, cs: list[int], cq: list[int], cu: np.ndarray, cr: list[bytes], os_: list[int],
                       oq: list[int], od: list[Any], orw: list[bytes], wm: int) -> tuple[int, int]:
         """Process the controls and epochs (columns, in stream order) with a stamp <= ``wm``: the runs of

@@ -202,7 +202,7 @@ class SessionWorker(SessionLane):
                 if stop:
                     order.release_all(process)
                 else:  # with a backlog in the queue, entries wait for it (their windows count from arrival)
-                    order.release_ready(process, not inq.queue)
+                    self._release_due(not inq.queue)
             except Exception:  # noqa: BLE001 - the entry being released is lost: counted
                 self._wdropped["internal_error"] += 1
                 self._rlog.warning(f"internal:{self.robot_id}", "robot %s: release failed", self.robot_id)
@@ -227,16 +227,18 @@ class SessionWorker(SessionLane):
     def _next_timeout(self) -> float | None:
         """Seconds until the worker has something to do by itself (None: nothing until woken).
 
-        A buffered entry's reorder window is waited for with ``defer_s`` of slack, so at real
-        time the next message's arrival usually releases it (one wake per control period instead
-        of two); producers do not wake a worker that wakes within ``defer_s`` for a control or
-        truth message (:meth:`~service.session_inputs.InputQueue.submit_raw`); observations wake
-        it at once. A control is so released at most ``reorder_window_s + 2 defer_s`` after it
-        arrived (at most 70 ms with the defaults), an observation epoch as before.
+        The oldest buffered entry's reorder window is waited for with ``2 defer_s`` of slack, and
+        producers do not wake a worker that wakes within ``hold_s = reorder_window_s + 2 defer_s``
+        of a control's or truth message's arrival (or a batch's without observations:
+        :meth:`~service.session_inputs.InputQueue.submit_raw`); observations wake it at once. At
+        real time a pass so comes every second control period and releases two controls in one
+        run (service/session_lane.py, ``_release_due``), instead of a pass per control. A control
+        is released at most ``reorder_window_s + 2 defer_s`` after it arrived (60 ms with the
+        defaults), an observation epoch as before (at once when the watermark passes it).
         """
         t = self._order.next_deadline()
         if t is not None:
-            t += self._in.defer_s
+            t += 2 * self._in.defer_s
         ui = self._update_index
         if ui != self._pub_map_index:
             t = self._next_map if t is None else min(t, self._next_map)
