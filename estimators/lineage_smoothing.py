@@ -13,7 +13,10 @@ The batch problem of ``sofastslam-smooth`` (docs/pareto.md, "Lineage smoothing";
 
 :func:`solve` minimises the sum of squared whitened residuals by Gauss-Newton with a Levenberg-Marquardt
 fallback (a step that does not lower the cost is retried with damping ``lambda I`` added to ``J^T J``), each
-step a sparse LU solve of the normal equations (``scipy.sparse.linalg.splu``, COLAMD ordering). At the
+step a sparse LU solve of the normal equations (``scipy.sparse.linalg.splu``, COLAMD ordering; a Schur
+complement on the landmarks with a banded Cholesky of the poses' chain was no faster, measured, and its dense
+products ran on every BLAS thread). The covariances come from the factorisation of the last step (taken at
+most ``tol`` from the solution). At the
 solution it returns the factorisation's answers a FastSLAM re-seed needs: each landmark's 2x2 *conditional*
 covariance given the path (the inverse of its 2x2 block of ``J^T J``, what a particle's landmark EKF holds)
 and the last pose's 3x3 *marginal* (three columns of ``(J^T J)^{-1}``, one sparse solve).
@@ -191,7 +194,7 @@ def _retract(x: Array, lm: Array, dx: Array) -> tuple[Array, Array]:
     return xn, lm + dx[n_p:].reshape(lm.shape)
 
 
-def solve(p: LineageProblem, poses0: Array, landmarks0: Array, max_iterations: int = 10, tol: float = 1e-6) -> Solution:
+def solve(p: LineageProblem, poses0: Array, landmarks0: Array, max_iterations: int = 10, tol: float = 1e-3) -> Solution:
     """Gauss-Newton (LM fallback) from ``poses0`` (E + 1, 3), ``landmarks0`` (L, 2); module docstring.
 
     Stops when the step's largest component is below ``tol`` (m, rad) or after ``max_iterations`` steps.
@@ -202,45 +205,49 @@ def solve(p: LineageProblem, poses0: Array, landmarks0: Array, max_iterations: i
         raise ValueError(f"expected poses ({p.n_poses}, 3) and landmarks ({p.n_landmarks}, 2), "
                          f"got {x.shape} and {lm.shape}")  # fmt: skip
     w = _whitened(p)
+    n_p = 3 * p.n_poses
     r, jm = _linearise(p, w, x, lm)
     cost = 0.5 * float(r @ r)
     lam = 0.0
     converged = False
     it = 0
-    h = None
+    lu = None
     for it in range(1, max_iterations + 1):
         assert jm is not None
         h = (jm.T @ jm).tocsc()
         g = jm.T @ r
         while True:
             ha = h + sp.identity(h.shape[0], format="csc") * lam if lam > 0 else h
-            dx = -spla.splu(ha, permc_spec="COLAMD").solve(g)
+            lu = spla.splu(ha, permc_spec="COLAMD")
+            dx = -lu.solve(g)
             xn, lmn = _retract(x, lm, dx)
-            rn, _ = _linearise(p, w, xn, lmn, jac=False)
-            cn = 0.5 * float(rn @ rn)
+            cn = 0.5 * float(np.sum(_linearise(p, w, xn, lmn, jac=False)[0] ** 2))
             if cn <= cost or np.max(np.abs(dx)) < tol:
                 break
-            lam = max(10.0 * lam, 1e-4 * float(h.diagonal().mean()))
+            lam = max(10.0 * lam, 1e-4 * float(h.diagonal().mean()))  # Levenberg-Marquardt fallback
             if lam > 1e12:
                 break
         step = float(np.max(np.abs(dx)))
         if cn <= cost:
             x, lm, cost = xn, lmn, cn
-            lam = lam / 10.0 if lam > 1e-9 else 0.0
-        r, jm = _linearise(p, w, x, lm)
         if step < tol:
             converged = True
             break
-    assert jm is not None
-    h = (jm.T @ jm).tocsc()
-    lu = spla.splu(h, permc_spec="COLAMD")
-    n_p = 3 * p.n_poses
+        lam = lam / 10.0 if lam > 1e-9 else 0.0
+        r, jm = _linearise(p, w, x, lm)
+    if lu is None or lam > 0.0 or not converged:  # the covariances from an undamped factorisation at the solution
+        r, jm = _linearise(p, w, x, lm)
+        assert jm is not None
+        h = (jm.T @ jm).tocsc()
+        lu = spla.splu(h, permc_spec="COLAMD")
+    else:
+        h = ha
     # each landmark's 2x2 information block, inverted (the landmark given the path)
     d = h.diagonal()
     li = n_p + 2 * np.arange(p.n_landmarks)
     info = np.zeros((p.n_landmarks, 2, 2))
     info[:, 0, 0], info[:, 1, 1] = d[li], d[li + 1]
-    off = np.asarray(h[li, li + 1]).reshape(-1)
+    off = np.asarray(h.tocsr()[li, li + 1]).reshape(-1)
     info[:, 0, 1] = info[:, 1, 0] = off
     lcov = np.linalg.inv(info) if p.n_landmarks else np.zeros((0, 2, 2))
     # the last pose's marginal: three columns of H^-1

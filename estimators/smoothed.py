@@ -216,14 +216,14 @@ class SOFastSLAMSmooth(SOFastSLAM):
         sol = d["_sol"]
         path, _ = pc.best_path(ps, best)
         local = d["_row"].view - ps.hist_start
-        for e in range(1, n + 1):
-            r = int(local[e - 1])
-            if e < sol.shape[0]:
-                x[e] = sol[e]
-            elif 0 <= r < path.shape[0]:
-                x[e] = path[r]
-            else:
-                x[e] = compose(x[e - 1], d["_bmean"].view[e - 1])
+        have = np.zeros(n + 1, dtype=bool)
+        k = min(sol.shape[0], n + 1)
+        x[1:k], have[:k] = sol[1:k], True
+        have[0] = True
+        inpath = np.flatnonzero(~have[1:] & (local >= 0) & (local < path.shape[0])) + 1
+        x[inpath], have[inpath] = path[local[inpath - 1]], True
+        for e in np.flatnonzero(~have).tolist():  # dead reckoning where neither reaches (a bounded history)
+            x[e] = compose(x[e - 1], d["_bmean"].view[e - 1])
         ids, lms, _ = pc.particle_map(ps, best)
         lm = np.zeros((uid.size, 2))
         pos = {int(i): k for k, i in enumerate(np.asarray(ids).tolist())}
@@ -296,30 +296,29 @@ class SOFastSLAMSmooth(SOFastSLAM):
         row = ps.n_hist - 1
         if row < 0:
             return
-        rows = self.__dict__["_row"].view - ps.hist_start  # local row of each logged epoch (pose e + 1)
         parent = int(ps.hist_parent[row, best])
         ps.hist_poses[row] = ps.poses
         ps.hist_parent[row] = parent
-        e = rows.size - 1  # the current epoch is the last logged one; walk the older rows
-        anc = parent
-        corr: tuple[Array, Array] | None = None  # (old pose, new pose) of the nearest epoch at or before
-        # walk backwards: find for each row its epoch, or the previous epoch's correction (rows before it)
-        fixes: list[tuple[int, int, int]] = []  # (row, ancestor index, logged epoch or -1)
+        if row == 0:
+            history_rewritten(ps, 0)
+            return
+        anc = np.empty(row, dtype=np.int64)  # the best particle's ancestor in each older row
+        a = parent
+        hp = ps.hist_parent
         for r in range(row - 1, -1, -1):
-            while e >= 0 and rows[e] > r:
-                e -= 1
-            fixes.append((r, anc, e if e >= 0 and rows[e] == r else -1))
-            anc = int(ps.hist_parent[r, anc])
-        for r, a, ep in reversed(fixes):  # oldest first, so each empty row follows the epoch before it
-            old = ps.hist_poses[r, a].copy()
-            if ep >= 0:
-                new = poses[ep + 1]
-                corr = (old, new)
-            elif corr is not None:
-                new = compose(corr[1], relative_pose(corr[0], old))
-            else:
-                continue
-            ps.hist_poses[r, a] = new
+            anc[r] = a
+            a = int(hp[r, a])
+        rows = self.__dict__["_row"].view[:-1] - ps.hist_start  # local rows of the older logged epochs
+        ok = (rows >= 0) & (rows < row)
+        epoch_of_row = np.full(row, -1, dtype=np.int64)
+        epoch_of_row[rows[ok]] = np.flatnonzero(ok)
+        last = np.maximum.accumulate(np.where(epoch_of_row >= 0, np.arange(row), -1))  # nearest epoch row at or before
+        r_fix = np.flatnonzero(last >= 0)
+        q = last[r_fix]
+        old = ps.hist_poses[r_fix, anc[r_fix]]
+        old_q = ps.hist_poses[q, anc[q]]
+        new_q = poses[epoch_of_row[q] + 1]
+        ps.hist_poses[r_fix, anc[r_fix]] = compose(new_q, relative_pose(old_q, old))
         history_rewritten(ps, 0)
 
     # -- diagnostics ---------------------------------------------------------------------------------
