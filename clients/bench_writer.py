@@ -9,7 +9,9 @@
    loop code in this process (``pickle.loads`` and :meth:`service.recorder_writer._Writer.items`
    into a fresh file, the fast paths installed as the writer process installs them), and prints
    the CPU (``time.process_time``) per run: the best, the median, and per input message.
-   ``--profile`` adds a cProfile table of one more run (top functions by own time).
+   ``--profile`` adds a cProfile table of one more run (top functions by own time). ``--estimates``
+   gives the ``run`` items the estimates' JSON the session builds when someone subscribes to ``.../poses``
+   (as in ``bench-service``); ``--compression zstd,lz4,none`` measures each chunk compression, run by run.
 
 What is measured is the writer's work on the service's real items; the socket's own cost is
 not (a ``recv`` of a few bytes per batch). Figures: docs/live-performance.md, docs/recording.md.
@@ -85,13 +87,13 @@ def capture(out: Path, *, particles: int = 100, batch: int = 64, loops: int = 1)
     return {"inputs": len(msgs), "batches": len(sent), "items": items}
 
 
-def replay(messages: list[bytes], path: Path) -> float:
+def replay(messages: list[bytes], path: Path, compression: str = "zstd") -> float:
     """Feed the pickled item messages to the writer's loop code into a new file at ``path``; CPU seconds."""
     from service.recorder_writer import _Writer
 
     w = _Writer(conn=None)
     c0 = time.process_time()
-    w.request(("open", None, 1, str(path), 1.0, 256 * 1024))
+    w.request(("open", None, 1, str(path), 1.0, 256 * 1024, compression))
     f = w.files[1]
     loads, items = pickle.loads, w.items
     for raw in messages:
@@ -103,6 +105,23 @@ def replay(messages: list[bytes], path: Path) -> float:
     return time.process_time() - c0
 
 
+def with_estimates(raw: bytes) -> bytes:
+    """A pickled item message whose ``run`` items carry their estimates' JSON (``ests``), built as the session
+    builds them for a subscriber of ``.../poses`` (service/session_pose.py: ``pose_json_run``)."""
+    from service.session_pose import pose_json_run
+
+    op, rid, items = pickle.loads(raw)
+    out = []
+    for it in items:
+        if it[0] == "run" and it[18] is None:
+            (_k, _topic, stamps, _raws, head, trigger, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states,
+             _fox, _ests) = it
+            it = it[:18] + (pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp,
+                                          states),)
+        out.append(it)
+    return pickle.dumps((op, rid, out), protocol=pickle.HIGHEST_PROTOCOL)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m clients.bench_writer", description=__doc__.splitlines()[0])
     ap.add_argument("--capture", type=Path, default=None, metavar="FILE", help="capture the items into FILE and exit")
@@ -111,6 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=5, help="runs measured (default %(default)s)")
     ap.add_argument("--profile", action="store_true", help="print a cProfile table of one more run")
     ap.add_argument("--keep", type=Path, default=None, metavar="FILE", help="keep the last run's MCAP file here")
+    ap.add_argument("--estimates", action="store_true",
+                    help="run items carry the session's /slam/estimate JSON, as when someone subscribes to "
+                         "'.../poses' (bench-service does); built before the clock starts")
+    ap.add_argument("--compression", default="zstd",
+                    help="comma-separated chunk compressions (zstd, lz4, none), measured in turn, run by run "
+                         "(default %(default)s)")
     args = ap.parse_args(argv)
     if args.capture is not None:
         print(capture(args.capture))
@@ -124,22 +149,29 @@ def main(argv: list[str] | None = None) -> int:
     with open(args.items, "rb") as fh:
         data = pickle.load(fh)
     messages = data["messages"]
+    if args.estimates:
+        messages = [with_estimates(m) for m in messages]
+    kinds = [c.strip() for c in args.compression.split(",") if c.strip()]
     with tempfile.TemporaryDirectory(prefix="bench-writer-") as d:
-        cpus = []
+        cpus: dict[str, list[float]] = {c: [] for c in kinds}
+        sizes: dict[str, int] = {}
         for i in range(args.repeat):
-            p = Path(d) / f"run{i}.mcap"
-            cpus.append(replay(messages, p))
-            size = p.stat().st_size
-            if args.keep is not None and i == args.repeat - 1:
-                args.keep.write_bytes(p.read_bytes())
-            p.unlink()
-        best, med = min(cpus), statistics.median(cpus)
-        print(f"writer CPU over {data['inputs']} inputs ({len(messages)} batches): best {best:.3f} s, "
-              f"median {med:.3f} s of {args.repeat}; {1e6 * best / data['inputs']:.2f} us an input; file {size / 1e6:.2f} MB")
+            for c in kinds:  # interleaved: the machine's load changes alike for each
+                p = Path(d) / f"run{i}-{c}.mcap"
+                cpus[c].append(replay(messages, p, c))
+                sizes[c] = p.stat().st_size
+                if args.keep is not None and i == args.repeat - 1 and c == kinds[0]:
+                    args.keep.write_bytes(p.read_bytes())
+                p.unlink()
+        for c in kinds:
+            best, med = min(cpus[c]), statistics.median(cpus[c])
+            print(f"writer CPU over {data['inputs']} inputs ({len(messages)} batches), {c}: best {best:.3f} s, "
+                  f"median {med:.3f} s of {args.repeat}; {1e6 * best / data['inputs']:.2f} us an input; "
+                  f"file {sizes[c] / 1e6:.2f} MB")
         if args.profile:
             prof = cProfile.Profile()
             prof.enable()
-            replay(messages, Path(d) / "prof.mcap")
+            replay(messages, Path(d) / "prof.mcap", kinds[0])
             prof.disable()
             s = io.StringIO()
             pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(25)

@@ -44,7 +44,7 @@ from .messages import Control, GroundTruth, MapEstimate, Observations, RunConfig
 from .recorder_bulk import BulkProducers
 from .recorder_host import RecorderHealth, WriterHost, next_recording_path
 from .recorder_proc import RecorderError, RecorderTimeout, WriterProcess
-from .recorder_writer import CROSSCHECK_TOPICS, OUTPUT_TOPICS
+from .recorder_writer import COMPRESSIONS, CROSSCHECK_TOPICS, OUTPUT_TOPICS
 
 __all__ = [
     "Recorder",
@@ -54,6 +54,7 @@ __all__ = [
     "RecorderTimeout",
     "OUTPUT_TOPICS",
     "CROSSCHECK_TOPICS",
+    "COMPRESSIONS",
     "copy_finished_prefix",
     "next_recording_path",
 ]
@@ -73,9 +74,10 @@ class RecorderHost(WriterHost):
     standalone :class:`Recorder`); see :class:`service.recorder_host.WriterHost` for the
     supervision parameters, :meth:`health` and :meth:`stats`."""
 
-    def open(self, path: str | Path, *, flush_period_s: float = 1.0, chunk_size: int = 256 * 1024) -> "Recorder":
+    def open(self, path: str | Path, *, flush_period_s: float = 1.0, chunk_size: int = 256 * 1024,
+             compression: str = "zstd") -> "Recorder":
         """Start recording to ``path`` (must not exist; parent directories are created)."""
-        return Recorder(path, host=self, flush_period_s=flush_period_s, chunk_size=chunk_size)
+        return Recorder(path, host=self, flush_period_s=flush_period_s, chunk_size=chunk_size, compression=compression)
 
 
 class Recorder(BulkProducers):
@@ -94,9 +96,14 @@ class Recorder(BulkProducers):
         host: RecorderHost | None = None,
         flush_period_s: float = 1.0,
         chunk_size: int = 256 * 1024,
+        compression: str = "zstd",
     ) -> None:
         if not flush_period_s > 0:
             raise ValueError(f"flush_period_s: expected seconds > 0, got {flush_period_s}")
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression: expected one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+        #: the chunks' compression (docs/recording.md, "Compression"); a file continued after a writer restart keeps it
+        self.compression = compression
         self._path = Path(path)
         self._paths = [self._path]
         self.flush_period_s = float(flush_period_s)
@@ -265,7 +272,7 @@ class Recorder(BulkProducers):
                     head.append(self._truth_map_item)
                 replay[:0] = head
             try:
-                g.call(("open", self._rid, str(new), self.flush_period_s, self.chunk_size), 30.0)
+                g.call(("open", self._rid, str(new), self.flush_period_s, self.chunk_size, self.compression), 30.0)
             except RecorderError as exc:
                 if g.dead:
                     raise

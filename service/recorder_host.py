@@ -303,7 +303,7 @@ class WriterHost:
         g = self._live()
         if g is not None:
             try:
-                g.call(("open", rid, str(rec.path), rec.flush_period_s, rec.chunk_size), 30.0)
+                g.call(("open", rid, str(rec.path), rec.flush_period_s, rec.chunk_size, rec.compression), 30.0)
                 rec._gen, rec._opened = g, True
             except RecorderError:
                 if not g.dead:

@@ -12,7 +12,8 @@ way, and a request that fails (``open`` of an existing path, say) answers an err
 Protocol (pickled tuples over the socket):
 
 - parent -> writer: ``("items", rid, [item, ...])`` (no answer) and requests ``(op, token, ...)``
-  for ``ping``, ``open rid path flush_period_s chunk_size``, ``flush rid``, ``close rid``,
+  for ``ping``, ``open rid path flush_period_s chunk_size [compression]`` (``zstd``, the default, ``lz4`` or
+  ``none``: :data:`COMPRESSIONS`), ``flush rid``, ``close rid``,
   ``stats``, ``exit``;
 - writer -> parent: ``("reply", token, value, error)``, and notes ``("flushed", rid,
   (items, offset), None)`` after every flush of a file (its first ``items`` items are on disk in
@@ -37,6 +38,7 @@ from multiprocessing.connection import Connection
 from typing import IO, Any
 
 import numpy as np
+from mcap.writer import CompressionType
 
 from . import foxglove
 from .mcaplog import TOPICS, LogWriter
@@ -46,7 +48,7 @@ from .recorder_bulk import BULK_KINDS, write_bulk_item
 from .recorder_fast import _fast_message_write, install_fast_add_message, install_fast_message_write  # noqa: F401
 from .recorder_views import map_views as _map_views
 
-__all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "writer_main"]
+__all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "COMPRESSIONS", "writer_main"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +73,11 @@ INPUT_TOPICS: dict[str, type] = dict(TOPICS)
 _DATA_TOPICS = frozenset(t for t in INPUT_TOPICS if t != "/config")
 _U64 = (1 << 64) - 1
 _NUMBER = (float, int)
+#: a recording's chunk compression -> mcap's (docs/recording.md, "Compression"): zstd at the library's level 3
+#: (the default: the smallest files), lz4 (about half zstd's CPU, files about 1.6x larger), none
+_COMPRESSION_TYPES: dict[str, CompressionType] = {
+    "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+COMPRESSIONS: tuple[str, ...] = tuple(_COMPRESSION_TYPES)
 
 
 def _stamp(v: object) -> int | None:
@@ -93,11 +100,14 @@ def _pose_ok(x: object, y: object, th: object) -> bool:
 class _File:
     """One open recording in the writer process."""
 
-    def __init__(self, path: str, flush_period_s: float, chunk_size: int) -> None:
+    def __init__(self, path: str, flush_period_s: float, chunk_size: int, compression: str = "zstd") -> None:
+        kind = _COMPRESSION_TYPES.get(compression) if isinstance(compression, str) else None
+        if kind is None:
+            raise ValueError(f"compression: expected one of {', '.join(COMPRESSIONS)}, got {compression!r}")
         self.path = path
         self.f: IO[bytes] = open(path, "xb")
         try:
-            self.w = LogWriter(self.f, chunk_size=chunk_size)
+            self.w = LogWriter(self.f, chunk_size=chunk_size, compression=kind)
             for model, topic in ((m, t) for t, m in INPUT_TOPICS.items()):
                 self.w.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
             for topic, name in OUTPUT_TOPICS.items():
@@ -295,10 +305,10 @@ class _Writer:
         if op == "ping":
             return "pong", None
         if op == "open":
-            _op, _t, rid, path, period, chunk = req
+            _op, _t, rid, path, period, chunk, *rest = req
             if rid in self.files:
                 return None, f"open: recording {rid} is already open"
-            self.files[rid] = _File(str(path), float(period), int(chunk))
+            self.files[rid] = _File(str(path), float(period), int(chunk), *rest[:1])
             return None, None
         if op == "flush":
             f = self.files.get(req[2])
