@@ -46,7 +46,7 @@ from service.score_types import truth_at
 from .importers.mrclam_noise import _interp_poses, _near_truth
 from .real_data_heading import aligned_vs_truth
 
-__all__ = ["odometry_residuals", "epoch_oracle_bound", "TURN_BINS", "SPEED_BINS", "LAGS"]
+__all__ = ["odometry_residuals", "epoch_oracle_bound", "oracle_track", "oracle_anchors", "TURN_BINS", "SPEED_BINS", "LAGS"]
 
 log = logging.getLogger(__name__)
 
@@ -149,22 +149,32 @@ def odometry_residuals(seq: Sequence, window_s: float = 1.0) -> dict[str, Any]:
     }
 
 
-def oracle_track(seq: Sequence) -> NDArray[np.float64]:
-    """The pose after every control (N, 3): reset to the Vicon pose (interpolated) at each observation epoch
-    inside the truth, dead-reckoned from the commands in between (module doc)."""
+def oracle_anchors(seq: Sequence) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+    """The oracle's resets: ``anchor_idx`` (K + 1,), the number of controls done at the start (0) and at each
+    observation epoch inside the truth (within 50 ms of a truth stamp); ``anchor_pose`` (K + 1, 3), the initial
+    pose and the Vicon pose (interpolated) at those epochs; ``j`` (N,), the anchor of the pose after control
+    n = 1..N (the last anchor with ``anchor_idx <= n``)."""
     if seq.truth_poses is None or seq.truth_stamps_ns is None or len(seq.truth_stamps_ns) < 2:
-        raise ValueError("epoch_oracle_bound: expected a sequence with truth poses")
+        raise ValueError("epoch oracle: expected a sequence with truth poses")
     ts = np.asarray(seq.truth_stamps_ns, dtype=np.int64)
-    dr = dead_reckoning(seq.initial_pose, control_increments(seq))  # (N + 1, 3): after 0..N controls
     ep = np.asarray(seq.epoch_stamps_ns, dtype=np.int64)
     ep = ep[_near_truth(ts, ep) & (ep >= ts[0]) & (ep <= ts[-1])]
     # controls done by each epoch (the part of a control that straddles an epoch, <= 15 ms, is ignored)
     k_ep = np.searchsorted(np.asarray(seq.control_stamps_ns, dtype=np.int64), ep, side="right")
-    anchor_idx = np.concatenate(([0], k_ep))
+    anchor_idx = np.concatenate(([0], k_ep)).astype(np.int64)
     anchor_pose = np.vstack([np.asarray(seq.initial_pose, dtype=np.float64)[None, :],
                              _interp_poses(ts, np.asarray(seq.truth_poses, dtype=np.float64), ep)])
     n = np.arange(1, seq.n_controls + 1)
-    j = np.searchsorted(anchor_idx, n, side="right") - 1  # last anchor at or before control n's end
+    j = (np.searchsorted(anchor_idx, n, side="right") - 1).astype(np.int64)
+    return anchor_idx, anchor_pose, j
+
+
+def oracle_track(seq: Sequence) -> NDArray[np.float64]:
+    """The pose after every control (N, 3): reset to the Vicon pose (interpolated) at each observation epoch
+    inside the truth, dead-reckoned from the commands in between (module doc; :func:`oracle_anchors`)."""
+    anchor_idx, anchor_pose, j = oracle_anchors(seq)
+    dr = dead_reckoning(seq.initial_pose, control_increments(seq))  # (N + 1, 3): after 0..N controls
+    n = np.arange(1, seq.n_controls + 1)
     return se2.compose(anchor_pose[j], se2.between(dr[anchor_idx[j]], dr[n]))
 
 
