@@ -5,7 +5,7 @@ docs/results/real-data-oracles.json --page docs/results/real-data.md`` computes,
 imported as the variant (:data:`clients.real_data_dataset6.VARIANTS`):
 
 - every oracle of :func:`clients.real_data_oracles.oracle_bounds` (data only);
-- with ``--filter-seeds N``: SOFastSLAM (M = 100) over seeds 0..N-1, no references, and each run's heading
+- with ``--filter-seeds N``: each of ``--estimators`` (M = 100) over seeds 0..N-1, no references, and each run's heading
   error against the epoch oracle (:func:`clients.real_data_oracles.filter_against_oracle`);
 - with ``--try-seeds N``: the quick try of issue 13's target with each robot's own in-sample calibration and
   delay as its import (:func:`in_sample_import`; :func:`clients.real_data_sweep.sweep_robot`: the references on
@@ -36,9 +36,9 @@ from .real_data_common import _environment, default_datasets
 from .real_data_dataset6 import VARIANTS
 from .real_data_oracles import filter_against_oracle, oracle_bounds
 from .real_data_page6 import END as DATASET6_END
-from .real_data_page6 import TARGET_HEADING_RAD
+from .real_data_page6 import NAMES, TARGET_HEADING_RAD
 
-__all__ = ["in_sample_import", "evaluate_oracles", "oracles_section", "write_section", "main", "BEGIN", "END"]
+__all__ = ["in_sample_import", "seed_row", "evaluate_oracles", "oracles_section", "write_section", "main", "BEGIN", "END"]
 
 log = logging.getLogger(__name__)
 
@@ -59,18 +59,23 @@ def in_sample_import(base: dict[str, Any], fit: dict[str, Any]) -> dict[str, Any
     return out
 
 
-def _filter_runs(seq: Any, seeds: list[int], particles: int) -> dict[str, Any]:
+def seed_row(seed: int, d: dict[str, Any]) -> dict[str, Any]:
+    """One run's row of the filter table from :func:`clients.real_data_oracles.filter_against_oracle`'s answer."""
+    return {"seed": seed, **{k: d["filter"][k] for k in ("heading_rmse_rad", "heading_std_rad", "heading_aligned_rmse_rad",
+                                                         "position_aligned_rmse_m")},
+            **{k: v for k, v in d.items() if not isinstance(v, dict)}}
+
+
+def _filter_runs(seq: Any, estimator: str, seeds: list[int], particles: int) -> dict[str, Any]:
     runs = []
     for s in seeds:
-        est = make_estimator("sofastslam", FilterConfig.from_sequence(seq, particles=particles), estimator_rng(s))
-        d = filter_against_oracle(seq, run_sequence(est, seq).mean_poses)
-        runs.append({"seed": s, **{k: d["filter"][k] for k in ("heading_rmse_rad", "heading_std_rad", "heading_aligned_rmse_rad")},
-                     **{k: v for k, v in d.items() if not isinstance(v, dict)}})
+        est = make_estimator(estimator, FilterConfig.from_sequence(seq, particles=particles), estimator_rng(s))
+        runs.append(seed_row(s, filter_against_oracle(seq, run_sequence(est, seq).mean_poses)))
     return {"particles": particles, "seeds": runs}
 
 
 def evaluate_oracles(root: Path, robots: list[int], variant: str, filter_seeds: int = 0, try_seeds: int = 0,
-                     particles: int = 100) -> dict[str, Any]:
+                     particles: int = 100, estimators: tuple[str, ...] = ("sofastslam",)) -> dict[str, Any]:
     """Per robot: the oracles, and the optional filter runs and target try (module doc)."""
     if variant not in VARIANTS:
         raise ValueError(f"--variant: expected one of {sorted(VARIANTS)}, got {variant!r}")
@@ -81,7 +86,7 @@ def evaluate_oracles(root: Path, robots: list[int], variant: str, filter_seeds: 
         seq = import_mrclam(root, robot, **kwargs).sequence
         rec: dict[str, Any] = {"oracles": oracle_bounds(seq)}
         if filter_seeds:
-            rec["sofastslam"] = _filter_runs(seq, list(range(filter_seeds)), particles)
+            rec["filters"] = {e: _filter_runs(seq, e, list(range(filter_seeds)), particles) for e in estimators}
         if try_seeds:
             from .real_data_sweep import sweep_robot  # the references: GTSAM, only for the try
 
@@ -117,31 +122,40 @@ def oracles_section(res: dict[str, Any], command: str, env: dict[str, Any] | Non
       "offset (the error's standard deviation: what no rotation can remove); 'causal' with the yaw-rate scale and bias "
       "refitted at every detection on the Vicon before it (best window and prior kept). 'hindsight': the least heading "
       "RMSE of any track that follows the in-sample calibrated commands between detections, each stretch's offset chosen "
-      "after the fact (a bound that is not causal). Filter: SOFastSLAM, median (worst) over the seeds, of its heading "
-      "error's standard deviation (a lower bound on its aligned RMSE), its aligned RMSE, and what it adds to the "
-      "epoch oracle's variance, var(eps) + 2 cov(eps, o), its error split as eps (its error at the last detection, "
-      "carried: the filters' heading moves exactly by the commands between detections) + o (the epoch oracle's); "
-      "'target for it': the value that would bring its standard deviation to the target, 0.1² - var(o).")
+      "after the fact (a bound that is not causal). Each filter's heading error split as eps (its error at the last detection, carried on) + o (the epoch oracle's).")
     a("")
     a("| robot | epoch raw / std / aligned (position [m]) | in-sample (fit: a, b, c, delay) | best constant | causal "
-      "(window, prior) | hindsight | largest stretches (start s, length s: share of squared error) | SOFastSLAM std | "
-      "aligned | var(eps) + 2 cov(eps, o) [rad²] | target for it [rad²] |")
-    a("|---|---|---|---|---|---|---|---|---|---|---|")
+      "(window, prior) | hindsight | largest stretches of the epoch oracle (start s, length s: share of squared error) |")
+    a("|---|---|---|---|---|---|---|")
     for robot, rec in res["robots"].items():
         o = rec["oracles"]
         ep, ins, best, cau, hs = o["epoch"], o["in_sample"], o["in_sample_split"], o["causal"], o["segment_in_sample"]
         f = ins["fit"]
         gaps = "; ".join(f"{g['start_s']:.0f}, {g['length_s']:.0f}: {100 * g['share']:.0f} %" for g in ep["worst_gaps"][:2])
-        fr = (rec.get("sofastslam") or {}).get("seeds", [])
         a(f"| {robot} | {ep['heading_rmse_rad']:.3f} / {ep['heading_std_rad']:.3f} / {_n(ep['heading_aligned_rmse_rad'])} "
           f"({ep['position_rmse_m']:.3f}) | "
           f"{ins['heading_rmse_rad']:.3f} ({f['speed_scale']:.3f}, {f['yaw_scale']:.3f}, {f['yaw_bias_radps']:+.4f}, "
           f"{f['extra_delay_s']:+.2f} s) | {best['heading_std_rad']:.3f} | {cau['heading_rmse_rad']:.3f} "
           f"({_n(cau['window_s'], '{:g} s') if cau['window_s'] is not None else 'all'}, x{cau['prior_scale']:g}) | "
-          f"{hs['heading_rmse_rad']:.3f} | {gaps} | {_mw([s['heading_std_rad'] for s in fr])} | "
-          f"{_mw([s['heading_aligned_rmse_rad'] for s in fr])} | {_mw([s['bracket_rad2'] for s in fr], '{:+.4f}')} | "
-          f"{TARGET_HEADING_RAD ** 2 - ep['heading_std_rad'] ** 2:+.4f} |")
+          f"{hs['heading_rmse_rad']:.3f} | {gaps} |")
     a("")
+    frows = [(r, e, fr["seeds"], rec["oracles"]) for r, rec in res["robots"].items() for e, fr in (rec.get("filters") or {}).items()]
+    if frows:
+        a(f"The filters against the epoch oracle (M = {res['particles']}, {len(frows[0][2])} seeds, median (worst)): the "
+          "standard deviation of the heading error (a lower bound on the aligned RMSE) and the aligned RMSE; "
+          "var(eps) + 2 cov(eps, o), what the filter adds to the oracle's variance (negative: below it); 'needed': the "
+          "value that would bring the standard deviation to the target, 0.1² - var(o); 'drift': the rms change of eps "
+          "within a stretch (0: the heading moves by the commands between detections).")
+        a("")
+        a("| robot | estimator | heading std [rad] | aligned [rad] | var(eps) + 2 cov(eps, o) [rad²] | needed [rad²] | "
+          "var(eps) [rad²] | drift [rad] |")
+        a("|---|---|---|---|---|---|---|---|")
+        for robot, est, runs, o in frows:
+            a(f"| {robot} | {NAMES.get(est, est)} | {_mw([s['heading_std_rad'] for s in runs])} | "
+              f"{_mw([s['heading_aligned_rmse_rad'] for s in runs])} | {_mw([s['bracket_rad2'] for s in runs], '{:+.4f}')} | "
+              f"{TARGET_HEADING_RAD ** 2 - o['epoch']['heading_std_rad'] ** 2:+.4f} | "
+              f"{_mw([s['eps_var_rad2'] for s in runs], '{:.4f}')} | {_mw([s['eps_gap_drift_rms_rad'] for s in runs], '{:.1e}')} |")
+        a("")
     tries = [(r, rec["try_in_sample"]) for r, rec in res["robots"].items() if rec.get("try_in_sample")]
     if tries:
         a(f"Quick try: SOFastSLAM (M = {res['particles']}) with each robot's own in-sample calibration and delay as its "
@@ -184,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m clients.real_data_oracles_run", description=__doc__.split("\n\n")[0])
     p.add_argument("--variant", default="straight", help=f"import variant, one of {sorted(VARIANTS)} (default straight)")
     p.add_argument("--robots", default="1,2,3,4,5")
-    p.add_argument("--filter-seeds", type=int, default=0, help="SOFastSLAM seeds against the oracle (default 0: none)")
+    p.add_argument("--filter-seeds", type=int, default=0, help="filter seeds against the oracle (default 0: none)")
+    p.add_argument("--estimators", default="sofastslam", help="filters run with --filter-seeds (default sofastslam)")
     p.add_argument("--try-seeds", type=int, default=0, help="seeds of the in-sample calibration try (default 0: none)")
     p.add_argument("--particles", type=int, default=100)
     p.add_argument("--datasets", default=None, help="folder holding utias_mrclam_dataset6/ (default ../shared/datasets)")
@@ -196,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     root = (Path(a.datasets) if a.datasets else default_datasets()) / "utias_mrclam_dataset6"
     env = _environment()
     t0 = time.perf_counter()
-    res = evaluate_oracles(root, [int(r) for r in a.robots.split(",")], a.variant, a.filter_seeds, a.try_seeds, a.particles)
+    res = evaluate_oracles(root, [int(r) for r in a.robots.split(",")], a.variant, a.filter_seeds, a.try_seeds, a.particles,
+                           tuple(e.strip() for e in a.estimators.split(",") if e.strip()))
     res["environment"], res["wall_time_s"] = env, time.perf_counter() - t0
     command = "python -m clients.real_data_oracles_run " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
     res["command"] = command

@@ -143,3 +143,28 @@ def test_in_sample_import_composes_the_calibrations() -> None:
     np.testing.assert_allclose(b * omega + c, 0.93 * (0.947 * omega - 0.00228) + 0.001, atol=1e-5)
     assert a == pytest.approx(0.924 * 1.02, abs=1e-5)
     assert kw["command_delay_s"] == pytest.approx(0.32) and kw["control_noise"] == (0.03, 0.05)
+
+
+def test_the_section_renders_every_robot_and_replaces_itself(tmp_path) -> None:  # noqa: ANN001
+    from clients.real_data_oracles_run import BEGIN, END, oracles_section, seed_row, write_section
+    from clients.real_data_page6 import BEGIN as D6_BEGIN
+    from clients.real_data_page6 import END as D6_END
+
+    w = _turns(8000, 7)
+    seq = log(w, 0.9 * w, epoch_every=400)
+    orc = oracle_track(seq)
+    row = seed_row(0, filter_against_oracle(seq, orc))
+    res = {"variant": "straight", "import": {}, "particles": 100,
+           "robots": {"3": {"oracles": oracle_bounds(seq), "filters": {"sofastslam": {"seeds": [row]}}}}}
+    lines = oracles_section(res, "python -m clients.real_data_oracles_run --robots 3")
+    assert lines[0] == BEGIN and lines[-1] == END
+    text = "\n".join(lines)
+    assert "| 3 | 0.0" in text and "| 3 | SOFastSLAM | " in text
+    assert "best constant oracle is below 0.1 rad: 3." in text  # a 10 % under-turn is calibrated away
+    page = tmp_path / "real-data.md"
+    page.write_text(f"# Real data\n\n{D6_BEGIN}\nsix\n{D6_END}\n\n## Victoria Park\n")
+    write_section(page, lines)
+    first = page.read_text()
+    assert first.index(D6_END) < first.index(BEGIN) < first.index(END) < first.index("## Victoria Park")
+    write_section(page, lines)
+    assert page.read_text() == first
