@@ -16,6 +16,11 @@ its own stalls):
    arrival of the ``sofastslam/slam/<id>/pose`` message of that epoch (p50, p99, max), the
    publisher's own lateness, the service's CPU, and the largest N that held (0 drops, p99 < 50 ms).
 
+``--shards K`` runs the service's sessions in K shard processes behind a router process
+(docs/fleet.md "Shards"); the service's CPU is then summed over its whole process tree (router,
+shards, each shard's MCAP writer) and printed per process kind; statuses, drops and rejects are
+read per robot over Zenoh from whichever shard runs it.
+
 Targets (issue 17): 100 robots at real time with p99 < 50 ms; the service's processes at most
 1.5x the offline run's CPU. Figures and how to read them: docs/live-performance.md.
 """
@@ -38,9 +43,8 @@ import numpy as np
 
 from clients.bench_fleet import SCENARIOS, fleet_sizes
 from clients.bench_fleet import LatencyProbe as _LatencyProbe
-from clients.bench_procs import child_pids as _child_pids
 from clients.bench_procs import cores as _cores
-from clients.bench_procs import proc_cpu_s as _proc_cpu_s
+from clients.bench_procs import tree_cpu_by_kind as _tree_cpu
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch", type=int, default=64, metavar="N",
                    help="publishers put at most N messages due together in one sample (docs/messages.md, "
                         "'Batches'); 1 = single messages, as before batches (default %(default)s)")
+    p.add_argument("--shards", type=int, default=1, metavar="K",
+                   help="run the service's sessions in K shard processes behind a router process "
+                        "(docs/fleet.md 'Shards'; default %(default)s: one process)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -78,9 +85,11 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 def _start_service(data_dir: Path | None, endpoint: str, workdir: Path, crosscheck: tuple[float, float] = (0.0, 0.5),
-                   ) -> subprocess.Popen:
+                   shards: int = 1) -> subprocess.Popen:
     ready = workdir / "ready"
     cmd = [sys.executable, "-m", "service.ingest", "--zenoh-listen", endpoint, "--ready-file", str(ready)]
+    if shards > 1:
+        cmd += ["--shards", str(shards)]
     if crosscheck[0] > 0:  # the live side with the cross-check's options (clients/bench_fleet.py)
         cmd = [sys.executable, "-m", "clients.bench_fleet", "--zenoh-listen", endpoint, "--ready-file", str(ready),
                "--crosscheck-every", repr(crosscheck[0]), "--crosscheck-cpu", repr(crosscheck[1])]
@@ -89,13 +98,13 @@ def _start_service(data_dir: Path | None, endpoint: str, workdir: Path, crossche
     logf = open(workdir / "service.log", "wb")
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=dict(os.environ))
     logf.close()
-    deadline = time.monotonic() + 60.0
+    deadline = time.monotonic() + 60.0 + 60.0 * (shards > 1)
     while not ready.exists():
         if proc.poll() is not None:
             raise RuntimeError(f"service exited with {proc.returncode}; see {workdir / 'service.log'}")
         if time.monotonic() > deadline:
             proc.kill()
-            raise RuntimeError("service did not start within 60 s")
+            raise RuntimeError("service did not start in time")
         time.sleep(0.05)
     return proc
 
@@ -133,8 +142,12 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.crosscheck_every > 0 and args.no_record:
         raise SystemExit("bench-service: --crosscheck-every needs the recording (the checks read it); drop --no-record")
+    if args.shards > 1 and args.crosscheck_every > 0:
+        raise SystemExit("bench-service: --shards with --crosscheck-every is not supported; drop one of them")
+    if args.shards > 1 and args.zenoh_connect:
+        raise SystemExit("bench-service: --shards starts the service; with --zenoh-connect drop --shards")
     results: dict[str, Any] = {"estimator": args.estimator, "particles": args.particles, "truth": not args.no_truth,
-                               "batch": args.batch,
+                               "batch": args.batch, "shards": args.shards,
                                "crosscheck_every_s": args.crosscheck_every, "crosscheck_cpu": args.crosscheck_cpu}
     with tempfile.TemporaryDirectory(prefix="sofastslam-bench-") as tmp:
         work = Path(tmp)
@@ -143,8 +156,9 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         if endpoint is None:
             endpoint = free_endpoint()
             proc = _start_service(None if args.no_record else work / "data", endpoint, work,
-                                  (args.crosscheck_every, args.crosscheck_cpu))
-        results["service"] = "external " + endpoint if proc is None else f"subprocess on {endpoint}"
+                                  (args.crosscheck_every, args.crosscheck_cpu), args.shards)
+        results["service"] = "external " + endpoint if proc is None else (
+            f"subprocess on {endpoint}" + (f", {args.shards} shards" if args.shards > 1 else ""))
         try:
             with open_client_session([endpoint]) as zs:
                 probe = _LatencyProbe()
@@ -153,7 +167,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
                     base_cfg, seq = simulate(SimConfig(seed=0, loops=args.loops))
                     base_cfg = base_cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})
                     # warm the service's kernels (numba cache) before timing
-                    publish_messages(zs, _messages(base_cfg, seq, "warmup", False, 3.0), rate=0, wait_timeout=120)
+                    for rid in _warmup_ids(args.shards):  # one robot on every shard (each loads the kernels)
+                        publish_messages(zs, _messages(base_cfg, seq, rid, False, 3.0), rate=0, wait_timeout=120)
                     if not args.skip_fast:
                         results["fast"] = _bench_fast(zs, probe, base_cfg, seq, args, publish_messages,
                                                       make_estimator, run_sequence, filter_config_for,
@@ -194,15 +209,19 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
         msgs = _messages(cfg, seq, rid, not args.no_truth, None)
         # encoded before timing: the client's JSON encoding is not the service's work
         msgs = msgs[:1] + [Encoded(m, m.to_json()) for m in msgs[1:]]
-        kids = _child_pids(service_pid)
-        cpu0, kid0 = _proc_cpu_s(service_pid), [_proc_cpu_s(k) for k in kids]
+        tree0 = _tree_cpu(service_pid)  # the service (and shards) vs its other processes (MCAP writers, ...)
         me0 = time.process_time()
         t0 = time.perf_counter()
         res = publish_messages(zs, msgs, rate=0, wait_timeout=600, on_put=probe.hook(rid), batch=args.batch)
         wall = time.perf_counter() - t0
         me1 = time.process_time()
-        cpu1, kid1 = _proc_cpu_s(service_pid), [_proc_cpu_s(k) for k in kids]
-        kid_cpu = sum(b - a for a, b in zip(kid0, kid1) if a is not None and b is not None) if kids else None
+        tree1 = _tree_cpu(service_pid)
+        d = _cpu_delta(tree0, tree1)
+        cpu0 = cpu1 = None
+        kid_cpu = None
+        if d is not None:
+            cpu0, cpu1 = 0.0, d.get("service", 0.0) + d.get("shard", 0.0)
+            kid_cpu = sum(v for k, v in d.items() if k not in ("service", "shard"))
         st = res.status
         time.sleep(0.2)
         lat, _missing = probe.latencies_ms(rid)
@@ -253,6 +272,28 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
     return best
 
 
+def _warmup_ids(shards: int) -> list[str]:
+    """``warmup`` alone for one process; else one id per shard (the first ``warmup<j>`` hashing to it)."""
+    if shards <= 1:
+        return ["warmup"]
+    from service.fleet_keys import shard_of
+
+    found: dict[int, str] = {}
+    j = 0
+    while len(found) < shards:
+        found.setdefault(shard_of(f"warmup{j}", shards), f"warmup{j}")
+        j += 1
+    return [found[k] for k in range(shards)]
+
+
+def _cpu_delta(a: dict[str, float] | None, b: dict[str, float] | None) -> dict[str, float] | None:
+    """CPU seconds per process kind between two :func:`clients.bench_procs.tree_cpu_by_kind` readings (a
+    process that ended in between drops out of both: its share is lost, not negative)."""
+    if a is None or b is None:
+        return None
+    return {k: max(0.0, b[k] - a.get(k, 0.0)) for k in b}
+
+
 def _summary(lat: list[float]) -> dict[str, float]:
     if not lat:
         return {"n": 0}
@@ -278,11 +319,12 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
     period = float(np.median(np.diff(scen[0][1].control_stamps_ns[:100]))) * 1e-9
     hooks = {rid: probe.hook(rid) for rid, _ in streams}
 
-    def cpu() -> float | None:
-        if service_pid is None:
-            return None
-        vals = [_proc_cpu_s(p) for p in [service_pid, *_child_pids(service_pid)]]
-        return None if vals[0] is None else float(sum(v for v in vals if v is not None))
+    readings: list[dict[str, float] | None] = []
+
+    def cpu() -> float | None:  # the whole process tree: router, shards, every MCAP writer
+        tree = _tree_cpu(service_pid)
+        readings.append(tree)
+        return None if tree is None else float(sum(tree.values()))
 
     try:
         fr = run_fleet(zs, streams, rate=args.rate, control_period_s=period,
@@ -303,6 +345,8 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
                 dst[k] = dst.get(k, 0) + int(v)
     out = {
         "robots": n,
+        "shards": args.shards,
+        "service_cpu_by_kind": _cpu_delta(readings[0], readings[-1]) if len(readings) >= 2 else None,
         "rate": args.rate,
         "duration_s": args.duration,
         "messages": fr.messages,
@@ -369,6 +413,10 @@ def _print(res: dict[str, Any]) -> None:
               f"all processed {r['all_processed']}; service CPU (with its writer) "
               + ("n/a" if cpu is None else f"{cpu:.2f} s = {cpu / r['cpu_wall_s']:.2f} cores over {r['cpu_wall_s']:.1f} s "
                  "(the stream and its backlog)"))
+        kinds = r.get("service_cpu_by_kind")
+        if kinds and r["cpu_wall_s"] > 0:
+            print("    service CPU by process kind: " + ", ".join(
+                f"{k} {v:.2f} s = {v / r['cpu_wall_s']:.2f} cores" for k, v in sorted(kinds.items())))
         if res.get("crosscheck_every_s"):
             print(f"    cross-checks run {r.get('crosscheck_checks', 0)}, verdicts {r.get('crosscheck_verdicts') or '-'}")
         if r["errors"]:
@@ -379,8 +427,8 @@ def _print(res: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.duration <= 0 or args.particles < 1 or args.repeat < 1:
-        raise ValueError("--duration must be > 0, --particles >= 1 and --repeat >= 1")
+    if args.duration <= 0 or args.particles < 1 or args.repeat < 1 or args.shards < 1:
+        raise ValueError("--duration must be > 0, --particles >= 1, --repeat >= 1 and --shards >= 1")
     res = main(args)
     _print(res)
     if args.json:

@@ -9,8 +9,13 @@
    the ingest's gate (:meth:`Ingest.set_gate <service.ingest.Ingest.set_gate>`): a robot without a
    session here is taken only through :meth:`claim`, which declares the ownership token
    ``sofastslam/fleet/<instance>/robot/<id>`` before the session starts;
-4. answers ``sofastslam/fleet/<instance>/trajectory/<id>`` for its robots, and is reachable as
+4. answers ``sofastslam/fleet/<instance>/trajectory/<id>`` for its robots and
+   ``sofastslam/fleet/<instance>/ingest`` (its ingest counters and accounting), and is reachable as
    ``live.fleet`` by the REST routes, which read other instances' robots through :meth:`remote_state`.
+
+The filter is a ``--robots`` key expression (:class:`~service.fleet_keys.RobotFilter`) or, in a
+sharded service (docs/fleet.md "Shards", :mod:`service.shards`), a shard's hash filter
+(:class:`~service.fleet_keys.ShardFilter`) or the parent's (:class:`~service.fleet_keys.ShardParentFilter`).
 
 Ownership. A robot is owned by the instance holding its token. An instance whose filter takes a
 robot that another live instance owns stays passive (its data is refused and counted
@@ -35,7 +40,10 @@ from typing import Any
 
 import zenoh
 
-from .fleet_keys import RobotFilter, is_instance_name, member_token, robot_token, trajectory_key
+from .fleet_keys import (
+    RobotFilter, ShardFilter, ShardParentFilter, ingest_key, is_instance_name, member_token, robot_token,
+    trajectory_key,
+)
 from .fleet_view import FleetView
 from .messages import MessageError, SessionState, SessionStatus, Trajectory, parse
 
@@ -59,7 +67,8 @@ def default_instance_name() -> str:
 class FleetMember:
     """The fleet side of one instance; see the module docstring. ``live`` is a running LiveService."""
 
-    def __init__(self, live: Any, robots: str = "*", instance: str | None = None, *,
+    def __init__(self, live: Any, robots: str | RobotFilter | ShardFilter | ShardParentFilter = "*",
+                 instance: str | None = None, *,
                  settle_s: float = SETTLE_S, query_timeout_s: float = QUERY_TIMEOUT_S) -> None:
         name = instance or default_instance_name()
         if not is_instance_name(name):
@@ -68,7 +77,7 @@ class FleetMember:
             raise ValueError(f"fleet: expected settle_s >= 0 and query_timeout_s > 0, got {settle_s}, {query_timeout_s}")
         self.live = live
         self.instance = name
-        self.filter = RobotFilter(robots)
+        self.filter = RobotFilter(robots) if isinstance(robots, str) else robots
         self.settle_s = float(settle_s)
         self.query_timeout_s = float(query_timeout_s)
         self.view: FleetView | None = None
@@ -77,10 +86,16 @@ class FleetMember:
         self._claim_lock = threading.Lock()
         self._member: Any = None
         self._queryable: Any = None
+        self._ingest_queryable: Any = None
 
     @property
-    def subscription(self) -> str:
+    def subscription(self) -> str | None:
+        """The ingest's Zenoh subscription (None: subscribe to no robot's data, the shards' parent)."""
         return self.filter.subscription
+
+    def foreign(self, robot_part: str) -> bool:
+        """True when another shard of this service counts messages of this key's robot part (ingest's route)."""
+        return self.filter.foreign(robot_part)
 
     # ------------------------------------------------------------------ life cycle
     def __enter__(self) -> "FleetMember":
@@ -90,6 +105,7 @@ class FleetMember:
                 raise ValueError(f"--instance {self.instance!r}: an instance of that name is already live in the fleet")
             self._member = self._zs.liveliness().declare_token(member_token(self.instance, self.filter.chunk))
             self._queryable = self._zs.declare_queryable(trajectory_key(self.instance, "*"), self._on_trajectory)
+            self._ingest_queryable = self._zs.declare_queryable(ingest_key(self.instance), self._on_ingest)
             for rid in self.live.manager.robot_ids():  # started before the gate was in place
                 if self.filter.matches(rid):
                     self._tokens[rid] = self._zs.liveliness().declare_token(robot_token(self.instance, rid))
@@ -111,13 +127,13 @@ class FleetMember:
             self.live.fleet = None
         with self._claim_lock:
             tokens, self._tokens = list(self._tokens.values()), {}
-        for ent in [*tokens, self._member, self._queryable]:
+        for ent in [*tokens, self._member, self._queryable, self._ingest_queryable]:
             if ent is not None:
                 try:
                     ent.undeclare()
                 except Exception:  # noqa: BLE001 - the zenoh session may be closed already
                     log.debug("fleet: undeclare failed", exc_info=True)
-        self._member = self._queryable = None
+        self._member = self._queryable = self._ingest_queryable = None
         if self.view is not None:
             self.view.close()
 
@@ -227,6 +243,14 @@ class FleetMember:
                 continue
             out.setdefault(st.robot_id, st)
         return out
+
+    def _on_ingest(self, query: Any) -> None:
+        """``{"stats": Ingest.stats(), "accounting": LiveService.accounting()}`` of this instance."""
+        try:
+            body = {"instance": self.instance, "stats": self.live.ingest.stats(), "accounting": self.live.accounting()}
+            query.reply(query.key_expr, json.dumps(body))
+        except Exception as exc:  # noqa: BLE001 - never let a query kill the zenoh callback thread
+            log.warning("fleet: ingest query failed: %s", exc)
 
     def _on_trajectory(self, query: Any) -> None:
         rid = str(query.key_expr).rsplit("/", 1)[-1]

@@ -18,7 +18,7 @@ from typing import Any
 
 import zenoh
 
-from .fleet_keys import FLEET_PREFIX, RobotFilter, parse_token
+from .fleet_keys import FLEET_PREFIX, RobotFilter, ShardFilter, ShardParentFilter, member_filter, parse_token
 
 __all__ = ["FleetView"]
 
@@ -32,7 +32,7 @@ class FleetView:
                  timeout: float = 2.0) -> None:
         self._lock = threading.Lock()
         self._owners: dict[str, set[str]] = {}  # robot -> instances holding its token
-        self._members: dict[str, dict[str, RobotFilter]] = {}  # instance -> chunk -> filter
+        self._members: dict[str, dict[str, RobotFilter | ShardFilter | ShardParentFilter]] = {}  # instance -> chunk -> filter
         self._last_owner: dict[str, str] = {}  # robot -> the last instance seen owning it
         self._orphaned_at: dict[str, float] = {}  # robot -> wall time its last owner vanished
         self._on_change = on_change
@@ -63,7 +63,7 @@ class FleetView:
                 chunks = self._members.setdefault(instance, {})
                 if alive and name not in chunks:
                     try:
-                        chunks[name] = RobotFilter(name)
+                        chunks[name] = member_filter(name)
                         changed = True
                     except ValueError:
                         log.warning("fleet: instance %s announces a filter that is not one: %r", instance, name)

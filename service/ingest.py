@@ -43,7 +43,10 @@ class LiveService:
         data_dir: str | Path | None,
         options: SessionOptions = SessionOptions(),
         default_config: RunConfig | None = None,
+        *,
+        subscribe: bool = True,
     ) -> None:
+        """``subscribe=False``: the ingest hears nothing until a gate is set (a shard, docs/fleet.md "Shards")."""
         import zenoh
 
         for w in exposure_warnings(zenoh_config):
@@ -52,7 +55,7 @@ class LiveService:
         try:
             self.manager = SessionManager(self.zenoh, data_dir, options, default_config)
             try:
-                self.ingest = Ingest(self.zenoh, self.manager)
+                self.ingest = Ingest(self.zenoh, self.manager, subscribe=subscribe)
             except BaseException:
                 self.manager.close()
                 raise
@@ -133,9 +136,12 @@ def main(
     zenoh_config_file: str | None = None,
     overrides: list[str] = (),  # type: ignore[assignment]
     ready_file: str | None = None,
+    shards: int = 1,
 ) -> int:
-    """Run the live side alone (no HTTP) until SIGTERM/SIGINT: used by ``bench-service`` and tests."""
-    cfg = make_config(listen=listen, config_file=zenoh_config_file, overrides=overrides)
+    """Run the live side alone (no HTTP) until SIGTERM/SIGINT: used by ``bench-service`` and tests.
+
+    ``shards`` > 1: this process is a Zenoh router on ``listen`` and the sessions run in that many
+    shard processes (:mod:`service.shards`, docs/fleet.md "Shards"); 1 is the single process."""
     stop = threading.Event()
 
     def _stop(_sig: int, _frm: Any) -> None:
@@ -143,6 +149,12 @@ def main(
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    if shards > 1:
+        from .shards import run_router_with_shards
+
+        return run_router_with_shards(listen, data_dir, shards, options=options, stop=stop, ready_file=ready_file,
+                                      zenoh_config_file=zenoh_config_file, overrides=overrides)
+    cfg = make_config(listen=listen, config_file=zenoh_config_file, overrides=overrides)
     with LiveService(cfg, data_dir, options) as svc:
         log.info("live service listening on %s", listen)
         if ready_file:
@@ -161,6 +173,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--data-dir", default=None, help="record under DATA_DIR/recordings (default: no recording)")
     p.add_argument("--no-record", action="store_true")
     p.add_argument("--ready-file", default=None, help="write this file once listening")
+    p.add_argument("--shards", type=int, default=1,
+                   help="run the sessions in this many shard processes behind this one, a Zenoh router "
+                        "(docs/fleet.md 'Shards'; default 1: one process)")
     p.add_argument("-v", "--verbose", action="count", default=0)
     return p.parse_args(argv)
 
@@ -176,5 +191,6 @@ if __name__ == "__main__":
             zenoh_config_file=a.zenoh_config,
             overrides=a.cfg,
             ready_file=a.ready_file,
+            shards=a.shards,
         )
     )

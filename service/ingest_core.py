@@ -34,6 +34,10 @@ pydantic exactly once and never re-serialised. Robot ids: :func:`service.message
 In a fleet (docs/fleet.md) :meth:`Ingest.set_gate` narrows the subscription to the instance's
 robots and lets the gate (:class:`service.fleet.FleetMember`) refuse a robot without a session
 here (``rejected:fleet_*``, ``config_rejected:fleet_*``) or claim it before its session starts.
+In a shard of a sharded service (docs/fleet.md "Shards") every robot's messages arrive and the
+gate's ``foreign`` names the keys another shard counts: such a key is cached as foreign and its
+messages only counted ``other_shard`` (a dict lookup and an integer increment on the callback
+thread; the parent's sum leaves them out, so each message is counted once over the shards).
 
 Every sample is counted exactly once: on its robot's session (``routed``, then in the
 session's accounting, where a valid batch counts as its members) or in :meth:`Ingest.stats`.
@@ -62,6 +66,8 @@ __all__ = ["Ingest", "IngestGate", "CHANNELS"]
 log = logging.getLogger("service.ingest")
 
 _MAX_ROUTES = 4096
+#: the route of a key whose robot another shard takes (docs/fleet.md "Shards")
+_FOREIGN = ("", "", "", RunConfig, 0)
 
 #: channel suffix -> (session kind, model)
 CHANNELS: dict[str, tuple[str, type]] = {
@@ -82,7 +88,8 @@ class Ingest:
     input. :meth:`handle` is meant for one thread at a time (the subscriber's callback thread).
     """
 
-    def __init__(self, zenoh_session: Any, manager: SessionManager, *, key_prefix: str = KEY_PREFIX) -> None:
+    def __init__(self, zenoh_session: Any, manager: SessionManager, *, key_prefix: str = KEY_PREFIX,
+                 subscribe: bool = True) -> None:
         self.manager = manager
         opts = manager.options
         self._prefix = f"{key_prefix}/robots/"
@@ -98,6 +105,7 @@ class Ingest:
         # under the lock: messages handled, and those taken by a session on that thread.
         self._received = 0
         self._routed = 0
+        self._foreign = 0  # of those, messages of robots another shard takes (docs/fleet.md "Shards")
         # One message at a time through the pipeline: the JSON subscriber's callback thread and the
         # ROS 2 decoder's (service.ros2_ingest) may differ; uncontended, this lock costs ~0.1 us.
         self._take_lock = threading.Lock()
@@ -107,9 +115,10 @@ class Ingest:
         self._admin_thread.start()
         #: who may take a robot without a session here (a fleet instance: service.fleet.FleetMember)
         self._gate: IngestGate | None = None
+        self._foreign_of: Any = None  # the gate's foreign(robot_part), if it has one
         self._zs = zenoh_session
         self._sub = None
-        if zenoh_session is not None:
+        if zenoh_session is not None and subscribe:  # else nothing until set_gate(...) subscribes
             try:
                 self._sub = zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
             except BaseException:
@@ -127,6 +136,8 @@ class Ingest:
         with self._lock:
             out = dict(self._stats)
         out["routed"] = out.get("routed", 0) + self._routed
+        if self._foreign:
+            out["other_shard"] = self._foreign
         out["admin_pending"] = pending
         out["received"] = self._received
         return out
@@ -152,15 +163,28 @@ class Ingest:
         thread before any session starts. With a Zenoh session the subscription is narrowed to
         ``gate.subscription`` (declared before the broad one is undeclared: nothing is missed; a
         message arriving on both in that instant is seen twice and its copy counted ``duplicate``).
+        A gate whose ``subscription`` is None (the parent of shards) ends the subscription; an ingest
+        built with ``subscribe=False`` subscribes here first. A gate may name ``foreign`` keys (a
+        shard's: the module docstring).
         """
         self._gate = gate
         self._worker.gate = gate
-        if self._zs is None or gate is None or gate.subscription == f"{self._prefix}**":
+        self._foreign_of = getattr(gate, "foreign", None)
+        self._routes.clear()  # routes cached before the gate knew nothing of foreign robots
+        if self._zs is None or gate is None:
             return
-        new = self._zs.declare_subscriber(gate.subscription, self._on_sample)
+        wanted = gate.subscription
+        if wanted is None:
+            old, self._sub = self._sub, None
+            _undeclare(old)
+            log.info("ingest: subscribed to no robot's data")
+            return
+        if self._sub is not None and wanted == f"{self._prefix}**":
+            return
+        new = self._zs.declare_subscriber(wanted, self._on_sample)
         old, self._sub = self._sub, new
         _undeclare(old)
-        log.info("ingest: subscribed to %s", gate.subscription)
+        log.info("ingest: subscribed to %s", wanted)
 
     # ------------------------------------------------------------------ callback side
     def _on_sample(self, sample: Any) -> None:
@@ -212,6 +236,9 @@ class Ingest:
             route = self._route(key)
             if route is None:
                 return False
+        if route is _FOREIGN:
+            self._foreign += 1
+            return False
         robot_id, channel, kind, model, limit = route
         n = len(payload)  # ZBytes.__len__ does not copy (docs/limits.md)
         if n > limit:
@@ -272,6 +299,11 @@ class Ingest:
             self._rlog.warning("unknown_key", "ingest: key %r is not under %r; message rejected", key, self._prefix)
             return None
         robot_id, _, channel = key[len(self._prefix):].partition("/")
+        if self._foreign_of is not None and self._foreign_of(robot_id):
+            if len(self._routes) >= _MAX_ROUTES:
+                self._routes.clear()
+            self._routes[key] = _FOREIGN
+            return _FOREIGN
         if not is_robot_id(robot_id):
             self._count("rejected:invalid_robot_id")
             self._rlog.warning(
@@ -332,7 +364,8 @@ class Ingest:
 class IngestGate(Protocol):
     """What :meth:`Ingest.set_gate` takes (implemented by :class:`service.fleet.FleetMember`)."""
 
-    subscription: str
+    #: the ingest's Zenoh subscription; None: none (``foreign(robot_part) -> bool`` is optional)
+    subscription: str | None
 
     def passive_reason(self, robot_id: str) -> str | None: ...
 
