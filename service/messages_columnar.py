@@ -22,7 +22,7 @@ values pydantic gives.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, NamedTuple
+from typing import Annotated, Any, NamedTuple, Sequence
 
 import msgspec
 import numpy as np
@@ -37,7 +37,7 @@ from .messages import (
 )
 from .messages_batch import MAX_BATCH_MESSAGES
 
-__all__ = ["ColumnarBatch", "decode_batch", "member_raws", "member_values"]
+__all__ = ["ColumnarBatch", "decode_batch", "decode_batches", "member_raws", "member_values"]
 
 _Int = Annotated[int, msgspec.Meta(ge=0, le=INT64_MAX)]
 _Coord = Annotated[float, msgspec.Meta(ge=-MAX_ABS_COORD_M, le=MAX_ABS_COORD_M)]
@@ -117,6 +117,9 @@ class ColumnarBatch(NamedTuple):
     k: int = 0
     u_max: float = 0.0
     range_max: float = 0.0
+    #: controls and epochs of each sample decoded (:func:`decode_batches`), in order
+    c_per: tuple[int, ...] = ()
+    o_per: tuple[int, ...] = ()
 
     def members(self) -> int:
         """How many members the batch holds."""
@@ -135,11 +138,37 @@ def _decode(payload: bytes) -> _Batch | None:
 def decode_batch(payload: bytes) -> ColumnarBatch | None:
     """The batch of ``payload`` as columns, or None when the lane does not take it (the caller then
     validates it with pydantic: see the module docstring). Never raises for any bytes."""
-    b = _decode(payload)
-    if b is None:
-        return None
-    r = _DECODE_RAW(payload)  # valid JSON of the same shape: it cannot fail
-    ctl, obs, tru = b.control, b.observations, b.truth
+    return decode_batches((payload,))
+
+
+def decode_batches(payloads: Sequence[bytes]) -> ColumnarBatch | None:
+    """Consecutive batch samples of one robot as one :class:`ColumnarBatch`, each channel's members in
+    the samples' order (what :func:`decode_batch` of each, concatenated, gives), or None when the lane
+    does not take one of them or their controls differ in size. Each sample is decoded on its own (a
+    sample is valid or not by itself, never by its neighbours); the columns are built once, which is
+    what a worker's pass saves at real time (two samples a pass: docs/live-performance.md). Never
+    raises for any bytes."""
+    ctl: list[_Control] = []
+    obs: list[_Observations] = []
+    tru: list[_Truth] = []
+    rc: list[msgspec.Raw] = []
+    ro: list[msgspec.Raw] = []
+    rt: list[msgspec.Raw] = []
+    c_per: list[int] = []
+    o_per: list[int] = []
+    for payload in payloads:
+        b = _decode(payload)
+        if b is None:
+            return None
+        r = _DECODE_RAW(payload)  # valid JSON of the same shape: it cannot fail
+        c_per.append(len(b.control))
+        o_per.append(len(b.observations))
+        ctl += b.control
+        obs += b.observations
+        tru += b.truth
+        rc += r.control
+        ro += r.observations
+        rt += r.truth
     u_max = r_max = 0.0
     if ctl:
         us = [c.u for c in ctl]
@@ -166,9 +195,10 @@ def decode_batch(payload: bytes) -> ColumnarBatch | None:
         o_z.append(np.array(zl, dtype=np.float64).reshape(-1, 2))
         o_ids.append(np.array([-1 if o.landmark_id is None else o.landmark_id for o in ol], dtype=np.int64))
     return ColumnarBatch(
-        [c.stamp_ns for c in ctl], [c.seq for c in ctl], c_u, [bytes(x) for x in r.control],
-        [e.stamp_ns for e in obs], [e.seq for e in obs], o_z, o_ids, [bytes(x) for x in r.observations],
-        [t.stamp_ns for t in tru], [t.seq for t in tru], [bytes(x) for x in r.truth], k, u_max, r_max,
+        [c.stamp_ns for c in ctl], [c.seq for c in ctl], c_u, [bytes(x) for x in rc],
+        [e.stamp_ns for e in obs], [e.seq for e in obs], o_z, o_ids, [bytes(x) for x in ro],
+        [t.stamp_ns for t in tru], [t.seq for t in tru], [bytes(x) for x in rt], k, u_max, r_max,
+        tuple(c_per), tuple(o_per),
     )
 
 

@@ -227,14 +227,15 @@ class ReorderBuffer:
             self.last_processed_kind = kind
 
     def push_in_order(self, kind: str, stamps: list[int], seqs: list[int], msgs: list[Any], raws: list[Any],
-                      datas: list[Any], arrived: float) -> None:
+                      datas: list[Any], arrived: list[float]) -> None:
         """Buffer members taken by :meth:`accept_in_order` that the watermark does not release yet
-        (each after everything buffered, so appending keeps the heap ordered)."""
+        (each after everything buffered, so appending keeps the heap ordered); ``arrived``: each one's
+        arrival in the input queue (members of one sample share it)."""
         rank = 0 if kind == "control" else 1
         heap, arrivals = self.heap, self.arrivals
         c = self._counter
-        for stamp, seq, msg, raw, data in zip(stamps, seqs, msgs, raws, datas):
-            entry = [stamp, rank, seq, c, arrived, kind, msg, True, raw, data]
+        for stamp, seq, msg, raw, data, t in zip(stamps, seqs, msgs, raws, datas, arrived):
+            entry = [stamp, rank, seq, c, t, kind, msg, True, raw, data]
             c += 1
             heapq.heappush(heap, entry)
             arrivals.append(entry)

@@ -41,7 +41,7 @@ STOP: Any = object()
 NOMINAL_ITEM_BYTES = 1024
 #: items the worker takes per batch (one lock hold)
 BATCH = 64
-#: at most this long a control or truth message waits for a worker that will wake by itself (s)
+#: the largest slack a worker gives a buffered entry's reorder window, twice (s): see InputQueue.hold_s
 DEFER_MAX_S = 0.025
 #: a batch sample holds an observation epoch only if its JSON has this key (service/messages_batch.py)
 _OBS_KEY = b'"observations"'

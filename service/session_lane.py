@@ -42,7 +42,7 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
-from .messages_columnar import ColumnarBatch, decode_batch
+from .messages_columnar import ColumnarBatch, decode_batches
 from .session_output import SessionOutput
 from .session_pose import pose_json, pose_json_run
 from .tracking import tracking_state
@@ -69,11 +69,13 @@ class SessionLane(SessionOutput):
     _est: Any
     _view: Any
 
-    def _take_batch(self, item: tuple[Any, ...], arrived: float) -> bool:
-        """Take a ``batch`` queue item by the lane; False (nothing changed) when it does not apply."""
+    def _take_batch(self, items: list[tuple[Any, ...]]) -> bool:
+        """Take consecutive ``batch`` queue items of one pass by the lane, as one batch (their members in the
+        samples' order, each keeping its sample's arrival); False (nothing changed) when it does not apply
+        to them together (the caller then offers them one by one)."""
         if not self.lane_enabled or self._taps:
             return False
-        cb = decode_batch(item[2])
+        cb = decode_batches([it[2] for it in items])
         if cb is None:
             return False
         inq = self._in
@@ -81,25 +83,33 @@ class SessionLane(SessionOutput):
             return False  # the per-member path rejects the member alone (shape, out_of_range)
         if not self._order.accept_in_order(cb.c_stamps, cb.c_seqs, cb.o_stamps, cb.o_seqs, cb.t_stamps, cb.t_seqs):
             return False
-        n = cb.members()
-        if n > 1:
+        n = cb.members() - len(items)
+        if n:
             with inq.lock:
-                inq.received += n - 1  # the sample was counted once when queued
+                inq.received += n  # each sample was counted once when queued
         rec = self._recorder
         if cb.t_stamps and rec is not None:
             rec.write_inputs_raw("/truth", cb.t_stamps, cb.t_raw)
-        self._release_lane(cb, arrived)
+        if len(items) == 1:
+            t = items[0][4]
+            c_arr, o_arr = [t] * len(cb.c_stamps), [t] * len(cb.o_stamps)
+        else:
+            c_arr = [it[4] for it, m in zip(items, cb.c_per) for _ in range(m)]
+            o_arr = [it[4] for it, m in zip(items, cb.o_per) for _ in range(m)]
+        self._release_lane(cb, c_arr, o_arr)
         return True
 
-    def _release_lane(self, cb: ColumnarBatch, arrived: float) -> None:
+    def _release_lane(self, cb: ColumnarBatch, c_arr: list[float], o_arr: list[float]) -> None:
         """Process what the watermark releases (the buffered entries first, then the batch's members), in
-        stream order; buffer the rest. Buffered entries that the lane itself buffered (in order) join the
-        batch's columns; any other is released one by one, as :meth:`~service.reorder.ReorderBuffer.release_one` does."""
+        stream order; buffer the rest (``c_arr``, ``o_arr``: each control's and epoch's arrival). Buffered
+        entries that the lane itself buffered (in order) join the batch's columns; any other is released one
+        by one, as :meth:`~service.reorder.ReorderBuffer.release_one` does."""
         order = self._order
         cs, cq, cu, cr = cb.c_stamps, cb.c_seqs, cb.c_u, cb.c_raw
         os_, oq, od, orw = cb.o_stamps, cb.o_seqs, list(zip(cb.o_z, cb.o_ids)), cb.o_raw
         wm = order.watermark()
         i = j = 0
+        ic = jo = 0  # buffered entries joined in front of the batch's controls and epochs (all released)
         if wm is not None:
             old = order.pop_through(wm)
             if old and not all(type(e[6]) is LaneMsg for e in old):
@@ -118,17 +128,19 @@ class SessionLane(SessionOutput):
                     ou = np.array([e[9] for e in oc])
                     cu = np.concatenate((ou, cu)) if cs else ou
                     cs, cq, cr = [e[0] for e in oc] + cs, [e[2] for e in oc] + cq, [e[8] for e in oc] + cr
+                    ic = len(oc)
                 if oo:
                     os_, oq = [e[0] for e in oo] + os_, [e[2] for e in oo] + oq
                     od, orw = [e[9] for e in oo] + od, [e[8] for e in oo] + orw
+                    jo = len(oo)
                 i, j = self._release_cols(cs, cq, cu, cr, os_, oq, od, orw, wm)
         nc, no = len(cs), len(os_)
         if i < nc:
             order.push_in_order("control", cs[i:], cq[i:], [LaneMsg(s, q) for s, q in zip(cs[i:], cq[i:])],
-                                cr[i:], [cu[k] for k in range(i, nc)], arrived)
+                                cr[i:], [cu[k] for k in range(i, nc)], c_arr[i - ic:])
         if j < no:
             order.push_in_order("observations", os_[j:], oq[j:], [LaneMsg(s, q) for s, q in zip(os_[j:], oq[j:])],
-                                orw[j:], od[j:], arrived)
+                                orw[j:], od[j:], o_arr[j - jo:])
 
     def _release_due(self, windowed: bool) -> None:
         """Release what :meth:`~service.reorder.ReorderBuffer.release_ready` would release now (``windowed``:

@@ -44,6 +44,15 @@ _GC_FREEZE_EPOCHS = 8  # observation epochs after which a session's estimator ki
 _IDLE_MAP_S = 0.1  # idle time after which the readers' map is brought up to date
 
 
+#: consecutive batch samples of a pass are taken as one while their payloads add up to at most this (bytes):
+#: at real time a robot's pass holds two small samples; flat out each sample is large and taken alone
+_MERGE_BYTES = 16 * 1024
+
+
+def _is_raw_batch(item: Any) -> bool:
+    return item is not STOP and item[0] == "batch" and item[1] is None
+
+
 class SessionWorker(SessionLane):
     """The worker side of :class:`~service.session.RobotSession` (see the module docstring)."""
 
@@ -177,7 +186,11 @@ class SessionWorker(SessionLane):
         with self._lock:
             accept, validate, validate_batch = self._accept, inq.validate, inq.validate_batch
             take_batch = self._take_batch
-            for item in batch:
+            k, nb = 0, len(batch)
+            tried = 0  # samples up to here were offered together once already (never twice: flat out is O(n))
+            while k < nb:
+                item = batch[k]
+                k += 1
                 if item is STOP:
                     stop = True
                     break
@@ -185,7 +198,16 @@ class SessionWorker(SessionLane):
                     arrived = item[4]  # its reorder window counts from its arrival in the queue
                     if item[1] is None:  # from submit_raw: validate here
                         if item[0] == "batch":  # the in-order lane, else one pass over the sample, then its members
-                            if take_batch(item, arrived):
+                            if k > tried:  # consecutive small samples (two a pass at real time) taken together
+                                m, size = k, len(item[2])
+                                while m < nb and _is_raw_batch(batch[m]) and size + len(batch[m][2]) <= _MERGE_BYTES:
+                                    size += len(batch[m][2])
+                                    m += 1
+                                tried = m
+                                if m > k and take_batch(batch[k - 1:m]):
+                                    k = m
+                                    continue
+                            if take_batch([item]):
                                 continue
                             for member in validate_batch(item):
                                 accept(member, arrived)

@@ -23,7 +23,7 @@ from service.options import SessionOptions
 from service.session_lane import SessionLane
 
 WAIT = 300.0  # a cold numba compile on a busy machine
-TAKEN: dict[bool, list[int]] = {}  # lane on/off -> sizes of the batches the lane took in the last run
+TAKEN: dict[bool, list[int]] = {}  # lane on/off -> members of each take of the lane (one sample or consecutive ones)
 
 
 def _records(path) -> dict[str, list[tuple[int, bytes]]]:
@@ -39,9 +39,9 @@ def _run(tmp_path, name: str, cfg, samples: list[bytes], lane: bool, monkeypatch
     taken = TAKEN[lane] = []
     release = SessionLane._release_lane
 
-    def counted(self, cb, arrived):  # the batches the lane took
+    def counted(self, cb, *arrivals):  # the batches the lane took
         taken.append(cb.members())
-        release(self, cb, arrived)
+        release(self, cb, *arrivals)
 
     monkeypatch.setattr(SessionLane, "_release_lane", counted)
     d = tmp_path / name
@@ -92,7 +92,7 @@ def test_the_lane_equals_the_per_member_path_and_the_offline_run(tmp_path, monke
     on = _run(tmp_path, "on", cfg, samples, True, monkeypatch, tmap)
     off = _run(tmp_path, "off", cfg, samples, False, monkeypatch, tmap)
     _compare(on, off)
-    assert len(TAKEN[True]) == len(samples) and not TAKEN[False]  # every batch by the lane (when on)
+    assert sum(TAKEN[True]) == len(data) and not TAKEN[False]  # every member by the lane (when on)
     assert_same_estimate(on[0], offline(cfg, seq))
     st = on[1]
     assert st.controls_processed == seq.n_controls and st.observations_processed == seq.n_epochs
@@ -119,7 +119,7 @@ def test_seq_gaps_and_a_capped_dt_are_counted_as_by_the_per_member_path(tmp_path
     on = _run(tmp_path, "on", cfg, samples, True, monkeypatch)
     off = _run(tmp_path, "off", cfg, samples, False, monkeypatch)
     _compare(on, off)
-    assert len(TAKEN[True]) == len(samples)
+    assert sum(TAKEN[True]) == len(out)
     st = on[1]
     assert st.dt_capped == 1 and st.seq_gaps["control"] == len(gone) and st.controls_processed == len(ctl) - len(gone)
 
@@ -141,7 +141,7 @@ def test_batches_out_of_order_take_the_per_member_path_with_the_same_result(tmp_
     off = _run(tmp_path, "off", cfg, samples, False, monkeypatch)
     _compare(on, off)
     assert on[1].dropped.get("duplicate", 0) > 0
-    assert 0 < len(TAKEN[True]) < len(samples)  # some by the lane, the others per member
+    assert 0 < sum(TAKEN[True]) < sum(len(Batch.model_validate_json(p)) for p in samples)  # some by the lane
 
 
 def test_a_member_beyond_the_limits_is_rejected_alone_by_either_path(tmp_path, monkeypatch):

@@ -158,3 +158,25 @@ def test_controls_released_by_their_windows_in_columns_equal_the_per_member_path
     assert not st.dropped and not st.late
     assert max(lane_sizes) >= 2  # windows released several controls at once, in columns
     assert not sizes  # the lane off never takes columns
+
+
+def test_samples_taken_together_keep_each_members_own_arrival(tmp_path):
+    """Two samples of one pass taken as one batch by the lane: each buffered member's reorder window counts
+    from its own sample's arrival (never from the later one's: a window is not shortened, nor lengthened)."""
+    cfg, seq = scenario("ar", n_controls=40)
+    ctl = [m for m in stream(cfg, seq)[1:] if isinstance(m, (Control, GroundTruth))]
+    first = [m for m in ctl if m.stamp_ns <= ctl[5].stamp_ns]
+    second = [m for m in ctl if ctl[5].stamp_ns < m.stamp_ns <= ctl[11].stamp_ns]
+    items = [("batch", None, batch_payload([(m, m.to_json()) for m in ms]), (Batch, "batch"), t)
+             for ms, t in ((first, 100.0), (second, 200.0))]
+    with SessionManager(None, tmp_path, SessionOptions(map_period_s=60.0, publish=False)) as m:
+        s = m.configure(cfg)
+        assert s.wait_idle(WAIT)
+        with s._lock:  # the worker cannot run a pass meanwhile
+            assert s._take_batch(items)
+            buffered = sorted((e[0], e[4]) for e in s._order.heap)
+            received = s._in.received
+        want = sorted([(c.stamp_ns, 100.0) for c in first if isinstance(c, Control)]
+                      + [(c.stamp_ns, 200.0) for c in second if isinstance(c, Control)])
+        assert buffered == want  # no epoch yet: every control waits (for its window), with its own arrival
+        assert received == len(first) + len(second) - 2  # the two samples themselves were never queued here
