@@ -15,8 +15,9 @@ The batch problem of ``sofastslam-smooth`` (docs/pareto.md, "Lineage smoothing";
 fallback (a step that does not lower the cost is retried with damping ``lambda I`` added to ``J^T J``), each
 step a sparse LU solve of the normal equations (``scipy.sparse.linalg.splu``, COLAMD ordering; a Schur
 complement on the landmarks with a banded Cholesky of the poses' chain was no faster, measured, and its dense
-products ran on every BLAS thread). The covariances come from the factorisation of the last step (taken at
-most ``tol`` from the solution). At the
+products ran on every BLAS thread). The covariances come from the factorisation of the last undamped step, at
+the point the step started from (within ``tol`` of the solution when converged; one step from it when
+``max_iterations`` stopped the solve). At the
 solution it returns the factorisation's answers a FastSLAM re-seed needs: each landmark's 2x2 *conditional*
 covariance given the path (the inverse of its 2x2 block of ``J^T J``, what a particle's landmark EKF holds)
 and the last pose's 3x3 *marginal* (three columns of ``(J^T J)^{-1}``, one sparse solve).
@@ -235,7 +236,7 @@ def solve(p: LineageProblem, poses0: Array, landmarks0: Array, max_iterations: i
             break
         lam = lam / 10.0 if lam > 1e-9 else 0.0
         r, jm = _linearise(p, w, x, lm)
-    if lu is None or lam > 0.0 or not converged:  # the covariances from an undamped factorisation at the solution
+    if lu is None or lam > 0.0:  # the covariances from an undamped factorisation (the last step's is, within a step)
         r, jm = _linearise(p, w, x, lm)
         assert jm is not None
         h = (jm.T @ jm).tocsc()

@@ -12,16 +12,19 @@ When an epoch re-observes a landmark unseen for more than ``gap_s`` seconds (a l
 ``min_interval_s`` seconds have passed since the last smoothing, the batch problem over the lineage (the
 epoch poses, the between-factors ``(m_c, S_c S_c^T)``, the range-bearing factors with the declared sensor
 noise, the prior on the first pose) is solved by sparse Gauss-Newton (estimators/lineage_smoothing.py),
-initialised from the previous solution and the best particle's path and map. The particle set is then
+initialised from the previous solution, the filter's mean poses after the newer epochs and the best particle's map. The particle set is then
 re-seeded from the solution: every particle's landmarks are the solution's, each with the inverse of its
 2x2 information block as covariance (the landmark given the whole path, what a FastSLAM landmark EKF is
 conditioned on); each particle's current pose is drawn from the solution's 3x3 marginal of the current
 pose; equal weights. The best particle's stored path is corrected to the solution (each segment of
 epochs without observations moved rigidly with the epoch before it) and every particle descends from it.
 
-Options: ``gap_s`` (seconds, > 0, default :data:`DEFAULT_GAP_S`; ``inf`` never smooths: plain SOFastSLAM
-number for number), ``min_interval_s`` (seconds >= 0 between smoothings, default :data:`DEFAULT_MIN_INTERVAL_S`),
-``max_iterations`` (Gauss-Newton steps per smoothing, default 10), and SOFastSLAM's own. Smoothing needs
+Options: ``gap_s`` (seconds, > 0, default :data:`DEFAULT_GAP_S`), ``min_interval_s`` (seconds >= 0 between
+smoothings at loop closures, default :data:`DEFAULT_MIN_INTERVAL_S`), ``period_s`` (seconds > 0: an epoch that
+long after the last smoothing smooths without a loop closure, default :data:`DEFAULT_PERIOD_S`; the measurements
+found the first lap's drift, between loop closures, the larger part of the error), ``max_iterations``
+(Gauss-Newton steps per smoothing, default :data:`DEFAULT_MAX_ITERATIONS`), and SOFastSLAM's own. ``gap_s`` and
+``period_s`` both ``inf`` never smooth: plain SOFastSLAM number for number. Smoothing needs
 known association: after an epoch without ids the estimator runs as plain SOFastSLAM (logged once).
 :meth:`SOFastSLAMSmooth.smoothing_info` (also under ``"lineage_smoothing"`` in ``time_update_info()``, which
 ``score`` reports) counts the smoothings and their CPU seconds. The re-seed's random numbers (one
@@ -47,18 +50,22 @@ from .models import observe_inverse
 from .particle_paths import history_rewritten
 from .sofastslam import SOFastSLAM
 
-__all__ = ["SOFastSLAMSmooth", "DEFAULT_GAP_S", "DEFAULT_MIN_INTERVAL_S", "compose"]
+__all__ = ["SOFastSLAMSmooth", "DEFAULT_GAP_S", "DEFAULT_MIN_INTERVAL_S", "DEFAULT_PERIOD_S", "DEFAULT_MAX_ITERATIONS",
+           "compose"]
 
 log = logging.getLogger(__name__)
 
 Array = NDArray[np.float64]
 
-#: A landmark unseen for longer than this (seconds) and observed again is a loop closure (docs/pareto.md).
-DEFAULT_GAP_S = 30.0
+# The defaults are the setting measured best for its CPU on the paper's world (docs/pareto.md, "Lineage smoothing").
+#: A landmark unseen for longer than this (seconds) and observed again is a loop closure.
+DEFAULT_GAP_S = 1.0
 #: Seconds at least between two smoothings (so the second loop does not smooth every epoch).
-DEFAULT_MIN_INTERVAL_S = 30.0
+DEFAULT_MIN_INTERVAL_S = 5.0
 #: Seconds after which an epoch smooths even without a loop closure (inf: only at loop closures).
-DEFAULT_PERIOD_S = math.inf
+DEFAULT_PERIOD_S = 5.0
+#: Gauss-Newton steps per smoothing at most (each from the last solution, so one or two suffice).
+DEFAULT_MAX_ITERATIONS = 2
 
 
 def compose(a: Array, d: Array) -> Array:
@@ -108,7 +115,7 @@ class SOFastSLAMSmooth(SOFastSLAM):
         self.gap_s = _seconds("gap_s", opts.get("gap_s", DEFAULT_GAP_S), True)
         self.min_interval_s = _seconds("min_interval_s", opts.get("min_interval_s", DEFAULT_MIN_INTERVAL_S), False)
         self.period_s = _seconds("period_s", opts.get("period_s", DEFAULT_PERIOD_S), True)
-        it = opts.get("max_iterations", 10)
+        it = opts.get("max_iterations", DEFAULT_MAX_ITERATIONS)
         if isinstance(it, bool) or not isinstance(it, (int, np.integer)) or it < 1:
             raise ValueError(f"option 'max_iterations': expected an integer >= 1, got {it!r}")
         self.max_iterations = int(it)
@@ -121,7 +128,7 @@ class SOFastSLAMSmooth(SOFastSLAM):
         d = self.__dict__
         d["_x0"] = np.array(self.config.initial_pose if pose is None else pose, dtype=np.float64).reshape(3)
         d["_t"] = 0.0
-        d["_bmean"], d["_bcov"], d["_row"] = _Grow((3,)), _Grow((3, 3)), _Grow((), np.int64)
+        d["_bmean"], d["_bcov"], d["_row"], d["_xhat"] = _Grow((3,)), _Grow((3, 3)), _Grow((), np.int64), _Grow((3,))
         d["_oep"], d["_oid"], d["_oz"] = _Grow((), np.int64), _Grow((), np.int64), _Grow((2,))
         d["_ctl"] = []  # controls since the last epoch with observations (only for a per-particle interval)
         d["_seen"] = {}  # landmark id -> seconds when last observed
@@ -144,7 +151,10 @@ class SOFastSLAMSmooth(SOFastSLAM):
     def predict_many(self, controls: Array, dts: Array, out: Array) -> None:
         d = self.__dict__
         t = np.asarray(dts, dtype=np.float64)
-        d["_t"] += float(np.maximum(t, 0.0).sum())
+        acc = d["_t"]
+        for v in t.tolist():  # added one by one, as predict does: live and offline runs batch controls differently
+            acc += max(v, 0.0)
+        d["_t"] = acc
         d["_ctl"].append((np.array(controls, dtype=np.float64, copy=True), t.copy()))
         d["_in_many"] = True  # the mixin's per-control fallback calls predict: recorded here already
         try:
@@ -181,6 +191,7 @@ class SOFastSLAMSmooth(SOFastSLAM):
         d["_bmean"].extend(mean[None])
         d["_bcov"].extend(cov[None])
         d["_row"].extend(np.array([ps.hist_start + ps.n_hist - 1], dtype=np.int64))
+        d["_xhat"].extend(pc.mean_pose(ps)[None])
         known = ids is not None and len(ids) == zc.shape[0] and self.use_known(ids)
         if not known:
             if d["_smoothable"]:
@@ -207,23 +218,17 @@ class SOFastSLAMSmooth(SOFastSLAM):
     # -- the smoothing step --------------------------------------------------------------------------
 
     def _initial_guess(self, ps: pc.ParticleSet, best: int, uid: NDArray[np.int64]) -> tuple[Array, Array]:
-        """Poses: the last solution where it reaches, then the best particle's path, else dead reckoning;
-        landmarks: the best particle's map (every particle has every observed id under known association)."""
+        """Poses: the last solution where it reaches, then the filter's mean pose after each epoch (logged: the
+        path history of a live session is bounded); landmarks: the best particle's map (every particle has every
+        observed id under known association)."""
         d = self.__dict__
         n = d["_bmean"].n
         x = np.zeros((n + 1, 3))
         x[0] = d["_x0"]
         sol = d["_sol"]
-        path, _ = pc.best_path(ps, best)
-        local = d["_row"].view - ps.hist_start
-        have = np.zeros(n + 1, dtype=bool)
-        k = min(sol.shape[0], n + 1)
-        x[1:k], have[:k] = sol[1:k], True
-        have[0] = True
-        inpath = np.flatnonzero(~have[1:] & (local >= 0) & (local < path.shape[0])) + 1
-        x[inpath], have[inpath] = path[local[inpath - 1]], True
-        for e in np.flatnonzero(~have).tolist():  # dead reckoning where neither reaches (a bounded history)
-            x[e] = compose(x[e - 1], d["_bmean"].view[e - 1])
+        k = max(1, min(sol.shape[0], n + 1))  # poses 1 .. k-1 from the last solution
+        x[1:k] = sol[1:k]
+        x[k:] = d["_xhat"].view[k - 1 :]
         ids, lms, _ = pc.particle_map(ps, best)
         lm = np.zeros((uid.size, 2))
         pos = {int(i): k for k, i in enumerate(np.asarray(ids).tolist())}
