@@ -44,6 +44,7 @@ from clients.serve_flags import (
 )
 from clients.serve_fleet import add_fleet_arguments, fleet_extras_from_args, fleet_service_config
 from clients.serve_jobs import add_jobs_arguments, jobs_backend_from_args
+from clients.serve_shards import add_shards_arguments, shards_setup
 from clients.serve_ros2 import add_ros2_arguments, ros2_extras_from_args
 
 if TYPE_CHECKING:  # the service stack is imported when `serve` runs, not for every CLI command
@@ -116,6 +117,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_worker_arguments(p)
     add_ros2_arguments(p)
     add_fleet_arguments(p)
+    add_shards_arguments(p)
     add_security_arguments(p)
     add_jobs_arguments(p)
     p.add_argument("--log-level", default=_env("SOFASTSLAM_LOG_LEVEL", "info"),
@@ -300,13 +302,14 @@ def _peer_log(services: Services) -> Iterator[None]:
 
 def run(args: argparse.Namespace) -> int:
     config = fleet_service_config(args, config_from_args(args))
+    config, shards = shards_setup(args, config)  # --shards K: the sessions in K processes (docs/fleet.md)
     ros2 = ros2_extras_from_args(args)  # the mapping is checked before anything starts
     fleet = fleet_extras_from_args(args)
     logging.getLogger("service").setLevel(getattr(logging, args.log_level.upper()))
     logging.getLogger("clients").setLevel(getattr(logging, args.log_level.upper()))
     security = config.zenoh_security
     log.info("zenoh security: %s", security.describe() if security is not None else "none")
-    extras: list[Any] = [_peer_log, *fleet]  # the fleet's gate first, before any robot can start a session
+    extras: list[Any] = [_peer_log, *fleet, *shards]  # the fleet's gate first, before any robot can start a session
     if args.demo:
         rate, keep = args.demo_rate, args.demo_keep
         extras.append(lambda services: DemoRobot(services, rate, keep=keep))
@@ -315,16 +318,17 @@ def run(args: argparse.Namespace) -> int:
         extras.append(lambda services: contextlib.closing(fox))  # stopped before the sessions close
     extras.extend(ros2)
     try:
-        return main(config, extras=extras, log_level=args.log_level)
+        return main(config, extras=extras, log_level=args.log_level, subscribe=not shards)
     finally:
         if fox is not None:
             fox.close()
 
 
-def main(config: ServiceConfig, *, extras: list[Any] | None = None, log_level: str = "info") -> int:
-    """Serve until SIGTERM/SIGINT."""
+def main(config: ServiceConfig, *, extras: list[Any] | None = None, log_level: str = "info",
+         subscribe: bool = True) -> int:
+    """Serve until SIGTERM/SIGINT (``subscribe=False``: the parent of shards, clients/serve_shards.py)."""
     from service.app import serve
 
     with contextlib.suppress(KeyboardInterrupt):
-        return serve(config, extras=extras or (), log_level=log_level)
+        return serve(config, extras=extras or (), log_level=log_level, subscribe=subscribe)
     return 130

@@ -66,6 +66,12 @@ Extra = Callable[[Services], AbstractContextManager[Any]]
 
 
 def ingest_stats(services: Services) -> IngestStats:
+    """This process's ingest counters and accounting; in a sharded service (docs/fleet.md "Shards") the
+    sum over the parent and every shard (:meth:`service.shards.ShardParent.ingest_totals`)."""
+    totals = getattr(getattr(services.live, "fleet", None), "ingest_totals", None)
+    if totals is not None:
+        stats, accounting = totals()
+        return IngestStats.from_stats(stats).model_copy(update={"accounting": accounting})
     out = IngestStats.from_stats(services.live.ingest.stats())
     return out.model_copy(update={"accounting": services.live.accounting()})
 
@@ -119,8 +125,11 @@ def uniform_tuples(node: Any) -> Any:
     return node
 
 
-def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAPI:
-    """The FastAPI application; resources open in its lifespan (use ``with TestClient(app)``)."""
+def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = (), subscribe: bool = True) -> FastAPI:
+    """The FastAPI application; resources open in its lifespan (use ``with TestClient(app)``).
+
+    ``subscribe=False``: the live side's ingest hears no robot until an extra sets its gate (the parent
+    of a sharded service, docs/fleet.md "Shards", whose robots run in its shard processes)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -146,7 +155,7 @@ def create_app(config: ServiceConfig, *, extras: Sequence[Extra] = ()) -> FastAP
                 security=config.zenoh_security,
                 insecure=config.insecure_zenoh,
             )
-            live = stack.enter_context(LiveService(zcfg, data_dir, options=config.session_options))
+            live = stack.enter_context(LiveService(zcfg, data_dir, options=config.session_options, subscribe=subscribe))
             app.state.dashboard = stack.enter_context(DashboardFeed(live.manager, live.zenoh))
             services = Services(
                 config=config,

@@ -90,11 +90,13 @@ def check_ports_free(config: ServiceConfig) -> None:
             )
 
 
-def serve(config: ServiceConfig, *, extras: Sequence[Extra] = (), log_level: str = "info") -> int:
-    """Run the service until SIGTERM/SIGINT (then the signal ends the process) or a failed start (returns 1)."""
+def serve(config: ServiceConfig, *, extras: Sequence[Extra] = (), log_level: str = "info",
+          subscribe: bool = True) -> int:
+    """Run the service until SIGTERM/SIGINT (then the signal ends the process) or a failed start (returns 1).
+    ``subscribe``: as :func:`service.api.create_app` (False for the parent of shards)."""
     check_bind(config.http_host, config.token)
     check_ports_free(config)
-    app = create_app(config, extras=extras)
+    app = create_app(config, extras=extras, subscribe=subscribe)
     server = uvicorn.Server(
         uvicorn.Config(
             app,

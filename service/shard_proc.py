@@ -20,7 +20,6 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any
 
 __all__ = ["main"]
 
@@ -40,15 +39,6 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def _security() -> Any:
-    user, password = os.environ.get("SOFASTSLAM_SHARD_ZENOH_USER"), os.environ.get("SOFASTSLAM_SHARD_ZENOH_PASSWORD")
-    if not user or password is None:
-        return None
-    from .zenoh_security import client_security
-
-    return client_security(user=user, password=password)
-
-
 def main(argv: list[str] | None = None) -> int:
     a = _parse(argv)
     logging.basicConfig(level=getattr(logging, a.log_level.upper(), logging.WARNING),
@@ -65,14 +55,25 @@ def main(argv: list[str] | None = None) -> int:
     go = threading.Event()
 
     def read_parent() -> None:  # "go", then EOF when the parent closes the pipe or dies
-        for line in sys.stdin.buffer:
-            if line.strip() == b"go":
+        # raw reads of fd 0, not sys.stdin: a daemon thread blocked inside the buffered reader holds its
+        # lock, and the interpreter's shutdown then aborts ("could not acquire lock for <stdin>")
+        seen = b""
+        while True:
+            try:
+                chunk = os.read(0, 64)
+            except OSError:
+                break
+            if not chunk:
+                break
+            seen += chunk
+            if b"go\n" in seen:
                 go.set()
+                seen = b""
         stop.set()
 
     threading.Thread(target=read_parent, name="shard-parent", daemon=True).start()
     options = SessionOptions(**json.loads(a.options))
-    cfg = make_config(connect=[a.connect], overrides=['mode:"client"'], security=_security())
+    cfg = make_config(connect=[a.connect], overrides=['mode:"client"'], security=None)
     sig_dir = Path(a.signal_dir)
     with LiveService(cfg, a.data_dir, options, subscribe=False) as live:
         (sig_dir / f"{a.index}.managed").write_text("managed\n")

@@ -48,7 +48,7 @@ from .fleet_keys import ShardParentFilter, ingest_key
 from .options import SessionOptions
 
 __all__ = ["ShardSupervisor", "ShardParent", "sum_ingest", "run_router_with_shards", "shard_instance",
-           "START_TIMEOUT_S", "STOP_TIMEOUT_S", "SHARD_USER_ENV", "SHARD_PASSWORD_ENV"]
+           "START_TIMEOUT_S", "STOP_TIMEOUT_S"]
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +56,6 @@ log = logging.getLogger(__name__)
 START_TIMEOUT_S = 120.0
 #: seconds the parent waits for the shards to finish their recordings and exit after SIGTERM
 STOP_TIMEOUT_S = 30.0
-#: the shards' Zenoh credentials, passed in the environment (never on a command line)
-SHARD_USER_ENV = "SOFASTSLAM_SHARD_ZENOH_USER"
-SHARD_PASSWORD_ENV = "SOFASTSLAM_SHARD_ZENOH_PASSWORD"
 
 
 def shard_instance(parent: str, index: int) -> str:
@@ -69,13 +66,13 @@ def shard_instance(parent: str, index: int) -> str:
 class ShardSupervisor:
     """Start, watch and stop the K shard processes of a sharded service (module docstring); a context manager.
 
-    ``connect`` is the parent's loopback endpoint the shards connect to; ``credentials`` the
-    ``(user, password)`` they authenticate with when the parent's Zenoh requires it.
+    ``connect`` is the parent's loopback endpoint the shards connect to (without Zenoh authentication:
+    ``serve --shards`` refuses it in this version, docs/fleet.md "Shards").
     """
 
     def __init__(self, connect: str, data_dir: str | Path | None, count: int, *,
                  options: SessionOptions = SessionOptions(), instance: str | None = None,
-                 credentials: tuple[str, str] | None = None, log_level: str = "warning") -> None:
+                 log_level: str = "warning") -> None:
         if count < 2:
             raise ValueError(f"--shards: a supervisor runs 2 or more shards, got {count}")
         self.connect = connect
@@ -83,7 +80,6 @@ class ShardSupervisor:
         self.count = int(count)
         self.options = options
         self.instance = instance or default_instance_name()
-        self.credentials = credentials
         self.log_level = log_level
         self.procs: list[subprocess.Popen] = []
         self._dir: Path | None = None
@@ -115,8 +111,6 @@ class ShardSupervisor:
                 log.info("shards: finished %d recording(s) left unfinished by an earlier run", len(done))
         self._dir = Path(tempfile.mkdtemp(prefix="sofastslam-shards-"))
         env = dict(os.environ)
-        if self.credentials is not None:
-            env[SHARD_USER_ENV], env[SHARD_PASSWORD_ENV] = self.credentials
         opts = json.dumps(dataclasses.asdict(self.options))
         for i, name in enumerate(self.instances):
             cmd = [sys.executable, "-m", "service.shard_proc", "--index", str(i), "--count", str(self.count),
