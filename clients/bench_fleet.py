@@ -32,7 +32,7 @@ from service.messages import TrueMap
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FleetResult", "LatencyProbe", "run_fleet", "held", "fleet_sizes", "SCENARIOS"]
+__all__ = ["FleetResult", "LatencyProbe", "run_fleet", "held", "fleet_sizes", "warmup_ids", "SCENARIOS"]
 
 #: p99 latency (ms) below which a fleet counts as held at real time (issue 17)
 P99_TARGET_MS = 50.0
@@ -50,6 +50,20 @@ def fleet_sizes(text: str) -> list[int]:
     if not out or any(v < 1 for v in out):
         raise argparse.ArgumentTypeError(f"--robots {text!r}: expected positive integers separated by commas, e.g. 10,20")
     return out
+
+
+def warmup_ids(shards: int) -> list[str]:
+    """``warmup`` alone for one process; else one id per shard (the first ``warmup<j>`` hashing to it)."""
+    if shards <= 1:
+        return ["warmup"]
+    from service.fleet_keys import shard_of
+
+    found: dict[int, str] = {}
+    j = 0
+    while len(found) < shards:
+        found.setdefault(shard_of(f"warmup{j}", shards), f"warmup{j}")
+        j += 1
+    return [found[k] for k in range(shards)]
 
 
 class LatencyProbe:

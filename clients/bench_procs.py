@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["stat_fields", "proc_cpu_s", "child_pids", "descendant_pids", "process_kind", "tree_cpu_by_kind", "cores"]
+__all__ = ["stat_fields", "proc_cpu_s", "child_pids", "descendant_pids", "process_kind", "tree_cpu_by_kind", "cpu_delta", "cores"]
 
 
 def stat_fields(pid: int | str) -> list[str] | None:
@@ -95,6 +95,14 @@ def tree_cpu_by_kind(pid: int | None) -> dict[str, float] | None:
             kind = process_kind(k)
             out[kind] = out.get(kind, 0.0) + c
     return out
+
+
+def cpu_delta(a: dict[str, float] | None, b: dict[str, float] | None) -> dict[str, float] | None:
+    """CPU seconds per process kind between two :func:`clients.bench_procs.tree_cpu_by_kind` readings (a
+    process that ended in between drops out of both: its share is lost, not negative)."""
+    if a is None or b is None:
+        return None
+    return {k: max(0.0, b[k] - a.get(k, 0.0)) for k in b}
 
 
 def cores() -> int:

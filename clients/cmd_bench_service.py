@@ -43,7 +43,9 @@ import numpy as np
 
 from clients.bench_fleet import SCENARIOS, fleet_sizes
 from clients.bench_fleet import LatencyProbe as _LatencyProbe
+from clients.bench_fleet import warmup_ids as _warmup_ids
 from clients.bench_procs import cores as _cores
+from clients.bench_procs import cpu_delta as _cpu_delta
 from clients.bench_procs import tree_cpu_by_kind as _tree_cpu
 
 log = logging.getLogger(__name__)
@@ -270,28 +272,6 @@ def _bench_fast(zs: Any, probe: _LatencyProbe, cfg: Any, seq: Any, args: argpars
         for r in runs
     )
     return best
-
-
-def _warmup_ids(shards: int) -> list[str]:
-    """``warmup`` alone for one process; else one id per shard (the first ``warmup<j>`` hashing to it)."""
-    if shards <= 1:
-        return ["warmup"]
-    from service.fleet_keys import shard_of
-
-    found: dict[int, str] = {}
-    j = 0
-    while len(found) < shards:
-        found.setdefault(shard_of(f"warmup{j}", shards), f"warmup{j}")
-        j += 1
-    return [found[k] for k in range(shards)]
-
-
-def _cpu_delta(a: dict[str, float] | None, b: dict[str, float] | None) -> dict[str, float] | None:
-    """CPU seconds per process kind between two :func:`clients.bench_procs.tree_cpu_by_kind` readings (a
-    process that ended in between drops out of both: its share is lost, not negative)."""
-    if a is None or b is None:
-        return None
-    return {k: max(0.0, b[k] - a.get(k, 0.0)) for k in b}
 
 
 def _summary(lat: list[float]) -> dict[str, float]:
