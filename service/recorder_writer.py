@@ -38,12 +38,12 @@ from multiprocessing.connection import Connection
 from typing import IO, Any
 
 import numpy as np
-from mcap.writer import CompressionType
 
 from . import foxglove
-from .mcaplog import TOPICS, LogWriter
+from .mcaplog import LogWriter
 from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, RunConfig, schema_bytes
-from .messages_crosscheck import CROSSCHECK_SCHEMA_NAMES, CrosscheckReport, ReferencePose
+from .recorder_channels import (_COMPRESSION_TYPES, _CROSSCHECK_MODELS, COMPRESSIONS, CROSSCHECK_TOPICS, INPUT_TOPICS,
+                                OUTPUT_TOPICS)
 from .recorder_bulk import BULK_KINDS, write_bulk_item
 from .recorder_fast import _fast_message_write, install_fast_add_message, install_fast_message_write  # noqa: F401
 from .recorder_views import map_views as _map_views
@@ -52,32 +52,9 @@ __all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "COMPRESSIONS",
 
 log = logging.getLogger(__name__)
 
-#: output topic -> schema name
-OUTPUT_TOPICS: dict[str, str] = {
-    "/slam/estimate": SCHEMA_NAMES[PoseEstimate],
-    "/slam/map": SCHEMA_NAMES[MapEstimate],
-    "/slam/pose": "foxglove.PoseInFrame",
-    "/slam/path": "foxglove.PosesInFrame",
-    "/slam/landmarks": "foxglove.SceneUpdate",
-}
-#: the live cross-check's output topics -> schema name (docs/crosscheck-live.md); every recording has
-#: these channels, empty while the cross-check is off
-CROSSCHECK_TOPICS: dict[str, str] = {
-    "/reference/estimate": CROSSCHECK_SCHEMA_NAMES[ReferencePose],
-    "/reference/pose": "foxglove.PoseInFrame",
-    "/crosscheck": CROSSCHECK_SCHEMA_NAMES[CrosscheckReport],
-}
-_CROSSCHECK_MODELS = {"/reference/estimate": ReferencePose, "/crosscheck": CrosscheckReport}
-#: input topic -> model (the log format's channels)
-INPUT_TOPICS: dict[str, type] = dict(TOPICS)
 _DATA_TOPICS = frozenset(t for t in INPUT_TOPICS if t != "/config")
 _U64 = (1 << 64) - 1
 _NUMBER = (float, int)
-#: a recording's chunk compression -> mcap's (docs/recording.md, "Compression"): zstd at the library's level 3
-#: (the default: the smallest files), lz4 (about half zstd's CPU, files about 1.6x larger), none
-_COMPRESSION_TYPES: dict[str, CompressionType] = {
-    "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-COMPRESSIONS: tuple[str, ...] = tuple(_COMPRESSION_TYPES)
 
 
 def _stamp(v: object) -> int | None:
