@@ -42,6 +42,9 @@ def session_or_404(services: Services, robot_id: str) -> RobotSession:
         known = services.live.manager.robot_ids()
         fleet = getattr(services.live, "fleet", None)
         owner = None if fleet is None else fleet.owner(robot_id)
+        if owner is not None and hasattr(fleet, "supervisor"):  # the parent of shards (docs/fleet.md "Shards")
+            raise HTTPException(404, f"robot {robot_id!r} runs on shard {owner!r} of this service; this route acts "
+                                     "on the parent's own sessions only (not forwarded to shards in this version)")
         if owner is not None:
             raise HTTPException(404, f"robot {robot_id!r} runs on fleet instance {owner!r}, not here; ask that instance")
         raise HTTPException(404, f"robot {robot_id!r} is unknown; known robots: {known}")

@@ -110,3 +110,33 @@ def test_every_message_is_counted_once_over_the_shards() -> None:
     finally:
         for mgr in managers:
             mgr.close()
+
+
+def _serve_setup(*argv: str, env: dict[str, str] | None = None) -> tuple[object, list]:
+    from clients.cli import build_parser
+    from clients.cmd_serve import config_from_args
+    from clients.serve_shards import shards_setup
+
+    args = build_parser().parse_args(["serve", *argv])
+    return shards_setup(args, config_from_args(args))
+
+
+def test_serve_shards_flag_config_and_refusals(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.delenv("SOFASTSLAM_SHARDS", raising=False)
+    base = ("--data-dir", str(tmp_path), "--zenoh-listen", "tcp/127.0.0.1:17999")
+    config, extras = _serve_setup(*base)
+    assert extras == [] and config.zenoh_listen == ("tcp/127.0.0.1:17999",)  # one shard: today's service
+    config, extras = _serve_setup(*base, "--shards", "2")
+    assert len(extras) == 1 and config.zenoh_overrides[0] == 'mode:"router"'
+    assert config.zenoh_listen[0] == "tcp/127.0.0.1:17999" and config.zenoh_listen[1].startswith("tcp/127.0.0.1:")
+    assert not config.session_options.record  # the parent records nothing: the shards do
+    monkeypatch.setenv("SOFASTSLAM_SHARDS", "3")
+    assert len(_serve_setup(*base)[1]) == 1
+    for bad in ("0", "x", "65"):
+        with pytest.raises(ValueError, match=r"--shards \(\$SOFASTSLAM_SHARDS\)"):
+            _serve_setup(*base, "--shards", bad)
+    monkeypatch.delenv("SOFASTSLAM_SHARDS")
+    for flags, named in ((("--demo",), "--demo"), (("--robots", "a-*"), "--robots"), (("--token", "t"), "--token"),
+                         (("--cfg", 'mode:"client"'), "--cfg mode")):
+        with pytest.raises(ValueError, match=f"--shards with {named}"):
+            _serve_setup(*base, "--shards", "2", *flags)
