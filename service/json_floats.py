@@ -14,7 +14,8 @@ digits, ``-``, ``.``, ``,`` and brackets (``e``, ``null``, ``true``, a string's 
 finds one (or when msgspec refuses a value: ``numpy.float64``, objects), and the
 caller falls back to ``repr`` for that call: the result is ``repr``'s in every case, only the cost differs
 (a false alarm, such as ``10.00001``, costs the fallback, not a wrong byte). An ``int`` prints the same in
-both (``repr(3) == "3"``).
+both (``repr(3) == "3"``). At import, a sample of values is printed both ways; should another msgspec
+version print any of them otherwise, :data:`FAST` is False and :func:`repr_texts` always answers None.
 
 Hand-written because no library gives ``repr``'s texts of many floats; msgspec (a dependency) does the
 digit generation. docs/live-performance.md, "The sixth pass".
@@ -22,19 +23,31 @@ digit generation. docs/live-performance.md, "The sixth pass".
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 
 import msgspec
 
-__all__ = ["repr_texts"]
+__all__ = ["repr_texts", "FAST"]
+
+log = logging.getLogger(__name__)
 
 _encode = msgspec.json.Encoder().encode
 _NUMBER_BYTES = b"0123456789-.,[]"
+#: values checked at import against ``repr`` (shortest digits, ties, powers of ten, the range's edges)
+_SAMPLES = [0.1, 0.2 + 0.1, 1 / 3, 2 / 3, 3.141592653589793, -2.718281828459045, 1e-4, 0.00012345678901234567,
+            9999999999999998.0, 1e15, 123456789012345.6, 4503599627370496.5, 5e-4, 100.0, 1.0, -0.0, 0.0,
+            0.30000000000000004, 1.7976931348623157e15, 2.5, 1e-3 * 7, 65.53600000000001, 12.345678901234567]
 
 
 def repr_texts(columns: Sequence[Sequence[float]]) -> list[list[bytes]] | None:
     """``[[repr(v).encode() for v in col] for col in columns]``, or None when a value would not print as
     ``repr`` through msgspec (see the module docstring; the caller then uses ``repr``), or a column is empty."""
+    return _texts(columns) if FAST else None
+
+
+def _texts(columns: Sequence[Sequence[float]]) -> list[list[bytes]] | None:
+    """:func:`repr_texts` through msgspec, whatever the import-time check said."""
     try:
         blob = _encode(columns)
     except (TypeError, ValueError, OverflowError, msgspec.EncodeError):
@@ -44,3 +57,15 @@ def repr_texts(columns: Sequence[Sequence[float]]) -> list[list[bytes]] | None:
             or b"[]" in blob):
         return None
     return [c.split(b",") for c in blob[2:-2].split(b"],[")]
+
+
+def _same_as_repr() -> bool:
+    """Whether the installed msgspec prints the samples as ``repr`` does (another version may not: then
+    :func:`repr_texts` always answers None and callers use ``repr``)."""
+    return _texts([_SAMPLES]) == [[repr(v).encode() for v in _SAMPLES]]
+
+
+#: whether :func:`repr_texts` uses msgspec (checked at import against ``repr``)
+FAST = _same_as_repr()
+if not FAST:  # pragma: no cover - another msgspec version
+    log.warning("msgspec %s prints floats unlike repr; pose JSON uses repr", msgspec.__version__)

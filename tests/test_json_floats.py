@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from service.json_floats import repr_texts
 
@@ -67,3 +69,21 @@ def test_a_false_alarm_declines_rather_than_answering_wrong_and_empty_columns_ar
     assert repr_texts([[10.00001]]) is None  # its text holds "0.0000": the caller uses repr (the same text)
     assert repr_texts([[]]) is None
     assert repr_texts([[1.0], []]) is None
+
+
+def test_the_installed_msgspec_prints_as_repr_so_the_fast_path_is_on() -> None:
+    from service import json_floats
+
+    assert json_floats.FAST  # the import-time check against repr passed
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.lists(st.one_of(st.floats(), st.integers(-2**70, 2**70), st.booleans(), st.none()), min_size=1,
+                         max_size=12), min_size=1, max_size=4))
+def test_any_answer_is_repr_text_for_text(columns: list[list[object]]) -> None:
+    texts = repr_texts(columns)
+    if texts is not None:
+        assert texts == [[repr(v).encode() for v in col] for col in columns]
+    elif all(type(v) is float and (v == 0 or 1e-4 <= abs(v) < 1e16) and "0.0000" not in repr(v)
+             for col in columns for v in col):
+        raise AssertionError(f"declined floats in range: {columns}")
