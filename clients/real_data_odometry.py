@@ -14,14 +14,13 @@ with robot truth, both from the data alone (no filter run):
   Also the least-squares fit of the squared yaw residual on the squared commanded turn,
   ``e^2 = a^2 + (b |dtheta_cmd|)^2``: ``a`` the spread while not turning, ``b`` the relative
   error of a commanded turn.
-- :func:`epoch_oracle_bound`: a lower bound on the heading and position error of any *causal*
-  estimate scored after every control, as ``sofastslam score`` scores the filters (paper
-  eq. 39): at every observation epoch the pose is set to the Vicon pose itself, and between
-  epochs it is dead-reckoned from the commands (``reference.keyframes``). No filter can know
-  more at an epoch than the true pose, and between epochs it has only the commands, so its
-  every-control RMSE cannot be systematically below this one (a filter could only beat it by
-  chance, or by a motion model that predicts the commands' error, which the
-  window residuals show to be unpredictable from the commands: see the bins). Scored like the
+- :func:`epoch_oracle_bound`: the heading and position error of an estimate scored after every
+  control, as ``sofastslam score`` scores the filters (paper eq. 39), that is set to the Vicon
+  pose itself at every observation epoch and dead-reckoned from the commands between epochs
+  (``reference.keyframes``). No filter knows more at an epoch than the true pose, and between
+  epochs it has only the commands, so its every-control RMSE is not below this one in expectation;
+  in one run a filter's carried epoch errors can cancel part of the commands' error that follows
+  (measured, with stronger oracles, by :mod:`clients.real_data_oracles`). Scored like the
   filters: raw against the Vicon pose within 10 ms, and after the SE(2) alignment
   (:func:`clients.real_data_heading.aligned_vs_truth`).
 

@@ -12,7 +12,8 @@ imported as the variant (:data:`clients.real_data_dataset6.VARIANTS`):
   that import and the filter over N seeds, aligned errors, the target's verdict).
 
 It prints the table and writes the JSON and the page's section between :data:`BEGIN` and :data:`END`
-(after the Dataset 6 section; docs/real-data.md, "What any causal filter can reach").
+(after the Dataset 6 section; docs/real-data.md, "What any causal filter can reach"). ``--render JSON --page
+PAGE`` rewrites the section from a saved JSON without computing anything.
 """
 
 from __future__ import annotations
@@ -169,7 +170,7 @@ def oracles_section(res: dict[str, Any], command: str, env: dict[str, Any] | Non
             kw = t["import"]
             a(f"| {robot} | {kw['command_calibration']}; {kw['command_delay_s']} s | {t['smoother']['position_m']:.3f} / "
               f"{t['smoother']['heading_rad']:.3f} | {t['position_median_m']:.3f} ({t['position_worst_m']:.3f}) | "
-              f"{t['position_worst_ratio']:.2f}x | {t['heading_median_rad']:.3f} ({t['heading_worst_rad']:.3f}) | "
+              f"{t['position_worst_ratio']:.3f}x | {t['heading_median_rad']:.3f} ({t['heading_worst_rad']:.3f}) | "
               f"{'met' if t['met'] else 'missed'} |")
         a("")
     reach = [r for r, rec in res["robots"].items() if rec["oracles"]["in_sample_split"]["heading_std_rad"] < TARGET_HEADING_RAD]
@@ -205,7 +206,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--datasets", default=None, help="folder holding utias_mrclam_dataset6/ (default ../shared/datasets)")
     p.add_argument("--json", default=None, help="write the results here")
     p.add_argument("--page", default=None, help="write the table into this page (docs/results/real-data.md)")
+    p.add_argument("--render", default=None, metavar="JSON",
+                   help="compute nothing: write the section of a saved --json into --page (its own command and date kept)")
     a = p.parse_args(argv)
+    if a.render:
+        saved = json.loads(Path(a.render).read_text())
+        lines = oracles_section(saved, saved["command"], saved.get("environment"))
+        print("\n".join(lines[2:-1]))
+        if a.page:
+            write_section(Path(a.page), lines)
+        return 0
     if a.filter_seeds < 0 or a.try_seeds < 0 or a.particles < 1:
         raise ValueError("--filter-seeds and --try-seeds: expected integers >= 0; --particles >= 1")
     root = (Path(a.datasets) if a.datasets else default_datasets()) / "utias_mrclam_dataset6"

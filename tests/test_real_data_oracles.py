@@ -168,3 +168,22 @@ def test_the_section_renders_every_robot_and_replaces_itself(tmp_path) -> None: 
     assert first.index(D6_END) < first.index(BEGIN) < first.index(END) < first.index("## Victoria Park")
     write_section(page, lines)
     assert page.read_text() == first
+
+
+def test_render_rewrites_the_section_from_a_saved_run(tmp_path) -> None:  # noqa: ANN001
+    import json
+
+    from clients.real_data_oracles_run import BEGIN, main
+
+    w = _turns(6000, 8)
+    seq = log(w, 0.95 * w, epoch_every=300)
+    res = {"variant": "straight", "import": {}, "particles": 100, "command": "python -m clients.real_data_oracles_run X",
+           "environment": {"commit": "abc1234", "date_utc": "today", "load_average_1min_at_start": 0.5},
+           "robots": {"2": {"oracles": oracle_bounds(seq)}}}
+    saved, page = tmp_path / "o.json", tmp_path / "page.md"
+    saved.write_text(json.dumps(res))
+    page.write_text("# Real data\n")
+    assert main(["--render", str(saved), "--page", str(page)]) == 0
+    text = page.read_text()
+    assert BEGIN in text and "`python -m clients.real_data_oracles_run X` (commit `abc1234`" in text
+    assert "| 2 | " in text and "The filters against" not in text  # no filter runs saved, no filter table
