@@ -85,7 +85,8 @@ def _cum0(x: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def shifted(seq: Sequence, extra_delay_s: float) -> Sequence:
     """``seq`` with every command acting ``extra_delay_s`` later (start stamp too; the initial pose is the Vicon
-    pose interpolated at the new start), as if imported with that much more ``command_delay_s``."""
+    pose interpolated at the new start, the first truth pose if it is earlier), as if imported with that much
+    more ``command_delay_s``."""
     if extra_delay_s == 0.0:
         return seq
     if seq.truth_poses is None or seq.truth_stamps_ns is None:
