@@ -76,6 +76,15 @@ def ingest_stats(services: Services) -> IngestStats:
     return out.model_copy(update={"accounting": services.live.accounting()})
 
 
+def _robot_count(services: Services) -> int:
+    """Sessions here; for the parent of shards (docs/fleet.md "Shards") the robots its shards own."""
+    n = len(services.live.manager.robot_ids())
+    fleet = getattr(services.live, "fleet", None)
+    if fleet is not None and hasattr(fleet, "supervisor") and fleet.view is not None:
+        n += len(fleet.view.owned())
+    return n
+
+
 def health(services: Services) -> Health:
     """The service's health: ``unavailable``, with the reason, while the recorder's writer process is
     down (it is restarted and recording resumes); never waits for the writer or a session."""
@@ -94,7 +103,7 @@ def health(services: Services) -> Health:
         detail=detail,
         version=software_version(),
         uptime_s=time.time() - services.started,
-        robots=len(services.live.manager.robot_ids()),
+        robots=_robot_count(services),
         jobs_queued=len(services.store.list(status="queued", limit=10_000)),
         jobs_running=len(services.runner.running_ids),
         recorder=recorder,

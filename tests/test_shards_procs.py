@@ -103,6 +103,7 @@ def test_two_shards_behind_one_service(tmp_path: Path) -> None:
         owners = {r["id"]: r["owner"] for r in listing["robots"]}
         assert owners == {rid: f"t-s{shard_of(rid, 2)}" for rid in ROBOTS}
         assert listing["instances"] == {"t": ["shards=2"], "t-s0": ["crc32=0%2"], "t-s1": ["crc32=1%2"]}
+        assert get("/healthz").json()["robots"] == len(ROBOTS)
         single = _single_process(runs)
         for rid, (cfg, seq) in runs.items():
             pose = get(f"/v1/robots/{rid}/pose")
