@@ -1,11 +1,13 @@
 """The in-order lane of a session's worker: a batch sample decoded in columns, its controls applied in runs.
 
 A base of :class:`~service.session_worker.SessionWorker` (docs/live-performance.md, "The
-in-order lane"). For a ``batch`` queue item, :meth:`SessionLane._take_batch` decodes the sample
-in one pass (:func:`service.messages_columnar.decode_batch`: no pydantic model per member) and,
-when the batch is in order (each channel's stamps and seqs strictly increasing, past the
-watermark, every buffered entry before it: :meth:`~service.reorder.ReorderBuffer.accept_in_order`)
-and within the config's limits, takes it whole:
+in-order lane"). For ``batch`` queue items (one sample, or consecutive small samples of one pass:
+two a pass at real time), :meth:`SessionLane._take_batch` decodes each sample in one pass
+(:func:`service.messages_columnar.decode_batches`: no pydantic model per member; the columns built
+once for all of them) and, when the members are in order (each channel's stamps and seqs strictly
+increasing, past the watermark, every buffered entry before them:
+:meth:`~service.reorder.ReorderBuffer.accept_in_order`) and within the config's limits, takes them
+whole (samples that do not go together are offered one by one):
 
 - its truth poses are recorded (one recorder item) and counted;
 - what the watermark releases is processed in stream order without a heap entry: the controls
@@ -17,7 +19,11 @@ and within the config's limits, takes it whole:
   and the pose JSON built for the latest pose only (all of them while someone subscribes to
   ``.../poses``);
 - the rest (beyond the watermark) is buffered as :meth:`~service.reorder.ReorderBuffer.accept`
-  would have buffered it.
+  would have buffered it, each member with its own sample's arrival (from which its reorder window
+  counts);
+- what the reorder windows release later (:meth:`SessionLane._release_due`: at real time the controls
+  beyond the last epoch, two control periods' worth a pass) is processed in columns the same way when
+  it is two or more entries the lane buffered, one by one otherwise.
 
 Anything else takes the per-member path exactly as before: a sample the fast decoder does not
 accept (the pydantic validation then rejects it with its reason, or accepts it), a member beyond
