@@ -222,14 +222,21 @@ class ShardParent(FleetMember):
     def ingest_totals(self) -> tuple[dict[str, int], dict[str, int]]:
         """``(Ingest.stats(), accounting)`` summed over the parent and every shard (:func:`sum_ingest`); a shard
         that does not answer (dead) counts with its last answer."""
-        for name in self.supervisor.instances:
-            for reply in self._zs.get(ingest_key(name), timeout=self.query_timeout_s):
-                if reply.ok is None:
-                    continue
-                try:
-                    self._last[name] = json.loads(reply.ok.payload.to_bytes())
-                except ValueError:
-                    log.warning("shards: %s sent an ingest answer that is not JSON", name)
+        import zenoh
+
+        mine = set(self.supervisor.instances)
+        replies = self._zs.get(ingest_key("*"), target=zenoh.QueryTarget.ALL,
+                               consolidation=zenoh.ConsolidationMode.NONE, timeout=self.query_timeout_s)
+        for reply in replies:  # one query to every shard at once
+            if reply.ok is None:
+                continue
+            try:
+                answer = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                log.warning("shards: %s sent an ingest answer that is not JSON", reply.ok.key_expr)
+                continue
+            if isinstance(answer, dict) and answer.get("instance") in mine:
+                self._last[answer["instance"]] = answer
         own = {"stats": self.live.ingest.stats(), "accounting": self.live.accounting()}
         return sum_ingest([own, *self._last.values()])
 
