@@ -9,15 +9,16 @@ observations, what a batch smoother of the surviving lineage needs:
 - the epoch's observations and their landmark ids (known association).
 
 When an epoch re-observes a landmark unseen for more than ``gap_s`` seconds (a loop closure) and at least
-``min_interval_s`` seconds have passed since the last smoothing, the batch problem over the lineage (the
-epoch poses, the between-factors ``(m_c, S_c S_c^T)``, the range-bearing factors with the declared sensor
-noise, the prior on the first pose) is solved by sparse Gauss-Newton (estimators/lineage_smoothing.py),
-initialised from the previous solution, the filter's mean poses after the newer epochs and the best particle's map. The particle set is then
-re-seeded from the solution: every particle's landmarks are the solution's, each with the inverse of its
-2x2 information block as covariance (the landmark given the whole path, what a FastSLAM landmark EKF is
-conditioned on); each particle's current pose is drawn from the solution's 3x3 marginal of the current
-pose; equal weights. The best particle's stored path is corrected to the solution (each segment of
-epochs without observations moved rigidly with the epoch before it) and every particle descends from it.
+``min_interval_s`` seconds have passed since the last smoothing, or ``period_s`` seconds have passed since it,
+the batch problem over the lineage (the epoch poses, the between-factors ``(m_c, S_c S_c^T)``, the range-bearing
+factors with the declared sensor noise, the prior on the first pose; docs/pareto.md eq. S1) is solved by sparse
+Gauss-Newton (estimators/lineage_smoothing.py), initialised from the previous solution, the filter's mean poses
+after the newer epochs and the best particle's map. The particle set is then re-seeded from the solution: every
+particle's landmarks are the solution's, each with the inverse of its 2x2 information block as covariance (the
+landmark given the whole path, what a FastSLAM landmark EKF is conditioned on); each particle's current pose is
+drawn from the solution's 3x3 marginal of the current pose, the draws centred on the solution; equal weights.
+The best particle's stored path is corrected to the solution (each segment of epochs without observations moved
+rigidly with the epoch before it) and every particle descends from it.
 
 Options: ``gap_s`` (seconds, > 0, default :data:`DEFAULT_GAP_S`), ``min_interval_s`` (seconds >= 0 between
 smoothings at loop closures, default :data:`DEFAULT_MIN_INTERVAL_S`), ``period_s`` (seconds > 0: an epoch that
