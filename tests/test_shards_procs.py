@@ -45,6 +45,12 @@ def _shard_pids(parent: int) -> dict[int, int]:
     return out
 
 
+def _estimate(pose: dict) -> dict:
+    """A pose answer without the fields that depend on wall-clock timing (the covariance is refreshed
+    periodically, the state names wall-time gaps): what must equal between two runs of one stream."""
+    return {k: v for k, v in pose.items() if k not in ("covariance", "covariance_stamp_ns", "state")}
+
+
 def _single_process(runs: dict) -> dict[str, tuple[dict, dict]]:
     """Each robot's final pose and map in one in-process service (a manager and its ingest, no Zenoh)."""
     from _live import CHANNEL
@@ -110,8 +116,9 @@ def test_two_shards_behind_one_service(tmp_path: Path) -> None:
             assert pose.status_code == 200 and pose.headers["X-Sofastslam-Owner"] == owners[rid]
             p = pose.json()
             assert (p["controls_processed"], p["observations_processed"]) == (seq.n_controls, seq.n_epochs)
-            assert p == single[rid][0]  # the same estimate as in one process, bit for bit
-            assert get(f"/v1/robots/{rid}/map").json() == single[rid][1]
+            assert _estimate(p) == _estimate(single[rid][0])  # the same estimate as in one process, bit for bit
+            # the map's last answer goes out at the next map period after the final update: wait for it
+            wait_for(lambda: get(f"/v1/robots/{rid}/map").json() == single[rid][1] or None, COLD, f"{rid}'s final map")
             np.testing.assert_allclose([p["x"], p["y"], p["theta"]], offline(cfg, seq).pose, rtol=0, atol=1e-12)
             assert get(f"/v1/robots/{rid}/trajectory").status_code == 200
             assert get(f"/v1/robots/{rid}/status").json()["rejected"] == {}
@@ -144,7 +151,7 @@ def test_two_shards_behind_one_service(tmp_path: Path) -> None:
         with open_client_session([ep]) as zs:
             publish_messages(zs, stream(cfg, seq), robot_id="r1", rate=0, wait=True, wait_timeout=COLD)
         p = get("/v1/robots/r1/pose").json()
-        assert p == _single_process({"r1": (cfg, seq)})["r1"][0]
+        assert _estimate(p) == _estimate(_single_process({"r1": (cfg, seq)})["r1"][0])
         assert proc.poll() is None and "shard 0 (pid" in log.read_text()  # the death is logged
     finally:
         if proc.poll() is None:
