@@ -4,8 +4,10 @@ reads that never wait for the filter, evaluations of recordings, /healthz and th
 from __future__ import annotations
 
 import io
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -54,16 +56,28 @@ def test_robot_routes_on_a_live_session(client: TestClient, tmp_path: Path) -> N
     # the live recording: a finished snapshot holding every input, streamed (nothing written before the
     # first byte: the data dir holds the same files while the download is open)
     data_files = lambda: sorted(p for p in (tmp_path / "data").rglob("*") if p.is_file())  # noqa: E731
-    before = data_files()
-    with client.stream("GET", "/v1/robots/r1/recording") as s:
-        assert s.status_code == 200 and s.headers["content-type"] == "application/octet-stream"
-        blocks = s.iter_bytes()
-        first = next(blocks)
-        assert first.startswith(b"\x89MCAP0\r\n") and data_files() == before
-        streamed = first + b"".join(blocks)
-    assert int(s.headers["content-length"]) == len(streamed)
-    r = client.get("/v1/robots/r1/recording")
-    assert r.status_code == 200 and r.content == streamed
+
+    def download_twice() -> tuple[bytes, Any]:
+        before = data_files()
+        with client.stream("GET", "/v1/robots/r1/recording") as s:
+            assert s.status_code == 200 and s.headers["content-type"] == "application/octet-stream"
+            blocks = s.iter_bytes()
+            first = next(blocks)
+            assert first.startswith(b"\x89MCAP0\r\n") and data_files() == before
+            streamed = first + b"".join(blocks)
+        assert int(s.headers["content-length"]) == len(streamed)
+        r = client.get("/v1/robots/r1/recording")
+        assert r.status_code == 200
+        return streamed, r
+
+    # the last map goes out at the next map period after the final update and reaches the writer within a
+    # shipping period: two downloads agree byte for byte once nothing more arrives (a limit, not a timing)
+    streamed, r = download_twice()
+    deadline = time.monotonic() + COLD_START_S
+    while r.content != streamed and time.monotonic() < deadline:
+        time.sleep(0.2)
+        streamed, r = download_twice()
+    assert r.content == streamed
     snap = tmp_path / "snap.mcap"
     snap.write_bytes(r.content)
     make_reader(io.BytesIO(r.content)).get_summary()  # finished: has a summary
