@@ -207,8 +207,20 @@ def write_page(res: dict[str, Any], out: Path, command: str) -> Path:
             a(f"![{p.stem}]({p.name})")
             a("")
     page = out / "real-data.md"
+    old = page.read_text() if page.is_file() else ""
     page.write_text("\n".join(L) + "\n")
+    _keep_oracles_section(page, old)
     return page
+
+
+def _keep_oracles_section(page: Path, old: str) -> None:
+    """Put back the heading oracles' section (``python -m clients.real_data_oracles_run`` writes it between its
+    markers; a full ``real-data`` run does not compute it) where it belongs in the rewritten page."""
+    from .real_data_oracles_run import BEGIN, END, write_section  # imported here: the oracles import the filters
+
+    if BEGIN in old and END in old:
+        i, j = old.index(BEGIN), old.index(END) + len(END)
+        write_section(page, old[i:j].split("\n"))
 
 
 def _mrclam_section(m: dict[str, Any], a) -> None:  # noqa: ANN001

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -187,3 +188,21 @@ def test_render_rewrites_the_section_from_a_saved_run(tmp_path) -> None:  # noqa
     text = page.read_text()
     assert BEGIN in text and "`python -m clients.real_data_oracles_run X` (commit `abc1234`" in text
     assert "| 2 | " in text and "The filters against" not in text  # no filter runs saved, no filter table
+
+
+def test_a_full_page_rewrite_keeps_the_oracles_section(tmp_path: Path) -> None:
+    """``real-data``'s ``write_page`` rewrites the whole page: the oracles' section (written by another command) is
+    put back, once, with its text unchanged; a page that never had one gets none."""
+    from clients.real_data_oracles_run import BEGIN, END
+    from clients.real_data_page import _keep_oracles_section
+
+    page = tmp_path / "real-data.md"
+    section = f"{BEGIN}\n### oracles\n\n| a | b |\n{END}"
+    old = f"# Real data\n\nbefore\n\n{section}\n\nafter\n"
+    page.write_text("# Real data\n\nthe rewritten page\n")
+    _keep_oracles_section(page, old)
+    text = page.read_text()
+    assert text.count(BEGIN) == 1 and section in text and text.startswith("# Real data\n\nthe rewritten page")
+    page.write_text("# Real data\n\nno section\n")
+    _keep_oracles_section(page, "# Real data\n")
+    assert page.read_text() == "# Real data\n\nno section\n"
