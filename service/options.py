@@ -30,6 +30,9 @@ class SessionOptions:
     foxglove_pose_period_s: float = 0.05
     record: bool = True
     flush_period_s: float = 1.0
+    #: the recordings' chunk compression (docs/recording.md, "Compression"): zstd (smallest), lz4 (about 15 % less
+    #: writer CPU, files about 1.45x larger) or none
+    record_compression: str = "zstd"
     nis_window: int = 20
     lost_after_epochs: int = 25
     stale_after_s: float = 5.0
@@ -103,6 +106,8 @@ class SessionOptions:
                              f"got {self.crosscheck_every_s}")
         if not 0 < self.crosscheck_cpu <= 1:
             raise ValueError(f"crosscheck_cpu: expected a fraction of one core in (0, 1], got {self.crosscheck_cpu}")
+        if self.record_compression not in ("zstd", "lz4", "none"):
+            raise ValueError(f"record_compression: expected one of zstd, lz4, none, got {self.record_compression!r}")
         for name in ("reorder_window_s", "max_dt_s", "time_jump_back_s", "map_period_s", "flush_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

@@ -116,7 +116,8 @@ class RobotSession(SessionWorker):
         self._recorder: Recorder | None = None
         if options.record and recordings_dir is not None:
             path = Path(recordings_dir) / f"{self.robot_id}-{utc_name()}.mcap"
-            self._recorder = Recorder(path, host=recorder_host, flush_period_s=options.flush_period_s)
+            self._recorder = Recorder(path, host=recorder_host, flush_period_s=options.flush_period_s,
+                                      compression=options.record_compression)
             self._recorder.write_input(config)
 
         self._pub_pose = self._pub_poses = self._pub_map = self._queryable = None

@@ -66,3 +66,33 @@ def test_an_unknown_compression_is_refused_naming_the_choices(tmp_path) -> None:
         assert not (tmp_path / "x.mcap").exists()
     finally:
         host.close()
+
+
+def test_a_session_records_with_the_compression_its_options_name(tmp_path) -> None:
+    """``SessionOptions.record_compression`` reaches the session's recorder: lz4 chunks, and the same inputs as the
+    default zstd recording of the same stream; an unknown name is refused by the options, naming the choices."""
+    from _live import CHANNEL, KIND, scenario, stream
+    from service.options import SessionOptions
+    from service.session import RobotSession
+
+    cfg, seq = scenario("rc", n_controls=80)
+    msgs = [m for m in stream(cfg, seq) if type(m) in KIND]  # the config starts the session
+    logs = {}
+    for c in ("lz4", "zstd"):
+        d = tmp_path / c
+        d.mkdir()
+        s = RobotSession(cfg, options=SessionOptions(record_compression=c), recordings_dir=d)
+        try:
+            for m in msgs:
+                assert s.submit_raw(KIND[type(m)], type(m), m.to_json(), CHANNEL[type(m)])
+            assert s.wait_idle(120.0)
+        finally:
+            s.close()
+        (path,) = d.glob("*.mcap")
+        with open(path, "rb") as f:
+            assert {ci.compression for ci in make_reader(f).get_summary().chunk_indexes} == {_CODE[c]}
+        logs[c] = read_log(path)
+    assert [c.to_json() for c in logs["lz4"].controls] == [c.to_json() for c in logs["zstd"].controls] != []
+    assert len(logs["lz4"].observations) == len(logs["zstd"].observations) > 0
+    with pytest.raises(ValueError, match="record_compression: expected one of zstd, lz4, none, got 'gzip'"):
+        SessionOptions(record_compression="gzip")
