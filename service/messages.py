@@ -240,8 +240,9 @@ class InputLimits(Msg):
 
 EstimatorName = Literal["sofastslam", "fastslam1", "fastslam2", "ufastslam", "sofastslam-rm", "sofastslam-islands",
                         "sofastslam-smooth"]
-"""The registered estimators (estimators.base); ``sofastslam-rm`` is SOFastSLAM with the opt-in fixed-lag remedy
-(docs/pareto.md) at its default options. A test checks this list against the registry."""
+"""The registered estimators (estimators.base). The opt-in remedies of docs/pareto.md at their default options:
+``sofastslam-rm`` (fixed-lag resample-move), ``sofastslam-islands`` (averaged islands), ``sofastslam-smooth``
+(lineage smoothing at loop closures). A test checks this list against the registry."""
 
 
 class RunConfig(Msg):
