@@ -58,7 +58,10 @@ def _errors(p: Any, t: Any) -> dict[str, float]:
 
 
 def run_estimator(seq: Any, spec: str, particles: int, seed: int) -> dict[str, Any]:
-    """RMSE, final error, heading RMSE, CPU and wall seconds of the estimator (or variant) ``spec`` over ``seq``."""
+    """RMSE, final error, heading RMSE, CPU and wall seconds of the estimator (or variant) ``spec`` over ``seq``.
+
+    An estimator with ``smoothing_info()`` (``sofastslam-smooth``) also reports ``smoothings`` (how many ran)
+    and ``smoothing_cpu_s`` (their CPU seconds, part of ``cpu_time_s``): extra columns of runs.csv."""
     from clients.experiments.pareto import parse_variant
     from estimators.base import FilterConfig, make_estimator
     from estimators.runner import run_sequence, warm_up
@@ -74,6 +77,10 @@ def run_estimator(seq: Any, spec: str, particles: int, seed: int) -> dict[str, A
     out: dict[str, Any] = _errors(*_truth_pairs(seq, run.mean_poses, seq.control_stamps_ns))
     out.update(cpu_time_s=cpu, wall_time_s=wall, compile_time_s=compile_s,
                n_controls=seq.n_controls, n_epochs=seq.n_epochs)  # fmt: skip
+    info = getattr(est, "smoothing_info", None)
+    if callable(info):  # sofastslam-smooth (docs/pareto.md): its smoothings, and their share of cpu_time_s
+        si = info()
+        out.update(smoothings=int(si["smoothings"]), smoothing_cpu_s=float(si["cpu_s"]))
     return out
 
 
