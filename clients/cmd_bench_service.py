@@ -47,6 +47,7 @@ from clients.bench_fleet import warmup_ids as _warmup_ids
 from clients.bench_procs import cores as _cores
 from clients.bench_procs import cpu_delta as _cpu_delta
 from clients.bench_procs import tree_cpu_by_kind as _tree_cpu
+from clients.bench_service_report import print_report
 
 log = logging.getLogger(__name__)
 
@@ -349,68 +350,11 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
     return out
 
 
-def _print(res: dict[str, Any]) -> None:
-    nb = res.get("batch", 1)
-    batching = "single messages" if nb == 1 else f"batches of up to {nb} messages"
-    print(f"bench-service: {res['estimator']}, {res['particles']} particles, truth {'on' if res['truth'] else 'off'}, "
-          f"{batching}; "
-          f"service {res['service']}; live cross-check "
-          + (f"every {res['crosscheck_every_s']:g} s, cpu {res['crosscheck_cpu']:g}" if res.get("crosscheck_every_s") else "off"))
-    f = res.get("fast")
-    if f:
-        lat = f["latency_ms"]
-        print(f"  1 robot as fast as possible: {f['messages']} messages in {f['live_wall_s']:.2f} s = "
-              f"{f['live_messages_per_s']:.0f} msg/s ({f['live_updates_per_s']:.0f} updates/s); offline run "
-              f"{f['offline_wall_s']:.2f} s ({f['offline_updates_per_s']:.0f} updates/s): "
-              f"{100 * f['speed_ratio']:.0f} % of offline speed (target >= 80 %), best times of {f['repeats']}")
-        if f.get("service_cpu_s"):
-            print(f"    CPU: service process {f['service_cpu_s']:.2f} s vs offline run {f['offline_cpu_s']:.2f} s "
-                  f"({100 * f['offline_cpu_s'] / f['service_cpu_s']:.0f} %; the MCAP writer runs in its own process)")
-        if f.get("total_cpu_s") is not None:
-            print(f"    CPU of the live run: service {f['service_cpu_s']:.2f} s + MCAP writer {f['writer_cpu_s']:.2f} s + "
-                  f"this client {f['client_cpu_s']:.2f} s = {f['total_cpu_s']:.2f} s on {f['cores']} cores: "
-                  f"at best {100 * f['cpu_bound_speed_ratio']:.0f} % of offline speed on this machine with this work")
-        if f.get("service_cpu_s") and f.get("writer_cpu_s") is not None and f.get("offline_cpu_s"):
-            svc = f["service_cpu_s"] + f["writer_cpu_s"]
-            print(f"    service processes' CPU / offline CPU: ({f['service_cpu_s']:.2f} + {f['writer_cpu_s']:.2f}) s / "
-                  f"{f['offline_cpu_s']:.2f} s = {svc / f['offline_cpu_s']:.2f}x (target <= 1.5x)")
-        if not f.get("lossless", True):
-            print("    WARNING: some messages were dropped or rejected; the speed figures are not comparable")
-        if lat.get("n"):
-            print(f"    observation put -> pose (queueing under saturation): median {lat['median']:.1f} ms, "
-                  f"p99 {lat['p99']:.1f} ms")
-    for r in res.get("realtime") or []:
-        lat, lag = r["latency_ms"], r["put_lag_ms"]
-        print(f"  {r['robots']} robots at {r.get('rate', 1.0):g}x real time for {r['duration_s']:.0f} s: {r['messages']} messages, "
-              f"{r['messages_per_s']:.0f} msg/s from one publishing thread: {'HELD' if r['held'] else 'not held'}")
-        if lat.get("n"):
-            print(f"    observation put -> pose on zenoh: p50 {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms, "
-                  f"max {lat['max']:.1f} ms over {lat['n']} epochs (target p99 < 50 ms); poses missing {r['poses_missing']}")
-        if lag:
-            print(f"    publisher lateness: p50 {lag['median']:.2f} ms, p99 {lag['p99']:.2f} ms, max {lag['max']:.1f} ms")
-        cpu = r.get("service_cpu_s")
-        print(f"    drops {sum(r['dropped'].values())} {r['dropped'] or ''}, rejects {sum(r['rejected'].values())}, "
-              f"all processed {r['all_processed']}; service CPU (with its writer) "
-              + ("n/a" if cpu is None else f"{cpu:.2f} s = {cpu / r['cpu_wall_s']:.2f} cores over {r['cpu_wall_s']:.1f} s "
-                 "(the stream and its backlog)"))
-        kinds = r.get("service_cpu_by_kind")
-        if kinds and r["cpu_wall_s"] > 0:
-            print("    service CPU by process kind: " + ", ".join(
-                f"{k} {v:.2f} s = {v / r['cpu_wall_s']:.2f} cores" for k, v in sorted(kinds.items())))
-        if res.get("crosscheck_every_s"):
-            print(f"    cross-checks run {r.get('crosscheck_checks', 0)}, verdicts {r.get('crosscheck_verdicts') or '-'}")
-        if r["errors"]:
-            print(f"    errors: {r['errors'][:5]}")
-    if "largest_held" in res:
-        print(f"  largest fleet that held at real time (0 drops, p99 < 50 ms): {res['largest_held']} robots "
-              f"of {[r['robots'] for r in res['realtime']]} tried")
-
-
 def run(args: argparse.Namespace) -> int:
     if args.duration <= 0 or args.particles < 1 or args.repeat < 1 or args.shards < 1:
         raise ValueError("--duration must be > 0, --particles >= 1, --repeat >= 1 and --shards >= 1")
     res = main(args)
-    _print(res)
+    print_report(res)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=str))
     ok = not any(r["errors"] for r in res.get("realtime") or [])
