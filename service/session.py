@@ -122,6 +122,9 @@ class RobotSession(SessionWorker):
 
         self._pub_pose = self._pub_poses = self._pub_map = self._queryable = None
         self._matched = {"pose": False, "poses": False}  # someone subscribes to .../pose, .../poses
+        #: the live cross-check's tap of this session (service/crosscheck_tap.py), set by its attach_session;
+        #: set before the state queryable is declared: a query may arrive before construction ends
+        self.crosscheck: Any = None
         if self._zs is not None and options.publish:
             self._declare_outputs()
 
@@ -132,8 +135,6 @@ class RobotSession(SessionWorker):
         # failure above never leaves one open
         fox = robot_sink(self.robot_id)
         self._taps = ((fox,) if fox is not None else ()) + taps_for(self.robot_id, config)
-        #: the live cross-check's tap of this session (service/crosscheck_tap.py), set by its attach_session
-        self.crosscheck: Any = None
         for tap in self._taps:  # a tap that wants the session (its recording) has attach_session
             attach = getattr(tap, "attach_session", None)
             if attach is not None:
