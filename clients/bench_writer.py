@@ -12,6 +12,9 @@
    ``--profile`` adds a cProfile table of one more run (top functions by own time). ``--estimates``
    gives the ``run`` items the estimates' JSON the session builds when someone subscribes to ``.../poses``
    (as in ``bench-service``); ``--compression zstd,lz4,none`` measures each chunk compression, run by run.
+3. **many recordings at real time** (``--robots N``): the writer process itself, fed N robots' real-time
+   item streams captured from ``clients.bench_inprocess`` (``clients/bench_writer_fleet.py``); ``--base DIR``
+   runs another checkout's writer in turn for a before/after ratio and ``--check`` compares their files.
 
 What is measured is the writer's work on the service's real items; the socket's own cost is
 not (a ``recv`` of a few bytes per batch). Figures: docs/live-performance.md, docs/recording.md.
@@ -136,7 +139,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compression", default="zstd",
                     help="comma-separated chunk compressions (zstd, lz4, none), measured in turn, run by run "
                          "(default %(default)s)")
+    ap.add_argument("--robots", type=int, default=0,
+                    help="measure the writer process at real time with this many recordings (clients/bench_writer_fleet.py)")
+    ap.add_argument("--duration", type=float, default=10.0, help="--robots: seconds of stream captured (default %(default)s)")
+    ap.add_argument("--fleet-items", type=Path, default=None, metavar="FILE",
+                    help="--robots: the captured stream (default /tmp/bench_writer_fleet_N.pkl; captured first if missing)")
+    ap.add_argument("--base", type=Path, default=None, metavar="DIR",
+                    help="--robots: also run the writer of this checkout (e.g. a git worktree of HEAD), in turn")
+    ap.add_argument("--check", action="store_true",
+                    help="--robots with --base: compare the files both write from the captured items byte for byte")
+    ap.add_argument("--check-every", type=int, default=20,
+                    help="--check: a flush every this many item messages of a recording (default %(default)s)")
     args = ap.parse_args(argv)
+    if args.robots > 0:
+        from clients.bench_writer_fleet import fleet_main
+
+        items = args.fleet_items or Path(f"/tmp/bench_writer_fleet_{args.robots}.pkl")
+        return fleet_main(args.robots, args.duration, items, args.base, args.repeat, args.check, args.check_every)
     if args.capture is not None:
         print(capture(args.capture))
         return 0

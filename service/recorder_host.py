@@ -128,10 +128,12 @@ class WriterHost:
                              start_timeout=self.start_timeout, restarted=restarted)
 
     def _on_note(self, g: WriterProcess, kind: str, key: Any, value: Any) -> None:
-        if kind == "flushed":
-            rec = self._recorders.get(key)
-            if rec is not None and rec._gen is g:
-                rec._acked(*value)
+        if kind == "flushes":  # (rid, items, offset) of each file the writer flushed together
+            recorders = self._recorders
+            for rid, items, offset in value:
+                rec = recorders.get(rid)
+                if rec is not None and rec._gen is g:
+                    rec._acked(items, offset)
         elif kind == "skipped" and g is self._gen:
             self._skipped_cur = int(value)
 
