@@ -3,8 +3,9 @@
 A :class:`RecorderHost` owns one writer process (``python -m service.recorder_writer FD``, a
 fresh interpreter: no fork after Zenoh is open, no re-import of the caller's ``__main__``)
 that holds every session's file; a :class:`Recorder` is one session's handle on it. Producers
-(:meth:`Recorder.write_input`, :meth:`~Recorder.write_update`, :meth:`~Recorder.write_map`, and the bulk
-items of :mod:`service.recorder_bulk`: :meth:`~Recorder.write_run`, :meth:`~Recorder.write_inputs_raw`)
+(:meth:`Recorder.write_input`, :meth:`~Recorder.write_update`, :meth:`~Recorder.write_map` or its JSON's
+:meth:`~Recorder.write_map_json`, and the bulk items of :mod:`service.recorder_bulk`: :meth:`~Recorder.write_run`,
+:meth:`~Recorder.write_inputs_raw`)
 only append small tuples to a buffer; the host's supervisor thread ships the buffers every
 ``send_period_s`` (50 ms), so the JSON building and MCAP encoding run outside the service
 process and do not compete with the estimators, the Zenoh callbacks or the HTTP server for the GIL.
@@ -170,8 +171,14 @@ class Recorder(BulkProducers):
     def write_map(self, m: MapEstimate, path_poses: Any | None = None, *, data: bytes | None = None) -> None:
         """Record ``/slam/map``, ``/slam/landmarks`` and (with ``path_poses`` (P, 3)) ``/slam/path``;
         ``data``: ``m.to_json()`` when the caller has it already (encoded once for Zenoh and the recording)."""
+        self.write_map_json(m.stamp_ns, m.to_json() if data is None else data, path_poses)
+
+    def write_map_json(self, stamp_ns: int, data: bytes, path_poses: Any | None = None) -> None:
+        """:meth:`write_map` of a map given as its JSON (``data``: a MapEstimate's ``to_json()``, ``stamp_ns``
+        its ``stamp_ns``): the same item without the model, which the session would otherwise parse only for
+        its stamp (docs/live-performance.md, "The map publication without its model")."""
         path = None if path_poses is None else np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
-        self._put(("map", int(m.stamp_ns), m.to_json() if data is None else data, path))
+        self._put(("map", int(stamp_ns), data, path))
 
     def write_reference(self, stamp_ns: int, data: bytes, x: float, y: float, theta: float) -> None:
         """Record the live cross-check's causal reference pose: ``/reference/estimate`` (``data``: a

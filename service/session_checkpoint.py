@@ -17,6 +17,14 @@ publications"):
   :class:`~estimators.base.FilterConfig`, which no estimator mutates) are shared, not copied;
 - a ``numpy.random.Generator`` is kept as its bit generator's class and state (a dict, no pickle)
   and rebuilt on restore with that state, so the restored estimator draws the same numbers;
+- a :class:`~estimators.particles.ParticleSet`'s path history (``hist_poses``, ``hist_parent``: capacity
+  rows, of which the first ``n_hist`` hold the history) is kept as those rows only and rebuilt on
+  restore at its capacity with zeros below them. Rows from ``n_hist`` on are written before they are
+  read (``particles.record_history`` appends row ``n_hist``; halving a bounded history, resample-move's
+  and the smoother's rewrites, and every walk touch rows below ``n_hist`` only: estimators/particles.py,
+  particle_paths.py), so the restored estimator continues as a full copy would; a checkpoint early in a
+  session copies a few rows of the 256 allocated, and a long one half of the ``path_history_max``
+  rows on average instead of all (docs/live-performance.md, "The map publication without its model");
 - anything else falls back to ``copy.deepcopy``.
 
 Hand-written (a type dispatch of about 60 lines) because ``copy.deepcopy`` is the general tool and
@@ -32,6 +40,8 @@ import dataclasses
 from typing import Any
 
 import numpy as np
+
+from estimators.particles import ParticleSet
 
 __all__ = ["Checkpoint", "take", "restore"]
 
@@ -52,6 +62,24 @@ class _Rng:
         bg = self.cls()
         bg.state = self.state
         return np.random.Generator(bg)
+
+
+class _Rows:
+    """An array of which only the first ``rows`` are kept (the rest is zeros when rebuilt: see the module docstring)."""
+
+    __slots__ = ("head", "shape")
+
+    def __init__(self, a: np.ndarray, n: int) -> None:
+        self.head = a[:n].copy()
+        self.shape = a.shape
+
+    def array(self) -> np.ndarray:
+        out = np.zeros(self.shape, dtype=self.head.dtype)
+        out[: self.head.shape[0]] = self.head
+        return out
+
+
+_HISTORY_FIELDS = ("hist_poses", "hist_parent")  # ParticleSet's arrays of which rows >= n_hist are never read
 
 
 class Checkpoint:
@@ -82,35 +110,76 @@ def _frozen_dataclass(obj: Any) -> bool:
     return params is not None and params.frozen and dataclasses.is_dataclass(obj)
 
 
+# what _copy does with an object, decided once per type (_kind): the per-object isinstance chain was most of a take
+_SHARE, _ARRAY, _DICT, _LIST, _TUPLE, _GENERATOR, _RNG, _ROWS, _PARTICLES, _FIELDS, _SLOTTED, _DEEPCOPY = range(12)
+_KINDS: dict[type, int] = {}
+
+
+def _kind(obj: Any) -> int:
+    """What :func:`_copy` does with objects of ``type(obj)`` (every test below depends on the type only)."""
+    cls = type(obj)
+    if isinstance(obj, _SHARED) or _frozen_dataclass(obj):
+        kind = _SHARE
+    elif isinstance(obj, np.ndarray):
+        kind = _ARRAY
+    elif cls is dict:
+        kind = _DICT
+    elif cls is list:
+        kind = _LIST
+    elif cls is tuple:
+        kind = _TUPLE
+    elif isinstance(obj, np.random.Generator):
+        kind = _GENERATOR
+    elif cls is _Rng:
+        kind = _RNG
+    elif cls is _Rows:
+        kind = _ROWS
+    elif cls is ParticleSet:
+        kind = _PARTICLES
+    elif hasattr(obj, "__dict__") and not isinstance(obj, type) and _plain_object(obj):
+        kind = _FIELDS
+    elif _slot_names(cls) and not hasattr(obj, "__dict__") and _plain_object(obj):
+        kind = _SLOTTED
+    else:
+        kind = _DEEPCOPY
+    _KINDS[cls] = kind
+    return kind
+
+
 def _copy(obj: Any, memo: dict[int, Any], restoring: bool) -> Any:
-    if isinstance(obj, _SHARED):
+    kind = _KINDS.get(type(obj))
+    if kind is None:
+        kind = _kind(obj)
+    if kind == _SHARE:
         return obj
     key = id(obj)
     got = memo.get(key)
     if got is not None:
         return got
-    if isinstance(obj, np.ndarray):
+    if kind == _ARRAY:
         out: Any = obj.copy()
-    elif isinstance(obj, dict) and type(obj) is dict:
+    elif kind == _DICT:
         out = {}
         memo[key] = out
         for k, v in obj.items():
             out[k] = _copy(v, memo, restoring)
         return out
-    elif type(obj) is list:
+    elif kind == _LIST:
         out = []
         memo[key] = out
         out.extend(_copy(v, memo, restoring) for v in obj)
         return out
-    elif type(obj) is tuple:
+    elif kind == _TUPLE:
         out = tuple(_copy(v, memo, restoring) for v in obj)
-    elif isinstance(obj, np.random.Generator):
+    elif kind == _GENERATOR:
         out = _Rng(obj)
-    elif isinstance(obj, _Rng):
+    elif kind == _RNG:
         out = obj.generator() if restoring else obj
-    elif _frozen_dataclass(obj):
-        out = obj
-    elif hasattr(obj, "__dict__") and not isinstance(obj, type) and _plain_object(obj):
+    elif kind == _ROWS:
+        out = obj.array() if restoring else obj
+    elif kind == _PARTICLES and not restoring:
+        return _particle_set(obj, memo)
+    elif kind == _FIELDS or kind == _PARTICLES:
         cls = type(obj)
         out = cls.__new__(cls)
         memo[key] = out
@@ -121,7 +190,7 @@ def _copy(obj: Any, memo: dict[int, Any], restoring: bool) -> Any:
             if hasattr(obj, name):
                 object.__setattr__(out, name, _copy(getattr(obj, name), memo, restoring))
         return out
-    elif _slot_names(type(obj)) and not hasattr(obj, "__dict__") and _plain_object(obj):
+    elif kind == _SLOTTED:
         cls = type(obj)
         out = cls.__new__(cls)
         memo[key] = out
@@ -132,6 +201,21 @@ def _copy(obj: Any, memo: dict[int, Any], restoring: bool) -> Any:
     else:
         out = copy.deepcopy(obj, {})
     memo[key] = out
+    return out
+
+
+def _particle_set(ps: ParticleSet, memo: dict[int, Any]) -> ParticleSet:
+    """The copy of a particle set in a checkpoint: its path history as its used rows (module docstring)."""
+    out = ParticleSet.__new__(ParticleSet)
+    memo[id(ps)] = out
+    n = ps.n_hist
+    state = out.__dict__
+    for k, v in ps.__dict__.items():
+        if (k in _HISTORY_FIELDS and type(v) is np.ndarray and v.ndim >= 1 and type(n) is int
+                and 0 <= n <= v.shape[0] and id(v) not in memo):
+            state[k] = memo[id(v)] = _Rows(v, n)
+        else:
+            state[k] = _copy(v, memo, False)
     return out
 
 

@@ -29,10 +29,11 @@ _CHECKPOINT_SHARE = 50.0  # checkpoints at most every 50x their cost: <= 2 % of 
 
 
 def _finite_estimate(est: Any) -> bool:
-    return all(
-        bool(np.all(np.isfinite(np.asarray(a, dtype=np.float64))))
-        for a in (est.pose, est.pose_cov, est.landmarks, est.landmark_covs, est.path)
-    ) and math.isfinite(float(est.n_eff))
+    isfinite = np.isfinite
+    for a in (est.pose, est.pose_cov, est.landmarks, est.landmark_covs, est.path):
+        if not isfinite(np.asarray(a, dtype=np.float64)).all():  # the method: np.all's dispatch cost ~1.5 us an array
+            return False
+    return math.isfinite(float(est.n_eff))
 
 
 class SessionEstimates:
@@ -70,7 +71,7 @@ class SessionEstimates:
                 stamp = self._last_pose_stamp if self._last_pose_stamp is not None else self.config.start_stamp_ns
                 data = map_json(self.robot_id, est, stamp, ui)  # the map in one pass: recorded, put, parsed by readers
                 self._view.publish_map(data, ui, est, path_stamps(est, self._update_stamps, self._update_stamps_start))
-                cache = self._map_cache = (ui, data, est)
+                cache = self._map_cache = (ui, data, est, stamp)
                 now = time.monotonic()
                 if now >= self._next_checkpoint and ui > 0:
                     self._checkpoint = session_checkpoint.take(self._est)
@@ -80,15 +81,13 @@ class SessionEstimates:
             self._map_index = ui
             if publish:
                 self._pub_map_index = ui
-                _, data, est = cache
+                _, data, est, stamp = cache
                 path = np.asarray(est.path, dtype=np.float64)
                 rec, taps = self._recorder, self._taps
-                if (rec is not None and not rec.closed) or taps:
-                    m = self._view.map_model(data)  # parsed once a publication, shared with the readers
-                    if rec is not None and not rec.closed:
-                        rec.write_map(m, path, data=data)
-                    if taps:
-                        self._tap("write_map", m, path, data=data)
+                if rec is not None and not rec.closed:
+                    rec.write_map_json(stamp, data, path)  # the recorder needs the JSON and its stamp, not the model
+                if taps:
+                    self._tap("write_map", self._view.map_model(data), path, data=data)  # parsed once, shared with readers
                 pub = self._pub_map
                 if pub is not None:
                     try:

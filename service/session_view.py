@@ -64,17 +64,21 @@ class Counters:
     internal_errors: int = 0  #: failures of outputs (pose, map, taps) that never undid an update
 
 
-def path_stamps(est: Estimate, update_stamps: array, start: int) -> list[int]:
-    """The stamp of each epoch of ``est.path``: ``update_stamps`` holds the stamps of the epochs
-    from index ``start`` on (0 for an epoch it no longer holds)."""
+def path_stamps(est: Estimate, update_stamps: array, start: int) -> np.ndarray:
+    """The stamp of each epoch of ``est.path`` (int64, a new array): ``update_stamps`` holds the stamps of the
+    epochs from index ``start`` on (0 for an epoch it no longer holds). The caller owns ``update_stamps`` (the
+    worker: nothing appends to it meanwhile); it is read in place, not copied."""
     idx = np.asarray(est.path_stamps_index, dtype=np.int64).reshape(-1) - start
-    if not len(update_stamps):
-        return [0] * len(idx)
-    us = np.array(update_stamps, dtype=np.int64)  # a copy: the worker appends to the array
-    ok = (idx >= 0) & (idx < len(us))
     out = np.zeros(len(idx), dtype=np.int64)
-    out[ok] = us[idx[ok]]
-    return out.tolist()
+    n = len(update_stamps)
+    if n:
+        us = np.frombuffer(update_stamps, dtype=np.int64)  # a view: the array cannot grow while it lives
+        try:
+            ok = (idx >= 0) & (idx < n)
+            out[ok] = us[idx[ok]]
+        finally:
+            del us  # released before the worker appends again
+    return out
 
 
 def build_map(robot_id: str, est: Estimate, stamp_ns: int, update_index: int) -> MapEstimate:
@@ -135,7 +139,7 @@ class SessionView:
         self.map_index = -1
         self.n_eff: float | None = None
         self._path: np.ndarray = np.zeros((0, 3))
-        self._path_stamps: list[int] = []
+        self._path_stamps: np.ndarray = np.zeros(0, dtype=np.int64)  # made a list on read
         # the causal mean pose after every update (appended by the worker without the lock:
         # appends are atomic; halving happens under the lock, and readers cut to the shortest)
         self.hist_t = array("q")
@@ -171,8 +175,9 @@ class SessionView:
         self.hist_y.extend(ys)
         self.hist_th.extend(ths)
 
-    def publish_map(self, data: bytes, update_index: int, est: Estimate, stamps: list[int]) -> None:
-        """The map of ``est`` at ``update_index`` (``data``: its :func:`map_json`), with its path and N_eff."""
+    def publish_map(self, data: bytes, update_index: int, est: Estimate, stamps: np.ndarray) -> None:
+        """The map of ``est`` at ``update_index`` (``data``: its :func:`map_json`), with its path, the path's
+        stamps (:func:`path_stamps`: never mutated once published) and N_eff."""
         path = np.asarray(est.path, dtype=np.float64).reshape(-1, 3)  # a fresh array per estimate
         n_eff = float(max(0.0, est.n_eff))
         with self.lock:
@@ -198,7 +203,7 @@ class SessionView:
         n = min(len(t), len(x), len(y), len(th))
         return Trajectory(
             robot_id=self.robot_id,
-            path_stamps_ns=stamps,
+            path_stamps_ns=stamps.tolist(),
             path=[tuple(p) for p in path.tolist()],
             mean_stamps_ns=t[:n],
             mean=list(zip(x[:n], y[:n], th[:n])),
