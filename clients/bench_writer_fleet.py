@@ -177,27 +177,34 @@ def fleet_main(robots: int, duration_s: float, items: Path, base: Path | None, r
     print(f"{n} recordings, {len(data['messages'])} item messages over "
           f"{data['messages'][-1][0] if data['messages'] else 0:.1f} s; load {os.getloadavg()[0]:.2f}", flush=True)
     trees: list[tuple[str, Path | None]] = ([("base", base)] if base is not None else []) + [("this", None)]
-    cores: dict[str, list[float]] = {name: [] for name, _t in trees}
+    cpu: dict[str, list[float]] = {name: [] for name, _t in trees}
+    expected = (data["messages"][-1][0] if data["messages"] else 0.0) + 0.5  # a run taking longer was paused
     with tempfile.TemporaryDirectory(prefix="bench-writer-fleet-") as d:
         for i in range(repeat):
+            row: dict[str, float] = {}
             for name, tree in trees:
                 run_dir = Path(d) / f"{name}{i}"
                 run_dir.mkdir()
                 r = replay_process(data, tree, run_dir)
-                cores[name].append(r["cores"])
+                late = r["stream_s"] > expected
                 print(f"  {name}: writer CPU {r['cpu_s']:.2f} s over {r['window_s']:.1f} s = {r['cores']:.3f} cores, "
-                      f"{r['ms_per_robot_s']:.3f} ms/s a robot; {r['notes']} flush reports; "
-                      f"load {os.getloadavg()[0]:.2f}", flush=True)
+                      f"{r['ms_per_robot_s']:.3f} ms/s a robot; {r['notes']} flush reports; load "
+                      f"{os.getloadavg()[0]:.2f}" + ("; PAUSED or late (left out)" if late else ""), flush=True)
+                if not late:
+                    row[name] = r["cpu_s"]
                 for p in run_dir.iterdir():
                     p.unlink()
+            if len(row) == len(trees):  # only pairs where no run was paused
+                for name in row:
+                    cpu[name].append(row[name])
     for name, _t in trees:
-        v = sorted(cores[name])
-        print(f"{name}: median {v[len(v) // 2]:.3f} cores, best {v[0]:.3f} of {len(v)}")
-    if base is not None:
-        mb, mt = sorted(cores["base"])[repeat // 2], sorted(cores["this"])[repeat // 2]
-        print(f"this / base (medians): {mt / mb:.3f}")
-        pairs = [t / b for b, t in zip(cores["base"], cores["this"])]
-        print("this / base per pair: " + ", ".join(f"{p:.3f}" for p in pairs))
+        v = sorted(cpu[name])
+        if v:
+            print(f"{name}: writer CPU for the stream median {v[len(v) // 2]:.3f} s, best {v[0]:.3f} s of {len(v)}")
+    if base is not None and cpu["base"]:
+        k = len(cpu["base"]) // 2
+        print(f"this / base CPU (medians): {sorted(cpu['this'])[k] / sorted(cpu['base'])[k]:.3f}")
+        print("this / base per pair: " + ", ".join(f"{t / b:.3f}" for b, t in zip(cpu["base"], cpu["this"])))
     if check:
         if base is None:
             print("--check needs --base")

@@ -1,28 +1,77 @@
 """The Foxglove views of a recorded map, built by the recorder's writer process (``service/recorder_writer.py``;
 split from it by job): ``/slam/landmarks`` (a sphere and a 2-sigma ellipse per landmark) and, with the
 best particle's path, ``/slam/path`` (docs/recording.md). Each map is parsed and its views built before
-any of them is written, so a map that fails writes nothing. The views' JSON is formatted directly
-(:func:`service.foxglove.scene_update_json`, :func:`service.foxglove.poses_in_frame_json`: the bytes
-``json.dumps`` of the message dicts gives). The path grows by an epoch between maps and its older part
-rarely changes (the particles share their ancestors), so each robot's last path is kept as its
-poses' values and JSON strings (:class:`PathCache`) and only the poses whose values differ from the
-last path's, from the first that differs, are formatted again; likewise a landmark whose mean and
-ellipse are bit for bit those of the robot's last map keeps its strings (:class:`LandmarkCache`).
-The same bytes either way (tests/test_recorder_views.py).
+any of them is written, so a map that fails writes nothing. The views' JSON is the bytes of
+:func:`service.foxglove.scene_update_json` and :func:`service.foxglove.poses_in_frame_json` (the bytes
+``json.dumps`` of the message dicts gives), built from per-robot caches:
+
+- the path grows by an epoch between maps and its older part rarely changes (the particles share their
+  ancestors), so each robot's last path is kept as its poses' values and JSON strings (:class:`PathCache`)
+  and only the poses whose values differ from the last path's, from the first that differs, are formatted
+  again;
+- a landmark whose mean and covariance are bit for bit those of the robot's last map keeps its ellipse and
+  strings (:class:`LandmarkCache`); the others' ellipses (:func:`service.foxglove.landmark_rows`, one call
+  for all of them) and strings are computed again.
+
+The numbers' texts are ``repr``'s (as ``json.dumps`` writes floats), written for many at once by msgspec
+(:func:`float_texts`; ``service/json_floats.py`` explains why and when they agree), instead of one ``%r``
+a number: a landmark has 50 of them. The same bytes either way (tests/test_recorder_views.py).
 """
 
 from __future__ import annotations
 
-import numpy as np
-
 from collections import OrderedDict
 
+import msgspec
+import numpy as np
 from numpy.typing import NDArray
 
 from . import foxglove
+from .json_floats import FAST
 from .messages import MapEstimate
 
-__all__ = ["map_views", "PathCache"]
+__all__ = ["map_views", "PathCache", "LandmarkCache", "float_texts"]
+
+_encode = msgspec.json.Encoder().encode
+_SPHERE_M = 0.5  # the landmarks' sphere size (foxglove.scene_update_json's default)
+_SPHERE = foxglove._SPHERE.replace("%r", "%s")
+_PATH_POSE = foxglove._PATH_POSE.replace("%r", "%s")
+_LINE = (foxglove._LINE_HEAD + (foxglove._POINT * foxglove._ELLIPSE_POINTS).replace("}{", "},{")
+         + foxglove._LINE_TAIL).replace("%r", "%s")
+_ROW = 2 + 2 * foxglove._ELLIPSE_POINTS  # a landmark's numbers: its mean, then its ellipse's points
+
+
+def float_texts(values: NDArray[np.float64]) -> list[str]:
+    """``[repr(v) for v in values.ravel().tolist()]`` for finite ``values``. msgspec writes the shortest
+    round-trip digits ``repr`` writes for ``1e-4 <= |v| < 1e16`` and zeros (``service/json_floats.py``,
+    whose import-time check :data:`~service.json_floats.FAST` says whether the installed msgspec does);
+    the values outside that range (exponent notation in ``repr``) are given ``repr`` one by one."""
+    flat = np.ascontiguousarray(values, dtype=np.float64).ravel()
+    vals = flat.tolist()
+    if not FAST or not vals:
+        return list(map(repr, vals))
+    out = _encode(vals).decode("ascii")[1:-1].split(",")
+    a = np.abs(flat)
+    for k in np.flatnonzero(((a < 1e-4) & (a != 0.0)) | (a >= 1e16)).tolist():
+        out[k] = repr(vals[k])
+    return out
+
+
+def _path_strings(values: NDArray[np.float64]) -> list[str]:
+    """:func:`service.foxglove.path_pose_strings` of ``values`` (P, 4)."""
+    t = float_texts(values)
+    fmt = _PATH_POSE
+    return [fmt % tuple(t[k:k + 4]) for k in range(0, len(t), 4)]
+
+
+def _landmark_strings(rows: NDArray[np.float64]) -> tuple[list[str], list[str]]:
+    """:func:`service.foxglove.landmark_strings` of ``rows`` (L, 50), the sphere of the default size."""
+    t = float_texts(rows)
+    s = repr(_SPHERE_M)
+    sphere, line = _SPHERE, _LINE
+    spheres = [sphere % (t[k], t[k + 1], s, s, s) for k in range(0, len(t), _ROW)]
+    lines = [line % tuple(t[k + 2:k + _ROW]) for k in range(0, len(t), _ROW)]
+    return spheres, lines
 
 
 class PathCache:
@@ -47,7 +96,7 @@ class PathCache:
             m = min(len(old[1]), len(bits))
             diff = np.flatnonzero((old[0][:m] != bits[:m]).any(axis=1))
             k = int(diff[0]) if len(diff) else m
-        out = (old[1][:k] if k else []) + foxglove.path_pose_strings(vals[k:])
+        out = (old[1][:k] if k else []) + _path_strings(vals[k:])
         self.formatted += len(vals) - k
         if len(out) <= self.max_poses:
             self._paths[key] = (bits.copy(), out)
@@ -59,37 +108,37 @@ class PathCache:
 
 
 class LandmarkCache:
-    """Per key (a robot id), each landmark's numbers (:func:`service.foxglove.landmark_rows`) and sphere and
-    ellipse strings of its last map; up to ``max_landmarks`` in all, least recently used key dropped first."""
+    """Per key (a robot id), each landmark's mean and covariance (their bits) and sphere and ellipse strings
+    of its last map; up to ``max_landmarks`` in all, least recently used key dropped first."""
 
     def __init__(self, max_landmarks: int = 100_000) -> None:
         self.max_landmarks = max_landmarks
         self._maps: OrderedDict[str, dict[int, tuple[bytes, str, str]]] = OrderedDict()
         self._n = 0
-        self.formatted = 0  # landmarks formatted (not taken from the cache)
+        self.formatted = 0  # landmarks whose ellipse and strings were computed (not taken from the cache)
 
-    def strings(self, key: str, ids: list[int], rows: NDArray[np.float64]) -> tuple[list[str], list[str]]:
-        old = self._maps.pop(key, None) or {}
-        self._n -= len(old)
+    def strings(self, key: str, ids: list[int], means: NDArray[np.float64],
+                covs: NDArray[np.float64]) -> tuple[list[str], list[str]]:
+        """The sphere and ellipse strings of landmarks ``ids`` (distinct) with ``means`` (L, 2) and ``covs``
+        (L, 2, 2); ValueError (nothing cached changes) when a changed landmark's numbers are not finite."""
+        old = self._maps.get(key) or {}
+        inputs = np.column_stack((means, covs.reshape(-1, 4)))
+        keys = [row.tobytes() for row in inputs]
+        todo = [k for k, (i, b) in enumerate(zip(ids, keys)) if (hit := old.get(i)) is None or hit[0] != b]
         new: dict[int, tuple[bytes, str, str]] = {}
-        spheres, lines, todo = [], [], []
-        for k, (i, row) in enumerate(zip(ids, rows)):
-            b = row.tobytes()
-            hit = old.get(i)
-            if hit is not None and hit[0] == b:
-                new[i] = hit
-            else:
-                todo.append(k)
-                new[i] = (b, "", "")
         if todo:
-            sp, li = foxglove.landmark_strings(rows[todo])
+            sp, li = _landmark_strings(foxglove.landmark_rows(means[todo], covs[todo]))
             for k, s_, l_ in zip(todo, sp, li):
-                new[ids[k]] = (new[ids[k]][0], s_, l_)
+                new[ids[k]] = (keys[k], s_, l_)
             self.formatted += len(todo)
+        spheres, lines = [], []
         for i in ids:
-            _b, s_, l_ = new[i]
-            spheres.append(s_)
-            lines.append(l_)
+            hit = new.get(i) or old[i]
+            new[i] = hit
+            spheres.append(hit[1])
+            lines.append(hit[2])
+        if self._maps.pop(key, None) is not None:
+            self._n -= len(old)
         if len(new) <= self.max_landmarks:
             self._maps[key] = new
             self._n += len(new)
@@ -107,7 +156,8 @@ _LANDMARKS = LandmarkCache()
 def map_views(stamp: int, data: bytes, path: bytes | None, paths: PathCache | None = _PATHS,
               landmarks: LandmarkCache | None = _LANDMARKS) -> list[tuple[str, bytes]]:
     """The Foxglove views of one map (landmarks, and the path when given), built before any is written;
-    a cache None formats its view whole."""
+    a cache None formats its view whole (:func:`service.foxglove.scene_update_json`,
+    :func:`service.foxglove.poses_in_frame_json`)."""
     m = MapEstimate.from_json(data)
     ids = np.asarray([lm.id for lm in m.landmarks], dtype=np.int64)
     means = np.asarray([(lm.x, lm.y) for lm in m.landmarks], dtype=np.float64).reshape(-1, 2)
@@ -115,7 +165,7 @@ def map_views(stamp: int, data: bytes, path: bytes | None, paths: PathCache | No
     if landmarks is None or len(set(ids.tolist())) != len(ids):  # ids repeat: no cache by id
         out = [("/slam/landmarks", foxglove.scene_update_json(stamp, ids, means, covs))]
     else:
-        spheres, lines = landmarks.strings(m.robot_id, ids.tolist(), foxglove.landmark_rows(means, covs))
+        spheres, lines = landmarks.strings(m.robot_id, ids.tolist(), means, covs)
         out = [("/slam/landmarks", foxglove.scene_update_json_from(stamp, ids, spheres, lines))]
     if path is not None:
         poses = np.frombuffer(path, dtype=np.float64).reshape(-1, 3)
