@@ -142,10 +142,15 @@ def run_fleet(
     cpu_of_service: Callable[[], float | None],
     wait_timeout: float = 120.0,
     batch: int = 64,
+    spread_s: float | None = None,
 ) -> FleetResult:
     """Publish every robot's stream (``(robot_id, [RunConfig, data...])``) at ``rate`` x real time
     from this thread; ``on_put(robot_id, channel, msg, perf_counter_time)`` after each put (for a
-    batch, per member). ``batch``: at most this many messages due together in one sample (1: single)."""
+    batch, per member). ``batch``: at most this many messages due together in one sample (1: single).
+    Robot ``i`` of ``n`` starts ``i / n`` of ``spread_s`` (default: one control period) after the first:
+    with one control period the robots' observation epochs all fall within that period (their worlds
+    observe at the same control indices); with the observation period they are spread over it, as
+    independent robots' are (docs/live-performance.md, "Phases")."""
     import zenoh
 
     from clients.publish import KEY_PREFIX, _send_config, _wait_connected, _wait_handled, channel_of, query_status
@@ -167,7 +172,7 @@ def run_fleet(
         for i, (rid, msgs) in enumerate(streams):
             _send_config(zs, pubs[(rid, "config")], msgs[0], rid, 30.0)
             t0 = msgs[1].stamp_ns
-            shift = i * control_period_s / max(1, n)
+            shift = i * (control_period_s if spread_s is None else spread_s) / max(1, n)
             groups: list[tuple[float, list[Any]]] = []  # messages due together (batch > 1), in stream order
             for m in msgs[1:]:
                 due = (getattr(m, "stamp_ns", t0) - t0) * 1e-9 / rate + shift

@@ -41,7 +41,9 @@ def print_report(res: dict[str, Any]) -> None:
                   f"p99 {lat['p99']:.1f} ms")
     for r in res.get("realtime") or []:
         lat, lag = r["latency_ms"], r["put_lag_ms"]
-        print(f"  {r['robots']} robots at {r.get('rate', 1.0):g}x real time for {r['duration_s']:.0f} s: {r['messages']} messages, "
+        phase = {"epoch": ", observation epochs spread (--phase epoch)",
+                 "control": ", every robot's epoch in one control period (--phase control)"}.get(res.get("phase", ""), "")
+        print(f"  {r['robots']} robots at {r.get('rate', 1.0):g}x real time for {r['duration_s']:.0f} s{phase}: {r['messages']} messages, "
               f"{r['messages_per_s']:.0f} msg/s from one publishing thread: {'HELD' if r['held'] else 'not held'}")
         if lat.get("n"):
             print(f"    observation put -> pose on zenoh: p50 {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms, "

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from clients.bench_fleet import SCENARIOS, fleet_sizes
+from service.zenoh_drain import DrainedSubscriber
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +194,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
             res["topology"] = f"router {ep}; instances {urls}"
             with zenoh.open(make_config(connect=[ep], overrides=['mode:"client"'])) as zs:
                 probe = LatencyProbe()
-                sub = zs.declare_subscriber(probe.KEY, probe.on_pose)
+                sub = DrainedSubscriber(zs, probe.KEY, probe.on_pose, name="bench-probe")  # fewer GIL hand-overs
                 try:
                     base, seq = simulate(SimConfig(seed=0, loops=1))
                     base = base.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})

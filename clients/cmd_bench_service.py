@@ -48,6 +48,7 @@ from clients.bench_procs import cores as _cores
 from clients.bench_procs import cpu_delta as _cpu_delta
 from clients.bench_procs import tree_cpu_by_kind as _tree_cpu
 from clients.bench_service_report import print_report
+from service.zenoh_drain import DrainedSubscriber
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +80,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shards", type=int, default=1, metavar="K",
                    help="run the service's sessions in K shard processes behind a router process "
                         "(docs/fleet.md 'Shards'; default %(default)s: one process)")
+    p.add_argument("--phase", choices=("epoch", "control"), default="epoch",
+                   help="real-time test: robot i of N starts i/N of an observation period after the first "
+                        "(epoch: the robots' observation epochs spread as independent robots'), or of a control "
+                        "period (control: every robot's epoch in the same 25 ms, the worst case; "
+                        "docs/live-performance.md 'Phases'; default %(default)s)")
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -150,7 +156,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     if args.shards > 1 and args.zenoh_connect:
         raise SystemExit("bench-service: --shards starts the service; with --zenoh-connect drop --shards")
     results: dict[str, Any] = {"estimator": args.estimator, "particles": args.particles, "truth": not args.no_truth,
-                               "batch": args.batch, "shards": args.shards,
+                               "batch": args.batch, "shards": args.shards, "phase": args.phase,
                                "crosscheck_every_s": args.crosscheck_every, "crosscheck_cpu": args.crosscheck_cpu}
     with tempfile.TemporaryDirectory(prefix="sofastslam-bench-") as tmp:
         work = Path(tmp)
@@ -165,7 +171,7 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         try:
             with open_client_session([endpoint]) as zs:
                 probe = _LatencyProbe()
-                sub = zs.declare_subscriber(probe.KEY, probe.on_pose)
+                sub = DrainedSubscriber(zs, probe.KEY, probe.on_pose, name="bench-probe")  # fewer GIL hand-overs
                 try:
                     base_cfg, seq = simulate(SimConfig(seed=0, loops=args.loops))
                     base_cfg = base_cfg.model_copy(update={"estimator": args.estimator, "particles": args.particles, "seed": 1})
@@ -298,6 +304,9 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
         rid = f"{prefix}{i:03d}"
         streams.append((rid, _messages(cfg, seq, rid, not args.no_truth, args.duration)))
     period = float(np.median(np.diff(scen[0][1].control_stamps_ns[:100]))) * 1e-9
+    # --phase epoch: robots spread over an observation period (independent robots); control: within one
+    # control period, so that every robot's observation epoch falls in the same control period
+    spread = float(np.median(np.diff(scen[0][1].epoch_stamps_ns))) * 1e-9 if args.phase == "epoch" else period
     hooks = {rid: probe.hook(rid) for rid, _ in streams}
 
     readings: list[dict[str, float] | None] = []
@@ -310,7 +319,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
     try:
         fr = run_fleet(zs, streams, rate=args.rate, control_period_s=period,
                        on_put=lambda rid, ch, msg, t: hooks[rid](ch, msg, t), cpu_of_service=cpu,
-                       wait_timeout=args.duration * 3 + 120, batch=args.batch)
+                       wait_timeout=args.duration * 3 + 120, batch=args.batch, spread_s=spread)
     except Exception as exc:  # noqa: BLE001 - reported as this N's error
         return {"robots": n, "duration_s": args.duration, "messages": 0, "wall_s": 0.0, "messages_per_s": 0.0,
                 "errors": [repr(exc)], "latency_ms": {"n": 0}, "poses_missing": 0, "all_processed": False,

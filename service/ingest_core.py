@@ -60,6 +60,7 @@ from .messages import (
 from .messages_batch import Batch
 from .options import RateLimitedLog
 from .session import KEY_PREFIX
+from .zenoh_drain import DrainedSubscriber
 
 __all__ = ["Ingest", "IngestGate", "CHANNELS"]
 
@@ -120,7 +121,8 @@ class Ingest:
         self._sub = None
         if zenoh_session is not None and subscribe:  # else nothing until set_gate(...) subscribes
             try:
-                self._sub = zenoh_session.declare_subscriber(f"{key_prefix}/robots/**", self._on_sample)
+                self._sub = DrainedSubscriber(zenoh_session, f"{key_prefix}/robots/**", self._on_sample,
+                                              name="ingest-drain")
             except BaseException:
                 self._stop_admin(1.0)
                 raise
@@ -181,7 +183,7 @@ class Ingest:
             return
         if self._sub is not None and wanted == f"{self._prefix}**":
             return
-        new = self._zs.declare_subscriber(wanted, self._on_sample)
+        new = DrainedSubscriber(self._zs, wanted, self._on_sample, name="ingest-drain")
         old, self._sub = self._sub, new
         _undeclare(old)
         log.info("ingest: subscribed to %s", wanted)

@@ -158,7 +158,14 @@ class InputQueue:
             return False
         # A control or truth message need not wake a worker that wakes by itself before the message
         # could be released (hold_s): at real time one wake per two control periods, not one per message.
-        if self.sleeping and (urgent or self.wake_by > time.monotonic() + self.hold_s):
+        if urgent:
+            wake = self.wake
+            ahead = getattr(wake, "set_urgent", None)
+            if ahead is not None:  # a pool's: a session already queued or running is put ahead too
+                ahead()
+            elif self.sleeping:
+                wake.set()
+        elif self.sleeping and self.wake_by > time.monotonic() + self.hold_s:
             self.wake.set()
         return True
 

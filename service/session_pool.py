@@ -48,15 +48,20 @@ class PoolWake:
     def set(self) -> None:
         self._pool.wake(self._job)
 
+    def set_urgent(self) -> None:
+        """Make the session ready ahead of the others (it holds an observation epoch)."""
+        self._pool.wake(self._job, urgent=True)
+
 
 class _Slot:
     """A session's scheduling state in the pool (guarded by the pool's lock)."""
 
-    __slots__ = ("state", "token")
+    __slots__ = ("state", "token", "urgent")
 
     def __init__(self) -> None:
         self.state = _PARKED
         self.token = 0  # bumped whenever the session is parked: older timers are void
+        self.urgent = False  # an observation arrived since it was queued: it goes ahead
 
 
 class WorkerPool:
@@ -67,6 +72,7 @@ class WorkerPool:
             raise ValueError(f"WorkerPool: expected at least 1 thread, got {threads}")
         self._cond = threading.Condition(threading.Lock())
         self._ready: deque[Any] = deque()
+        self._urgent: deque[Any] = deque()  # ready sessions woken by an observation, taken first
         self._timers: list[tuple[float, int, int, Any]] = []  # (due, order, token, job)
         self._order = itertools.count()
         self._closed = False
@@ -90,20 +96,33 @@ class WorkerPool:
         self.wake(job)
         return wake
 
-    def wake(self, job: Any) -> None:
-        """Make ``job`` ready (a running one runs again after its pass)."""
+    def wake(self, job: Any, urgent: bool = False) -> None:
+        """Make ``job`` ready (a running one runs again after its pass); ``urgent`` (an observation
+        epoch arrived) puts it ahead of the sessions queued without one."""
         slot = job._pool_slot
         with self._cond:
-            if slot.state == _PARKED:
+            state = slot.state
+            if state == _PARKED:
                 slot.state = _READY
                 job._in.sleeping = False
-                self._ready.append(job)
+                if urgent:
+                    slot.urgent = True
+                    self._urgent.append(job)
+                else:
+                    self._ready.append(job)
                 # a busy thread takes it after its pass: another is woken only when none runs or
                 # the ready queue grows (a slow pass), so a wake costs one thread switch at most
-                if self._running == 0 or len(self._ready) > _BACKLOG_PER_THREAD * self._running:
+                if self._running == 0 or len(self._ready) + len(self._urgent) > _BACKLOG_PER_THREAD * self._running:
                     self._cond.notify()
-            elif slot.state == _RUNNING:
+            elif state == _RUNNING:
                 slot.state = _AGAIN
+                slot.urgent = slot.urgent or urgent
+            elif state == _AGAIN:
+                slot.urgent = slot.urgent or urgent
+            elif urgent and state == _READY and not slot.urgent:
+                slot.urgent = True
+                self._ready.remove(job)
+                self._urgent.append(job)
 
     def close(self, timeout: float = 10.0) -> None:
         """Stop the threads once no session is ready (the sessions are closed first)."""
@@ -127,9 +146,10 @@ class WorkerPool:
                         slot.state = _READY
                         job._in.sleeping = False
                         self._ready.append(job)
-                if self._ready:
-                    job = self._ready.popleft()
+                if self._urgent or self._ready:
+                    job = self._urgent.popleft() if self._urgent else self._ready.popleft()
                     job._pool_slot.state = _RUNNING
+                    job._pool_slot.urgent = False
                     self._running += 1
                     return job
                 if self._closed:
@@ -181,7 +201,8 @@ class WorkerPool:
                             self._cond.notify_all()
                     return
                 inq.sleeping = False
-            # more work: back to the end of the ready queue, taken next by this thread (no other
-            # thread is woken for it: two threads trading one busy session would trade the GIL)
+            # more work: back to the end of the ready queue (ahead if an observation came meanwhile),
+            # taken next by this thread (no other thread is woken for it: two threads trading one busy
+            # session would trade the GIL)
             slot.state = _READY
-            self._ready.append(job)
+            (self._urgent if slot.urgent else self._ready).append(job)

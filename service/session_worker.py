@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import zlib
 from array import array
 from collections import Counter
 from typing import Any
@@ -52,6 +53,11 @@ _MERGE_BYTES = 16 * 1024
 def _is_raw_batch(item: Any) -> bool:
     return item is not STOP and item[0] == "batch" and item[1] is None
 
+
+
+def map_phase(robot_id: str) -> float:
+    """A fraction of the map period in [0, 1), fixed by ``robot_id`` (CRC-32 of its UTF-8 bytes)."""
+    return zlib.crc32(robot_id.encode()) / 2.0**32
 
 class SessionWorker(SessionLane):
     """The worker side of :class:`~service.session.RobotSession` (see the module docstring)."""
@@ -90,7 +96,10 @@ class SessionWorker(SessionLane):
         self._map_index = -1  # update index of the readers' map
         self._pub_map_index = -1  # ... of the map last put on Zenoh and recorded
         now = time.monotonic()
-        self._next_map = now + opts.map_period_s
+        # The first map after a phase of the period fixed by the robot's id: sessions started together
+        # (a fleet connecting at once) spread their map publications (and the checkpoints taken with
+        # them) over the period instead of all building a map in the same instant every period.
+        self._next_map = now + opts.map_period_s * map_phase(self.robot_id)
         self._idle_s = min(_IDLE_MAP_S, opts.map_period_s)
         self._last_batch_wall = now
         self._checkpoint: Any = None
