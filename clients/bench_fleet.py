@@ -122,6 +122,27 @@ class FleetResult:
     errors: list[str]
 
 
+PHASES = ("epoch", "control")
+
+
+def add_phase_argument(p: Any) -> None:
+    """``--phase epoch|control`` of the fleet benchmarks (see :func:`phase_spread`)."""
+    p.add_argument("--phase", choices=PHASES, default="epoch",
+                   help="robot i of N starts i/N of an observation period after the first (epoch: the robots' "
+                        "observation epochs spread as independent robots'), or of a control period (control: "
+                        "every robot's epoch in the same 25 ms, the worst case; docs/live-performance.md "
+                        "'Phases'; default %(default)s)")
+
+
+def phase_spread(seq: Any, phase: str) -> float:
+    """The interval (s) over which :func:`run_fleet` spreads the robots' starts for ``--phase``: the median
+    observation period of ``seq`` (epoch) or its median control period (control)."""
+    if phase not in PHASES:
+        raise ValueError(f"phase {phase!r}: expected one of {PHASES}")
+    stamps = seq.epoch_stamps_ns if phase == "epoch" else seq.control_stamps_ns[:100]
+    return float(np.median(np.diff(stamps))) * 1e-9
+
+
 def held(r: dict[str, Any], p99_target_ms: float = P99_TARGET_MS) -> bool:
     """True when the fleet run ``r`` (:func:`summary` of a :class:`FleetResult`) held real time."""
     lat = r["latency_ms"]

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from clients.bench_fleet import SCENARIOS, fleet_sizes
+from clients.bench_fleet import SCENARIOS, add_phase_argument, fleet_sizes, phase_spread
 from service.zenoh_drain import DrainedSubscriber
 
 log = logging.getLogger(__name__)
@@ -43,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--particles", type=int, default=100, help="particles (default %(default)s)")
     p.add_argument("--estimator", default="sofastslam", help="estimator (default %(default)s)")
     p.add_argument("--no-truth", action="store_true", help="do not stream the truth channels")
+    add_phase_argument(p)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -128,7 +129,7 @@ def _fleet_run(zs: Any, probe: Any, scen: list[Any], args: argparse.Namespace, n
 
     fr = run_fleet(zs, streams, rate=args.rate, control_period_s=period,
                    on_put=lambda rid, ch, msg, t: hooks[rid](ch, msg, t), cpu_of_service=cpu,
-                   wait_timeout=args.duration * 3 + 120)
+                   wait_timeout=args.duration * 3 + 120, spread_s=phase_spread(scen[0][1], args.phase))
     time.sleep(0.2)
     per_robot: dict[str, dict[str, int]] = {}
     dropped: dict[str, int] = {}

@@ -43,6 +43,7 @@ import numpy as np
 
 from clients.bench_fleet import SCENARIOS, fleet_sizes
 from clients.bench_fleet import LatencyProbe as _LatencyProbe
+from clients.bench_fleet import add_phase_argument, phase_spread
 from clients.bench_fleet import warmup_ids as _warmup_ids
 from clients.bench_procs import cores as _cores
 from clients.bench_procs import cpu_delta as _cpu_delta
@@ -80,11 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shards", type=int, default=1, metavar="K",
                    help="run the service's sessions in K shard processes behind a router process "
                         "(docs/fleet.md 'Shards'; default %(default)s: one process)")
-    p.add_argument("--phase", choices=("epoch", "control"), default="epoch",
-                   help="real-time test: robot i of N starts i/N of an observation period after the first "
-                        "(epoch: the robots' observation epochs spread as independent robots'), or of a control "
-                        "period (control: every robot's epoch in the same 25 ms, the worst case; "
-                        "docs/live-performance.md 'Phases'; default %(default)s)")
+    add_phase_argument(p)
     p.add_argument("--json", default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=run)
 
@@ -304,9 +301,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
         rid = f"{prefix}{i:03d}"
         streams.append((rid, _messages(cfg, seq, rid, not args.no_truth, args.duration)))
     period = float(np.median(np.diff(scen[0][1].control_stamps_ns[:100]))) * 1e-9
-    # --phase epoch: robots spread over an observation period (independent robots); control: within one
-    # control period, so that every robot's observation epoch falls in the same control period
-    spread = float(np.median(np.diff(scen[0][1].epoch_stamps_ns))) * 1e-9 if args.phase == "epoch" else period
+    spread = phase_spread(scen[0][1], args.phase)
     hooks = {rid: probe.hook(rid) for rid, _ in streams}
 
     readings: list[dict[str, float] | None] = []
