@@ -4,12 +4,13 @@
    real time, in process, recording, two maps a second) and keeps every message the service sends its
    writer process, with its time from the first one, as the bytes that went over the socket; and which
    recordings it opened (flush period, chunk size, compression).
-2. **measure** (:func:`replay_process`): starts a writer process (``python -m service.recorder_writer FD``
-   of this tree, or of another checkout given with ``--base DIR``, e.g. ``git worktree add /tmp/w-base
-   HEAD``), opens the same recordings in a temporary directory, and sends it the captured messages at
-   their captured times from this process (a thread reads its replies and notes). Prints the writer
-   process's CPU (``/proc``, user + system) over the stream, in cores and in ms of CPU per s a robot;
-   with ``--base`` the two writers run in turn, ``--repeat`` times (the machine's load changes alike).
+2. **measure** (:func:`replay_process`): starts a writer process (``python -m service.recorder_writer FD``)
+   of this tree and, with ``--base DIR``, one of another checkout (e.g. ``git worktree add /tmp/w-base
+   HEAD``), opens the same recordings in a temporary directory in each, and sends each the captured
+   messages at their captured times from this process, side by side (a thread reads their replies and
+   notes). Prints each writer process's CPU (``/proc``, user + system) over the stream, in cores and in
+   ms of CPU per s a robot, ``--repeat`` times, and the ratio of the two per run (a pause of the
+   machine's processes, or its load, changes both alike).
 3. **same bytes** (:func:`replay_fixed`, ``--check``): both trees write the captured items into files with
    the flushes at the same items (a ``flush`` request of each recording every ``--check-every`` of its
    item messages, the timed flushes off), each in a fresh interpreter; every file is compared byte for
@@ -82,43 +83,56 @@ def _command(tree: Path | None) -> list[str]:
     return [sys.executable, "-c", code]
 
 
-def replay_process(data: dict[str, Any], tree: Path | None, directory: Path) -> dict[str, float]:
-    """Send the captured messages at their times to a writer process of ``tree``; its CPU figures."""
+def replay_process(data: dict[str, Any], trees: list[Path | None], directory: Path) -> list[dict[str, float]]:
+    """Send the captured messages at their times to one writer process of each of ``trees`` at once (each
+    message to every writer in turn, the order alternating), so that a pause of this machine's processes
+    hits all of them alike; each writer's CPU figures."""
     from clients.bench_procs import proc_cpu_s
     from service.recorder_proc import WriterProcess
 
-    notes = [0]
+    notes = [0] * len(trees)
     lock = threading.Lock()
 
-    def on_note(_g: Any, kind: str, _key: Any, value: Any) -> None:
-        with lock:
-            notes[0] += len(value) if kind == "flushes" else kind == "flushed"
+    def on_note(i: int) -> Any:
+        def note(_g: Any, kind: str, _key: Any, value: Any) -> None:
+            with lock:
+                notes[i] += len(value) if kind == "flushes" else kind == "flushed"
+        return note
 
-    g = WriterProcess(on_note, lambda _g: None, command=_command(tree))
+    procs: list[WriterProcess] = []
     try:
-        for rid, (period, chunk, comp) in data["opens"].items():
-            g.call(("open", rid, str(directory / f"r{rid}.mcap"), period, chunk, comp), 30.0)
+        for i, tree in enumerate(trees):
+            procs.append(WriterProcess(on_note(i), lambda _g: None, command=_command(tree)))
+            for rid, (period, chunk, comp) in data["opens"].items():
+                procs[i].call(("open", rid, str(directory / f"w{i}-r{rid}.mcap"), period, chunk, comp), 30.0)
         msgs = data["messages"]
-        c0 = proc_cpu_s(g.pid) or 0.0
+        c0 = [proc_cpu_s(g.pid) or 0.0 for g in procs]
         start = time.perf_counter() + 0.1
-        for t, raw in msgs:
+        orders = [procs, procs[::-1]]
+        for k, (t, raw) in enumerate(msgs):
             wait = start + t - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-            with g._send_lock:
-                g.conn.send_bytes(raw)
+            for g in orders[k & 1]:
+                with g._send_lock:
+                    g.conn.send_bytes(raw)
         stream = time.perf_counter() - start
         time.sleep(max(p for p, _c, _z in data["opens"].values()) + 0.2)  # the last timed flushes
         window = time.perf_counter() - start
-        c1 = proc_cpu_s(g.pid) or 0.0
-        for rid in data["opens"]:
-            g.call(("close", rid), 60.0)
-        g.call(("exit",), 30.0)
+        c1 = [proc_cpu_s(g.pid) or 0.0 for g in procs]
+        for g in procs:
+            for rid in data["opens"]:
+                g.call(("close", rid), 60.0)
+            g.call(("exit",), 30.0)
     finally:
-        g.wait(30.0)
-    cpu = c1 - c0
-    return {"cpu_s": cpu, "cores": cpu / window, "stream_s": stream, "window_s": window,
-            "ms_per_robot_s": 1e3 * cpu / window / max(1, len(data["opens"])), "notes": notes[0]}
+        for g in procs:
+            g.wait(30.0)
+    out = []
+    for i in range(len(trees)):
+        cpu = c1[i] - c0[i]
+        out.append({"cpu_s": cpu, "cores": cpu / window, "stream_s": stream, "window_s": window,
+                    "ms_per_robot_s": 1e3 * cpu / window / max(1, len(data["opens"])), "notes": notes[i]})
+    return out
 
 
 # ------------------------------------------------------------------------------- the same bytes
@@ -178,33 +192,26 @@ def fleet_main(robots: int, duration_s: float, items: Path, base: Path | None, r
           f"{data['messages'][-1][0] if data['messages'] else 0:.1f} s; load {os.getloadavg()[0]:.2f}", flush=True)
     trees: list[tuple[str, Path | None]] = ([("base", base)] if base is not None else []) + [("this", None)]
     cpu: dict[str, list[float]] = {name: [] for name, _t in trees}
-    expected = (data["messages"][-1][0] if data["messages"] else 0.0) + 0.5  # a run taking longer was paused
+    expected = (data["messages"][-1][0] if data["messages"] else 0.0) + 0.5
     with tempfile.TemporaryDirectory(prefix="bench-writer-fleet-") as d:
         for i in range(repeat):
-            row: dict[str, float] = {}
-            for name, tree in trees:
-                run_dir = Path(d) / f"{name}{i}"
-                run_dir.mkdir()
-                r = replay_process(data, tree, run_dir)
-                late = r["stream_s"] > expected
+            run_dir = Path(d) / f"run{i}"
+            run_dir.mkdir()
+            results = replay_process(data, [t for _n, t in trees], run_dir)
+            paused = results[0]["stream_s"] > expected  # the writers had their messages in bursts
+            for (name, _t), r in zip(trees, results):
+                cpu[name].append(r["cpu_s"])
                 print(f"  {name}: writer CPU {r['cpu_s']:.2f} s over {r['window_s']:.1f} s = {r['cores']:.3f} cores, "
                       f"{r['ms_per_robot_s']:.3f} ms/s a robot; {r['notes']} flush reports; load "
-                      f"{os.getloadavg()[0]:.2f}" + ("; PAUSED or late (left out)" if late else ""), flush=True)
-                if not late:
-                    row[name] = r["cpu_s"]
-                for p in run_dir.iterdir():
-                    p.unlink()
-            if len(row) == len(trees):  # only pairs where no run was paused
-                for name in row:
-                    cpu[name].append(row[name])
+                      f"{os.getloadavg()[0]:.2f}" + ("; paused (both alike)" if paused else ""), flush=True)
+            for p in run_dir.iterdir():
+                p.unlink()
     for name, _t in trees:
         v = sorted(cpu[name])
-        if v:
-            print(f"{name}: writer CPU for the stream median {v[len(v) // 2]:.3f} s, best {v[0]:.3f} s of {len(v)}")
-    if base is not None and cpu["base"]:
-        k = len(cpu["base"]) // 2
-        print(f"this / base CPU (medians): {sorted(cpu['this'])[k] / sorted(cpu['base'])[k]:.3f}")
-        print("this / base per pair: " + ", ".join(f"{t / b:.3f}" for b, t in zip(cpu["base"], cpu["this"])))
+        print(f"{name}: writer CPU for the stream median {v[len(v) // 2]:.3f} s, best {v[0]:.3f} s of {len(v)}")
+    if base is not None:
+        pairs = sorted(t / b for b, t in zip(cpu["base"], cpu["this"]))
+        print(f"this / base CPU, per run: {', '.join(f'{p:.3f}' for p in pairs)}; median {pairs[len(pairs) // 2]:.3f}")
     if check:
         if base is None:
             print("--check needs --base")

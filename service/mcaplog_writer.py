@@ -65,9 +65,9 @@ class LogWriter:
         self._writer.start(profile="", library=LIBRARY)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._seq: Counter[str] = Counter()
+        self._seq: Counter[int] = Counter()  # each channel's next sequence number
         # records collected for fast_add_many (see write_raw), in order
-        self._p_topics: list[str] = []
+        self._p_cids: list[int] = []
         self._p_stamps: list[int] = []
         self._p_payloads: list[bytes] = []
         self._closed = False
@@ -108,6 +108,10 @@ class LogWriter:
     #: (docs/recording.md, "How the writer encodes"); None: each record is added when written
     fast_add_many: Any = None
 
+    def channel_id(self, topic: str) -> int:
+        """The id of registered ``topic`` (KeyError otherwise), for :meth:`write_checked`."""
+        return self._channels[topic]
+
     def write_raw(self, topic: str, stamp_ns: int, data: bytes) -> None:
         """Write pre-encoded JSON ``data`` on a registered ``topic`` (KeyError otherwise)."""
         cid = self._channels[topic]
@@ -117,14 +121,14 @@ class LogWriter:
                 raise ValueError(f"write_raw: expected a stamp in 0..2**64-1, got {stamp}")
             if not isinstance(data, bytes):
                 raise ValueError(f"write_raw: expected bytes, got {type(data).__name__}")
-            self._p_topics.append(topic)
+            self._p_cids.append(cid)
             self._p_stamps.append(stamp)
             self._p_payloads.append(data)
             if len(self._p_payloads) >= DRAIN_AT:
                 self._drain()
             return
-        seq = self._seq[topic]
-        self._seq[topic] = seq + 1
+        seq = self._seq[cid]
+        self._seq[cid] = seq + 1
         fast = self.fast_add
         if fast is not None:
             fast(self._writer, cid, int(stamp_ns), data, seq)
@@ -157,42 +161,52 @@ class LogWriter:
         kinds = set(map(type, payloads))
         if kinds != {bytes} and not all(issubclass(k, bytes) for k in kinds):
             raise ValueError("write_raw_many: expected every payload to be bytes")
+        self.write_checked(list(map(self._channels.__getitem__, topics)), stamps, payloads)
+
+    def write_checked(self, cids: Sequence[int], stamps: Sequence[int], payloads: Sequence[bytes]) -> None:
+        """:meth:`write_raw_many` of records the caller has checked: ``cids`` registered channel ids
+        (:meth:`channel_id`), ``stamps`` ints in 0..2**64-1, ``payloads`` bytes (service/recorder_bulk.py
+        checks its items whole before it writes any record of them)."""
         if self.fast_add_many is not None:
-            self._p_topics.extend(topics)
+            self._p_cids.extend(cids)
             self._p_stamps.extend(stamps)
             self._p_payloads.extend(payloads)
             if len(self._p_payloads) >= DRAIN_AT:
                 self._drain()
             return
-        add, seq, channels = self._writer.add_message, self._seq, self._channels
-        for topic, t, data in zip(topics, stamps, payloads):
-            s = seq[topic]
-            seq[topic] = s + 1
-            add(channel_id=channels[topic], log_time=t, publish_time=t, data=data, sequence=s)
+        add, seq = self._writer.add_message, self._seq
+        for cid, t, data in zip(cids, stamps, payloads):
+            s = seq[cid]
+            seq[cid] = s + 1
+            add(channel_id=cid, log_time=t, publish_time=t, data=data, sequence=s)
 
     def _drain(self) -> None:
-        """Hand the collected records to ``fast_add_many``, each topic's sequence counting on from where it was."""
+        """Hand the collected records to ``fast_add_many``, each channel's sequence counting on from where it
+        was: the records sorted by channel (stable), each channel's run numbered from its next sequence."""
         payloads = self._p_payloads
         if not payloads:
             return
-        topics, stamps = self._p_topics, self._p_stamps
-        self._p_topics, self._p_stamps, self._p_payloads = [], [], []
+        cids = np.array(self._p_cids, dtype=np.int64)
+        stamps = self._p_stamps
+        self._p_cids, self._p_stamps, self._p_payloads = [], [], []
         n = len(payloads)
-        cids = np.fromiter(map(self._channels.__getitem__, topics), dtype=np.int64, count=n)
+        order = np.argsort(cids, kind="stable")
+        by_channel = cids[order]
+        starts = np.flatnonzero(np.concatenate(([True], by_channel[1:] != by_channel[:-1])))
+        counts = np.diff(np.append(starts, n))
+        chans = by_channel[starts].tolist()
+        seq = self._seq
+        first = np.array([seq[c] for c in chans], dtype=np.int64)
         seqs = np.empty(n, dtype=np.int64)
-        for pos in np.unique(cids, return_index=True)[1].tolist():
-            sel = cids == cids[pos]
-            k = int(np.count_nonzero(sel))
-            s0 = self._seq[topics[pos]]
-            seqs[sel] = np.arange(s0, s0 + k)
-            self._seq[topics[pos]] = s0 + k
+        seqs[order] = np.arange(n) + np.repeat(first - starts, counts)
+        for c, k in zip(chans, counts.tolist()):
+            seq[c] += k
         self.fast_add_many(self._writer, cids, np.asarray(stamps, dtype=np.uint64), payloads, seqs)
 
     def write(self, msg: RunConfig | Control | Observations | GroundTruth | TrueMap, stamp_ns: int | None = None) -> None:
         """Write one schema message on its topic."""
         cid = self._channel_for(type(msg))
         self._drain()
-        topic = _TOPIC_OF[type(msg)]
         if stamp_ns is None:
             stamp_ns = getattr(msg, "stamp_ns", None)
             if stamp_ns is None:  # RunConfig
@@ -202,9 +216,9 @@ class LogWriter:
             log_time=int(stamp_ns),
             publish_time=int(stamp_ns),
             data=msg.to_json(),
-            sequence=self._seq[topic],
+            sequence=self._seq[cid],
         )
-        self._seq[topic] += 1
+        self._seq[cid] += 1
         if isinstance(msg, RunConfig):
             self._writer.add_metadata(
                 "sofastslam",

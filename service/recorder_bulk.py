@@ -113,7 +113,7 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
             return "bad_stamp"
         if type(raws) is not list or len(raws) != len(stamps) or not _all_type(raws, bytes):
             return "bad_payload"
-        w.write_raw_many([topic] * len(stamps), stamps, raws)
+        w.write_checked([w.channel_id(topic)] * len(stamps), stamps, raws)  # checked just above
         return None
     if len(item) != 19:
         return "bad_item"
@@ -141,19 +141,20 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
         px, py, pt = [xs[k] for k in ok], [ys[k] for k in ok], [ths[k] for k in ok]
     else:
         ok = fk
-    # per update k: the input, its estimate, and (k in ok) its Foxglove pose; one (topic, stamp, payload)
-    # group of 2 or 3 records per update, flattened at once
-    tgroups = [(topic, _EST)] * n
+    # per update k: the input, its estimate, and (k in ok) its Foxglove pose; one (channel, stamp, payload)
+    # group of 2 or 3 records per update, flattened at once; everything was checked above (write_checked)
+    two = (w.channel_id(topic), w.channel_id(_EST))
+    cgroups = [two] * n
     sgroups = list(zip(stamps, stamps))
     pgroups = list(zip(raws, ests))
     if ok:
         poses = foxglove.pose_in_frame_json_many([stamps[k] for k in ok], px, py, pt)
-        three = (topic, _EST, _POSE)
+        three = two + (w.channel_id(_POSE),)
         for k, p in zip(ok, poses):
             s = stamps[k]
-            tgroups[k] = three
+            cgroups[k] = three
             sgroups[k] = (s, s, s)
             pgroups[k] = (raws[k], ests[k], p)
-    w.write_raw_many(list(chain.from_iterable(tgroups)), list(chain.from_iterable(sgroups)),
-                     list(chain.from_iterable(pgroups)))
+    w.write_checked(list(chain.from_iterable(cgroups)), list(chain.from_iterable(sgroups)),
+                    list(chain.from_iterable(pgroups)))
     return "nonfinite_pose" if len(ok) != len(fk) else None
