@@ -31,6 +31,7 @@ __all__ = ["BulkProducers", "write_bulk_item", "BULK_KINDS"]
 
 BULK_KINDS = frozenset({"ins", "run"})
 _INT_SET = {int}
+_LIST_SET = {list}
 _NUM = (float, int)
 _NUM_SET = {float, int}
 _EST = "/slam/estimate"
@@ -125,36 +126,44 @@ def write_bulk_item(w: Any, item: tuple[Any, ...], data_topics: frozenset[str]) 
         return "bad_stamp"
     n = len(stamps)
     cols = (raws, seqs, xs, ys, ths, states, fox)
-    if any(type(c) is not list or len(c) != n for c in cols) or not _all_type(raws, bytes):
+    if set(map(type, cols)) != _LIST_SET or set(map(len, cols)) != {n} or not _all_type(raws, bytes):
         return "bad_payload"
-    if not (all(type(v) is int for v in (ui0, c0, dc, epochs)) and _all_type(seqs, int)
-            and all(type(v) is str for v in (head, trigger, cov, cov_stamp)) and _all_type(states, str)):
+    if not (type(ui0) is int and type(c0) is int and type(dc) is int and type(epochs) is int and _all_type(seqs, int)
+            and type(head) is str and type(trigger) is str and type(cov) is str and type(cov_stamp) is str
+            and _all_type(states, str)):
         return "bad_item"
     if ests is None:
         ests = pose_json_run(head, trigger, stamps, seqs, xs, ys, ths, ui0, c0, dc, epochs, cov, cov_stamp, states)
     elif type(ests) is not list or len(ests) != n or not _all_type(ests, bytes):
         return "bad_payload"
     fk = list(compress(range(n), fox))
-    px, py, pt = [xs[k] for k in fk], [ys[k] for k in fk], [ths[k] for k in fk]
+    px, py, pt = list(compress(xs, fox)), list(compress(ys, fox)), list(compress(ths, fox))
     if not _all_finite(px, py, pt):  # some are not: keep those that are
         ok = [k for k in fk if _finite(xs[k], ys[k], ths[k])]
         px, py, pt = [xs[k] for k in ok], [ys[k] for k in ok], [ths[k] for k in ok]
     else:
         ok = fk
-    # per update k: the input, its estimate, and (k in ok) its Foxglove pose; one (channel, stamp, payload)
-    # group of 2 or 3 records per update, flattened at once; everything was checked above (write_checked)
+    # per update k: the input, its estimate, and (k in ok) its Foxglove pose: 2 or 3 records (channel, stamp,
+    # payload) per update, flattened at once; everything was checked above (write_checked)
     two = (w.channel_id(topic), w.channel_id(_EST))
+    if not ok:
+        w.write_checked(list(two) * n, list(chain.from_iterable(zip(stamps, stamps))),
+                        list(chain.from_iterable(zip(raws, ests))))
+        return "nonfinite_pose" if fk else None
+    poses = foxglove.pose_in_frame_json_many([stamps[k] for k in ok], px, py, pt)
+    three = two + (w.channel_id(_POSE),)
+    if len(ok) == n:
+        w.write_checked(list(three) * n, list(chain.from_iterable(zip(stamps, stamps, stamps))),
+                        list(chain.from_iterable(zip(raws, ests, poses))))
+        return None
     cgroups = [two] * n
     sgroups = list(zip(stamps, stamps))
     pgroups = list(zip(raws, ests))
-    if ok:
-        poses = foxglove.pose_in_frame_json_many([stamps[k] for k in ok], px, py, pt)
-        three = two + (w.channel_id(_POSE),)
-        for k, p in zip(ok, poses):
-            s = stamps[k]
-            cgroups[k] = three
-            sgroups[k] = (s, s, s)
-            pgroups[k] = (raws[k], ests[k], p)
+    for k, p in zip(ok, poses):
+        s = stamps[k]
+        cgroups[k] = three
+        sgroups[k] = (s, s, s)
+        pgroups[k] = (raws[k], ests[k], p)
     w.write_checked(list(chain.from_iterable(cgroups)), list(chain.from_iterable(sgroups)),
                     list(chain.from_iterable(pgroups)))
     return "nonfinite_pose" if len(ok) != len(fk) else None

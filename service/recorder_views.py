@@ -10,8 +10,8 @@ any of them is written, so a map that fails writes nothing. The views' JSON is t
   and only the poses whose values differ from the last path's, from the first that differs, are formatted
   again;
 - a landmark whose mean and covariance are bit for bit those of the robot's last map keeps its ellipse and
-  strings (:class:`LandmarkCache`); the others' ellipses (:func:`service.foxglove.landmark_rows`, one call
-  for all of them) and strings are computed again.
+  strings (:class:`LandmarkCache`); the others' ellipses (:func:`landmark_rows`, one call for all of them)
+  and strings are computed again.
 
 The numbers' texts are ``repr``'s (as ``json.dumps`` writes floats), written for many at once by msgspec
 (:func:`float_texts`; ``service/json_floats.py`` explains why and when they agree), instead of one ``%r``
@@ -30,7 +30,7 @@ from . import foxglove
 from .json_floats import FAST
 from .messages import MapEstimate
 
-__all__ = ["map_views", "PathCache", "LandmarkCache", "float_texts"]
+__all__ = ["map_views", "PathCache", "LandmarkCache", "float_texts", "landmark_rows"]
 
 _encode = msgspec.json.Encoder().encode
 _SPHERE_M = 0.5  # the landmarks' sphere size (foxglove.scene_update_json's default)
@@ -39,21 +39,41 @@ _PATH_POSE = foxglove._PATH_POSE.replace("%r", "%s")
 _LINE = (foxglove._LINE_HEAD + (foxglove._POINT * foxglove._ELLIPSE_POINTS).replace("}{", "},{")
          + foxglove._LINE_TAIL).replace("%r", "%s")
 _ROW = 2 + 2 * foxglove._ELLIPSE_POINTS  # a landmark's numbers: its mean, then its ellipse's points
+_N_SIGMA = 2.0  # the ellipses' size (foxglove.landmark_rows's default)
+_T = np.linspace(0.0, 2.0 * np.pi, foxglove._ELLIPSE_POINTS, endpoint=False)
+_UNIT = np.stack([np.cos(_T), np.sin(_T)], axis=0)  # (2, n): foxglove.ellipse_points's unit circle, computed once
+
+
+def landmark_rows(means: NDArray[np.float64], covs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`service.foxglove.landmark_rows` of ``means`` (L >= 1, 2) and ``covs`` (L, 2, 2), the same
+    operations on the same numbers (so the same bits) with its unit circle computed once (the per-call
+    ``linspace``, ``cos``, ``sin`` were a fifth of a small map's cost); ValueError when not finite."""
+    sym = 0.5 * (covs + np.swapaxes(covs, 1, 2))
+    w, v = np.linalg.eigh(sym)
+    sq = v * np.sqrt(np.clip(w, 0.0, None))[:, None, :]
+    pts = means[:, :, None] + _N_SIGMA * (sq @ _UNIT)  # (L, 2, n)
+    rows = np.column_stack((means, np.swapaxes(pts, 1, 2).reshape(len(means), -1)))
+    if not np.isfinite(rows).all():
+        raise ValueError("scene_update_json: expected finite numbers (JSON has no NaN or Infinity)")
+    return rows
 
 
 def float_texts(values: NDArray[np.float64]) -> list[str]:
     """``[repr(v) for v in values.ravel().tolist()]`` for finite ``values``. msgspec writes the shortest
     round-trip digits ``repr`` writes for ``1e-4 <= |v| < 1e16`` and zeros (``service/json_floats.py``,
     whose import-time check :data:`~service.json_floats.FAST` says whether the installed msgspec does);
-    the values outside that range (exponent notation in ``repr``) are given ``repr`` one by one."""
+    a value outside that range leaves an ``e`` or ``0.0000`` in msgspec's text (as there), and then the
+    values outside it (exponent notation in ``repr``) are given ``repr`` one by one."""
     flat = np.ascontiguousarray(values, dtype=np.float64).ravel()
     vals = flat.tolist()
     if not FAST or not vals:
         return list(map(repr, vals))
-    out = _encode(vals).decode("ascii")[1:-1].split(",")
-    a = np.abs(flat)
-    for k in np.flatnonzero(((a < 1e-4) & (a != 0.0)) | (a >= 1e16)).tolist():
-        out[k] = repr(vals[k])
+    blob = _encode(vals)
+    out = blob.decode("ascii")[1:-1].split(",")
+    if b"e" in blob or b"0.0000" in blob:  # some value may be outside the range (or a false alarm: 10.00001)
+        a = np.abs(flat)
+        for k in np.flatnonzero(((a < 1e-4) & (a != 0.0)) | (a >= 1e16)).tolist():
+            out[k] = repr(vals[k])
     return out
 
 
@@ -127,7 +147,7 @@ class LandmarkCache:
         todo = [k for k, (i, b) in enumerate(zip(ids, keys)) if (hit := old.get(i)) is None or hit[0] != b]
         new: dict[int, tuple[bytes, str, str]] = {}
         if todo:
-            sp, li = _landmark_strings(foxglove.landmark_rows(means[todo], covs[todo]))
+            sp, li = _landmark_strings(landmark_rows(means[todo], covs[todo]))
             for k, s_, l_ in zip(todo, sp, li):
                 new[ids[k]] = (keys[k], s_, l_)
             self.formatted += len(todo)

@@ -147,3 +147,51 @@ def test_the_checks_at_once_refuse_what_the_one_by_one_checks_refused(tmp_path):
     counts = Counter(t for t, _s, _d in _records(tmp_path / "bad.mcap"))
     assert counts["/slam/estimate"] == 3 * 4 and counts["/control"] == 3 * 4
     assert counts["/slam/pose"] == 3 * (sum(fox) - 1) + sum(fox)
+
+
+def test_every_foxglove_pose_pattern_writes_the_records_of_single_updates(tmp_path):
+    """No pose asked for, every one, some, and every one asked for but not finite (estimates kept, poses left
+    out, ``nonfinite_pose``): the run item's records are those of its single updates, in the writer process
+    (its fast paths) and in this one (the library's add_message), byte for byte the same file here."""
+    from service.recorder_file import RecordingFile
+
+    head = pose_head("rb")
+    cov, cov_stamp = "[0.0,0.0,0.0,0.0,0.0,0.0,0.0,0.0,0.0]", "0"
+    n = 5
+    patterns = {"none": ([False] * n, None), "all": ([True] * n, None), "some": ([True, False, False, True, True], None),
+                "nonfinite": ([True] * n, float("nan"))}
+    cfg = RunConfig(robot_id="rb", seed=1)
+    host = RecorderHost()
+    try:
+        for name, (fox, bad_x) in patterns.items():
+            stamps, seqs, raws, xs, ys, ths, states, _fox = _run_args(n, base=100)
+            if bad_x is not None:
+                xs = [bad_x] * n
+            run = ("run", "/control", stamps, raws, head, "control", seqs, xs, ys, ths, 4, 2, 1, 1, cov, cov_stamp,
+                   states, fox, None)
+            singles = [("upd", "/control", stamps[k], raws[k],
+                        pose_json(head, stamps[k], 4 + k, "control", seqs[k], xs[k], ys[k], ths[k], cov, cov_stamp,
+                                  states[k], 2 + k, 1), xs[k], ys[k], ths[k], fox[k]) for k in range(n)]
+            bulk, single = host.open(tmp_path / f"{name}-bulk.mcap"), host.open(tmp_path / f"{name}-single.mcap")
+            for rec, items in ((bulk, [run]), (single, singles)):
+                rec.write_input(cfg)
+                for it in items:
+                    rec._put(it)
+            bulk.close()
+            single.close()
+            files = []
+            for kind, items in (("bulk", [run]), ("single", singles)):  # in this process
+                f = RecordingFile(str(tmp_path / f"{name}-{kind}-here.mcap"), 1.0, 256 * 1024)
+                f.write(("config", cfg.to_json()))
+                reasons = [f.write(it) for it in items]
+                f.close()
+                files.append((tmp_path / f"{name}-{kind}-here.mcap").read_bytes())
+                assert set(reasons) == ({"nonfinite_pose"} if bad_x is not None else {None})
+            assert files[0] == files[1]
+            a, b = _records(tmp_path / f"{name}-bulk.mcap"), _records(tmp_path / f"{name}-single.mcap")
+            assert a == b
+            poses = sum(t == "/slam/pose" for t, _s, _d in a)
+            assert poses == (0 if bad_x is not None else sum(fox))
+            assert sum(t == "/slam/estimate" for t, _s, _d in a) == n
+    finally:
+        host.close()

@@ -79,3 +79,39 @@ def test_a_map_that_fails_leaves_the_caches_usable() -> None:
     with pytest.raises(ValueError):
         map_views(stamp, data, bad, paths, landmarks)
     assert map_views(stamp, data, path, paths, landmarks) == map_views(stamp, data, path, None, None)
+
+
+def test_landmark_rows_are_foxglove_s_bits_and_refuse_what_it_refuses() -> None:
+    from service import foxglove
+    from service.recorder_views import landmark_rows
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 5, 40):
+        means = rng.normal(0, 30, (n, 2))
+        a = rng.normal(0, 1, (n, 2, 2))
+        covs = a @ np.swapaxes(a, 1, 2)
+        covs[0] = [[1e-9, 0.0], [0.0, -1e-9]] if n > 1 else covs[0]  # slightly non-PD: a degenerate ellipse
+        covs[-1, 0, 1] += 0.3  # not symmetric: both symmetrise
+        ref = foxglove.landmark_rows(means, covs)
+        got = landmark_rows(means, covs)
+        assert got.shape == ref.shape and got.tobytes() == ref.tobytes()
+        for k in range(n):  # a landmark's row does not depend on the others computed with it
+            assert landmark_rows(means[k:k + 1], covs[k:k + 1]).tobytes() == ref[k:k + 1].tobytes()
+    with pytest.raises(ValueError):
+        landmark_rows(np.array([[0.0, np.inf]]), np.eye(2)[None])
+    with pytest.raises(ValueError):
+        foxglove.landmark_rows(np.array([[0.0, np.inf]]), np.eye(2)[None])
+
+
+def test_float_texts_are_repr_s_texts_on_the_edges() -> None:
+    from service.recorder_views import float_texts
+
+    edges = [0.0, -0.0, 1e-4, -1e-4, 9.999999999999999e-05, 1e-5, 1.5e-7, 5e-324, 10.00001, 0.00010000001, 1e15,
+             9999999999999998.0, 1e16, -1.2345678901234567e19, 1.7976931348623157e308, 0.1 + 0.2, 1 / 3, 2.5, 100.0]
+    rng = np.random.default_rng(3)
+    values = np.concatenate([edges, rng.normal(0, 50, 500), rng.normal(0, 1e-4, 200),
+                             10.0 ** rng.uniform(-8, 20, 300) * rng.choice([-1, 1], 300)])
+    assert float_texts(values) == [repr(v) for v in values.tolist()]
+    even = values[:len(values) // 2 * 2]
+    assert float_texts(even.reshape(-1, 2)) == [repr(v) for v in even.tolist()]  # any shape, row-major
+    assert float_texts(np.array([3.0, 4.5])) == ["3.0", "4.5"] and float_texts(np.empty(0)) == []
