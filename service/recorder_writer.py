@@ -23,8 +23,8 @@ frames them):
 
 The loop reads whatever has arrived on the socket at once (:class:`_Frames`: one ``poll`` and one read
 for many messages, instead of a selector, a poll and two reads a message), applies every message, then
-flushes the files whose ``flush_period_s`` has passed since their last flush (the earliest of those is
-kept, so the files are looked at only when one is due). docs/recording.md, "The writer at real time".
+flushes the files whose ``flush_period_s`` has passed since their last flush (and those whose period ends
+within 20 ms, together), keeping the earliest next one, so the files are looked at only when one is due. docs/recording.md, "The writer at real time".
 
 Items: ``("upd", topic, stamp, raw, pose_json, x, y, theta, foxglove_pose)``, ``("in", topic,
 stamp, raw)``, ``("config", json)``, ``("pose", stamp, pose_json, x, y, theta, foxglove_pose)``,
@@ -57,6 +57,7 @@ __all__ = ["OUTPUT_TOPICS", "CROSSCHECK_TOPICS", "INPUT_TOPICS", "COMPRESSIONS",
 log = logging.getLogger(__name__)
 
 _READ = 256 * 1024  # bytes read from the socket at a time (a preallocated buffer)
+_SLACK_S = 0.02  # a file due this soon is flushed with those due now
 
 
 class _Frames:
@@ -143,8 +144,8 @@ class _Writer:
             self.skip(f, "file_error", len(batch))
             return
         write = f.write
+        f.items += len(batch)  # received: written or skipped, each below
         for item in batch:
-            f.items += 1
             try:
                 reason = write(item)
             except OSError as exc:  # disk full, I/O error: this file takes nothing more
@@ -164,12 +165,14 @@ class _Writer:
         return offset
 
     def flush_due(self, now: float) -> None:
-        """Flush every dirty file whose period has passed; keep the earliest next one; report them in one note."""
+        """Flush every dirty file whose period has passed (or passes within :data:`_SLACK_S`: flushed together,
+        one wake-up and one note); keep the earliest next one; report them in one note."""
         due = math.inf
+        soon = now + _SLACK_S
         for rid, f in self.files.items():
             if not f.dirty or f.error is not None:
                 continue
-            if f.next_flush <= now:
+            if f.next_flush <= soon:
                 try:
                     self.flush(rid, f)
                 except OSError as exc:
