@@ -194,7 +194,7 @@ class RobotSession(SessionWorker):
     def status(self) -> SessionStatus:
         """Counters (as of the worker's last batch), stamps and the tracking state."""
         c = self._view.counters
-        _m, n_eff = self._view.snapshot_map()
+        n_eff = self._view.n_eff  # of the last map publication (no parse of the map's JSON)
         received, rejected, dropped, pending, qbytes, cfg_errors, last_cfg_error, closed, samples = self._in.counts()
         for k, v in c.rejected.items():
             rejected[k] = rejected.get(k, 0) + v

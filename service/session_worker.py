@@ -92,7 +92,7 @@ class SessionWorker(SessionLane):
         self._poses_out: list[bytes] = []  # pose JSON of this pass, not yet published
         self._last_pose_stamp: int | None = None
         self._est_cache: tuple[int, Any] | None = None
-        self._map_cache: tuple[int, Any, Any] | None = None
+        self._map_cache: tuple[int, Any, Any, int] | None = None  # (update index, JSON, estimate, stamp)
         self._map_index = -1  # update index of the readers' map
         self._pub_map_index = -1  # ... of the map last put on Zenoh and recorded
         now = time.monotonic()
