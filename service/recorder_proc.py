@@ -48,7 +48,7 @@ class _Pending:
 
 class WriterProcess:
     """A running writer process. ``on_note(proc, kind, key, value)`` gets the writer's notes
-    (``flushed``, ``skipped``) on the reader thread; ``on_exit(proc)`` is called once when it is
+    (``flushes``, ``skipped``) on the reader thread; ``on_exit(proc)`` is called once when it is
     gone (``why`` says how). :meth:`call` raises :class:`RecorderError` (with ``why``) once it
     is dead. Raises :class:`RecorderError` when it does not answer a first ping in ``start_timeout``."""
 
