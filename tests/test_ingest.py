@@ -80,11 +80,13 @@ def test_publish_as_fast_as_possible_matches_offline_and_publishes_outputs(live,
     try:
         time.sleep(0.3)  # let the subscriptions reach the service (declarations propagate asynchronously)
         res = publish_messages(client, stream(cfg, seq), rate=0, window=200, wait_timeout=WAIT)
-        # the final pose, and a map: the first is put map_period_s (0.5 s) after the session started, which a
-        # fast run may not have reached when its last pose arrives
+        # the final pose, and the map of the last update: maps are put every map_period_s (0.5 s; the first at a
+        # phase of it fixed by the robot id, possibly before any update), which a fast run may not have reached
+        # when its last pose arrives
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and not (
-            poses and parse(PoseEstimate, poses[-1]).update_index == n_updates and maps
+            poses and parse(PoseEstimate, poses[-1]).update_index == n_updates
+            and maps and parse(MapEstimate, maps[-1]).update_index == n_updates
         ):
             time.sleep(0.01)
     finally:
