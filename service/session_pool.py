@@ -114,11 +114,13 @@ class WorkerPool:
                 # the ready queue grows (a slow pass), so a wake costs one thread switch at most
                 if self._running == 0 or len(self._ready) + len(self._urgent) > _BACKLOG_PER_THREAD * self._running:
                     self._cond.notify()
-            elif state == _RUNNING:
-                slot.state = _AGAIN
-                slot.urgent = slot.urgent or urgent
-            elif state == _AGAIN:
-                slot.urgent = slot.urgent or urgent
+            elif state == _RUNNING or state == _AGAIN:
+                # an urgent wake of a running session needs no extra pass: its input is queued, so the pass's
+                # end finds work and queues it again, ahead
+                if urgent:
+                    slot.urgent = True
+                else:
+                    slot.state = _AGAIN
             elif urgent and state == _READY and not slot.urgent:
                 slot.urgent = True
                 self._ready.remove(job)
@@ -188,6 +190,7 @@ class WorkerPool:
             self._running -= 1
             if slot.state != _AGAIN and not job._has_work():
                 slot.state = _PARKED
+                slot.urgent = False
                 slot.token += 1
                 due = math.inf if timeout is None else time.monotonic() + timeout
                 inq.wake_by = due

@@ -99,3 +99,54 @@ def test_urgent_sessions_keep_their_own_order() -> None:
 
 def test_a_second_urgent_wake_changes_nothing() -> None:
     assert _run([("a", False), ("b", True), ("c", True), ("b", True)]) == ["b", "c", "a"]
+
+
+class _WorkJob(_Job):
+    """A job with ``work`` passes of queued input left."""
+
+    def __init__(self, name: str, order: list[str], gate: threading.Event | None, work: int) -> None:
+        super().__init__(name, order, gate)
+        self.work = work
+
+    def _step(self) -> bool:
+        out = super()._step()
+        self.work = max(0, self.work - 1)
+        return out
+
+    def _has_work(self) -> bool:
+        return self.work > 0
+
+
+def _run_held(work: int) -> list[str]:
+    """``hold`` runs a pass while ``a`` is queued and ``hold`` gets an urgent wake; the passes' order."""
+    order: list[str] = []
+    gate = threading.Event()
+    pool = WorkerPool(1)
+    try:
+        hold = _WorkJob("hold", order, gate, work)
+        pool.add(hold)
+        assert hold.entered.wait(WAIT)
+        a = _Job("a", order)
+        a._pool_slot = _Slot()
+        a._in.wake = PoolWake(pool, a)
+        a._in.wake.set()
+        hold._in.wake.set_urgent()
+        gate.set()
+        stop = threading.Event()
+        for _ in range(int(WAIT / 0.01)):
+            if "a" in order:
+                break
+            stop.wait(0.01)
+        stop.wait(0.1)  # an extra pass of hold, if any, would come now
+        return order
+    finally:
+        gate.set()
+        pool.close()
+
+
+def test_an_urgent_wake_of_a_running_session_adds_no_pass_without_work() -> None:
+    assert _run_held(work=1) == ["hold", "a"]
+
+
+def test_a_running_session_with_work_left_after_an_urgent_wake_goes_ahead() -> None:
+    assert _run_held(work=2) == ["hold", "hold", "a"]
