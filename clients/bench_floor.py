@@ -35,7 +35,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["FastTestData", "FloorResult", "fast_test_data", "estimate_jsons", "records_file", "update_stamps", "measure",
+#: the recording contracts :func:`measure` compares (``samples`` is not the project's: for comparison only)
+CONTRACTS = ("messages", "samples")
+BATCH_TOPIC = "/batch"
+
+__all__ = ["CONTRACTS", "epoch_jsons", "FastTestData", "FloorResult", "fast_test_data", "estimate_jsons", "records_file", "update_stamps", "measure",
            "report", "main"]
 
 
@@ -45,6 +49,8 @@ class FastTestData:
     order, and the sequence and config the offline run takes."""
 
     payloads: list[bytes]
+    #: each sample's stamp (its last member's)
+    sample_stamps: list[int]
     topics: list[str]
     stamps: list[int]
     raws: list[bytes]
@@ -66,6 +72,8 @@ class FloorResult:
     samples: int
     compression: str
     file_bytes: int
+    contract: str = "messages"
+    records: int = 0
 
     @property
     def outside_s(self) -> float:
@@ -97,7 +105,8 @@ def fast_test_data(particles: int = 100, estimator: str = "sofastslam", batch: i
     body = [(m, m.to_json()) for m in msgs[1:] if not isinstance(m, TrueMap)]
     topic_of = {model: topic for topic, model in INPUT_TOPICS.items()}
     payloads = [batch_payload(body[i:i + batch]) for i in range(0, len(body), batch)]
-    return FastTestData(payloads, [topic_of[type(m)] for m, _ in body], [m.stamp_ns for m, _ in body],
+    sample_stamps = [body[min(i + batch, len(body)) - 1][0].stamp_ns for i in range(0, len(body), batch)]
+    return FastTestData(payloads, sample_stamps, [topic_of[type(m)] for m, _ in body], [m.stamp_ns for m, _ in body],
                         [raw for _, raw in body], cfg, seq, robot_id)
 
 
@@ -137,6 +146,7 @@ def records_file(topics: list[str], stamps: list[int], payloads: list[bytes], co
     """Every record (``payloads[k]`` on ``topics[k]`` at ``stamps[k]``) into one in-memory MCAP file as the
     recorder's writer process writes it (its chunk size and compression, the bulk add); the file's bytes."""
     from service.mcaplog_writer import LogWriter
+    from service.messages_batch import Batch
     from service.messages import PoseEstimate, SCHEMA_NAMES, schema_bytes
     from service.recorder_fast import install_fast_add_message
     from service.recorder_channels import _COMPRESSION_TYPES, INPUT_TOPICS
@@ -147,14 +157,19 @@ def records_file(topics: list[str], stamps: list[int], payloads: list[bytes], co
     for topic, model in INPUT_TOPICS.items():
         w.add_channel(topic, SCHEMA_NAMES[model], schema_bytes(model))
     w.add_channel("/slam/estimate", SCHEMA_NAMES[PoseEstimate], schema_bytes(PoseEstimate))
+    if BATCH_TOPIC in topics:
+        w.add_channel(BATCH_TOPIC, "sofastslam.Batch", schema_bytes(Batch))
     cid = w.channel_id
     w.write_checked([cid(t) for t in topics], stamps, payloads)
     w.close()
     return buf.getvalue()
 
 
-def measure(data: FastTestData, repeat: int = 5, compression: str = "zstd") -> FloorResult:
-    """The offline run and the three floor steps on ``data`` (see the module docstring)."""
+def measure(data: FastTestData, repeat: int = 5, compression: str = "zstd", contract: str = "messages") -> FloorResult:
+    """The offline run and the three floor steps on ``data`` (see the module docstring). ``contract``:
+    ``messages``, today's recording (docs/recording.md: a record per input message and an estimate per
+    update); ``samples``, a contract the project does not have, for comparison: a record per received
+    sample (its batch JSON, on ``/batch``) and an estimate per observation epoch only."""
     from estimators.base import make_estimator
     from estimators.runner import run_sequence, warm_up
     from service.messages_columnar import decode_batches
@@ -162,6 +177,8 @@ def measure(data: FastTestData, repeat: int = 5, compression: str = "zstd") -> F
 
     if compression not in ("zstd", "lz4", "none"):
         raise ValueError(f"compression: expected zstd, lz4 or none, got {compression!r}")
+    if contract not in CONTRACTS:
+        raise ValueError(f"contract: expected one of {', '.join(CONTRACTS)}, got {contract!r}")
     cfg, seq = data.cfg, data.seq
 
     def offline() -> Any:
@@ -188,17 +205,35 @@ def measure(data: FastTestData, repeat: int = 5, compression: str = "zstd") -> F
     dec_s, n_members = _best(decode, repeat)
     if n_members != len(data.raws):
         raise ValueError(f"decoded {n_members} members; expected the stream's {len(data.raws)}")
-    js_s, jsons = _best(lambda: estimate_jsons(data, run.mean_poses, run.epoch_estimates), repeat)
     updates = int(seq.n_controls + seq.n_epochs)
-    if len(jsons) != updates:
-        raise ValueError(f"built {len(jsons)} estimate records; expected one an update ({updates})")
-    # the records in stream order: every input, then (as the recorder holds them) each update's estimate
-    topics = data.topics + ["/slam/estimate"] * updates
-    est_stamps = update_stamps(seq)
-    stamps = data.stamps + est_stamps
-    payloads = data.raws + jsons
+    if contract == "messages":
+        js_s, jsons = _best(lambda: estimate_jsons(data, run.mean_poses, run.epoch_estimates), repeat)
+        if len(jsons) != updates:
+            raise ValueError(f"built {len(jsons)} estimate records; expected one an update ({updates})")
+        # every input, then (as the recorder holds them) each update's estimate
+        topics = data.topics + ["/slam/estimate"] * updates
+        stamps = data.stamps + update_stamps(seq)
+        payloads = data.raws + jsons
+    else:
+        js_s, jsons = _best(lambda: epoch_jsons(data, run.epoch_estimates), repeat)
+        topics = [BATCH_TOPIC] * len(data.payloads) + ["/slam/estimate"] * len(jsons)
+        stamps = data.sample_stamps + np.asarray(seq.epoch_stamps_ns).tolist()
+        payloads = data.payloads + jsons
     rec_s, blob = _best(lambda: records_file(topics, stamps, payloads, compression), repeat)
-    return FloorResult(off_s, dec_s, js_s, rec_s, len(data.raws), updates, len(data.payloads), compression, len(blob))
+    return FloorResult(off_s, dec_s, js_s, rec_s, len(data.raws), updates, len(data.payloads), compression, len(blob),
+                       contract, len(payloads))
+
+
+def epoch_jsons(data: FastTestData, epoch_poses: np.ndarray) -> list[bytes]:
+    """The epochs' ``/slam/estimate`` JSON only, as one run (the ``samples`` contract of :func:`measure`)."""
+    from service.session_pose import pose_head, pose_json_run
+
+    seq = data.seq
+    e_stamps = np.asarray(seq.epoch_stamps_ns).tolist()
+    ne = len(e_stamps)
+    ex, ey, et = (epoch_poses[:, k].tolist() for k in range(3))
+    return pose_json_run(pose_head(data.robot_id), "observations", e_stamps, list(range(ne)), ex, ey, et, 1,
+                         int(seq.n_controls), 0, ne, "null", "null", ["tracking"] * ne)
 
 
 def _update_order(seq: Any) -> np.ndarray:
@@ -218,16 +253,18 @@ def update_stamps(seq: Any) -> list[int]:
 def report(r: FloorResult) -> str:
     """The figures as printed."""
     off = r.offline_s
+    what = ("today's contract: a record per message, an estimate per update" if r.contract == "messages" else
+            "NOT the project's contract, for comparison: a record per sample, an estimate per epoch")
     lines = [
         f"floor of the fast test: {r.messages} messages in {r.samples} samples, {r.updates} updates; "
-        f"CPU best of the repeats, one process",
+        f"CPU best of the repeats, one process; {what} ({r.records} records)",
         f"  offline run (the estimator)          {off:7.3f} s   1.00x",
         f"  decode, strict, raw kept             {r.decode_s:7.3f} s   {r.decode_s / off:.2f}x   "
         f"{r.decode_s / r.messages * 1e6:.2f} us a message",
         f"  /slam/estimate JSON                  {r.estimate_json_s:7.3f} s   {r.estimate_json_s / off:.2f}x   "
-        f"{r.estimate_json_s / r.updates * 1e6:.2f} us an update",
+        f"{r.estimate_json_s / r.updates * 1e6:.2f} us an update of the stream",
         f"  MCAP records ({r.compression}, {r.file_bytes / 1e6:.2f} MB)        {r.records_s:7.3f} s   "
-        f"{r.records_s / off:.2f}x   {r.records_s / (r.messages + r.updates) * 1e6:.2f} us a record",
+        f"{r.records_s / off:.2f}x   {r.records_s / max(r.records, 1) * 1e6:.2f} us a record",
         f"  outside the estimator, at least      {r.outside_s:7.3f} s   {r.outside_s / off:.2f}x   "
         f"(the 1.5x target leaves 0.50x)",
         f"  floor: (offline + decode + JSON + records) / offline = {r.floor_ratio:.2f}x",
@@ -242,10 +279,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--estimator", default="sofastslam", help="estimator (default %(default)s)")
     p.add_argument("--batch", type=int, default=64, help="messages a sample, 1..64 (default %(default)s)")
     p.add_argument("--compression", default="zstd", help="zstd, lz4 or none, comma-separated (default %(default)s)")
+    p.add_argument("--contract", default="messages",
+                   help="messages (the project's recording) or samples (for comparison only), comma-separated "
+                        "(default %(default)s)")
     a = p.parse_args(argv)
     data = fast_test_data(a.particles, a.estimator, a.batch)
-    for comp in a.compression.split(","):
-        print(report(measure(data, a.repeat, comp)), flush=True)
+    for contract in a.contract.split(","):
+        for comp in a.compression.split(","):
+            print(report(measure(data, a.repeat, comp, contract)), flush=True)
     return 0
 
 

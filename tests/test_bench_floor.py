@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 
 from clients.bench_floor import (
     FloorResult,
+    epoch_jsons,
     estimate_jsons,
     fast_test_data,
     measure,
@@ -69,6 +70,9 @@ def test_one_valid_estimate_an_update_holding_its_pose(data) -> None:
     assert np.array_equal(np.array([[m.x, m.y, m.theta] for m in controls]), run.mean_poses)
     assert np.array_equal(np.array([[m.x, m.y, m.theta] for m in epochs]), run.epoch_estimates)
     assert [m.trigger_seq for m in controls] == list(range(seq.n_controls))
+    only = [PoseEstimate.model_validate_json(b) for b in epoch_jsons(data, run.epoch_estimates)]
+    assert np.array_equal(np.array([[m.x, m.y, m.theta] for m in only]), run.epoch_estimates)
+    assert [m.stamp_ns for m in only] == seq.epoch_stamps_ns.tolist()
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
@@ -93,7 +97,7 @@ def test_measure_runs_every_step_on_the_whole_stream(data) -> None:
     r = measure(data, repeat=1, compression="none")
     assert isinstance(r, FloorResult)
     assert r.messages == len(data.raws) and r.updates == data.seq.n_controls + data.seq.n_epochs
-    assert r.samples == len(data.payloads)
+    assert r.samples == len(data.payloads) and r.records == len(data.raws) + r.updates
     assert min(r.offline_s, r.decode_s, r.estimate_json_s, r.records_s) > 0
     assert r.outside_s == pytest.approx(r.decode_s + r.estimate_json_s + r.records_s)
     assert r.floor_ratio == pytest.approx(1 + r.outside_s / r.offline_s)
@@ -103,3 +107,15 @@ def test_measure_runs_every_step_on_the_whole_stream(data) -> None:
 def test_an_unknown_compression_is_refused(data) -> None:
     with pytest.raises(ValueError, match="expected zstd, lz4 or none"):
         measure(data, repeat=1, compression="gzip")
+
+
+def test_the_comparison_contract_records_each_sample_and_each_epoch(data) -> None:
+    r = measure(data, repeat=1, compression="zstd", contract="samples")
+    assert r.contract == "samples" and r.records == len(data.payloads) + data.seq.n_epochs
+    assert len(data.sample_stamps) == len(data.payloads)
+    assert data.sample_stamps == sorted(data.sample_stamps)
+
+
+def test_an_unknown_contract_is_refused(data) -> None:
+    with pytest.raises(ValueError, match="expected one of messages, samples"):
+        measure(data, repeat=1, contract="frames")
