@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import io
 import time
+from bisect import bisect_right
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -120,26 +121,34 @@ def _best(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
 
 
 def estimate_jsons(data: FastTestData, mean_poses: np.ndarray, epoch_poses: np.ndarray) -> list[bytes]:
-    """Every update's ``/slam/estimate`` JSON in update order (:func:`update_stamps`), formatted as the
-    controls' one run and the epochs' another: the fewest calls of the service's formatter, so a lower
-    bound of its cost (the service formats the controls between two epochs at a time and each epoch
-    alone, docs/recording.md). Each holds its update's stamp, trigger seq and mean pose; the update
-    indices and counts number each run on its own, and the tracking state and covariance are fixed
-    (none of them changes the cost)."""
-    from service.session_pose import pose_head, pose_json_run
+    """Every update's ``/slam/estimate`` JSON in update order, as the service formats them
+    (docs/recording.md): the controls between two epochs as one run (:func:`service.session_pose.pose_json_run`),
+    each epoch alone (``pose_json``); stamps, seqs, update indices, counts and poses the stream's and the
+    offline run's. The covariance is ``null`` and the tracking state fixed: the shortest records, so a lower
+    bound of the formatting's cost (the service's carry the last epoch's covariance, 9 numbers)."""
+    from service.session_pose import pose_head, pose_json, pose_json_run
 
     seq = data.seq
     head = pose_head(data.robot_id)
     c_stamps = np.asarray(seq.control_stamps_ns).tolist()
     e_stamps = np.asarray(seq.epoch_stamps_ns).tolist()
-    nc, ne = len(c_stamps), len(e_stamps)
     cx, cy, ct = (mean_poses[:, k].tolist() for k in range(3))
     ex, ey, et = (epoch_poses[:, k].tolist() for k in range(3))
-    out = pose_json_run(head, "control", c_stamps, list(range(nc)), cx, cy, ct, 1, 1, 1, 0, "null", "null",
-                        ["tracking"] * nc)
-    out += pose_json_run(head, "observations", e_stamps, list(range(ne)), ex, ey, et, nc + 1, nc, 0, ne, "null",
-                         "null", ["tracking"] * ne)
-    return [out[k] for k in _update_order(seq).tolist()]
+    nc = len(c_stamps)
+    out: list[bytes] = []
+    i = ui = 0
+    for e, es in enumerate(e_stamps + [None]):
+        j = nc if es is None else bisect_right(c_stamps, es, i)  # a control at an epoch's stamp comes first
+        if j > i:
+            out += pose_json_run(head, "control", c_stamps[i:j], list(range(i, j)), cx[i:j], cy[i:j], ct[i:j], ui + 1,
+                                 i + 1, 1, e, "null", "null", ["tracking"] * (j - i))
+            ui += j - i
+            i = j
+        if es is None:
+            return out
+        ui += 1
+        out.append(pose_json(head, es, ui, "observations", e, ex[e], ey[e], et[e], "null", "null", "tracking", i, e + 1))
+    return out
 
 
 def records_file(topics: list[str], stamps: list[int], payloads: list[bytes], compression: str) -> bytes:
