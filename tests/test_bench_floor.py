@@ -64,10 +64,10 @@ def test_one_valid_estimate_an_update_holding_its_pose(data) -> None:
     models = [PoseEstimate.model_validate_json(b) for b in out]
     assert [m.stamp_ns for m in models] == update_stamps(seq)
     assert [m.update_index for m in models] == list(range(1, len(models) + 1))
-    assert [m.observations_processed for m in epochs] == list(range(1, seq.n_epochs + 1))
     controls = [m for m in models if m.trigger == "control"]
     epochs = [m for m in models if m.trigger == "observations"]
     assert len(controls) == seq.n_controls and len(epochs) == seq.n_epochs
+    assert [m.observations_processed for m in epochs] == list(range(1, seq.n_epochs + 1))
     # the poses are the offline run's, bit for bit (floats printed as repr)
     assert np.array_equal(np.array([[m.x, m.y, m.theta] for m in controls]), run.mean_poses)
     assert np.array_equal(np.array([[m.x, m.y, m.theta] for m in epochs]), run.epoch_estimates)
