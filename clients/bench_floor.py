@@ -31,8 +31,9 @@ import argparse
 import io
 import time
 from bisect import bisect_right
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -40,7 +41,7 @@ import numpy as np
 CONTRACTS = ("messages", "samples")
 BATCH_TOPIC = "/batch"
 
-__all__ = ["CONTRACTS", "epoch_jsons", "FastTestData", "FloorResult", "fast_test_data", "estimate_jsons", "records_file", "update_stamps", "measure",
+__all__ = ["CONTRACTS", "epoch_jsons", "FastTestData", "FloorResult", "fast_test_data", "estimate_jsons", "records_file", "writer_process_add", "update_stamps", "measure",
            "report", "main"]
 
 
@@ -151,16 +152,33 @@ def estimate_jsons(data: FastTestData, mean_poses: np.ndarray, epoch_poses: np.n
     return out
 
 
+@contextmanager
+def writer_process_add() -> Iterator[bool]:
+    """Within it, :class:`~service.mcaplog_writer.LogWriter` adds records as the recorder's writer process
+    does (:func:`service.recorder_fast.install_fast_add_message`: the bulk add and one kept zstd compressor,
+    installed only when they give the library's bytes; yields whether); on leaving, the library's own path
+    is put back (the install is meant for the writer process: this one goes on as before)."""
+    import mcap.writer as mw
+
+    from service.mcaplog_writer import LogWriter
+    from service.recorder_fast import install_fast_add_message
+
+    saved = LogWriter.__dict__["fast_add"], LogWriter.__dict__["fast_add_many"], mw.zstandard
+    try:
+        yield install_fast_add_message()
+    finally:
+        LogWriter.fast_add, LogWriter.fast_add_many, mw.zstandard = saved
+
+
 def records_file(topics: list[str], stamps: list[int], payloads: list[bytes], compression: str) -> bytes:
-    """Every record (``payloads[k]`` on ``topics[k]`` at ``stamps[k]``) into one in-memory MCAP file as the
-    recorder's writer process writes it (its chunk size and compression, the bulk add); the file's bytes."""
+    """Every record (``payloads[k]`` on ``topics[k]`` at ``stamps[k]``) into one in-memory MCAP file in the
+    recorder's chunk size and compression (within :func:`writer_process_add`, by the writer process's bulk
+    add, as :func:`measure` times it); the file's bytes."""
     from service.mcaplog_writer import LogWriter
     from service.messages_batch import Batch
     from service.messages import PoseEstimate, SCHEMA_NAMES, schema_bytes
-    from service.recorder_fast import install_fast_add_message
     from service.recorder_channels import _COMPRESSION_TYPES, INPUT_TOPICS
 
-    install_fast_add_message()
     buf = io.BytesIO()
     w = LogWriter(buf, chunk_size=256 * 1024, compression=_COMPRESSION_TYPES[compression])
     for topic, model in INPUT_TOPICS.items():
@@ -228,7 +246,8 @@ def measure(data: FastTestData, repeat: int = 5, compression: str = "zstd", cont
         topics = [BATCH_TOPIC] * len(data.payloads) + ["/slam/estimate"] * len(jsons)
         stamps = data.sample_stamps + np.asarray(seq.epoch_stamps_ns).tolist()
         payloads = data.payloads + jsons
-    rec_s, blob = _best(lambda: records_file(topics, stamps, payloads, compression), repeat)
+    with writer_process_add():
+        rec_s, blob = _best(lambda: records_file(topics, stamps, payloads, compression), repeat)
     return FloorResult(off_s, dec_s, js_s, rec_s, len(data.raws), updates, len(data.payloads), compression, len(blob),
                        contract, len(payloads))
 

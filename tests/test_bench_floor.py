@@ -21,6 +21,7 @@ from clients.bench_floor import (
     measure,
     records_file,
     update_stamps,
+    writer_process_add,
 )
 from estimators.base import make_estimator
 from estimators.runner import run_sequence
@@ -84,7 +85,10 @@ def test_the_file_holds_every_record_in_order(data, compression: str) -> None:
     topics = data.topics[:n] + ["/slam/estimate"] * len(jsons)
     stamps = data.stamps[:n] + list(range(len(jsons)))
     payloads = data.raws[:n] + jsons
-    blob = records_file(topics, stamps, payloads, compression)
+    with writer_process_add() as bulk:
+        blob = records_file(topics, stamps, payloads, compression)
+    assert bulk  # the writer process's path was the one taken
+    assert records_file(topics, stamps, payloads, compression) == blob  # and it gives the library's bytes
     reader = make_reader(io.BytesIO(blob))
     got = [(ch.topic, m.log_time, m.data) for _s, ch, m in reader.iter_messages(log_time_order=False)]
     assert sorted(got) == sorted(zip(topics, stamps, payloads))
@@ -121,3 +125,13 @@ def test_the_comparison_contract_records_each_sample_and_each_epoch(data) -> Non
 def test_an_unknown_contract_is_refused(data) -> None:
     with pytest.raises(ValueError, match="expected one of messages, samples"):
         measure(data, repeat=1, contract="frames")
+
+
+def test_the_writer_processs_path_is_put_back(data) -> None:
+    import mcap.writer as mw
+
+    from service.mcaplog_writer import LogWriter
+
+    before = LogWriter.__dict__["fast_add"], LogWriter.__dict__["fast_add_many"], mw.zstandard
+    measure(data, repeat=1, compression="zstd")
+    assert (LogWriter.__dict__["fast_add"], LogWriter.__dict__["fast_add_many"], mw.zstandard) == before

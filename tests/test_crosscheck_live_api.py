@@ -57,8 +57,16 @@ def test_routes_zenoh_and_status(tmp_path: Path) -> None:
         latest = CrosscheckReport.model_validate(body["latest"])
         assert body["history"] == [body["latest"]] and body["verdict"] == latest.verdict
         assert body["counters"]["checks_run"] == 1 and body["counters"]["checks_requested"] == 1
-        ref = ReferencePose.model_validate(body["reference"])
-        assert ref.epochs == s.status().observations_processed
+        # the reference runs in its own process, beside the check: its pose may come after the report
+        n_epochs = s.status().observations_processed
+
+        def reference() -> dict[str, Any] | None:
+            r = c.get("/v1/robots/sim/crosscheck").json()["reference"]
+            return r if r is not None and r["epochs"] == n_epochs else None
+
+        wait_for(reference, COLD_START_S, "the reference pose of every epoch")
+        ref = ReferencePose.model_validate(reference())
+        assert ref.epochs == n_epochs
         st = c.get("/v1/robots/sim/status").json()
         assert st["crosscheck_verdict"] == latest.verdict and st["crosscheck_checks"] == 1
         assert st["crosscheck_stamp_ns"] == latest.stamp_ns
