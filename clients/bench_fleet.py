@@ -103,6 +103,20 @@ class LatencyProbe:
                 if p.get("trigger") == "observations":
                     self.got.setdefault((p["robot_id"], int(p["trigger_seq"])), t)
 
+    def p99_by_window_ms(self, prefix: str, windows: int = 10) -> list[float | None]:
+        """p99 latency (ms) of the epochs put in each of ``windows`` equal spans of the run (by put
+        time; None: no epoch with a pose in that span): shows whether a long run degrades."""
+        with self._lock:
+            rows = [(self.put[k], (self.got[k] - self.put[k]) * 1e3)
+                    for k in self.put if k[0].startswith(prefix) and k in self.got]
+        if not rows:
+            return []
+        t = np.fromiter((r[0] for r in rows), float, len(rows))
+        lat = np.fromiter((r[1] for r in rows), float, len(rows))
+        span = max(float(t.max() - t.min()), 1e-9)
+        idx = np.minimum(((t - t.min()) / span * windows).astype(int), windows - 1)
+        return [float(np.percentile(lat[idx == w], 99)) if np.any(idx == w) else None for w in range(windows)]
+
     def latencies_ms(self, prefix: str) -> tuple[list[float], int]:
         """Latencies of the robots whose id starts with ``prefix``, and the count without a pose."""
         with self._lock:

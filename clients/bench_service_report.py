@@ -48,6 +48,9 @@ def print_report(res: dict[str, Any]) -> None:
         if lat.get("n"):
             print(f"    observation put -> pose on zenoh: p50 {lat['median']:.2f} ms, p99 {lat['p99']:.2f} ms, "
                   f"max {lat['max']:.1f} ms over {lat['n']} epochs (target p99 < 50 ms); poses missing {r['poses_missing']}")
+        tenths = r.get("p99_by_tenth_ms") or []
+        if tenths:
+            print("    p99 by tenth of the run (ms): " + " ".join("-" if v is None else f"{v:.0f}" for v in tenths))
         if lag:
             print(f"    publisher lateness: p50 {lag['median']:.2f} ms, p99 {lag['p99']:.2f} ms, max {lag['max']:.1f} ms")
         cpu = r.get("service_cpu_s")

@@ -339,6 +339,7 @@ def _bench_realtime(endpoint: str, probe: _LatencyProbe, args: argparse.Namespac
         "messages_per_s": fr.messages / fr.wall_s if fr.wall_s > 0 else 0.0,
         "errors": fr.errors,
         "latency_ms": _summary(lat),
+        "p99_by_tenth_ms": probe.p99_by_window_ms(prefix, 10),
         "poses_missing": missing,
         "all_processed": all(st is not None and st.pending == 0 for st in fr.statuses),
         "dropped": dropped,
