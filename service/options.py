@@ -27,6 +27,11 @@ class SessionOptions:
     max_dt_s: float = 1.0
     time_jump_back_s: float = 1.0
     map_period_s: float = 0.5
+    #: path poses a second a session records at most on ``/slam/path`` (amortised: a map recorded P /
+    #: this seconds after a path of P poses carries its path again; the last map's path is always
+    #: recorded); 0 records the path with every map. Bounds a long session's recording cost
+    #: (docs/recording.md)
+    path_poses_per_s: float = 500.0
     foxglove_pose_period_s: float = 0.05
     record: bool = True
     flush_period_s: float = 1.0
@@ -106,6 +111,9 @@ class SessionOptions:
                              f"got {self.crosscheck_every_s}")
         if not 0 < self.crosscheck_cpu <= 1:
             raise ValueError(f"crosscheck_cpu: expected a fraction of one core in (0, 1], got {self.crosscheck_cpu}")
+        if not (self.path_poses_per_s >= 0 and self.path_poses_per_s < float("inf")):
+            raise ValueError(f"path_poses_per_s: expected poses a second >= 0 (0: a path with every map), "
+                             f"got {self.path_poses_per_s}")
         if self.record_compression not in ("zstd", "lz4", "none"):
             raise ValueError(f"record_compression: expected one of zstd, lz4, none, got {self.record_compression!r}")
         for name in ("reorder_window_s", "max_dt_s", "time_jump_back_s", "map_period_s", "flush_period_s"):

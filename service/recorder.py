@@ -180,6 +180,12 @@ class Recorder(BulkProducers):
         path = None if path_poses is None else np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
         self._put(("map", int(stamp_ns), data, path))
 
+    def write_path(self, stamp_ns: int, robot_id: str, path_poses: Any) -> None:
+        """Record ``/slam/path`` alone (``path_poses`` (P, 3) of robot ``robot_id``): the path of a map
+        recorded without it (the session bounds the path poses it records a second: docs/recording.md)."""
+        path = np.ascontiguousarray(path_poses, dtype=np.float64).reshape(-1, 3).tobytes()
+        self._put(("path", int(stamp_ns), str(robot_id), path))
+
     def write_reference(self, stamp_ns: int, data: bytes, x: float, y: float, theta: float) -> None:
         """Record the live cross-check's causal reference pose: ``/reference/estimate`` (``data``: a
         ReferencePose's JSON) and the Foxglove ``/reference/pose`` (docs/crosscheck-live.md). Thread-safe."""

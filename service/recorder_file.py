@@ -19,6 +19,7 @@ from .messages import SCHEMA_NAMES, MapEstimate, PoseEstimate, RunConfig, schema
 from .recorder_bulk import BULK_KINDS, write_bulk_item
 from .recorder_channels import _COMPRESSION_TYPES, _CROSSCHECK_MODELS, COMPRESSIONS, CROSSCHECK_TOPICS, INPUT_TOPICS, OUTPUT_TOPICS
 from .recorder_views import map_views as _map_views
+from .recorder_views import path_view as _path_view
 
 __all__ = ["RecordingFile", "DATA_TOPICS"]
 
@@ -157,6 +158,20 @@ class RecordingFile:
             w.write_raw("/slam/map", stamp, data)
             for topic, payload in views:
                 w.write_raw(topic, stamp, payload)
+        elif kind == "path":  # a map's path recorded after the map (service/session_estimates.py)
+            if len(item) != 4:
+                return "bad_item"
+            _k, stamp, robot_id, path = item
+            stamp = _stamp(stamp)
+            if stamp is None:
+                return "bad_stamp"
+            if not (isinstance(robot_id, str) and isinstance(path, bytes) and len(path) % 24 == 0):
+                return "bad_payload"
+            try:
+                view = _path_view(stamp, robot_id, path)
+            except Exception:  # noqa: BLE001 - a non-finite path: not written
+                return "bad_path"
+            w.write_raw("/slam/path", stamp, view)
         elif kind == "ref":  # the causal reference's pose: /reference/estimate and its Foxglove /reference/pose
             if len(item) != 6:
                 return "bad_item"

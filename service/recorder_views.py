@@ -188,9 +188,16 @@ def map_views(stamp: int, data: bytes, path: bytes | None, paths: PathCache | No
         spheres, lines = landmarks.strings(m.robot_id, ids.tolist(), means, covs)
         out = [("/slam/landmarks", foxglove.scene_update_json_from(stamp, ids, spheres, lines))]
     if path is not None:
-        poses = np.frombuffer(path, dtype=np.float64).reshape(-1, 3)
-        if paths is None:
-            out.append(("/slam/path", foxglove.poses_in_frame_json(stamp, poses)))
-        else:
-            out.append(("/slam/path", foxglove.poses_in_frame_json_from(stamp, paths.strings(m.robot_id, poses))))
+        out.append(("/slam/path", path_view(stamp, m.robot_id, path, paths)))
     return out
+
+
+def path_view(stamp: int, robot_id: str, path: bytes, paths: PathCache | None = _PATHS) -> bytes:
+    """The Foxglove ``/slam/path`` of robot ``robot_id``'s path (``path``: (P, 3) float64 bytes), as
+    :func:`map_views` writes it with a map; non-finite poses raise ValueError."""
+    poses = np.frombuffer(path, dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(poses).all():
+        raise ValueError(f"path of robot {robot_id}: expected finite poses")
+    if paths is None:
+        return foxglove.poses_in_frame_json(stamp, poses)
+    return foxglove.poses_in_frame_json_from(stamp, paths.strings(robot_id, poses))

@@ -56,9 +56,10 @@ class SessionEstimates:
             self._cov_stamp_json = str(stamp)
         return est
 
-    def _refresh_map(self, publish: bool) -> None:
+    def _refresh_map(self, publish: bool, final: bool = False) -> None:
         """Bring the readers' map and path up to date (checked finite; a checkpoint when due);
-        with ``publish`` also put the map on Zenoh and record it. Worker only, under the lock."""
+        with ``publish`` also put the map on Zenoh and record it, with its path when the path is due
+        (:meth:`_path_due`; always when ``final``). Worker only, under the lock."""
         ui = self._update_index
         try:
             cache = self._map_cache
@@ -85,7 +86,13 @@ class SessionEstimates:
                 path = np.asarray(est.path, dtype=np.float64)
                 rec, taps = self._recorder, self._taps
                 if rec is not None and not rec.closed:
-                    rec.write_map_json(stamp, data, path)  # the recorder needs the JSON and its stamp, not the model
+                    with_path = final or self._path_due(len(path))
+                    # the recorder needs the JSON and its stamp, not the model
+                    rec.write_map_json(stamp, data, path if with_path else None)
+                    if with_path:
+                        self._pub_path_index = ui
+                else:  # nothing records a path
+                    self._pub_path_index = ui
                 if taps:
                     self._tap("write_map", self._view.map_model(data), path, data=data)  # parsed once, shared with readers
                 pub = self._pub_map
@@ -99,6 +106,35 @@ class SessionEstimates:
             self._map_index = self._pub_map_index = ui
             self._rlog.warning(f"map:{self.robot_id}", "robot %s: map publication failed", self.robot_id)
             log.debug("map publication failed", exc_info=True)
+
+    def _path_due(self, poses: int) -> bool:
+        """Whether a map recorded now carries its path (``poses`` of it): at most
+        ``path_poses_per_s`` path poses a second are recorded (amortised: after a path of P poses the
+        next waits P / path_poses_per_s seconds of wall time), so a long session's ``/slam/path``
+        costs the writer a bounded rate, not one growing with the run (docs/recording.md)."""
+        rate = self.options.path_poses_per_s
+        now = time.monotonic()
+        if rate > 0 and now < self._next_path:
+            return False
+        self._next_path = now + (poses / rate if rate > 0 else 0.0)
+        return True
+
+    def _record_path(self) -> None:
+        """Record the path of the last recorded map, which went without it (at the end of the stream
+        or when the worker is idle). Worker only, under the lock."""
+        cache, rec = self._map_cache, self._recorder
+        if cache is None or cache[0] != self._pub_map_index or rec is None or rec.closed:
+            return
+        ui, _data, est, stamp = cache
+        try:
+            rec.write_path(stamp, self.robot_id, np.asarray(est.path, dtype=np.float64))
+            self._pub_path_index = ui
+            rate = self.options.path_poses_per_s
+            self._next_path = time.monotonic() + (len(est.path) / rate if rate > 0 else 0.0)
+        except Exception:  # noqa: BLE001 - the recording keeps its earlier path
+            self._internal_errors += 1
+            self._pub_path_index = ui
+            self._rlog.warning(f"path:{self.robot_id}", "robot %s: path recording failed", self.robot_id)
 
     def _diverge(self, where: str) -> None:
         """The state went non-finite: restore the checkpoint (or the initial/reset pose), count, tell."""

@@ -95,6 +95,8 @@ class SessionWorker(SessionLane):
         self._map_cache: tuple[int, Any, Any, int] | None = None  # (update index, JSON, estimate, stamp)
         self._map_index = -1  # update index of the readers' map
         self._pub_map_index = -1  # ... of the map last put on Zenoh and recorded
+        self._pub_path_index = -1  # ... of the last map recorded with its path (service/session_estimates.py)
+        self._next_path = 0.0  # monotonic time from which a recorded map carries its path again
         now = time.monotonic()
         # The first map after a phase of the period fixed by the robot's id: sessions started together
         # (a fleet connecting at once) spread their map publications (and the checkpoints taken with
@@ -172,7 +174,7 @@ class SessionWorker(SessionLane):
             ui = self._update_index
             if ui != self._pub_map_index and (now >= self._next_map or stop):
                 with self._lock:
-                    self._refresh_map(publish=True)
+                    self._refresh_map(publish=True, final=stop)
                     if self._view.counters.update_index != self._update_index:  # restored
                         self._publish_counters()
                 self._next_map = now + self.options.map_period_s
@@ -181,6 +183,10 @@ class SessionWorker(SessionLane):
                     self._refresh_map(publish=False)
                     if self._view.counters.update_index != self._update_index:
                         self._publish_counters()
+            elif self._pub_path_index != self._pub_map_index and (stop or (
+                    not inq.queue and now - self._last_batch_wall >= self._idle_s)):
+                with self._lock:  # the last recorded map went without its path: at the end or idle, record it
+                    self._record_path()
         except Exception:  # noqa: BLE001 - never end the session: log, count, go on
             self._internal_errors += 1
             self._rlog.warning(f"worker:{self.robot_id}", "robot %s: session worker error (continuing)", self.robot_id)

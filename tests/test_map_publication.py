@@ -86,7 +86,8 @@ def test_write_map_json_records_the_bytes_of_write_map(tmp_path, estimates):
 
 def test_a_sessions_recorded_maps_carry_their_own_stamps(tmp_path):
     cfg, seq = scenario("stamps", n_controls=240, particles=10)
-    s = RobotSession(cfg, options=SessionOptions(map_period_s=0.01, record=True), recordings_dir=tmp_path)
+    s = RobotSession(cfg, options=SessionOptions(map_period_s=0.01, record=True, path_poses_per_s=0),
+                    recordings_dir=tmp_path)
     try:
         for k, m in enumerate(stream(cfg, seq)[1:]):
             assert s.submit_raw(KIND[type(m)], type(m), m.to_json(), CHANNEL[type(m)])

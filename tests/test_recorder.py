@@ -36,10 +36,10 @@ def _all_messages(path: Path) -> list[tuple[str, str, bytes]]:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
-    """A finished recording of a short session (maps published often)."""
+    """A finished recording of a short session (maps published often, each with its path)."""
     d = tmp_path_factory.mktemp("rec")
     cfg, seq = scenario("fox", n_controls=160)
-    with SessionManager(None, d, SessionOptions(map_period_s=0.01)) as m:
+    with SessionManager(None, d, SessionOptions(map_period_s=0.01, path_poses_per_s=0)) as m:
         s = m.configure(cfg)
         for msg in stream(cfg, seq)[1:]:
             assert s.submit(KIND[type(msg)], msg)
@@ -314,6 +314,11 @@ def test_hostile_items_are_skipped_and_counted_and_the_writer_lives(tmp_path):
         (("map", 5, _map_json(5).replace(b'"x":1.0', b'"x":"one"'), None), "bad_map"),
         (("map", 5, _map_json(5), b"\x00" * 7), "bad_payload"),
         (("map", 5, _map_json(5), np.array([[0.0, np.nan, 0.0]]).tobytes()), "bad_map"),
+        (("path", 5, "bad", np.array([[0.0, np.inf, 0.0]]).tobytes()), "bad_path"),
+        (("path", 5, 7, b""), "bad_payload"),
+        (("path", 5, "bad", b"\x00" * 7), "bad_payload"),
+        (("path", 2**70, "bad", b""), "bad_stamp"),
+        (("path", 5, "bad"), "bad_item"),
         (("in", "/control", 5, "a str"), "bad_payload"),
         (("upd", "/control", 5, b"{}", None, 0.0, 0.0, 0.0, True), "bad_payload"),
         (("in", "/nope", 5, b"{}"), "unknown_topic"),
