@@ -11,7 +11,9 @@ the checkpoint (or the initial or reset pose) when the state went non-finite
 from __future__ import annotations
 
 import logging
+import itertools
 import math
+import threading
 import time
 from array import array
 from typing import Any
@@ -21,11 +23,54 @@ import numpy as np
 from . import session_checkpoint
 from .session_view import map_json, path_stamps
 
-__all__ = ["SessionEstimates"]
+__all__ = ["SessionEstimates", "CheckpointBudget", "CHECKPOINTS"]
 
 log = logging.getLogger("service.session")
 
 _CHECKPOINT_SHARE = 50.0  # checkpoints at most every 50x their cost: <= 2 % of the worker's time
+
+
+class CheckpointBudget:
+    """The checkpoints of every session of a process together take at most ``share`` of one core's
+    wall time: a session's own period (``checkpoint_period_s``, and 50x its cost) bounds only its
+    own share, and a fleet of sessions on one interpreter would otherwise spend ``sessions x`` that
+    (the checkpoint copies the path history, so its cost grows with the run; docs/live-performance.md,
+    "Long runs"). Each session reports its last checkpoint's cost and waits the fleet's period, the
+    sum of every live session's last cost over ``share``: the same for all (no session starves).
+    Thread-safe."""
+
+    def __init__(self, share: float = 0.02) -> None:
+        if not 0 < share <= 1:
+            raise ValueError(f"CheckpointBudget: expected 0 < share <= 1, got {share}")
+        self.share = share
+        self._costs: dict[int, float] = {}
+        self._total = 0.0
+        self._keys = itertools.count()
+        self._lock = threading.Lock()
+
+    def key(self) -> int:
+        """A new session's key (:meth:`forget` it when the session ends)."""
+        return next(self._keys)
+
+    def period(self, key: int, cost_s: float) -> float:
+        """Session ``key``'s checkpoint took ``cost_s`` seconds: the seconds until its next one."""
+        with self._lock:
+            self._total += max(0.0, cost_s) - self._costs.get(key, 0.0)
+            self._costs[key] = max(0.0, cost_s)
+            self._total = max(0.0, self._total)
+            return self._total / self.share
+
+    def forget(self, key: int) -> None:
+        with self._lock:
+            self._total = max(0.0, self._total - self._costs.pop(key, 0.0))
+
+    @property
+    def sessions(self) -> int:
+        return len(self._costs)
+
+
+#: the process's checkpoint budget, shared by every session
+CHECKPOINTS = CheckpointBudget()
 
 
 def _finite_estimate(est: Any) -> bool:
@@ -77,8 +122,9 @@ class SessionEstimates:
                 if now >= self._next_checkpoint and ui > 0:
                     self._checkpoint = session_checkpoint.take(self._est)
                     self._ck_epochs = self._update_stamps_start + len(self._update_stamps)
-                    cost = time.monotonic() - now  # ~0.07 ms at M=100 (arrays copied: service/session_checkpoint.py)
-                    self._next_checkpoint = now + max(self.options.checkpoint_period_s, _CHECKPOINT_SHARE * cost)
+                    cost = time.monotonic() - now  # ~0.07 ms at M=100 early, ~1 ms after 1,000 epochs (the path history)
+                    fleet = CHECKPOINTS.period(self._ck_key, cost)
+                    self._next_checkpoint = now + max(self.options.checkpoint_period_s, _CHECKPOINT_SHARE * cost, fleet)
             self._map_index = ui
             if publish:
                 self._pub_map_index = ui

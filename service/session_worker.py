@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from .session_config import freeze_gc_once, gc_frozen, path_history_epochs
+from .session_estimates import CHECKPOINTS
 from .session_inputs import STOP
 from .session_output import INPUT_TOPICS as _INPUT_TOPICS
 from .session_pose import pose_head
@@ -107,6 +108,7 @@ class SessionWorker(SessionLane):
         self._checkpoint: Any = None
         self._ck_epochs = 0
         self._next_checkpoint = now
+        self._ck_key = CHECKPOINTS.key()  # the process's checkpoint budget (service/session_estimates.py)
         self._restores = 0  # restores since the last finite map check
         self._reset_pose: tuple[float, float, float] | None = None
         # the NIS window's summary, recomputed when read after the window changed (track: None; clear): it
@@ -146,6 +148,7 @@ class SessionWorker(SessionLane):
         self._finish_worker()
 
     def _finish_worker(self) -> None:
+        CHECKPOINTS.forget(self._ck_key)
         while self._commands:  # release the waiters of commands that will never run
             self._commands.pop(0)[2].set()
         self._worker_done.set()
