@@ -10,8 +10,8 @@ the checkpoint (or the initial or reset pose) when the state went non-finite
 
 from __future__ import annotations
 
-import logging
 import itertools
+import logging
 import math
 import threading
 import time
@@ -158,25 +158,28 @@ class SessionEstimates:
         ``path_poses_per_s`` path poses a second are recorded (amortised: after a path of P poses the
         next waits P / path_poses_per_s seconds of wall time), so a long session's ``/slam/path``
         costs the writer a bounded rate, not one growing with the run (docs/recording.md)."""
-        rate = self.options.path_poses_per_s
-        now = time.monotonic()
-        if rate > 0 and now < self._next_path:
+        if self.options.path_poses_per_s > 0 and time.monotonic() < self._next_path:
             return False
-        self._next_path = now + (poses / rate if rate > 0 else 0.0)
+        self._path_recorded(poses)
         return True
+
+    def _path_recorded(self, poses: int) -> None:
+        """A path of ``poses`` poses was recorded now: the next waits ``poses / path_poses_per_s`` s."""
+        rate = self.options.path_poses_per_s
+        self._next_path = time.monotonic() + (poses / rate if rate > 0 else 0.0)
 
     def _record_path(self) -> None:
         """Record the path of the last recorded map, which went without it (at the end of the stream
         or when the worker is idle). Worker only, under the lock."""
         cache, rec = self._map_cache, self._recorder
         if cache is None or cache[0] != self._pub_map_index or rec is None or rec.closed:
+            self._pub_path_index = self._pub_map_index  # nothing to record it from (or to): not retried
             return
         ui, _data, est, stamp = cache
         try:
             rec.write_path(stamp, self.robot_id, np.asarray(est.path, dtype=np.float64))
             self._pub_path_index = ui
-            rate = self.options.path_poses_per_s
-            self._next_path = time.monotonic() + (len(est.path) / rate if rate > 0 else 0.0)
+            self._path_recorded(len(est.path))
         except Exception:  # noqa: BLE001 - the recording keeps its earlier path
             self._internal_errors += 1
             self._pub_path_index = ui
